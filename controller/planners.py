@@ -276,7 +276,9 @@ class CEMPlanner(_SamplingPlanner):
                 best_pred = take_candidate(preds, int(order[0]))
             new_mean = elite.mean(0)
             new_std = elite.std(0, unbiased=False) if c.elites > 1 else std
-            mean = c.momentum * mean + (1 - c.momentum) * new_mean
+            mean = (c.momentum * mean + (1 - c.momentum) * new_mean).clamp(
+                c.action_low, c.action_high
+            )
             std = (c.momentum * std + (1 - c.momentum) * new_std).clamp_min(c.min_std)
         self.std = std
         return PlanResult(best_seq, mean, best_cost, history, best_pred, n_eval)
@@ -314,7 +316,8 @@ class MPPIPlanner(_SamplingPlanner):
             if float(costs[i]) < best_cost:
                 best_cost, best_seq = float(costs[i]), cand[i].clone()
                 best_pred = take_candidate(preds, i)
-            mean = (w[:, None, None] * cand).sum(0)
+            # Round-off of the weighted mean can leave the box by an ulp: clamp.
+            mean = (w[:, None, None] * cand).sum(0).clamp(c.action_low, c.action_high)
         return PlanResult(best_seq, mean, best_cost, history, best_pred, n_eval)
 
 

@@ -1,5 +1,7 @@
 """CEM and MPPI on a small linear system with a quadratic cost."""
 
+import itertools
+
 import pytest
 import torch
 
@@ -51,7 +53,7 @@ def test_cost_falls_and_approaches_optimum(name):
     h = res.cost_history
     assert len(h) == 6
     assert h[-1] < 0.5 * h[0]
-    assert all(b <= a * 1.05 for a, b in zip(h, h[1:], strict=False))
+    assert all(b <= a * 1.05 for a, b in itertools.pairwise(h))
     zero_cost = float(cost(rollout(torch.zeros(1, 6, 2)), torch.zeros(1, 6, 2)))
     opt = _optimum(6)
     # Best found within 15 % of the way from the optimum to doing nothing.
