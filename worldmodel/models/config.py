@@ -1,0 +1,259 @@
+"""Typed configurations of the seven world models of the SPOTS paper (Table 1).
+
+Every model is one :class:`ModelConfig`: the paper's architectural differences (TE, TP, SOP,
+MMFM, sizes) are switches of the shared building blocks in :mod:`worldmodel.models.blocks`,
+not separate classes.
+
+=============  ======  ===========  ============  ===========  ====  =================
+name           scene   tactile      TE (context   prior sees   MMFM  notes
+                       prediction   taxels in)    taxels
+=============  ======  ===========  ============  ===========  ====  =================
+svg            yes     no           no            no           no    vision only
+svg_te         yes     no           yes           no           no    MLP over context taxels
+svtg           yes     image chans  no            via image    no    6-channel SVG, 512 dims
+spots          yes     ACTP         no            yes          yes   two pipelines
+spots_small    yes     ACTP         no            yes          yes   g = rnn = 209
+spots_sop      yes     ACTP         no            no           yes   scene-only prior
+actp           no      ACTP         no            -            no    tactile only, MSE
+=============  ======  ===========  ============  ===========  ====  =================
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from typing import Any
+
+MODEL_NAMES = ("svg", "svg_te", "svtg", "spots", "spots_small", "spots_sop", "actp")
+PRESETS = ("paper", "small")
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ValueError(msg)
+
+
+@dataclass
+class ModelConfig:
+    """Architecture and loss settings of one world model.
+
+    Defaults are the paper's (context 2, horizon 5, g_dim 256, rnn 256, z 10, layers 4/3/3,
+    L1 + 1e-4 KL) for an SVG; :func:`model_config` fills in the per-model switches.
+    """
+
+    name: str = "svg"
+    # --- which pipelines exist -------------------------------------------------------------
+    scene: bool = True  # predicts images (SVG-style scene pipeline)
+    tactile_image: bool = False  # SVTG: taxels upscaled to a 3-channel image beside the RGB
+    tactile_encoder: bool = False  # SVG-TE: MLP over the flattened context taxels
+    tactile_pipeline: bool = False  # SPOTS / ACTP: ACTP-style tactile predictor
+    mmfm: bool = False  # SPOTS: multi-modal fusion model per pipeline
+    prior_sees_tactile: bool = False  # SPOTS (not SOP): prior/posterior see cat[taxels, scene]
+    stochastic: bool = True  # learned prior + posterior (all but ACTP)
+    # --- window ----------------------------------------------------------------------------
+    context: int = 2
+    horizon: int = 5
+    pose_dim: int = 7
+    tactile_dim: int = 48
+    # --- sizes -----------------------------------------------------------------------------
+    nf: int = 64  # DCGAN-64 base width (64, 128, 256, 512)
+    g_dim: int = 256
+    rnn_size: int = 256
+    z_dim: int = 10
+    predictor_layers: int = 4
+    posterior_layers: int = 3
+    prior_layers: int = 3
+    te_hidden: int = 200
+    te_out: int = 100
+    actp_hidden: int = 400
+    norm: str = "batch"  # "batch" (paper) or "none" (no batch-dependent layers)
+    # --- losses ----------------------------------------------------------------------------
+    beta: float = 1e-4  # KL weight
+    tactile_weight: float = 1.0  # paper: alpha = beta = 1
+    tactile_loss: str = "l1"  # "l1" (SPOTS) or "mse" (standalone ACTP)
+    # Our additions for the controller's latent fast path (0 disables; not in the paper):
+    latent_weight: float = 1.0  # L1 between predicted embedding and the true frame's one
+    pose_readout: bool = True  # object-pose head on the latent (trained if batches have it)
+    pose_weight: float = 1.0
+    init_std: float = 0.02  # normal(0, 0.02) initialisation as in SVG
+
+    def __post_init__(self) -> None:
+        _check(self.name in MODEL_NAMES, f"name={self.name!r}; allowed: {MODEL_NAMES}")
+        for f in (
+            "context",
+            "horizon",
+            "pose_dim",
+            "tactile_dim",
+            "nf",
+            "g_dim",
+            "rnn_size",
+            "predictor_layers",
+            "te_hidden",
+            "te_out",
+            "actp_hidden",
+        ):
+            v = getattr(self, f)
+            _check(isinstance(v, int) and v >= 1, f"{f}={v!r}; must be an int >= 1")
+        for f in ("z_dim", "posterior_layers", "prior_layers"):
+            v = getattr(self, f)
+            min_v = 1 if self.stochastic else 0
+            _check(isinstance(v, int) and v >= min_v, f"{f}={v!r}; must be an int >= {min_v}")
+        for f in ("beta", "tactile_weight", "latent_weight", "pose_weight", "init_std"):
+            v = getattr(self, f)
+            _check(isinstance(v, (int, float)) and v >= 0, f"{f}={v!r}; must be >= 0")
+        _check(self.norm in ("batch", "none"), f"norm={self.norm!r}; allowed: 'batch', 'none'")
+        _check(
+            self.tactile_loss in ("l1", "mse"),
+            f"tactile_loss={self.tactile_loss!r}; allowed: 'l1', 'mse'",
+        )
+        _check(self.tactile_dim == 48 or not self.tactile_image, "tactile_image needs 48 taxels")
+        _check(
+            self.scene or self.tactile_pipeline,
+            "a model needs scene=True or tactile_pipeline=True",
+        )
+        _check(
+            not (self.tactile_image and self.tactile_pipeline),
+            "tactile_image (SVTG) and tactile_pipeline (SPOTS) are alternatives; pick one",
+        )
+        if not self.scene:
+            bad = [f for f in ("tactile_image", "tactile_encoder", "mmfm") if getattr(self, f)]
+            _check(not bad, f"{bad} need scene=True")
+            _check(not self.stochastic, "a tactile-only model (ACTP) is deterministic")
+        _check(not self.mmfm or self.tactile_pipeline, "mmfm=True needs tactile_pipeline=True")
+        _check(
+            not self.prior_sees_tactile or (self.tactile_pipeline and self.scene),
+            "prior_sees_tactile=True needs scene=True and tactile_pipeline=True (SPOTS)",
+        )
+
+    @property
+    def predicts_images(self) -> bool:
+        return self.scene
+
+    @property
+    def predicts_taxels(self) -> bool:
+        return self.tactile_pipeline or self.tactile_image
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> ModelConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - names)
+        _check(not unknown, f"unknown ModelConfig fields {unknown}; allowed: {sorted(names)}")
+        return cls(**d)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+
+# Per-model switches (paper preset). Sizes from the authors' code (notes): SVTG g = rnn = 512,
+# SPOTS-small g = rnn = 209, standalone ACTP hidden 200 with MSE.
+_SWITCHES: dict[str, dict[str, Any]] = {
+    "svg": {},
+    "svg_te": {"tactile_encoder": True},
+    # SVTG's prior sees the 6-channel embedding, which already holds the taxels (Table 1: SOP).
+    "svtg": {"tactile_image": True, "g_dim": 512, "rnn_size": 512},
+    "spots": {"tactile_pipeline": True, "mmfm": True, "prior_sees_tactile": True},
+    "spots_small": {
+        "tactile_pipeline": True,
+        "mmfm": True,
+        "prior_sees_tactile": True,
+        "g_dim": 209,
+        "rnn_size": 209,
+    },
+    "spots_sop": {"tactile_pipeline": True, "mmfm": True, "prior_sees_tactile": False},
+    "actp": {
+        "scene": False,
+        "tactile_pipeline": True,
+        "stochastic": False,
+        "actp_hidden": 200,
+        "tactile_loss": "mse",
+        "z_dim": 0,
+        "posterior_layers": 0,
+        "prior_layers": 0,
+        "predictor_layers": 1,
+    },
+}
+
+# The small preset: trains on a 2-core CPU in well under an hour on a few hundred pushes.
+# Widths shrink by 4; SVTG / SPOTS-small keep their relative sizes (SPOTS-small's g = rnn was
+# searched so its parameter count matches the small SVG's, as the paper did at full size).
+_SMALL: dict[str, Any] = {
+    "nf": 16,
+    "g_dim": 64,
+    "rnn_size": 64,
+    "z_dim": 8,
+    "predictor_layers": 2,
+    "posterior_layers": 1,
+    "prior_layers": 1,
+    "te_hidden": 64,
+    "te_out": 32,
+    "actp_hidden": 100,
+}
+_SMALL_PER_MODEL: dict[str, dict[str, Any]] = {
+    "svtg": {"g_dim": 128, "rnn_size": 128},
+    "spots_small": {"g_dim": 36, "rnn_size": 36},
+    "actp": {
+        "z_dim": 0,
+        "posterior_layers": 0,
+        "prior_layers": 0,
+        "predictor_layers": 1,
+        "actp_hidden": 100,
+    },
+}
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (paper: Adam 1e-4, betas 0.9/0.999, early stopping on val MAE)."""
+
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    batch_size: int = 32
+    epochs: int = 100
+    patience: int = 10  # early stopping: epochs without a better validation MAE
+    lr_schedule: str = "constant"  # "constant" (paper) or "cosine"
+    grad_clip: float = 0.0  # 0 = off (paper)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        _check(self.lr > 0, f"lr={self.lr!r}; must be > 0")
+        _check(self.batch_size >= 1, f"batch_size={self.batch_size!r}; must be >= 1")
+        _check(self.epochs >= 1, f"epochs={self.epochs!r}; must be >= 1")
+        _check(self.patience >= 1, f"patience={self.patience!r}; must be >= 1")
+        _check(self.grad_clip >= 0, f"grad_clip={self.grad_clip!r}; must be >= 0")
+        _check(
+            self.lr_schedule in ("constant", "cosine"),
+            f"lr_schedule={self.lr_schedule!r}; allowed: 'constant', 'cosine'",
+        )
+
+
+def model_config(name: str, preset: str = "paper", **overrides: Any) -> ModelConfig:
+    """The :class:`ModelConfig` of a named model at a preset, with field overrides."""
+    if name not in MODEL_NAMES:
+        raise ValueError(f"unknown model {name!r}; allowed: {MODEL_NAMES}")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; allowed: {PRESETS}")
+    kw: dict[str, Any] = {"name": name, **_SWITCHES[name]}
+    if preset == "small":
+        kw.update(_SMALL)
+        kw.update(_SMALL_PER_MODEL.get(name, {}))
+    names = {f.name for f in dataclasses.fields(ModelConfig)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(f"unknown ModelConfig overrides {unknown}; allowed: {sorted(names)}")
+    kw.update(overrides)
+    return ModelConfig(**kw)
+
+
+def train_config(name: str, preset: str = "paper", **overrides: Any) -> TrainConfig:
+    """Training settings: paper Adam 1e-4 batch 248 (ACTP 1e-3); small preset batch 16."""
+    kw: dict[str, Any] = {"lr": 1e-3 if name == "actp" else 1e-4}
+    if preset == "paper":
+        kw.update(batch_size=248, epochs=100, patience=10)
+    else:
+        kw.update(batch_size=16, epochs=20, patience=5, lr=1e-3 if name == "actp" else 5e-4)
+    kw.update(overrides)
+    return TrainConfig(**kw)
