@@ -1,0 +1,226 @@
+"""PushDataset: training windows over episode files, split by trial, read lazily."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from worldmodel.data.normalize import Normalizer
+from worldmodel.data.schema import EPISODES_GROUP, FIELDS, DataFormatError
+from worldmodel.data.storage import EpisodeReader, find_files, read_arrays
+
+SPLITS = ("train", "val", "all")
+GROUND_TRUTH = ("object_pose", "contact", "slip")
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One episode of one file: ``key`` is unique across files (scenario/split/name)."""
+
+    file: int
+    name: str
+    length: int
+    key: str
+
+
+def index_trials(paths: str | Path | Iterable[str | Path]) -> tuple[list[Path], list[Trial]]:
+    """Open and validate every file (metadata only) and list its trials."""
+    files = find_files(paths)
+    trials: list[Trial] = []
+    seen: dict[str, Path] = {}
+    for fi, path in enumerate(files):
+        with EpisodeReader(path) as r:
+            for name, length in zip(r.names, r.lengths, strict=True):
+                key = f"{r.attrs['scenario']}/{r.attrs['split']}/{name}"
+                if key in seen:
+                    raise DataFormatError(
+                        path, f"trial {key!r} also in {seen[key]}; a trial must appear once", name
+                    )
+                seen[key] = path
+                trials.append(Trial(fi, name, length, key))
+    return files, trials
+
+
+def split_trials(trials: list[Trial], split: str, val_fraction: float, seed: int) -> list[Trial]:
+    """Seeded split by trial: a trial's windows are all in train or all in val.
+
+    The permutation is over trial keys sorted by name, so it does not depend on the order
+    the paths were given in; round(val_fraction * n) trials (at least one when n >= 2 and
+    val_fraction > 0) go to val.
+    """
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
+    if split == "all":
+        return list(trials)
+    ordered = sorted(trials, key=lambda t: t.key)
+    n_val = round(val_fraction * len(ordered))
+    if val_fraction > 0 and len(ordered) >= 2:
+        n_val = max(n_val, 1)
+    perm = np.random.default_rng(seed).permutation(len(ordered))
+    val_idx = set(perm[:n_val].tolist())
+    chosen = [t for i, t in enumerate(ordered) if (i in val_idx) == (split == "val")]
+    return sorted(chosen, key=lambda t: (t.file, t.name))
+
+
+class PushDataset(Dataset):
+    """Windows of ``context + horizon`` consecutive frames from pushing trials.
+
+    Items (T = context + horizon)::
+
+        image          (T, 3, 64, 64) float32 in [0, 1]
+        tactile        (T, 48) float32, normalised (first-frame baseline removed, scaled)
+        pose           (T, 7) float32, normalised ee_pose
+        action         (T, 2) float32, raw action taken after each frame
+        raw_tactile    (T, 4, 4, 3) float32, sensor units
+        tactile_baseline (4, 4, 3) float32, the trial's first (no-contact) reading
+        raw_pose       (T, 7) float32
+        episode, start int64 (trial number in this dataset, first frame of the window)
+        + object_pose (T, n, 3), contact (T,), slip (T,) when ground_truth=True
+
+    Files are opened lazily in each process (keyed by pid), so the dataset works in
+    DataLoader workers and never holds more than the requested frames in memory.
+    With ``normalizer=None`` a normaliser is fitted on the *training* trials of the same
+    files (same seed and val_fraction), whatever ``split`` is; ``split="all"`` (evaluation
+    on a held-out set) requires an explicit normaliser so no test statistics leak in.
+    """
+
+    def __init__(
+        self,
+        paths: str | Path | Iterable[str | Path],
+        context: int = 2,
+        horizon: int = 5,
+        stride: int = 1,
+        split: str = "train",
+        val_fraction: float = 0.1,
+        normalizer: Normalizer | None = None,
+        seed: int = 0,
+        ground_truth: bool = False,
+    ):
+        for name, v, lo in (
+            ("context", context, 1),
+            ("horizon", horizon, 0),
+            ("stride", stride, 1),
+        ):
+            if not isinstance(v, int | np.integer) or v < lo:
+                raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+        self.context, self.horizon, self.stride = int(context), int(horizon), int(stride)
+        self.window = self.context + self.horizon
+        self.split, self.val_fraction, self.seed = split, float(val_fraction), int(seed)
+        self.ground_truth = bool(ground_truth)
+        self._handles: dict[int, dict[int, h5py.File]] = {}
+        self.files, all_trials = index_trials(paths)
+        self.trials = split_trials(all_trials, split, self.val_fraction, self.seed)
+        if normalizer is None:
+            if split == "all":
+                raise ValueError(
+                    "split='all' needs the normalizer fitted on the training "
+                    "data (pass normalizer=...); fitting here would leak test "
+                    "statistics"
+                )
+            train = split_trials(all_trials, "train", self.val_fraction, self.seed)
+            normalizer = Normalizer.fit(self._iter_arrays(train, ("tactile", "ee_pose")))
+            self.close()  # workers open their own handles
+        self.normalizer = normalizer
+        if self.ground_truth:
+            for t in self.trials:
+                with h5py.File(self.files[t.file], "r") as f:
+                    g = f[EPISODES_GROUP][t.name]
+                    absent = [k for k in GROUND_TRUTH if k not in g]
+                if absent:
+                    raise DataFormatError(
+                        self.files[t.file], f"ground_truth=True but {absent} are absent", t.name
+                    )
+        counts = [max(0, (t.length - self.window) // self.stride + 1) for t in self.trials]
+        self._cum = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+    # --- bookkeeping ----------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self._cum[-1])
+
+    def locate(self, idx: int) -> tuple[int, int]:
+        """Window index -> (trial number, first frame)."""
+        if not -len(self) <= idx < len(self):
+            raise IndexError(f"window {idx} out of range for {len(self)} windows")
+        idx %= len(self)
+        trial = int(np.searchsorted(self._cum, idx, side="right") - 1)
+        return trial, int(idx - self._cum[trial]) * self.stride
+
+    @property
+    def trial_keys(self) -> list[str]:
+        return [t.key for t in self.trials]
+
+    def _file(self, fi: int) -> h5py.File:
+        # one handle set per process: h5py handles must not cross a fork
+        pid = os.getpid()
+        handles = self._handles.get(pid)
+        if handles is None:
+            self._handles = {pid: {}}
+            handles = self._handles[pid]
+        f = handles.get(fi)
+        if f is None:
+            try:
+                f = h5py.File(self.files[fi], "r")
+            except OSError as e:
+                raise DataFormatError(self.files[fi], f"cannot open ({e})") from None
+            handles[fi] = f
+        return f
+
+    def _read(self, t: Trial, keys: Iterable[str], frames: slice | None = None):
+        g = self._file(t.file)[EPISODES_GROUP][t.name]
+        return read_arrays(g, self.files[t.file], keys, frames)
+
+    def _iter_arrays(self, trials: list[Trial], keys: tuple[str, ...]) -> Iterator[dict]:
+        for t in trials:
+            yield self._read(t, keys)
+
+    def close(self) -> None:
+        for f in self._handles.get(os.getpid(), {}).values():
+            f.close()
+        self._handles = {}
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_handles"] = {}
+        return state
+
+    # --- items ----------------------------------------------------------------------
+    def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
+        ti, start = self.locate(int(idx))
+        t = self.trials[ti]
+        frames = slice(start, start + self.window)
+        keys = ["image", "tactile", "ee_pose", "action"]
+        if self.ground_truth:
+            keys += list(GROUND_TRUTH)
+        a = self._read(t, keys, frames)
+        baseline = self._read(t, ["tactile"], slice(0, 1))["tactile"][0]
+        nz = self.normalizer
+        item = {
+            "image": torch.from_numpy(a["image"]).permute(0, 3, 1, 2).float().div_(255.0),
+            "tactile": torch.from_numpy(nz.tactile(a["tactile"], baseline).astype(np.float32)),
+            "pose": torch.from_numpy(nz.pose(a["ee_pose"]).astype(np.float32)),
+            "action": torch.from_numpy(a["action"].astype(np.float32)),
+            "raw_tactile": torch.from_numpy(a["tactile"]),
+            "tactile_baseline": torch.from_numpy(baseline),
+            "raw_pose": torch.from_numpy(a["ee_pose"].astype(np.float32)),
+            "episode": torch.tensor(ti, dtype=torch.int64),
+            "start": torch.tensor(start, dtype=torch.int64),
+        }
+        if self.ground_truth:
+            for k in GROUND_TRUTH:
+                item[k] = torch.from_numpy(
+                    a[k].astype(np.float32 if k == "object_pose" else FIELDS[k].dtype)
+                )
+        return item
+
+    def episode(self, trial: int) -> dict[str, np.ndarray]:
+        """All arrays of one trial of this split (raw, numpy) for evaluation and plots."""
+        return self._read(self.trials[trial], None)
