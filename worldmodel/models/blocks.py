@@ -224,14 +224,26 @@ class PoseReadout(nn.Module):
 
 
 def taxels_to_image(taxels: Tensor) -> Tensor:
-    """SVTG's tactile image: ``(B, 48)`` taxels (xyz interleaved per taxel, 4x4 grid) ->
-    ``(B, 3, 64, 64)`` by bicubic upscaling (channels normal, shear x, shear y)."""
-    grid = taxels.reshape(-1, 4, 4, 3).permute(0, 3, 1, 2)
+    """SVTG's tactile image: ``(B, 48)`` normalised taxels in [-1, 1] (layout
+    ``(row*4+col)*3+axis``) -> ``(B, 3, 64, 64)`` in [0, 1] by bicubic upscaling (channels
+    normal, shear x, shear y). Mapped to [0, 1] as ``(t + 1) / 2`` so the Sigmoid decoder
+    can reproduce it."""
+    grid = (taxels.reshape(-1, 4, 4, 3).permute(0, 3, 1, 2) + 1.0) * 0.5
     return F.interpolate(grid, size=(64, 64), mode="bicubic", align_corners=False)
 
 
+def _bicubic_pinv(device: torch.device, dtype: torch.dtype) -> Tensor:
+    # Bicubic upscaling is separable and linear: img = U grid U^T with U (64, 4). Its
+    # pseudo-inverse P (4, 64) reads a grid back exactly from any image in U's range and in
+    # the least-squares sense from a predicted one.
+    basis = torch.eye(4, dtype=torch.float64).reshape(4, 1, 4, 1)
+    u = F.interpolate(basis, size=(64, 1), mode="bicubic", align_corners=False)[:, 0, :, 0].T
+    return torch.linalg.pinv(u).to(device=device, dtype=dtype)
+
+
 def image_to_taxels(img: Tensor) -> Tensor:
-    """Inverse readout of :func:`taxels_to_image`: mean of each taxel's 16x16 block,
-    ``(B, 3, 64, 64)`` -> ``(B, 48)``."""
-    grid = F.adaptive_avg_pool2d(img, 4)
+    """Readout inverse of :func:`taxels_to_image` (exact on its outputs), mapped back to
+    [-1, 1]: ``(B, 3, 64, 64)`` -> ``(B, 48)``."""
+    p = _bicubic_pinv(img.device, img.dtype)
+    grid = torch.einsum("ih,bchw,jw->bcij", p, img, p) * 2.0 - 1.0
     return grid.permute(0, 2, 3, 1).reshape(img.shape[0], 48)
