@@ -85,6 +85,12 @@ def read_robot_states(path: Path, trial: str) -> np.ndarray:
 
 
 def _resize(frames: np.ndarray, size: int, resample: Image.Resampling) -> np.ndarray:
+    """(T, H, W[, C]) -> (T, size, size[, C]); exact block means for BOX at integer factors."""
+    T, H, W = frames.shape[:3]
+    if resample == Image.Resampling.BOX and H % size == 0 and W % size == 0:
+        fy, fx = H // size, W // size
+        blocks = frames.reshape(T, size, fy, size, fx, *frames.shape[3:])
+        return np.round(blocks.mean(axis=(2, 4))).astype(frames.dtype)
     return np.stack([np.asarray(Image.fromarray(f).resize((size, size), resample)) for f in frames])
 
 
