@@ -1,0 +1,194 @@
+"""Cost of predicted futures against a goal pose and slip limits.
+
+Predictions are a dict with leading dimensions (K, H) (K candidates, H steps), any of:
+
+- ``object_pose`` (K, H, 3) x m, y m, yaw rad of the target (the oracle gives it; otherwise it
+  is read from ``image`` by the marker pose estimator, which also gives ``pose_confidence``);
+- ``image`` (K, H, 64, 64, 3) 0-255 or (K, H, 3, 64, 64) [0, 1];
+- ``tactile`` (K, H, 4, 4, 3) N (normal, shear x, shear y);
+- ``ee_xy`` (K, H, 2) fingertip positions (m) after each step (``ee_pose`` (K, H, 7) works too).
+
+``GoalCost(config, estimator)`` holds the state of one control step (goal, current object pose,
+current contact, previous action) set by ``set_state``; calling it returns (K,) costs, and
+``terms`` returns every weighted term separately (for logs). All terms are >= 0 and sum to the
+cost. Errors are measured in "tolerance units": position error / pos_scale (m) and yaw error /
+yaw_scale (rad), so 1 means "at the success tolerance".
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import torch
+
+from controller.pose import MarkerPoseEstimator, wrap_angle
+
+
+@dataclass
+class CostConfig:
+    """Weights and limits of every cost term (all weights >= 0; 0 switches a term off).
+
+    Goal: e_t = |p_t - p_goal| / pos_scale + yaw_weight * |yaw_t - yaw_goal| / yaw_scale.
+      final_weight * e_{H-1} (the final step, weighted as in Visual Foresight)
+      + progress_weight * mean_t e_t (prefer getting there early along the horizon).
+    approach_weight * distance (in pos_scale units) from the final fingertip position to the
+      push point, the point standoff metres behind the object on the goal-to-object line.
+      Shapes the search while the fingertip is still far from the object (where no short-horizon
+      candidate moves the object); zero once the object is within pos_scale of its goal.
+    Slip, from predicted taxels, on taxels in contact (normal > contact_threshold), summed over
+      the horizon: slip_weight * relu(|shear| / normal - mu_limit); contact_weight *
+      relu(min_normal - sum normal) / min_normal while pushing (the fingertip is in contact now);
+      force_weight * relu(normal - max_normal) (per taxel, N).
+    smooth_weight * sum_t |u_t - u_{t-1}|^2 (u_{-1} = the previous executed action).
+    confidence_weight * mean_t (1 - pose confidence): futures whose markers fade out (object
+      leaves the view, blurred predictions) are distrusted.
+    """
+
+    pos_scale: float = 0.02
+    yaw_scale: float = math.radians(10.0)
+    yaw_weight: float = 0.5
+    final_weight: float = 1.0
+    progress_weight: float = 0.5
+    approach_weight: float = 0.3
+    standoff: float = 0.07
+    slip_weight: float = 2.0
+    contact_weight: float = 0.5
+    force_weight: float = 1.0
+    smooth_weight: float = 0.05
+    confidence_weight: float = 1.0
+    mu_limit: float = 0.6
+    contact_threshold: float = 0.05
+    min_normal: float = 0.2
+    max_normal: float = 8.0
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{f.name} must be a finite number >= 0, got {v!r}")
+        for name in ("pos_scale", "yaw_scale", "mu_limit", "max_normal"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+
+
+def push_point(obj_xy: torch.Tensor, goal_xy: torch.Tensor, standoff: float) -> torch.Tensor:
+    """(..., 2): the point `standoff` behind the object on the line from the goal through it."""
+    d = goal_xy - obj_xy
+    n = d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+    return obj_xy - standoff * d / n
+
+
+def slip_terms(tactile: torch.Tensor, cfg: CostConfig, pushing: bool) -> dict[str, torch.Tensor]:
+    """tactile (K, H, 4, 4, 3) N -> per-candidate unweighted slip, contact-loss and force terms
+    (K,), each summed over the horizon."""
+    t = tactile.reshape(*tactile.shape[:2], 16, 3)
+    normal = t[..., 0]
+    shear = t[..., 1:].norm(dim=-1)
+    on = normal > cfg.contact_threshold
+    ratio = torch.where(on, shear / normal.clamp_min(1e-6), torch.zeros_like(shear))
+    slip = torch.relu(ratio - cfg.mu_limit).sum((1, 2))
+    total = normal.clamp_min(0).sum(-1)  # (K, H)
+    if pushing and cfg.min_normal > 0:
+        loss = (torch.relu(cfg.min_normal - total) / cfg.min_normal).sum(1)
+    else:
+        loss = torch.zeros(t.shape[0])
+    force = torch.relu(normal - cfg.max_normal).sum((1, 2))
+    return {"slip": slip, "contact_loss": loss, "force": force}
+
+
+class GoalCost:
+    """cost(predictions, candidates (K, H, 2)) -> (K,)."""
+
+    def __init__(
+        self, config: CostConfig | None = None, estimator: MarkerPoseEstimator | None = None
+    ):
+        self.config = config or CostConfig()
+        self.estimator = estimator
+        self.goal = torch.zeros(3)
+        self.object_pose = torch.zeros(3)
+        self.prev_action = torch.zeros(2)
+        self.in_contact = False
+
+    def set_state(
+        self,
+        goal,
+        object_pose=None,
+        prev_action=None,
+        in_contact: bool = False,
+    ) -> None:
+        """goal (3,) x, y, yaw; object_pose (3,) current (for the approach term's "near goal"
+        test; None = use the predictions); prev_action (2,); in_contact: fingertip touching now."""
+        self.goal = torch.as_tensor(goal, dtype=torch.float32).reshape(3)
+        self.object_pose = (
+            None
+            if object_pose is None
+            else torch.as_tensor(object_pose, dtype=torch.float32).reshape(3)
+        )
+        self.prev_action = (
+            torch.zeros(2)
+            if prev_action is None
+            else torch.as_tensor(prev_action, dtype=torch.float32).reshape(2)
+        )
+        self.in_contact = bool(in_contact)
+
+    def object_poses(self, preds: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(K, H, 3) predicted object poses and (K, H) confidence (None when given directly)."""
+        if preds.get("object_pose") is not None:
+            return torch.as_tensor(preds["object_pose"], dtype=torch.float32), preds.get(
+                "pose_confidence"
+            )
+        if preds.get("image") is None:
+            raise ValueError("predictions need 'object_pose' or 'image' to score the goal")
+        if self.estimator is None:
+            raise ValueError(
+                "image predictions need a MarkerPoseEstimator (GoalCost(estimator=...))"
+            )
+        est = self.estimator(preds["image"])
+        return est["pose"], est["confidence"]
+
+    def terms(self, preds: dict, candidates: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Every weighted term, each (K,)."""
+        c = self.config
+        cand = torch.as_tensor(candidates, dtype=torch.float32)
+        k = cand.shape[0]
+        pose, conf = self.object_poses(preds)
+        pos_err = (pose[..., :2] - self.goal[:2]).norm(dim=-1) / c.pos_scale  # (K, H)
+        yaw_err = wrap_angle(pose[..., 2] - self.goal[2]).abs() / c.yaw_scale
+        e = pos_err + c.yaw_weight * yaw_err
+        out = {
+            "goal_final": c.final_weight * e[:, -1],
+            "goal_progress": c.progress_weight * e.mean(1),
+        }
+        ee = preds.get("ee_xy")
+        if ee is None and preds.get("ee_pose") is not None:
+            ee = torch.as_tensor(preds["ee_pose"])[..., :2]
+        if ee is not None and c.approach_weight > 0:
+            ee = torch.as_tensor(ee, dtype=torch.float32)
+            now = self.object_pose if self.object_pose is not None else pose[0, 0]
+            far = float((now[:2] - self.goal[:2]).norm()) > c.pos_scale
+            target = push_point(pose[:, -1, :2], self.goal[:2], c.standoff)
+            dist = (ee[:, -1] - target).norm(dim=-1) / c.pos_scale
+            out["approach"] = c.approach_weight * dist * float(far)
+        else:
+            out["approach"] = torch.zeros(k)
+        tac = preds.get("tactile")
+        if tac is not None:
+            s = slip_terms(torch.as_tensor(tac, dtype=torch.float32), c, self.in_contact)
+            out["slip"] = c.slip_weight * s["slip"]
+            out["contact_loss"] = c.contact_weight * s["contact_loss"]
+            out["force"] = c.force_weight * s["force"]
+        else:
+            out["slip"] = out["contact_loss"] = out["force"] = torch.zeros(k)
+        du = torch.diff(torch.cat([self.prev_action.expand(k, 1, 2), cand], 1), dim=1)
+        out["smooth"] = c.smooth_weight * (du**2).sum((1, 2))
+        if conf is not None:
+            out["confidence"] = c.confidence_weight * (
+                1 - torch.as_tensor(conf, dtype=torch.float32)
+            ).mean(1)
+        else:
+            out["confidence"] = torch.zeros(k)
+        return out
+
+    def __call__(self, preds: dict, candidates: torch.Tensor) -> torch.Tensor:
+        return torch.stack(list(self.terms(preds, candidates).values())).sum(0)
