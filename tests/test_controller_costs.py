@@ -1,0 +1,110 @@
+"""Cost terms react in the right direction on hand-made predictions."""
+
+import math
+
+import pytest
+import torch
+
+from controller.costs import CostConfig, GoalCost, push_point, slip_terms
+
+GOAL = torch.tensor([0.10, 0.05, 0.3])
+
+
+def _preds(poses, ee=None, tactile=None):
+    """poses: list of (x, y, yaw) final poses -> K candidates, H=3 steps linearly from origin."""
+    p = torch.tensor(poses, dtype=torch.float32)[:, None, :]
+    frac = torch.tensor([1 / 3, 2 / 3, 1.0])[None, :, None]
+    out = {"object_pose": p * frac}
+    if ee is not None:
+        out["ee_xy"] = torch.tensor(ee, dtype=torch.float32)[:, None, :].expand(-1, 3, -1)
+    if tactile is not None:
+        out["tactile"] = tactile
+    return out
+
+
+def _cost(**kw):
+    c = GoalCost(CostConfig(**kw))
+    c.set_state(GOAL, object_pose=torch.zeros(3))
+    return c
+
+
+def test_goal_terms_prefer_closer_final_pose_and_yaw():
+    c = _cost()
+    cand = torch.zeros(3, 3, 2)
+    t = c.terms(_preds([(0.10, 0.05, 0.3), (0.05, 0.02, 0.3), (0.10, 0.05, -0.5)]), cand)
+    assert float(t["goal_final"][0]) == pytest.approx(0.0, abs=1e-6)
+    assert t["goal_final"][1] > t["goal_final"][0] and t["goal_final"][2] > t["goal_final"][0]
+    # Tolerance units: 0.8 rad off = 0.8 / (10 deg) * yaw_weight.
+    assert float(t["goal_final"][2]) == pytest.approx(0.8 / math.radians(10) * 0.5, rel=1e-4)
+    total = c(_preds([(0.10, 0.05, 0.3), (0.05, 0.02, 0.3)]), torch.zeros(2, 3, 2))
+    assert total[0] < total[1]
+
+
+def test_progress_prefers_getting_there_earlier():
+    c = _cost(final_weight=0.0)
+    early = {"object_pose": GOAL.expand(1, 3, 3).clone()}
+    late = {"object_pose": torch.stack([torch.zeros(3), torch.zeros(3), GOAL])[None]}
+    cand = torch.zeros(1, 3, 2)
+    assert c.terms(early, cand)["goal_progress"] < c.terms(late, cand)["goal_progress"]
+    assert float(c.terms(early, cand)["goal_final"]) == 0.0
+
+
+def test_approach_term_pulls_fingertip_behind_object():
+    c = _cost()
+    behind = push_point(torch.zeros(2), GOAL[:2], 0.07)
+    assert float(behind @ GOAL[:2]) < 0  # behind = on the far side from the goal
+    t = c.terms(_preds([(0, 0, 0)] * 2, ee=[behind.tolist(), [0.2, 0.1]]), torch.zeros(2, 3, 2))
+    assert t["approach"][0] < 1e-5 < t["approach"][1]
+    c.set_state(GOAL, object_pose=GOAL)  # at the goal: no approach shaping
+    assert (
+        float(c.terms(_preds([(0, 0, 0)], ee=[[0.2, 0.1]]), torch.zeros(1, 3, 2))["approach"]) == 0
+    )
+
+
+def _tac(normal, shear, k=1):
+    t = torch.zeros(k, 3, 4, 4, 3)
+    t[..., 1, :, 0] = normal  # one row of 4 taxels
+    t[..., 1, :, 1] = shear
+    return t
+
+
+def test_slip_terms_directions():
+    cfg = CostConfig()
+    low = slip_terms(_tac(1.0, 0.3), cfg, pushing=True)
+    high = slip_terms(_tac(1.0, 0.9), cfg, pushing=True)
+    assert float(low["slip"]) == 0.0
+    assert float(high["slip"]) == pytest.approx(4 * 3 * (0.9 - 0.6), rel=1e-5)
+    # Shear on taxels out of contact does not count.
+    assert float(slip_terms(_tac(0.01, 0.9), cfg, pushing=True)["slip"]) == 0.0
+    lost = slip_terms(_tac(0.0, 0.0), cfg, pushing=True)
+    assert float(lost["contact_loss"]) == pytest.approx(3.0)
+    assert float(slip_terms(_tac(0.0, 0.0), cfg, pushing=False)["contact_loss"]) == 0.0
+    assert float(slip_terms(_tac(0.5, 0.0), cfg, pushing=True)["contact_loss"]) == 0.0
+    assert float(slip_terms(_tac(9.0, 0.0), cfg, True)["force"]) == pytest.approx(12.0)
+    assert float(slip_terms(_tac(7.0, 0.0), cfg, True)["force"]) == 0.0
+
+
+def test_slip_and_smoothness_enter_the_cost():
+    c = _cost()
+    c.set_state(GOAL, object_pose=torch.zeros(3), prev_action=[0.5, 0.0], in_contact=True)
+    tac = torch.cat([_tac(1.0, 0.2), _tac(1.0, 1.0)])
+    preds = _preds([(0.1, 0.05, 0.3)] * 2, tactile=tac)
+    smooth = torch.tensor([[0.5, 0.0]]).repeat(3, 1)
+    cost = c(preds, torch.stack([smooth, smooth]))
+    assert cost[1] > cost[0]
+    jerky = torch.tensor([[-0.5, 0.0], [0.5, 0.0], [-0.5, 0.0]])
+    t = c.terms(_preds([(0.1, 0.05, 0.3)] * 2), torch.stack([smooth, jerky]))
+    assert float(t["smooth"][0]) == 0.0 and float(t["smooth"][1]) == pytest.approx(0.05 * 3)
+    assert torch.allclose(
+        sum(t.values()), c(_preds([(0.1, 0.05, 0.3)] * 2), torch.stack([smooth, jerky]))
+    )
+
+
+def test_needs_pose_or_image_and_validates():
+    c = _cost()
+    with pytest.raises(ValueError, match="need 'object_pose' or 'image'"):
+        c({"tactile": _tac(1, 0)}, torch.zeros(1, 3, 2))
+    with pytest.raises(ValueError, match="need a MarkerPoseEstimator"):
+        c({"image": torch.zeros(1, 3, 64, 64, 3)}, torch.zeros(1, 3, 2))
+    with pytest.raises(ValueError, match="slip_weight must be a finite number >= 0, got -1"):
+        CostConfig(slip_weight=-1)
