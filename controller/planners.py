@@ -153,6 +153,20 @@ class MPPIConfig(_CommonConfig):
 
 
 @dataclass
+class RandomShootingConfig(_CommonConfig):
+    """Random shooting: `population` uniform random sequences in the box, scored once, the
+    best kept. No refinement and no warm start: the baseline for "planning with the same
+    budget but without the optimiser"."""
+
+    population: int = 256
+
+    def __post_init__(self) -> None:
+        self._validate_common()
+        if self.population < 1:
+            raise ValueError(f"population must be >= 1, got {self.population}")
+
+
+@dataclass
 class PlanResult:
     """Outcome of one plan call.
 
@@ -321,6 +335,26 @@ class MPPIPlanner(_SamplingPlanner):
         return PlanResult(best_seq, mean, best_cost, history, best_pred, n_eval)
 
 
+class RandomShootingPlanner(_SamplingPlanner):
+    """Uniform random candidates (held `action_repeat` steps), one evaluation, best wins."""
+
+    config: RandomShootingConfig
+
+    def shift(self) -> None:  # nothing carried over between calls
+        self.mean = torch.zeros_like(self.mean)
+
+    def _plan(self, rollout: RolloutFn, cost: CostFn) -> PlanResult:
+        c = self.config
+        u = torch.rand(c.population, self._knots(), c.action_dim, generator=self._gen)
+        cand = self._held(c.action_low + (c.action_high - c.action_low) * u)
+        preds, costs = self._evaluate(rollout, cost, cand)
+        i = int(torch.argmin(costs))
+        best = take_candidate(preds, i)
+        return PlanResult(
+            cand[i].clone(), cand[i].clone(), float(costs[i]), [float(costs[i])], best, c.population
+        )
+
+
 def take_candidate(preds: Any, i: int) -> Any:
     """Row i of a rollout output (tensor, or dict of tensors / None / other), kept 1-long."""
     if isinstance(preds, torch.Tensor):
@@ -332,10 +366,15 @@ def take_candidate(preds: Any, i: int) -> Any:
     return None
 
 
-def make_planner(name: str, **kwargs) -> CEMPlanner | MPPIPlanner:
-    """`make_planner("cem" | "mppi", **config_fields)`."""
+PLANNERS = ("cem", "mppi", "random_shooting")
+
+
+def make_planner(name: str, **kwargs) -> CEMPlanner | MPPIPlanner | RandomShootingPlanner:
+    """`make_planner("cem" | "mppi" | "random_shooting", **config_fields)`."""
     if name == "cem":
         return CEMPlanner(CEMConfig(**kwargs))
     if name == "mppi":
         return MPPIPlanner(MPPIConfig(**kwargs))
-    raise ValueError(f"planner must be 'cem' or 'mppi', got {name!r}")
+    if name == "random_shooting":
+        return RandomShootingPlanner(RandomShootingConfig(**kwargs))
+    raise ValueError(f"planner must be one of {PLANNERS}, got {name!r}")

@@ -142,6 +142,14 @@ def test_config_validation_messages():
         MPPIConfig(noise_cov=[[1.0, 2.0], [2.0, 1.0]])
     with pytest.raises(ValueError, match="action_low must be < action_high"):
         CEMConfig(action_low=1.0, action_high=1.0)
-    with pytest.raises(ValueError, match="planner must be 'cem' or 'mppi', got 'pso'"):
+    with pytest.raises(ValueError, match=r"planner must be one of .* got 'pso'"):
         make_planner("pso")
     assert isinstance(make_planner("mppi", noise_cov=[[0.2, 0.05], [0.05, 0.1]]), MPPIPlanner)
+
+
+def test_random_shooting_is_worse_than_cem_at_equal_budget():
+    cem = CEMPlanner(CEMConfig(horizon=6, population=100, elites=10, iterations=4))
+    rs = make_planner("random_shooting", horizon=6, population=400)
+    a, b = cem.plan(rollout, cost), rs.plan(rollout, cost)
+    assert a.n_evaluated == b.n_evaluated == 400
+    assert a.cost < b.cost

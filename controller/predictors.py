@@ -1,0 +1,197 @@
+"""Predictors: what candidate action sequences would do, behind one interface.
+
+``predictor.rollout(candidates (K, H, 2) float32 in [-1, 1]) -> dict`` with leading (K, H):
+
+- ``ee_xy`` (K, H, 2): fingertip positions (m, table frame) after each step (always);
+- ``object_pose`` (K, H, 3): target x, y, yaw (oracle; world models in fast latent mode with a
+  trained pose readout);
+- ``image`` (K, H, 64, 64, 3) 0-255 float (world models in exact pixel mode);
+- ``tactile`` (K, H, 4, 4, 3) N (oracle; SPOTS-family world models);
+- ``contact`` / ``slip`` (K, H) bool (oracle only).
+
+Lifecycle: ``reset(env, obs, info)`` at the start of an episode, ``observe(obs, info)`` after
+every env step (world models keep the last c observations as context).
+
+- ``OraclePredictor``: the simulator itself, ``env.unwrapped.oracle_rollout`` from the true
+  current state (the upper bound).
+- ``WorldModelPredictor``: any checkpoint through ``worldmodel.inference.Predictor``. Velocity
+  candidates become future fingertip poses by integrating the commanded position
+  (``dt * max_speed * u`` per step, clipped to the env's fingertip workspace, height and
+  orientation fixed); ``mode="exact"`` decodes images (pose read from the markers),
+  ``mode="fast"`` stays in latent space and uses the model's pose readout.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+CONTROL_DT = 0.1  # s, the env's control period (envs.CONTROL_DT)
+
+
+def integrate_ee(
+    ee_xy,
+    candidates: torch.Tensor,
+    max_speed: float = 0.05,
+    dt: float = CONTROL_DT,
+    workspace: tuple[tuple[float, float], tuple[float, float]] | None = None,
+) -> torch.Tensor:
+    """Commanded fingertip positions (K, H, 2) from the current (2,) and velocities (K, H, 2)
+    in units of max_speed, clipped per step to workspace ((x0, x1), (y0, y1)) like the env."""
+    cur = torch.as_tensor(np.asarray(ee_xy, dtype=np.float32)[:2])
+    cand = torch.as_tensor(candidates, dtype=torch.float32).clamp(-1, 1)
+    if workspace is None:
+        return cur + torch.cumsum(cand * (max_speed * dt), dim=1)
+    lo = torch.tensor([workspace[0][0], workspace[1][0]], dtype=torch.float32)
+    hi = torch.tensor([workspace[0][1], workspace[1][1]], dtype=torch.float32)
+    out = []
+    p = cur.expand(cand.shape[0], 2)
+    for t in range(cand.shape[1]):
+        p = torch.minimum(torch.maximum(p + cand[:, t] * (max_speed * dt), lo), hi)
+        out.append(p)
+    return torch.stack(out, 1)
+
+
+def _env_workspace(env) -> tuple | None:
+    try:
+        from envs.tactile_push import EE_WORKSPACE
+    except ImportError:
+        return None
+    return EE_WORKSPACE if env is not None else None
+
+
+class BasePredictor:
+    """Interface; see the module docstring."""
+
+    name = "base"
+    predicts_taxels = False
+
+    def __init__(self) -> None:
+        self.env = None
+        self.obs: dict | None = None
+        self.max_speed = 0.05
+        self.workspace = None
+
+    def reset(self, env, obs: dict, info: dict) -> None:
+        self.env = env
+        self.obs = obs
+        self.max_speed = (
+            float(getattr(env.unwrapped, "max_speed", 0.05)) if env is not None else 0.05
+        )
+        self.workspace = _env_workspace(env)
+
+    def observe(self, obs: dict, info: dict) -> None:
+        self.obs = obs
+
+    def ee_xy(self, candidates: torch.Tensor) -> torch.Tensor:
+        return integrate_ee(
+            self.obs["ee_pose"], candidates, self.max_speed, CONTROL_DT, self.workspace
+        )
+
+    def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
+        raise NotImplementedError
+
+
+class OraclePredictor(BasePredictor):
+    """Batched simulator rollouts from the env's true current state."""
+
+    name = "oracle"
+    predicts_taxels = True
+
+    def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
+        cand = np.asarray(
+            torch.as_tensor(candidates, dtype=torch.float32).numpy(), dtype=np.float64
+        )
+        out = self.env.unwrapped.oracle_rollout(cand)
+        res = {k: torch.as_tensor(np.asarray(v)) for k, v in out.items()}
+        res["object_pose"] = res["object_pose"].float()
+        res["tactile"] = res["tactile"].float()
+        res["ee_xy"] = res["ee_pose"][..., :2].float()
+        return res
+
+
+class WorldModelPredictor(BasePredictor):
+    """A world-model checkpoint as a predictor.
+
+    checkpoint: a directory (config.json + model.safetensors + normaliser) or an already built
+    ``worldmodel.inference.Predictor``. mode: "exact" (decode images; the cost reads the pose
+    from the markers) or "fast" (latent rollout, pose from the model's readout; needs a trained
+    readout). n_samples: latent samples per candidate (their predictions are averaged). seed:
+    seeds the prior's samples at every call (deterministic planning).
+    """
+
+    def __init__(self, checkpoint, mode: str = "exact", n_samples: int = 1, seed: int = 0):
+        super().__init__()
+        from worldmodel.inference import Predictor
+
+        if mode not in ("exact", "fast"):
+            raise ValueError(f"mode must be 'exact' or 'fast', got {mode!r}")
+        if n_samples < 1:
+            raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+        self.model = (
+            checkpoint if isinstance(checkpoint, Predictor) else Predictor(Path(checkpoint))
+        )
+        self.mode = mode
+        self.n_samples = n_samples
+        self.seed = seed
+        base = "model" if isinstance(checkpoint, Predictor) else Path(str(checkpoint)).name
+        self.name = f"{base}-{mode}"
+        self.predicts_taxels = bool(self.model.predicts_taxels)
+        if mode == "fast" and not self.model.predicts_object_pose:
+            raise ValueError(
+                "mode='fast' needs a checkpoint with a trained object-pose readout "
+                "(predicts_object_pose is False); use mode='exact'"
+            )
+        if mode == "exact" and not self.model.predicts_images:
+            raise ValueError("mode='exact' needs a model that predicts images; this one does not")
+        self.context: deque = deque(maxlen=self.model.context)
+
+    def reset(self, env, obs: dict, info: dict) -> None:
+        super().reset(env, obs, info)
+        self.model.reset(obs)
+        self.context.clear()
+        # Before c observations exist, the first one stands in for the missing history
+        # (the robot was at rest before the episode).
+        for _ in range(self.model.context):
+            self.context.append(obs)
+
+    def observe(self, obs: dict, info: dict) -> None:
+        super().observe(obs, info)
+        self.context.append(obs)
+
+    def future_poses(self, candidates: torch.Tensor) -> np.ndarray:
+        """(K, H, 7) raw fingertip poses: integrated xy, current height and orientation."""
+        xy = self.ee_xy(candidates).double().numpy()
+        cur = np.asarray(self.obs["ee_pose"], dtype=np.float64)
+        fut = np.broadcast_to(cur, (*xy.shape[:2], 7)).copy()
+        fut[..., :2] = xy
+        return fut
+
+    def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
+        k = candidates.shape[0]
+        out = self.model.predict(
+            list(self.context),
+            self.future_poses(candidates),
+            n_samples=self.n_samples,
+            seed=self.seed,
+            decode=self.mode == "exact",
+        )
+        res: dict[str, Any] = {"ee_xy": self.ee_xy(candidates)}
+        n = self.n_samples
+
+        def mean_over_samples(x):
+            return None if x is None else x.reshape(k, n, *x.shape[1:]).mean(1)
+
+        if self.mode == "exact":
+            res["image"] = mean_over_samples(out["image"])
+        else:
+            pose = out["object_pose"].reshape(k, n, *out["object_pose"].shape[1:])
+            # Average yaw on the circle, not linearly.
+            yaw = torch.atan2(torch.sin(pose[..., 2]).mean(1), torch.cos(pose[..., 2]).mean(1))
+            res["object_pose"] = torch.cat([pose[..., :2].mean(1), yaw[..., None]], -1)
+        res["tactile"] = mean_over_samples(out.get("tactile"))
+        return res
