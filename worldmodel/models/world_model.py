@@ -151,6 +151,21 @@ class WorldModel(nn.Module):
                 nn.init.zeros_(m.bias)
 
     # ---------------------------------------------------------------- the rollout
+    # Data-parallel training sets ``noise_shard = (rank, world)``: every rank then draws the
+    # noise of the *global* batch from the same RNG stream and keeps its own rows, so the
+    # latent samples (and hence the update) do not depend on how the batch is split.
+    noise_shard: tuple[int, int] | None = None
+
+    def _randn(
+        self, B: int, generator: torch.Generator | None, device: torch.device, dtype: torch.dtype
+    ) -> Tensor:
+        z = self.config.z_dim
+        if self.noise_shard is None or generator is not None or not self.training:
+            return torch.randn(B, z, generator=generator, device=device, dtype=dtype)
+        rank, world = self.noise_shard
+        full = torch.randn(B * world, z, generator=generator, device=device, dtype=dtype)
+        return full[rank * B : (rank + 1) * B]
+
     def _scene_input(self, image: Tensor, tactile: Tensor | None) -> Tensor:
         if self.config.tactile_image:
             return torch.cat([image, taxels_to_image(tactile)], 1)
@@ -237,9 +252,7 @@ class WorldModel(nn.Module):
                 parts = [ms]
                 if c.stochastic:
                     pin = torch.cat([tac_in, h_in], 1) if c.prior_sees_tactile else h_in
-                    eps = torch.randn(
-                        B, c.z_dim, generator=generator, device=ref.device, dtype=h_in.dtype
-                    )
+                    eps = self._randn(B, generator, ref.device, h_in.dtype)
                     z, mu_p, lv_p, st["prior"] = self.prior.step_gauss(pin, st["prior"], eps)
                     if mode == "posterior":
                         ht = targets["h"][:, i - 1]
@@ -276,6 +289,10 @@ class WorldModel(nn.Module):
             if i >= nc and step_tac is not None:
                 out["tactile"].append(step_tac)
         return out
+
+    def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """Same as :meth:`loss` (so DistributedDataParallel can wrap the model)."""
+        return self.loss(batch)
 
     # ---------------------------------------------------------------- batch helpers
     def _check_batch(self, batch: dict[str, Tensor]) -> tuple[Tensor | None, Tensor | None, Tensor]:
