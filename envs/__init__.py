@@ -1,0 +1,48 @@
+"""Tactile pushing environments (gymnasium + MuJoCo): ``gymnasium.make("TactilePush-v0")``."""
+
+import os
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from gymnasium.envs.registration import register, registry
+
+from envs.catalog import (
+    FRICTION_PATCHES,
+    HOUSEHOLD_CATALOG,
+    MARKER_OFFSET,
+    MARKER_RGB,
+    SEEN_OBJECTS,
+    SEEN_PATCHES,
+    UNSEEN_OBJECTS,
+    UNSEEN_PATCHES,
+    ObjectSpec,
+    marker_mask,
+)
+from envs.scene import CONTROL_DT, PHYSICS_DT
+
+ENV_ID = "TactilePush-v0"
+MAX_EPISODE_STEPS = 80
+
+if ENV_ID not in registry:
+    register(
+        id=ENV_ID,
+        entry_point="envs.tactile_push:TactilePushEnv",
+        max_episode_steps=MAX_EPISODE_STEPS,
+    )
+
+__all__ = [
+    "CONTROL_DT",
+    "ENV_ID",
+    "FRICTION_PATCHES",
+    "HOUSEHOLD_CATALOG",
+    "MARKER_OFFSET",
+    "MARKER_RGB",
+    "MAX_EPISODE_STEPS",
+    "PHYSICS_DT",
+    "SEEN_OBJECTS",
+    "SEEN_PATCHES",
+    "UNSEEN_OBJECTS",
+    "UNSEEN_PATCHES",
+    "ObjectSpec",
+    "marker_mask",
+]
