@@ -57,7 +57,7 @@ def _save(fig, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    fig.savefig(tmp, format="png", bbox_inches="tight")
+    fig.savefig(tmp, format="png")
     os.replace(tmp, path)
     return path
 
@@ -138,7 +138,15 @@ def plot_metric_curves(
     )
     note = " (black line: training horizon)" if train_horizon else ""
     fig.suptitle(f"Prediction error over the horizon, mean and 95% CI over trials{note}")
-    fig.tight_layout(rect=(0, 0.06, 1, 0.97))
+    # fixed margins: tight_layout costs seconds per figure for no visible gain here
+    fig.subplots_adjust(
+        left=0.07,
+        right=0.98,
+        top=0.9,
+        bottom=0.12 + 0.04 * ((len(labels) - 1) // 4),
+        wspace=0.3,
+        hspace=0.45,
+    )
     return _save(fig, path)
 
 
@@ -167,9 +175,11 @@ def plot_taxel_traces(
                 ax = axes[3 * e + a, j]
                 ax.plot(steps, true[e, :, r, c, a], color="k", lw=2, label="ground truth")
                 for m, (label, p) in enumerate(models.items()):
+                    # start at the last true context value so the forecast reads as a continuation
+                    y = np.concatenate([true[e, context - 1 : context, r, c, a], p[e, :, r, c, a]])
                     ax.plot(
-                        steps[context:],
-                        p[e, :, r, c, a],
+                        steps[context - 1 :],
+                        y,
                         color=f"C{m % 10}",
                         lw=1.3,
                         marker=".",
