@@ -296,7 +296,11 @@ def test_dataloader_workers_match_single_process(two_files):
 def test_ablations(two_files):
     ds = PushDataset(two_files, context=2, horizon=3, ground_truth=True)
     batch = next(iter(DataLoader(ds, batch_size=3, shuffle=False)))
-    assert batch["object_pose"].shape == (3, 5, 1, 3) and batch["contact"].dtype == torch.bool
+    assert batch["target_pose"].shape == (3, 5, 3) and batch["contact"].dtype == torch.bool
+    raw = synthetic_episode(int(ds.trials[0].name))
+    np.testing.assert_allclose(
+        batch["target_pose"][0].numpy(), raw["object_pose"][:5, 0], rtol=1e-6
+    )
     numb = anaesthetise(batch, ds.normalizer)
     assert torch.equal(
         numb["raw_tactile"], batch["tactile_baseline"][:, None].expand(-1, 5, -1, -1, -1)

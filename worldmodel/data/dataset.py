@@ -13,7 +13,7 @@ import torch
 from torch.utils.data import Dataset
 
 from worldmodel.data.normalize import Normalizer
-from worldmodel.data.schema import EPISODES_GROUP, FIELDS, DataFormatError
+from worldmodel.data.schema import EPISODES_GROUP, DataFormatError
 from worldmodel.data.storage import EpisodeReader, find_files, read_arrays
 
 SPLITS = ("train", "val", "all")
@@ -84,7 +84,8 @@ class PushDataset(Dataset):
         tactile_baseline (4, 4, 3) float32, the trial's first (no-contact) reading
         raw_pose       (T, 7) float32
         episode, start int64 (trial number in this dataset, first frame of the window)
-        + object_pose (T, n, 3), contact (T,), slip (T,) when ground_truth=True
+        + target_pose (T, 3) (x, y, yaw of the target, object 0), contact (T,) bool,
+          slip (T,) bool when ground_truth=True (simulated data)
 
     Files are opened lazily in each process (keyed by pid), so the dataset works in
     DataLoader workers and never holds more than the requested frames in memory.
@@ -215,10 +216,9 @@ class PushDataset(Dataset):
             "start": torch.tensor(start, dtype=torch.int64),
         }
         if self.ground_truth:
-            for k in GROUND_TRUTH:
-                item[k] = torch.from_numpy(
-                    a[k].astype(np.float32 if k == "object_pose" else FIELDS[k].dtype)
-                )
+            item["target_pose"] = torch.from_numpy(a["object_pose"][:, 0].astype(np.float32))
+            item["contact"] = torch.from_numpy(a["contact"])
+            item["slip"] = torch.from_numpy(a["slip"])
         return item
 
     def episode(self, trial: int) -> dict[str, np.ndarray]:

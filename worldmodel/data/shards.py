@@ -315,8 +315,15 @@ def _run_pool(
     bar: tqdm,
     record: Callable[[int, str], None],
 ) -> None:
-    # fork starts workers fast; the parent has not created a renderer or GL context.
-    ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
+    # Not "fork": the parent may hold a GL context or threads (an env made for workers=1,
+    # torch), which forked children inherit broken. forkserver forks workers from a clean
+    # server process that preloads the episode source's module once.
+    if "forkserver" in mp.get_all_start_methods():
+        ctx = mp.get_context("forkserver")
+        source = getattr(make_episode, "func", make_episode)  # unwrap functools.partial
+        ctx.set_forkserver_preload([getattr(source, "__module__", None) or __name__, __name__])
+    else:
+        ctx = mp.get_context("spawn")
     ticks = ctx.Queue()
     with cf.ProcessPoolExecutor(
         max_workers=min(workers, len(todo)),

@@ -295,7 +295,7 @@ def _warn_if_incomplete(manifest: Path) -> None:
     try:
         m = json.loads(manifest.read_text())
         done = sum(s["stop"] - s["start"] for s in m.get("shards", {}).values())
-        planned = int(m["episodes"])
+        planned = int(m["identity"]["episodes"])
     except (OSError, KeyError, TypeError, ValueError):
         warnings.warn(f"{manifest}: unreadable manifest", stacklevel=3)
         return

@@ -1,0 +1,650 @@
+"""Collect pushing datasets from ``TactilePush-v0`` the way the SPOTS paper did.
+
+Protocol: straight-line pushes at 10 Hz, ``frames`` (40 = 4 s) per trial. The pad faces
+table +x (fixed orientation), so every push travels roughly along +x: the push direction is
++x turned by a random angle (``--dir-angle``), the target is turned so that one of its sides
+(chosen at random) faces the pad with a random incidence (``--incidence``), and the line of
+the push passes through a random point of that side (``--offset-frac`` of its half length).
+The fingertip starts ``--gap`` (a few cm) behind that side and moves at a constant random
+speed, so contact starts within a second and lasts most of the trial.
+
+Everything about episode i (scene, friction patch or cluster, push, env seed) is drawn from a
+seed derived from (seed, scenario, split, i), so data do not depend on ``--workers``, and a
+rerun after Ctrl-C or kill -9 resumes with the same result (see worldmodel.data.shards).
+
+Commands::
+
+    python -m envs.collect --scenario visually_identical --split all --preset small --workers 2
+    python -m envs.collect inspect data/visually_identical/train
+    python -m envs.collect import-real SRC_DIR OUT.h5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import zlib
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np
+
+from worldmodel.data.shards import ShardJob, ShardSummary, run_sharded
+
+ENV_ID = "TactilePush-v0"
+SCENARIO_SPLITS: dict[str, tuple[str, ...]] = {
+    "visually_identical": ("train", "test_seen", "test_unseen", "edge_case"),
+    "household": ("train", "test_seen", "test_unseen"),
+}
+# Episodes per split; for edge_case the number of repeats (each = one push per corner patch).
+PRESETS: dict[str, dict[str, dict[str, int]]] = {
+    "paper": {
+        "visually_identical": {"train": 1000, "test_seen": 50, "test_unseen": 550, "edge_case": 10},
+        "household": {"train": 5000, "test_seen": 250, "test_unseen": 250},
+    },
+    "small": {
+        "visually_identical": {"train": 200, "test_seen": 20, "test_unseen": 40, "edge_case": 2},
+        "household": {"train": 200, "test_seen": 20, "test_unseen": 20},
+    },
+}
+
+
+@dataclass(frozen=True)
+class PushProtocol:
+    """Bounds of the random straight pushes (angles in degrees, lengths in m)."""
+
+    frames: int = 40
+    object_x: tuple[float, float] = (-0.04, 0.08)
+    object_y: tuple[float, float] = (-0.10, 0.10)
+    dir_angle: float = 15.0
+    incidence: float = 15.0
+    offset_frac: float = 0.8
+    gap: tuple[float, float] = (0.01, 0.03)
+    speed: tuple[float, float] = (0.6, 1.0)
+    start_x_min: float = -0.16  # inside the env's fingertip workspace (x >= -0.17 m)
+    max_attempts: int = 10
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.frames, int) or self.frames < 2:
+            raise ValueError(f"frames must be an integer >= 2, got {self.frames!r}")
+        for name in ("object_x", "object_y", "gap", "speed"):
+            lo, hi = getattr(self, name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise ValueError(f"{name} must be (low, high) with low <= high, got {(lo, hi)}")
+        if not 0 < self.gap[0]:
+            raise ValueError(f"gap must be positive, got {self.gap}")
+        if not (0 < self.speed[0] and self.speed[1] <= 1):
+            raise ValueError(f"speed is a fraction of max_speed in (0, 1], got {self.speed}")
+        for name in ("dir_angle", "incidence"):
+            if not 0 <= getattr(self, name) <= 45:
+                raise ValueError(f"{name} must be in [0, 45] degrees, got {getattr(self, name)}")
+        if not 0 <= self.offset_frac <= 1:
+            raise ValueError(f"offset_frac must be in [0, 1], got {self.offset_frac}")
+        if not isinstance(self.max_attempts, int) or self.max_attempts < 1:
+            raise ValueError(f"max_attempts must be a positive integer, got {self.max_attempts}")
+
+
+@dataclass(frozen=True)
+class CollectSpec:
+    """Everything a worker needs to produce episode i of one split (picklable)."""
+
+    scenario: str
+    split: str
+    seed: int
+    protocol: PushProtocol
+
+    def __post_init__(self) -> None:
+        check_scenario_split(self.scenario, self.split)
+
+    @property
+    def object_set(self) -> str:
+        return "unseen" if self.split == "test_unseen" else "seen"
+
+    @property
+    def env_kwargs(self) -> dict[str, Any]:
+        return {"scenario": self.scenario, "object_set": self.object_set}
+
+
+def check_scenario_split(scenario: str, split: str) -> None:
+    if scenario not in SCENARIO_SPLITS:
+        raise ValueError(f"unknown scenario {scenario!r}; allowed: {tuple(SCENARIO_SPLITS)}")
+    if split not in SCENARIO_SPLITS[scenario]:
+        raise ValueError(
+            f"unknown split {split!r} for scenario {scenario!r}; allowed: "
+            f"{SCENARIO_SPLITS[scenario]}"
+        )
+
+
+def seed_sequence(
+    seed: int, scenario: str, split: str, i: int, attempt: int = 0
+) -> np.random.SeedSequence:
+    """The per-episode seed: a pure function of (seed, scenario, split, episode, attempt)."""
+    key = (zlib.crc32(scenario.encode()), zlib.crc32(split.encode()), int(i), int(attempt))
+    return np.random.SeedSequence(entropy=int(seed), spawn_key=key)
+
+
+def corner_patches() -> tuple[str, ...]:
+    from envs import FRICTION_PATCHES
+
+    return tuple(p for p in FRICTION_PATCHES if p.startswith("corner_"))
+
+
+def patch_pool(split: str) -> tuple[str, ...]:
+    from envs import SEEN_PATCHES, UNSEEN_PATCHES
+
+    return UNSEEN_PATCHES if split == "test_unseen" else SEEN_PATCHES
+
+
+# --- push geometry -------------------------------------------------------------------
+
+
+def _rot(yaw: float) -> np.ndarray:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s], [s, c]])
+
+
+def _footprint(target: str) -> tuple[str, tuple[float, ...]]:
+    """('box', (half x, half y)) or ('round', (radius,)) of the target's footprint."""
+    from envs import HOUSEHOLD_CATALOG
+    from envs.catalog import BOX_SIZE
+
+    if target == "box":
+        return "box", (BOX_SIZE[0] / 2, BOX_SIZE[1] / 2)
+    spec = HOUSEHOLD_CATALOG[target]
+    if spec.shape == "box":
+        return "box", (spec.size[0] / 2, spec.size[1] / 2)
+    if spec.shape in ("cylinder", "mug", "sphere"):
+        return "round", (spec.size[0],)
+    if spec.shape == "ellipsoid":
+        return "box", (spec.size[0], spec.size[1])
+    raise ValueError(f"no push geometry for target shape {spec.shape!r} ({target})")
+
+
+def plan_push(
+    rng: np.random.Generator,
+    protocol: PushProtocol,
+    target: str,
+    side: int | None = None,
+    offset: float | None = None,
+    incidence: float | None = None,
+) -> dict[str, Any]:
+    """Object pose, fingertip start and the constant action of one straight push.
+
+    Sides of a box in its frame: 0 = +x, 1 = +y, 2 = -x, 3 = -y (outward normals). The push
+    direction is d = +x turned by a random angle; the box yaw makes the chosen side's inward
+    normal point along +x turned by the incidence angle; the push line passes through a point
+    of that side at ``offset`` (fraction of its half length).
+    """
+    p = protocol
+    theta = math.radians(rng.uniform(-p.dir_angle, p.dir_angle))
+    d = np.array([math.cos(theta), math.sin(theta)])
+    xy = np.array([rng.uniform(*p.object_x), rng.uniform(*p.object_y)])
+    gap = rng.uniform(*p.gap)
+    speed = rng.uniform(*p.speed)
+    kind, dims = _footprint(target)
+    if kind == "box":
+        side = int(rng.integers(4)) if side is None else side
+        phi = (
+            math.radians(rng.uniform(-p.incidence, p.incidence))
+            if incidence is None
+            else math.radians(incidence)
+        )
+        u = rng.uniform(-p.offset_frac, p.offset_frac) if offset is None else offset
+        normal_yaw = side * math.pi / 2  # outward normal of the side, object frame
+        yaw = (math.pi + phi - normal_yaw + math.pi) % (2 * math.pi) - math.pi
+        h_n, h_t = (dims[0], dims[1]) if side % 2 == 0 else (dims[1], dims[0])
+        n_obj = np.array([math.cos(normal_yaw), math.sin(normal_yaw)])
+        t_obj = np.array([-n_obj[1], n_obj[0]])
+        contact = xy + _rot(yaw) @ (h_n * n_obj + u * h_t * t_obj)
+    else:
+        radius = dims[0]
+        side, phi = -1, 0.0
+        yaw = rng.uniform(-math.pi, math.pi)
+        u = rng.uniform(-p.offset_frac, p.offset_frac) if offset is None else offset
+        perp = np.array([-d[1], d[0]])
+        contact = xy - d * radius * math.sqrt(1 - u * u) + perp * u * radius
+    start = contact - gap * d
+    # a large target near the robot: move the whole scene forward so the start is reachable
+    shift = max(0.0, p.start_x_min - start[0])
+    offset_xy = np.array([shift, 0.0])
+    xy, start = xy + offset_xy, start + offset_xy
+    action = (speed * d).astype(np.float32)
+    return {
+        "object_pose": [float(xy[0]), float(xy[1]), float(yaw)],
+        "ee_start": [float(start[0]), float(start[1])],
+        "action": [float(action[0]), float(action[1])],
+        "side": side,
+        "offset": float(u),
+        "incidence_deg": math.degrees(phi),
+        "direction_deg": math.degrees(theta),
+        "gap": float(gap),
+        "speed": float(speed),
+    }
+
+
+def episode_plan(spec: CollectSpec, i: int, attempt: int) -> tuple[dict, dict, int]:
+    """(reset options, push parameters, env seed) of episode i, attempt ``attempt``."""
+    if spec.split == "edge_case":
+        # One push per repeat, shared by every corner patch: same start, same actions.
+        corners = corner_patches()
+        repeat, corner = divmod(i, len(corners))
+        patch = corners[corner]
+        ss = seed_sequence(spec.seed, spec.scenario, spec.split, repeat, attempt)
+        rng = np.random.default_rng(ss)
+        push = plan_push(
+            rng, spec.protocol, "box", side=int(rng.choice([0, 2])), offset=0.0, incidence=0.0
+        )
+        options = {"friction_patch": patch}
+    else:
+        ss = seed_sequence(spec.seed, spec.scenario, spec.split, i, attempt)
+        rng = np.random.default_rng(ss)
+        if spec.scenario == "visually_identical":
+            pool = patch_pool(spec.split)
+            options = {"friction_patch": str(pool[rng.integers(len(pool))])}
+            target = "box"
+        else:
+            objects = sample_cluster(rng, spec.object_set)
+            options = {"objects": objects}
+            target = objects[0]
+        push = plan_push(rng, spec.protocol, target)
+    options["object_pose"] = push["object_pose"]
+    options["ee_start"] = push["ee_start"]
+    # a goal is required by the env's reward only; put it where the push heads
+    ox, oy, oyaw = push["object_pose"]
+    options["goal"] = [ox + 0.1 * push["action"][0], oy + 0.1 * push["action"][1], oyaw]
+    env_seed = int(ss.generate_state(1)[0])
+    return options, push, env_seed
+
+
+def sample_cluster(rng: np.random.Generator, object_set: str) -> list[str]:
+    """A household cluster: target (must carry the markers) first, then the others."""
+    from envs import HOUSEHOLD_CATALOG, SEEN_OBJECTS, UNSEEN_OBJECTS
+    from envs.catalog import CLUSTER_SIZE
+
+    pool = list(UNSEEN_OBJECTS if object_set == "unseen" else SEEN_OBJECTS)
+    targets = [o for o in pool if HOUSEHOLD_CATALOG[o].target_ok]
+    n = int(rng.integers(CLUSTER_SIZE[0], min(CLUSTER_SIZE[1], len(pool)) + 1))
+    target = targets[int(rng.integers(len(targets)))]
+    others = [o for o in pool if o != target]
+    picks = rng.choice(len(others), size=n - 1, replace=False)
+    return [target, *(others[int(k)] for k in picks)]
+
+
+# --- running episodes ----------------------------------------------------------------
+
+_ENVS: dict[tuple, Any] = {}
+
+
+def get_env(spec: CollectSpec) -> Any:
+    """One env per (process, configuration): workers build theirs after the fork."""
+    key = (os.getpid(), spec.scenario, spec.object_set)
+    env = _ENVS.get(key)
+    if env is None:
+        import gymnasium as gym
+
+        import envs  # noqa: F401 - registers TactilePush-v0
+
+        env = gym.make(ENV_ID, **spec.env_kwargs).unwrapped
+        _ENVS[key] = env
+    return env
+
+
+class EpisodeRejected(Exception):
+    """The simulation ended the trial early; the episode is drawn again (next attempt)."""
+
+
+def run_push(
+    env: Any, options: dict, push: dict, env_seed: int, frames: int
+) -> dict[str, np.ndarray]:
+    """Reset with ``options`` and apply the constant push action for frames - 1 steps."""
+    try:
+        obs, info = env.reset(seed=env_seed, options=options)
+    except (RuntimeError, ValueError) as e:  # e.g. a cluster that does not fit around the push
+        raise EpisodeRejected(f"reset refused: {e}") from None
+    action = np.asarray(push["action"], dtype=np.float32)
+    rec: dict[str, list] = {
+        k: []
+        for k in ("image", "tactile", "joint_pos", "ee_pose", "object_pose", "contact", "slip")
+    }
+
+    def record(obs: dict, info: dict) -> None:
+        for k in ("image", "tactile", "joint_pos", "ee_pose"):
+            rec[k].append(obs[k])
+        rec["object_pose"].append(info["object_poses"])
+        rec["contact"].append(bool(info["contact"]))
+        rec["slip"].append(bool(info["slip"]))
+
+    record(obs, info)
+    for t in range(frames - 1):
+        obs, _, terminated, truncated, info = env.step(action)
+        if "sim_error" in info or truncated:
+            raise EpisodeRejected(f"simulator error at step {t}: {info.get('sim_error')}")
+        if terminated:
+            raise EpisodeRejected(f"target left the table at step {t}")
+        record(obs, info)
+    arrays = {k: np.stack(v) for k, v in rec.items()}
+    arrays["action"] = np.zeros((frames, 2), np.float32)
+    arrays["action"][:-1] = action
+    arrays["_info"] = info  # the last info: objects / patch / target names
+    return arrays
+
+
+def make_episode(spec: CollectSpec, i: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Episode i of the split: arrays in the dataset schema and its attributes."""
+    env = get_env(spec)
+    reasons = []
+    for attempt in range(spec.protocol.max_attempts):
+        options, push, env_seed = episode_plan(spec, i, attempt)
+        try:
+            arrays = run_push(env, options, push, env_seed, spec.protocol.frames)
+        except EpisodeRejected as e:
+            if spec.split == "edge_case":  # all corners must share one push: never re-draw
+                raise RuntimeError(f"edge_case episode {i}: {e}; change --seed") from None
+            reasons.append(str(e))
+            continue
+        info = arrays.pop("_info")
+        attrs = {
+            "seed": env_seed,
+            "attempt": attempt,
+            "friction_patch": info.get("friction_patch", ""),
+            "objects": list(info.get("objects", [])),
+            "target": info.get("target", ""),
+            "push": push,
+            "contact_frames": int(arrays["contact"].sum()),
+        }
+        return arrays, attrs
+    raise RuntimeError(
+        f"episode {i} of {spec.scenario}/{spec.split}: no valid push in "
+        f"{spec.protocol.max_attempts} attempts ({'; '.join(reasons)})"
+    )
+
+
+class EpisodeMaker:
+    """Picklable episode source for the shard writer: episode i -> (arrays, attrs)."""
+
+    def __init__(self, spec: CollectSpec):
+        self.spec = spec
+
+    def __call__(self, i: int) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        return make_episode(self.spec, i)
+
+
+def env_config(spec: CollectSpec) -> dict[str, Any]:
+    import gymnasium as gym
+
+    import envs
+
+    reg = gym.spec(ENV_ID)
+    return {
+        "env_id": ENV_ID,
+        "entry_point": str(reg.entry_point),
+        "kwargs": spec.env_kwargs,
+        "control_dt": envs.CONTROL_DT,
+        "physics_dt": envs.PHYSICS_DT,
+    }
+
+
+def collect_split(
+    scenario: str,
+    split: str,
+    episodes: int,
+    out_root: str | Path,
+    seed: int = 0,
+    workers: int = 1,
+    protocol: PushProtocol | None = None,
+    shard_size: int = 25,
+    progress: bool = True,
+) -> ShardSummary:
+    """Collect (or resume) one split into ``out_root/<scenario>/<split>/``."""
+    spec = CollectSpec(scenario, split, int(seed), protocol or PushProtocol())
+    if split == "edge_case" and episodes % len(corner_patches()):
+        raise ValueError(
+            f"edge_case episodes must be a multiple of {len(corner_patches())} "
+            f"(one per corner patch {corner_patches()}), got {episodes}"
+        )
+    collection = {
+        "protocol": asdict(spec.protocol),
+        "object_set": spec.object_set,
+        "patches": list(corner_patches() if split == "edge_case" else patch_pool(split))
+        if scenario == "visually_identical"
+        else [],
+    }
+    job = ShardJob(
+        Path(out_root) / scenario / split,
+        episodes,
+        scenario=scenario,
+        split=split,
+        seed=int(seed),
+        shard_size=shard_size,
+        env_config=env_config(spec),
+        collection=json.loads(json.dumps(collection)),
+    )
+    return run_sharded(job, EpisodeMaker(spec), workers=workers, progress=progress)
+
+
+# --- command line --------------------------------------------------------------------
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def _range(text: str) -> tuple[float, float]:
+    try:
+        lo, hi = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected LOW,HIGH, got {text!r}") from None
+    return lo, hi
+
+
+def collect_parser() -> argparse.ArgumentParser:
+    d = PushProtocol()
+    p = argparse.ArgumentParser(
+        prog="python -m envs.collect",
+        description="Collect TactilePush-v0 pushing datasets (subcommands: inspect DIR, "
+        "import-real SRC OUT).",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    p.add_argument("--scenario", default="visually_identical", choices=tuple(SCENARIO_SPLITS))
+    p.add_argument(
+        "--split",
+        default="all",
+        help="train | test_seen | test_unseen | edge_case (visually_identical) | all",
+    )
+    p.add_argument(
+        "--preset",
+        default="small",
+        choices=tuple(PRESETS),
+        help="episode counts per split (paper = the paper's sizes)",
+    )
+    p.add_argument(
+        "--episodes",
+        type=_positive_int,
+        default=None,
+        help="episodes of the split (overrides the preset; one split only)",
+    )
+    p.add_argument(
+        "--repeats",
+        type=_positive_int,
+        default=None,
+        help="edge_case: pushes, each repeated with the patch at every corner",
+    )
+    p.add_argument("--workers", type=_positive_int, default=1, help="processes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("data"),
+        help="root folder; a split goes to OUT/<scenario>/<split>/",
+    )
+    p.add_argument(
+        "--shard-size",
+        type=_positive_int,
+        default=25,
+        help="episodes per HDF5 file (the unit of resumption)",
+    )
+    p.add_argument("--frames", type=_positive_int, default=d.frames, help="frames per trial")
+    p.add_argument(
+        "--dir-angle",
+        type=float,
+        default=d.dir_angle,
+        help="max push direction angle from +x (deg)",
+    )
+    p.add_argument(
+        "--incidence",
+        type=float,
+        default=d.incidence,
+        help="max angle between the pushed side's normal and +x (deg)",
+    )
+    p.add_argument(
+        "--offset-frac",
+        type=float,
+        default=d.offset_frac,
+        help="contact point within this fraction of the side's half length",
+    )
+    p.add_argument(
+        "--gap",
+        type=_range,
+        default=d.gap,
+        help="fingertip start distance from the side LOW,HIGH (m)",
+    )
+    p.add_argument(
+        "--speed",
+        type=_range,
+        default=d.speed,
+        help="push speed as a fraction of max_speed LOW,HIGH",
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--summary-json", type=Path, default=None, help="also write the summary")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "inspect":
+        from worldmodel.data.inspection import add_inspect_arguments, run_inspect
+
+        p = argparse.ArgumentParser(
+            prog="python -m envs.collect inspect",
+            description="Check and summarise pushing datasets.",
+        )
+        add_inspect_arguments(p)
+        return run_inspect(p.parse_args(argv[1:]))
+    if argv and argv[0] == "import-real":
+        from worldmodel.data.importer import add_import_arguments, run_import
+
+        p = argparse.ArgumentParser(
+            prog="python -m envs.collect import-real",
+            description="Import real-robot trials (SPOTS layout).",
+        )
+        add_import_arguments(p)
+        return run_import(p.parse_args(argv[1:]))
+    p = collect_parser()
+    args = p.parse_args(argv)
+    allowed = SCENARIO_SPLITS[args.scenario]
+    if args.split != "all" and args.split not in allowed:
+        p.error(
+            f"--split {args.split!r} is not a split of scenario {args.scenario!r}; "
+            f"allowed: {', '.join((*allowed, 'all'))}"
+        )
+    splits = allowed if args.split == "all" else (args.split,)
+    if args.episodes is not None and len(splits) > 1:
+        p.error("--episodes needs a single --split (the preset sizes every split of 'all')")
+    if args.repeats is not None and "edge_case" not in splits:
+        p.error("--repeats applies to --split edge_case only")
+    try:
+        protocol = PushProtocol(
+            frames=args.frames,
+            dir_angle=args.dir_angle,
+            incidence=args.incidence,
+            offset_frac=args.offset_frac,
+            gap=args.gap,
+            speed=args.speed,
+        )
+    except ValueError as e:
+        p.error(str(e))
+    n_corners = len(corner_patches())
+    summaries = []
+    try:
+        for split in splits:
+            n = PRESETS[args.preset][args.scenario][split]
+            if split == "edge_case":
+                n = (args.repeats or n) * n_corners
+            if args.episodes is not None:
+                n = args.episodes
+            summaries.append(
+                (
+                    split,
+                    collect_split(
+                        args.scenario,
+                        split,
+                        n,
+                        args.out,
+                        seed=args.seed,
+                        workers=args.workers,
+                        protocol=protocol,
+                        shard_size=args.shard_size,
+                        progress=not args.no_progress,
+                    ),
+                )
+            )
+    except KeyboardInterrupt:
+        print(
+            "\ninterrupted: finished shards are kept; rerun the same command to resume",
+            file=sys.stderr,
+        )
+        return 130
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(format_summary(summaries))
+    if args.summary_json:
+        args.summary_json.write_text(
+            json.dumps(
+                [
+                    {
+                        "split": s,
+                        "dir": str(m.out_dir),
+                        "episodes": m.episodes,
+                        "kept": m.kept,
+                        "collected": m.collected,
+                        "seconds": m.seconds,
+                        "episodes_per_s": m.episodes_per_s,
+                        "bytes": m.bytes_on_disk,
+                    }
+                    for s, m in summaries
+                ],
+                indent=1,
+            )
+        )
+    return 0
+
+
+def format_summary(rows: list[tuple[str, ShardSummary]]) -> str:
+    lines = [
+        f"{'split':<12} {'episodes':>8} {'kept':>6} {'new':>6} {'s':>8} {'ep/s':>6} "
+        f"{'MB':>8}  folder"
+    ]
+    for split, m in rows:
+        rate = f"{m.episodes_per_s:6.2f}" if m.collected else "     -"
+        lines.append(
+            f"{split:<12} {m.episodes:>8} {m.kept:>6} {m.collected:>6} "
+            f"{m.seconds:>8.1f} {rate} {m.bytes_on_disk / 1e6:>8.1f}  {m.out_dir}"
+        )
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,247 @@
+"""Collection from TactilePush-v0: protocol geometry, splits, determinism, resume, CLI."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import envs
+from envs.collect import (
+    CollectSpec,
+    PushProtocol,
+    collect_split,
+    corner_patches,
+    episode_plan,
+    main,
+    plan_push,
+)
+from worldmodel.data import EpisodeReader, PushDataset
+
+ROOT = Path(__file__).resolve().parents[1]
+FAST = PushProtocol(frames=12)
+
+
+def digests(d: Path) -> dict[str, str]:
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(d.iterdir())
+        if p.suffix in (".h5", ".json")
+    }
+
+
+def episodes(d: Path) -> dict[str, dict]:
+    out = {}
+    for p in sorted(d.glob("*.h5")):
+        with EpisodeReader(p) as r:
+            for name in r.names:
+                assert name not in out, f"duplicate episode {name}"
+                out[name] = {**r.read(name), "attrs": r.episode_attrs(name)}
+    return out
+
+
+def test_push_geometry_hits_the_chosen_side():
+    """The push line passes through the side at the sampled offset, from gap behind it."""
+    from envs.catalog import BOX_SIZE
+
+    p = PushProtocol()
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        push = plan_push(rng, p, "box")
+        x, y, yaw = push["object_pose"]
+        start = np.array(push["ee_start"])
+        d = np.array(push["action"]) / np.linalg.norm(push["action"])
+        assert math.degrees(abs(math.atan2(d[1], d[0]))) <= p.dir_angle + 1e-9
+        assert p.speed[0] - 1e-6 <= np.linalg.norm(push["action"]) <= p.speed[1] + 1e-6
+        c, s = math.cos(yaw), math.sin(yaw)
+        to_obj = np.array([[c, s], [-s, c]])  # world -> object frame
+        half = np.array(BOX_SIZE[:2]) / 2
+        a, b = to_obj @ (start - [x, y]), to_obj @ d
+        # first entry of the ray into the box (slab method), independent of plan_push
+        t_in = max(min((-half[k] - a[k]) / b[k], (half[k] - a[k]) / b[k]) for k in range(2))
+        assert t_in == pytest.approx(push["gap"], abs=1e-9)
+        hit = a + t_in * b
+        axis = push["side"] % 2
+        sign = 1 if push["side"] < 2 else -1
+        assert hit[axis] == pytest.approx(sign * half[axis], abs=1e-9)
+        assert abs(hit[1 - axis]) <= p.offset_frac * half[1 - axis] + 1e-9
+        assert start[0] >= p.start_x_min - 1e-12
+
+
+def test_split_pools_and_seeds():
+    def plans(scenario, split, n=60):
+        spec = CollectSpec(scenario, split, 0, FAST)
+        return [episode_plan(spec, i, 0) for i in range(n)]
+
+    train = plans("visually_identical", "train")
+    assert {o["friction_patch"] for o, _, _ in train} == set(envs.SEEN_PATCHES)
+    unseen = plans("visually_identical", "test_unseen")
+    assert {o["friction_patch"] for o, _, _ in unseen} == set(envs.UNSEEN_PATCHES)
+    assert train[0][2] != unseen[0][2] and train[0][2] != train[1][2]
+    assert train[5] == plans("visually_identical", "train", 6)[5]  # pure function of i
+    edge = plans("visually_identical", "edge_case", 8)
+    corners = corner_patches()
+    assert [o["friction_patch"] for o, _, _ in edge] == list(corners) * 2
+    for r in (0, 4):  # one repeat: identical start, actions and env seed for every corner
+        group = edge[r : r + 4]
+        assert all(g[0]["object_pose"] == group[0][0]["object_pose"] for g in group)
+        assert all(g[1]["action"] == group[0][1]["action"] for g in group)
+        assert len({g[2] for g in group}) == 1
+    assert edge[0][1]["action"] != edge[4][1]["action"]
+    for split, pool in (
+        ("train", envs.SEEN_OBJECTS),
+        ("test_seen", envs.SEEN_OBJECTS),
+        ("test_unseen", envs.UNSEEN_OBJECTS),
+    ):
+        objs = [o["objects"] for o, _, _ in plans("household", split)]
+        assert all(set(c) <= set(pool) and 3 <= len(c) <= 6 for c in objs)
+        assert all(envs.HOUSEHOLD_CATALOG[c[0]].target_ok for c in objs)
+    with pytest.raises(
+        ValueError,
+        match=r"unknown split 'edge_case' for scenario 'household'; "
+        r"allowed: \('train', 'test_seen', 'test_unseen'\)",
+    ):
+        CollectSpec("household", "edge_case", 0, FAST)
+
+
+def test_workers_give_identical_bytes_and_loadable_data(tmp_path):
+    s1 = collect_split(
+        "visually_identical",
+        "train",
+        4,
+        tmp_path / "w1",
+        workers=1,
+        protocol=FAST,
+        shard_size=1,
+        progress=False,
+    )
+    collect_split(
+        "visually_identical",
+        "train",
+        4,
+        tmp_path / "w2",
+        workers=2,
+        protocol=FAST,
+        shard_size=1,
+        progress=False,
+    )
+    d1 = tmp_path / "w1" / "visually_identical" / "train"
+    d2 = tmp_path / "w2" / "visually_identical" / "train"
+    assert s1.collected == 4 and digests(d1) == digests(d2)
+    eps = episodes(d1)
+    assert sorted(eps) == [f"{i:06d}" for i in range(4)]
+    e = eps["000002"]
+    assert e["image"].shape == (12, 64, 64, 3) and e["tactile"].shape == (12, 4, 4, 3)
+    assert e["object_pose"].shape == (12, 1, 3) and e["contact"].dtype == np.bool_
+    assert np.all(e["action"][-1] == 0) and np.all(e["action"][:-1] == e["action"][0])
+    assert e["attrs"]["friction_patch"] in envs.SEEN_PATCHES
+    np.testing.assert_allclose(e["ee_pose"][0, :2], e["attrs"]["push"]["ee_start"], atol=2e-3)
+    np.testing.assert_allclose(e["object_pose"][0, 0], e["attrs"]["push"]["object_pose"], atol=1e-6)
+    # the fingertip moves along the commanded direction at the commanded speed
+    v = (e["ee_pose"][-1, :2] - e["ee_pose"][2, :2]) / (9 * envs.CONTROL_DT)
+    np.testing.assert_allclose(v, 0.05 * e["action"][0], atol=0.01)
+    with EpisodeReader(d1 / "train-00000.h5") as r:
+        assert r.attrs["env_config"]["kwargs"] == {
+            "scenario": "visually_identical",
+            "object_set": "seen",
+        }
+        assert r.attrs["collection"]["protocol"]["frames"] == 12
+    ds = PushDataset(d1, context=2, horizon=5, val_fraction=0.25)
+    assert len(ds) == 3 * (12 - 7 + 1) and ds[0]["image"].shape == (7, 3, 64, 64)
+
+
+def test_edge_case_same_start_different_outcomes(tmp_path):
+    collect_split(
+        "visually_identical", "edge_case", 4, tmp_path, protocol=PushProtocol(), progress=False
+    )
+    eps = episodes(tmp_path / "visually_identical" / "edge_case")
+    first = eps["000000"]
+    assert len(first["image"]) == 40  # full 4 s
+    for e in eps.values():
+        np.testing.assert_array_equal(e["image"][0], first["image"][0])
+        np.testing.assert_array_equal(e["action"], first["action"])
+        np.testing.assert_array_equal(e["ee_pose"][0], first["ee_pose"][0])
+    assert sorted(e["attrs"]["friction_patch"] for e in eps.values()) == sorted(corner_patches())
+    final_yaws = [e["object_pose"][-1, 0, 2] for e in eps.values()]
+    assert np.ptp(final_yaws) > math.radians(5)  # the hidden patch changes the outcome
+
+
+def test_sigkill_midway_then_resume_equals_uninterrupted(tmp_path):
+    args = [
+        "--scenario",
+        "visually_identical",
+        "--split",
+        "train",
+        "--episodes",
+        "8",
+        "--shard-size",
+        "1",
+        "--frames",
+        "12",
+        "--no-progress",
+    ]
+    ref = tmp_path / "ref"
+    assert main([*args, "--out", str(ref), "--workers", "2"]) == 0
+    out = tmp_path / "out"
+    split_dir = out / "visually_identical" / "train"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "envs.collect", *args, "--out", str(out), "--workers", "2"],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+    )
+    deadline = time.time() + 60
+    while time.time() < deadline and len(list(split_dir.glob("train-*.h5"))) < 2:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    n_done = len(list(split_dir.glob("train-*.h5")))
+    assert 2 <= n_done < 8, "the kill must land midway"
+    time.sleep(0.3)
+    assert main([*args, "--out", str(out), "--workers", "1"]) == 0  # resume, other --workers
+    ref_dir = ref / "visually_identical" / "train"
+    assert digests(split_dir) == digests(ref_dir)
+    assert sorted(episodes(split_dir)) == [f"{i:06d}" for i in range(8)]
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            ["--scenario", "kitchen"],
+            "invalid choice: 'kitchen' (choose from 'visually_identical', 'household')",
+        ),
+        (
+            ["--scenario", "household", "--split", "edge_case"],
+            "not a split of scenario 'household'; allowed: train, test_seen, test_unseen, all",
+        ),
+        (["--preset", "huge"], "invalid choice: 'huge' (choose from 'paper', 'small')"),
+        (["--episodes", "0", "--split", "train"], "--episodes: must be a positive integer, got 0"),
+        (["--workers", "-2"], "--workers: must be a positive integer, got -2"),
+        (["--episodes", "5"], "--episodes needs a single --split"),
+        (["--speed", "0.5,2"], "speed is a fraction of max_speed in (0, 1]"),
+    ],
+)
+def test_argument_errors_list_allowed_values(argv, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_edge_case_count_and_resume_mismatch(tmp_path, capsys):
+    assert main(["--split", "edge_case", "--episodes", "6", "--out", str(tmp_path)]) == 2
+    assert "multiple of 4" in capsys.readouterr().err
+    base = ["--split", "train", "--frames", "12", "--out", str(tmp_path), "--no-progress"]
+    assert main([*base, "--episodes", "1"]) == 0
+    assert main([*base, "--episodes", "2"]) == 2
+    assert "holds a different collection (episodes: on disk 1, now 2)" in capsys.readouterr().err
