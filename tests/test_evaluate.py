@@ -346,6 +346,16 @@ def test_max_windows_and_context_checks(data_file, normalizer, tmp_path):
     )
     r = doc["results"][0]
     assert r["n_windows"] == 5 and r["n_trials"] == N_EP  # evenly spaced over all trials
+    # The persistence reference repeats the last context frame: the fake model's scene output.
+    doc = E.run(
+        _cfg(data_file, tmp_path / "p", persistence=True),
+        [_loaded(FakeModel(), "m", normalizer)],
+        echo=lambda s: None,
+    )
+    m, p = doc["results"]
+    assert p["label"] == "persistence" and p["model"] == "persistence"
+    assert p["summary"]["scene_mae"]["mean"] == m["summary"]["scene_mae"]["mean"]
+    assert p["summary"]["tactile_mae"]["mean"] != m["summary"]["tactile_mae"]["mean"]
     with pytest.raises(ValueError, match="context lengths"):
         E.run(
             _cfg(data_file, tmp_path),
@@ -370,10 +380,15 @@ def test_config_errors(data_file, tmp_path, kw, match):
         _cfg(data_file, tmp_path, **kw)
 
 
-def test_cli_rejects_bad_arguments(capsys):
+def test_cli_rejects_bad_arguments(capsys, tmp_path, data_file):
     with pytest.raises(SystemExit):
         E.main(["--checkpoints", "a", "--data", "b", "--horizon", "0"])
     assert "horizon must be an integer >= 1" in capsys.readouterr().err
+    out = tmp_path / "never"
+    rc = E.main(
+        ["--checkpoints", str(tmp_path / "missing"), "--data", str(data_file), "--out", str(out)]
+    )
+    assert rc == 2 and "missing" in capsys.readouterr().err and not out.exists()
 
 
 def test_markdown_table_marks_best_and_handles_missing():

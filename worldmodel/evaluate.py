@@ -97,6 +97,7 @@ class EvalConfig:
     confidence: float = 0.95
     progress: bool = True
     resume: bool = True
+    persistence: bool = False  # add the copy-last-frame reference row
 
     def __post_init__(self) -> None:
         self.checkpoints = [str(c) for c in self.checkpoints]
@@ -199,6 +200,40 @@ def load_checkpoint(path: str, device: torch.device) -> tuple[Any, Any, dict[str
     from worldmodel.checkpoint import load
 
     return load(path, map_location=device)
+
+
+class Persistence:
+    """Reference predictor: every future frame and taxel reading equals the last context one.
+
+    Any model worth its training beats it; a table row of it shows how much of the error is
+    just the scene standing still. Same rollout interface as ``WorldModel``.
+    """
+
+    predicts_images = True
+    predicts_taxels = True
+    horizon = 0
+
+    def __init__(self, context: int):
+        self.context = int(context)
+        self.config = type("PersistenceConfig", (), {"name": "persistence"})()
+
+    def rollout(
+        self, batch: dict[str, torch.Tensor], mode: str = "prior", generator=None
+    ) -> dict[str, torch.Tensor]:
+        """batch: image (B, T, 3, 64, 64), tactile (B, T, 48) -> (B, T-c, ...) copies."""
+        c, h = self.context, batch["pose"].shape[1] - self.context
+        return {
+            "image": batch["image"][:, c - 1 : c].expand(-1, h, -1, -1, -1),
+            "tactile": batch["tactile"][:, c - 1 : c].expand(-1, h, -1),
+        }
+
+
+def add_persistence(loaded: list[Loaded]) -> list[Loaded]:
+    """Append the persistence row, with the first checkpoint's normaliser and context."""
+    first = loaded[0]
+    model = Persistence(int(first.model.context))
+    meta = {"model": "persistence", "files": {"persistence": 1}}
+    return [*loaded, Loaded("persistence", "persistence", model, first.normalizer, meta)]
 
 
 def load_all(cfg: EvalConfig, device: torch.device) -> list[Loaded]:
@@ -752,9 +787,12 @@ def run(
     device = cfg.resolved_device()
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
-    out.mkdir(parents=True, exist_ok=True)
     if loaded is None:
         loaded = load_all(cfg, device)
+    if cfg.persistence:
+        if any(ld.label == "persistence" for ld in loaded):
+            raise ValueError("the label 'persistence' is reserved for --persistence; rename it")
+        loaded = add_persistence(loaded)
     context = resolve_context(cfg, loaded)
     datasets = [make_dataset(cfg, context, ld.normalizer) for ld in loaded]
     ref = datasets[0]
@@ -762,6 +800,7 @@ def run(
         if len(ds) != len(ref) or ds.trial_keys != ref.trial_keys:
             raise ValueError(f"{ld.label}: its dataset windows differ from {loaded[0].label}'s")
     indices = window_indices(len(ref), cfg.max_windows)
+    out.mkdir(parents=True, exist_ok=True)  # only once checkpoints and data are known good
     echo(
         f"evaluating {len(loaded)} checkpoint(s) x {len(cfg.conditions)} condition(s) on "
         f"{len(indices)} windows of {len(ref.trial_keys)} trials (split={cfg.split}, "
@@ -936,6 +975,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="recompute passes even when OUT/partial holds matching results",
     )
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument(
+        "--persistence",
+        action="store_true",
+        help="add a reference row that repeats the last context frame and taxels",
+    )
     return p
 
 
@@ -963,6 +1007,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         workers=args.workers,
         progress=not args.no_progress,
         resume=not args.no_resume,
+        persistence=args.persistence,
     )
 
 
@@ -974,7 +1019,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         cfg = config_from_args(args)
     except ValueError as e:
         parser.error(str(e))
-    run(cfg, argv=["spots-evaluate", *argv])
+    try:
+        run(cfg, argv=["spots-evaluate", *argv])
+    except ValueError as e:  # bad checkpoint, data file or setting: a message, not a traceback
+        print(f"spots-evaluate: error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 
