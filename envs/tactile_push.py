@@ -35,6 +35,11 @@ CLUSTER_REGION = ((-0.16, 0.24), (-0.28, 0.28))  # sampled positions of the othe
 FINGER_CLEARANCE = 0.02  # m, footprint radius of the fingertip for sampling free starts
 
 
+# Process that created an EGL context. Mesa's EGL does not survive fork(): a forked child that
+# renders would hang, so it gets a clear error instead (use a "spawn"/"forkserver" context).
+_EGL_PID: int | None = None
+
+
 def _wrap(angle: float) -> float:
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
@@ -344,6 +349,20 @@ class TactilePushEnv(gym.Env):
         yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
         return np.array([self.data.qpos[a], self.data.qpos[a + 1], yaw])
 
+    def _free_spot(self, rng, oid: str, centre, ee, placed) -> np.ndarray | None:
+        """A random position for ``oid`` near ``centre`` clear of the fingertip and ``placed``."""
+        r = self._object_radius(oid)
+        (x0, x1), (y0, y1) = CLUSTER_REGION
+        for _ in range(300):
+            xy = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
+            if np.linalg.norm(xy - centre) > 0.32:
+                continue
+            if np.linalg.norm(xy - ee) < r + FINGER_CLEARANCE + 0.005:
+                continue
+            if all(np.linalg.norm(xy - p) >= r + rp + 0.005 for p, rp in placed):
+                return xy
+        return None
+
     def _object_radius(self, oid: str) -> float:
         if self.scenario == "visually_identical":
             return 0.5 * math.hypot(cat.BOX_SIZE[0], cat.BOX_SIZE[1])
@@ -512,23 +531,37 @@ class TactilePushEnv(gym.Env):
                     break
             ee = cand
         # The others of a household cluster go around the target, clear of the fingertip.
+        # Sampled clusters skip an object that finds no free spot and try the next candidate.
         placed = [(pose[:2], r_target)]
         poses = {target: pose}
-        for oid in active[1:]:
-            r = self._object_radius(oid)
-            for _ in range(200):
-                (x0, x1), (y0, y1) = CLUSTER_REGION
-                xy = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
-                if np.linalg.norm(xy - pose[:2]) > 0.3:
-                    continue
-                if np.linalg.norm(xy - ee) < r + FINGER_CLEARANCE + 0.005:
-                    continue
-                if all(np.linalg.norm(xy - p) >= r + rp + 0.005 for p, rp in placed):
-                    break
-            else:
-                raise RuntimeError(f"could not place object {oid!r} in the cluster")
-            placed.append((xy, r))
+        named = opts.get("objects") is not None
+        if self.scenario == "visually_identical":
+            candidates, n_want = [], 0
+        elif named:
+            candidates, n_want = active[1:], len(active) - 1
+        else:
+            rest = [o for o in self.object_pool if o != target and o not in active]
+            order = rng.permutation(len(rest))
+            candidates = active[1:] + [rest[i] for i in order]
+            n_want = len(active) - 1
+        kept = [target]
+        for oid in candidates:
+            if len(kept) - 1 >= n_want:
+                break
+            xy = self._free_spot(rng, oid, pose[:2], ee, placed)
+            if xy is None:
+                if named:
+                    raise ValueError(
+                        f"could not place object {oid!r} next to the target without overlap; "
+                        "name fewer or smaller objects"
+                    )
+                continue
+            placed.append((xy, self._object_radius(oid)))
             poses[oid] = np.array([xy[0], xy[1], rng.uniform(-np.pi, np.pi)])
+            kept.append(oid)
+        if kept != active:
+            active = kept
+            self._apply_objects(active)
         for oid in active:
             self._set_object_pose(oid, poses[oid])
         if self.scenario == "household":
@@ -747,7 +780,9 @@ class TactilePushEnv(gym.Env):
         """
         m = self.model
         cam = self._cam.fixedcamid
-        mujoco.mj_kinematics(m, self._scratch)  # camera is static: any data will do
+        # The camera is fixed in the world; mj_camlight computes its pose.
+        mujoco.mj_kinematics(m, self._scratch)
+        mujoco.mj_camlight(m, self._scratch)
         pos = self._scratch.cam_xpos[cam]
         rot = self._scratch.cam_xmat[cam].reshape(3, 3)  # columns: camera x, y, z in world
         h = self._marker_height()
@@ -821,9 +856,17 @@ class TactilePushEnv(gym.Env):
 
     # ------------------------------------------------------------------ rendering
     def _render(self, size: int) -> np.ndarray:
+        global _EGL_PID
         r = self._renderers.get(size)
         if r is None:
+            if _EGL_PID is not None and _EGL_PID != os.getpid():
+                raise RuntimeError(
+                    "this process was forked from one that had already rendered with EGL, which "
+                    "hangs; create vector envs with a 'spawn' or 'forkserver' context, e.g. "
+                    "envs.make_vector_env(n) or AsyncVectorEnv(fns, context='spawn')"
+                )
             r = mujoco.Renderer(self.model, size, size)
+            _EGL_PID = os.getpid()
             r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
             self._renderers[size] = r
