@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import h5py
@@ -311,3 +313,20 @@ def test_ablations(two_files):
     blind = occlude(batch)
     assert torch.all(blind["image"] == 0.5) and torch.equal(blind["tactile"], batch["tactile"])
     assert float(batch["image"].std()) > 0.1
+
+
+def test_data_package_needs_no_simulator():
+    code = (
+        "import sys, worldmodel.data as d\n"
+        "d.PushDataset, d.Normalizer, d.import_real, d.inspect_dataset, d.anaesthetise\n"
+        "import worldmodel.data.shards\n"
+        "bad = sorted(m for m in ('mujoco', 'gymnasium', 'envs') if m in sys.modules)\n"
+        "assert not bad, bad\n"
+    )
+    res = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=Path(__file__).resolve().parents[1],
+        capture_output=True,
+        text=True,
+    )
+    assert res.returncode == 0, res.stderr

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,6 +18,7 @@ from worldmodel.data.schema import EPISODES_GROUP, DataFormatError
 from worldmodel.data.storage import EpisodeReader, find_files, read_arrays
 
 SPLITS = ("train", "val", "all")
+SMALL_CACHE_TRIALS = 2048
 GROUND_TRUTH = ("object_pose", "contact", "slip")
 
 
@@ -118,6 +120,7 @@ class PushDataset(Dataset):
         self.split, self.val_fraction, self.seed = split, float(val_fraction), int(seed)
         self.ground_truth = bool(ground_truth)
         self._handles: dict[int, dict[int, h5py.File]] = {}
+        self._small_cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self.files, all_trials = index_trials(paths)
         self.trials = split_trials(all_trials, split, self.val_fraction, self.seed)
         if normalizer is None:
@@ -191,21 +194,44 @@ class PushDataset(Dataset):
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["_handles"] = {}
+        state["_small_cache"] = OrderedDict()
         return state
 
     # --- items ----------------------------------------------------------------------
+    def _small_arrays(self, ti: int) -> dict[str, np.ndarray]:
+        """A trial's small arrays (everything but images), kept in a per-process LRU cache.
+
+        ~10 kB per 40-frame trial, at most ``SMALL_CACHE_TRIALS`` trials: bounded memory,
+        and one HDF5 read per item (the image frames) instead of five.
+        """
+        cache = self._small_cache
+        hit = cache.get(ti)
+        if hit is not None:
+            cache.move_to_end(ti)
+            return hit
+        keys = ["tactile", "ee_pose", "action"]
+        if self.ground_truth:
+            keys += list(GROUND_TRUTH)
+        arrays = self._read(self.trials[ti], keys)
+        cache[ti] = arrays
+        if len(cache) > SMALL_CACHE_TRIALS:
+            cache.popitem(last=False)
+        return arrays
+
     def __getitem__(self, idx: int) -> dict[str, torch.Tensor]:
         ti, start = self.locate(int(idx))
         t = self.trials[ti]
         frames = slice(start, start + self.window)
-        keys = ["image", "tactile", "ee_pose", "action"]
-        if self.ground_truth:
-            keys += list(GROUND_TRUTH)
-        a = self._read(t, keys, frames)
-        baseline = self._read(t, ["tactile"], slice(0, 1))["tactile"][0]
+        small = self._small_arrays(ti)
+        a = {k: v[frames] for k, v in small.items()}
+        a["image"] = self._read(t, ["image"], frames)["image"]
+        baseline = small["tactile"][0]
         nz = self.normalizer
+        # numpy, single-threaded: torch's threaded casts of a permuted view cost ~10x more
+        image = a["image"].transpose(0, 3, 1, 2).astype(np.float32)
+        np.divide(image, np.float32(255.0), out=image)
         item = {
-            "image": torch.from_numpy(a["image"]).permute(0, 3, 1, 2).float().div_(255.0),
+            "image": torch.from_numpy(image),
             "tactile": torch.from_numpy(nz.tactile(a["tactile"], baseline).astype(np.float32)),
             "pose": torch.from_numpy(nz.pose(a["ee_pose"]).astype(np.float32)),
             "action": torch.from_numpy(a["action"].astype(np.float32)),

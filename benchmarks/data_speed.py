@@ -1,0 +1,138 @@
+"""Dataset speed: collection rate of straight pushes and loader throughput (windows/s).
+
+    python benchmarks/data_speed.py [--episodes 100] [--workers 2] [--target 1000]
+        [--batch 32] [--loader-workers 0 2] [--json results/data_speed.json]
+
+Collection: ``--episodes`` visually_identical training pushes (40 frames each, the small
+preset's protocol) with ``--workers`` processes into a temporary folder, timed end to end
+(process start-up included). The time for ``--target`` pushes is extrapolated as
+start-up + target / steady rate, where the steady rate comes from the same run with the
+start-up (the time of a 1-episode run) removed. Loading: PushDataset windows (context 2 +
+horizon 5) through a shuffled DataLoader, per ``--loader-workers`` setting. Figures
+measured on a shared machine are pessimistic; the load average is printed next to them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import torch
+from torch.utils.data import DataLoader
+
+from envs.collect import PushProtocol, collect_split
+from worldmodel.data import PushDataset
+
+
+def time_collection(n: int, workers: int, root: Path) -> float:
+    t = time.perf_counter()
+    collect_split(
+        "visually_identical",
+        "train",
+        n,
+        root,
+        seed=0,
+        workers=workers,
+        protocol=PushProtocol(),
+        shard_size=25,
+        progress=False,
+    )
+    return time.perf_counter() - t
+
+
+def loader_rate(ds: PushDataset, batch: int, workers: int, n_batches: int) -> float:
+    loader = DataLoader(
+        ds,
+        batch_size=batch,
+        shuffle=True,
+        num_workers=workers,
+        persistent_workers=False,
+        generator=torch.Generator().manual_seed(0),
+    )
+    it = iter(loader)
+    next(it)  # worker start-up and first handles are not throughput
+    t = time.perf_counter()
+    n = 0
+    for _ in range(n_batches):
+        try:
+            b = next(it)
+        except StopIteration:
+            it = iter(loader)
+            b = next(it)
+        n += len(b["image"])
+    return n / (time.perf_counter() - t)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--episodes", type=int, default=100, help="pushes to collect and time")
+    p.add_argument("--workers", type=int, default=2, help="collection processes")
+    p.add_argument("--target", type=int, default=1000, help="pushes to extrapolate to")
+    p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--batches", type=int, default=40, help="batches timed per setting")
+    p.add_argument("--loader-workers", type=int, nargs="+", default=[0, 2])
+    p.add_argument("--json", type=Path, default=None)
+    args = p.parse_args(argv)
+    if args.episodes < 2 or args.workers < 1:
+        p.error(f"need --episodes >= 2 and --workers >= 1, got {args.episodes}, {args.workers}")
+    torch.set_num_threads(1)
+    load0 = os.getloadavg()[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        startup = time_collection(1, 1, root / "one")
+        total = time_collection(args.episodes, args.workers, root / "many")
+        steady = args.episodes / max(total - startup, 1e-9)
+        est = startup + args.target / steady
+        ds = PushDataset(root / "many", context=2, horizon=5, split="train")
+        rates = {w: loader_rate(ds, args.batch, w, args.batches) for w in args.loader_workers}
+    load1 = os.getloadavg()[0]
+    result = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus",
+        "load_average": [round(load0, 2), round(load1, 2)],
+        "collection": {
+            "episodes": args.episodes,
+            "workers": args.workers,
+            "frames": 40,
+            "seconds": round(total, 2),
+            "startup_s": round(startup, 2),
+            "episodes_per_s": round(args.episodes / total, 3),
+            "steady_episodes_per_s": round(steady, 3),
+            f"estimated_s_for_{args.target}": round(est, 1),
+        },
+        "loader": {
+            "windows": len(ds),
+            "batch": args.batch,
+            "context": 2,
+            "horizon": 5,
+            "windows_per_s": {str(w): round(r, 1) for w, r in rates.items()},
+        },
+    }
+    c = result["collection"]
+    print(
+        f"collection: {args.episodes} pushes x 40 frames, {args.workers} workers: "
+        f"{total:.1f} s ({c['episodes_per_s']:.2f} ep/s; steady {steady:.2f} ep/s, "
+        f"start-up {startup:.1f} s)"
+    )
+    print(f"  -> {args.target} pushes: ~{est:.0f} s ({est / 60:.1f} min)")
+    for w, r in rates.items():
+        print(f"loader: {r:8.1f} windows/s (batch {args.batch}, num_workers={w})")
+    print(
+        f"load average {load0:.2f} -> {load1:.2f} on {result['machine']} (shared machine: "
+        "figures are pessimistic)"
+    )
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
