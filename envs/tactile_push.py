@@ -12,6 +12,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
+from mujoco import rollout
 
 from envs import catalog as cat
 from envs import panda, scene
@@ -285,6 +286,7 @@ class TactilePushEnv(gym.Env):
         self._renderers: dict[int, mujoco.Renderer] = {}
 
         self._scratch = mujoco.MjData(m)
+        self._rollout_data: list[mujoco.MjData] = []
         self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
         self._nphys = mujoco.mj_stateSize(m, self._state_spec)
         self._alphas = (np.arange(1, scene.N_SUBSTEPS + 1) / scene.N_SUBSTEPS)[:, None]
@@ -343,11 +345,15 @@ class TactilePushEnv(gym.Env):
         self.data.qvel[info["dadr"] : info["dadr"] + 6] = 0.0
 
     def _object_pose(self, oid: str) -> np.ndarray:
-        info = self._obj[oid]
-        a = info["qadr"]
-        w, x, y, z = self.data.qpos[a + 3 : a + 7]
+        a = self._obj[oid]["qadr"]
+        return self._pose_from_qpos(self.data.qpos[a : a + 7])
+
+    @staticmethod
+    def _pose_from_qpos(q: np.ndarray) -> np.ndarray:
+        """(x, y, yaw) of a free joint's qpos (x, y, z, qw, qx, qy, qz)."""
+        w, x, y, z = q[3:7]
         yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-        return np.array([self.data.qpos[a], self.data.qpos[a + 1], yaw])
+        return np.array([q[0], q[1], yaw])
 
     def _free_spot(self, rng, oid: str, centre, ee, placed) -> np.ndarray | None:
         """A random position for ``oid`` near ``centre`` clear of the fingertip and ``placed``."""
@@ -603,20 +609,34 @@ class TactilePushEnv(gym.Env):
             terminated = False
         return obs, float(reward), terminated, truncated, info
 
-    def _advance(self, act: np.ndarray) -> None:
-        """One control step: IK for the new fingertip target, 50 physics steps, taxel mean."""
-        m, d = self.model, self.data
+    def _command(
+        self, q_cmd: np.ndarray, tip_target: np.ndarray, act: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """IK of one control step: (new joint command (7,), new fingertip target (3,),
+        servo targets of the 50 physics steps (50, 7)). Open loop in the commands, so it does
+        not depend on the physics state (the oracle plans all candidates' controls up front)."""
         (x0, x1), (y0, y1) = EE_WORKSPACE
-        target = self._tip_target.copy()
+        target = tip_target.copy()
         step = act * self.max_speed * scene.CONTROL_DT
         target[:2] = np.clip(target[:2] + step, [x0, y0], [x1, y1])
-        q_new, _ = self._ik.solve(self._q_cmd, target, self._tip_quat, iters=2)
+        q_new, _ = self._ik.solve(q_cmd, target, self._tip_quat, iters=2)
         # Respect the joint speed limits over the control period.
-        dq = q_new - self._q_cmd
+        dq = q_new - q_cmd
         ratio = np.max(np.abs(dq) / (panda.JOINT_MAX_SPEED * scene.CONTROL_DT))
         if ratio > 1.0:
             dq /= ratio
-        ctrl = self._q_cmd + self._alphas * dq
+        return q_cmd + dq, target, q_cmd + self._alphas * dq
+
+    @staticmethod
+    def _taxel_grid(mean_sensor: np.ndarray) -> np.ndarray:
+        """Plugin layout [channel][row from the bottom][col] -> [row from the top][col][ch]."""
+        grid = mean_sensor.reshape(3, 4, 4).transpose(1, 2, 0)[::-1]
+        return np.ascontiguousarray(grid, dtype=np.float32)
+
+    def _advance(self, act: np.ndarray) -> None:
+        """One control step: IK for the new fingertip target, 50 physics steps, taxel mean."""
+        m, d = self.model, self.data
+        q_next, target, ctrl = self._command(self._q_cmd, self._tip_target, act)
         adr = self._taxel_adr
         acc = np.zeros(48)
         warn_before = int(d.warning.number.sum())
@@ -624,11 +644,9 @@ class TactilePushEnv(gym.Env):
             d.ctrl[:] = ctrl[i]
             mujoco.mj_step(m, d)
             acc += d.sensordata[adr : adr + 48]
-        self._q_cmd = self._q_cmd + dq
+        self._q_cmd = q_next
         self._tip_target = target
-        # [channel][row from the bottom][col] -> [row from the top][col][channel]
-        grid = (acc / scene.N_SUBSTEPS).reshape(3, 4, 4).transpose(1, 2, 0)[::-1]
-        self._tactile = np.ascontiguousarray(grid, dtype=np.float32)
+        self._tactile = self._taxel_grid(acc / scene.N_SUBSTEPS)
         warn_after = int(d.warning.number.sum())
         if warn_after > warn_before or not (
             np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))
@@ -640,11 +658,11 @@ class TactilePushEnv(gym.Env):
             d.qpos[self._arm_qadr] = self.rest_q
             self._tactile = np.zeros((4, 4, 3), np.float32)
         mujoco.mj_forward(m, d)
-        self._slip_speed = self._compute_slip()
+        self._slip_speed = self._compute_slip(d)
 
-    def _compute_slip(self) -> float:
+    def _compute_slip(self, d: mujoco.MjData) -> float:
         """Largest tangential speed of an object relative to the pad at a pad contact (m/s)."""
-        m, d = self.model, self.data
+        m = self.model
         best = 0.0
         v1 = np.zeros(6)
         v2 = np.zeros(6)
@@ -805,12 +823,16 @@ class TactilePushEnv(gym.Env):
             "marker_height": h,
         }
 
-    def oracle_rollout(self, actions) -> dict:
+    def oracle_rollout(self, actions, nthread: int | None = None) -> dict:
         """Simulate candidate action sequences from the current true state; the env is unchanged.
 
         actions: (K, H, 2) in [-1, 1] (clipped like ``step``). Returns ``object_pose (K, H, 3)``
         of the target, ``tactile (K, H, 4, 4, 3)``, ``ee_pose (K, H, 7)``, ``contact (K, H)``,
-        ``slip (K, H)``, each after every control step; identical to stepping the env.
+        ``slip (K, H)``, each after every control step, bit-identical to stepping the env with
+        the same actions. The IK commands of every candidate are computed first (they do not
+        depend on the physics); the physics runs in ``mujoco.rollout`` on ``nthread`` threads
+        (default: the CPU count, at most 8) from the full state including the solver warm start.
+        A candidate that hits a simulator instability gets NaN poses and taxels from then on.
         """
         if not self._has_reset:
             raise RuntimeError("call reset() before oracle_rollout()")
@@ -825,33 +847,65 @@ class TactilePushEnv(gym.Env):
             raise ValueError("actions must be finite (found NaN or inf)")
         arr = np.clip(arr, -1.0, 1.0)
         k_n, h_n = arr.shape[:2]
+        n_sub = scene.N_SUBSTEPS
+        m, d = self.model, self.data
+        if self._sim_error is not None:
+            raise RuntimeError(f"the env is in a failed state ({self._sim_error}); reset() first")
+        # 1. Open-loop IK: servo targets of every physics step of every candidate.
+        ctrl = np.empty((k_n, h_n * n_sub, m.nu))
+        for k in range(k_n):
+            q_cmd, tip = self._q_cmd, self._tip_target
+            for h in range(h_n):
+                q_cmd, tip, seq = self._command(q_cmd, tip, arr[k, h])
+                ctrl[k, h * n_sub : (h + 1) * n_sub] = seq
+        # 2. Physics of all candidates in C, from the full state and warm start.
+        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
+        init = np.empty(mujoco.mj_stateSize(m, spec))
+        mujoco.mj_getState(m, d, init, spec)
+        nthread = nthread or min(8, os.cpu_count() or 1)
+        if len(self._rollout_data) != nthread:
+            self._rollout_data = [mujoco.MjData(m) for _ in range(nthread)]
+        states, sensors = rollout.rollout(
+            m,
+            self._rollout_data,
+            init[None],
+            ctrl,
+            initial_warmstart=d.qacc_warmstart[None].copy(),
+            persistent_pool=False,
+        )
+        # 3. Per control step: the same read-out as step().
         out = {
-            "object_pose": np.zeros((k_n, h_n, 3)),
-            "tactile": np.zeros((k_n, h_n, 4, 4, 3), np.float32),
-            "ee_pose": np.zeros((k_n, h_n, 7)),
+            "object_pose": np.full((k_n, h_n, 3), np.nan),
+            "tactile": np.full((k_n, h_n, 4, 4, 3), np.nan, np.float32),
+            "ee_pose": np.full((k_n, h_n, 7), np.nan),
             "contact": np.zeros((k_n, h_n), bool),
             "slip": np.zeros((k_n, h_n), bool),
         }
-        saved = self.get_sim_state()
-        err = self._sim_error
+        adr = self._taxel_adr
+        taxels = sensors[:, :, adr : adr + 48].reshape(k_n, h_n, n_sub, 48)
+        scratch = self._scratch
+        info = self._obj[self._active[0]]
         tip = self._tip_site
-        target = self._active[0]
-        try:
-            for k in range(k_n):
-                self.set_sim_state(saved)
-                for h in range(h_n):
-                    if self._sim_error is None:
-                        self._advance(arr[k, h])
-                    out["object_pose"][k, h] = self._object_pose(target)
-                    out["tactile"][k, h] = self._tactile
-                    out["ee_pose"][k, h, :3] = self.data.site_xpos[tip]
-                    mujoco.mju_mat2Quat(out["ee_pose"][k, h, 3:], self.data.site_xmat[tip])
-                    contact = bool(self._tactile[..., 0].sum() > CONTACT_THRESHOLD)
-                    out["contact"][k, h] = contact
-                    out["slip"][k, h] = contact and self._slip_speed > SLIP_THRESHOLD
-        finally:
-            self.set_sim_state(saved)
-            self._sim_error = err
+        for k in range(k_n):
+            for h in range(h_n):
+                end = states[k, (h + 1) * n_sub - 1]
+                if not np.all(np.isfinite(states[k, h * n_sub : (h + 1) * n_sub])):
+                    break  # instability: NaN from here on for this candidate
+                mujoco.mj_setState(m, scratch, end, spec)
+                mujoco.mj_forward(m, scratch)
+                # summed in substep order, like step(), so the mean is bit-identical
+                acc = np.zeros(48)
+                for i in range(n_sub):
+                    acc += taxels[k, h, i]
+                grid = self._taxel_grid(acc / n_sub)
+                out["tactile"][k, h] = grid
+                a = info["qadr"]
+                out["object_pose"][k, h] = self._pose_from_qpos(scratch.qpos[a : a + 7])
+                out["ee_pose"][k, h, :3] = scratch.site_xpos[tip]
+                mujoco.mju_mat2Quat(out["ee_pose"][k, h, 3:], scratch.site_xmat[tip])
+                contact = bool(grid[..., 0].sum() > CONTACT_THRESHOLD)
+                out["contact"][k, h] = contact
+                out["slip"][k, h] = contact and self._compute_slip(scratch) > SLIP_THRESHOLD
         return out
 
     # ------------------------------------------------------------------ rendering
