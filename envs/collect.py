@@ -647,4 +647,7 @@ def format_summary(rows: list[tuple[str, ShardSummary]]) -> str:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # run the importable module, so workers unpickle envs.collect.EpisodeMaker, not __main__
+    from envs.collect import main as _main
+
+    sys.exit(_main())

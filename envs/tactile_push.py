@@ -135,8 +135,9 @@ class TactilePushEnv(gym.Env):
     ## Info
     ``object_pose`` (3,) of the target, ``object_poses`` (n, 3) of all objects (target first),
     ``is_success``, ``contact`` (mean pad normal force > 0.05 N during the step), ``slip``
-    (contact and the object slides along the pad faster than 5 mm/s at the end of the step),
-    ``slip_speed`` (m/s), ``reward_pos``, ``reward_yaw``, ``pos_err`` (m), ``yaw_err`` (rad),
+    (contact and the object slid along the pad faster than 5 mm/s on average over the step),
+    ``slip_speed`` (m/s, the tangential object-pad displacement at the contact / 0.1 s),
+    ``reward_pos``, ``reward_yaw``, ``pos_err`` (m), ``yaw_err`` (rad),
     ``action_clipped``, ``sim_error`` (only after an instability), ``friction_patch``
     (visually_identical), ``objects`` (ids), ``target`` (id).
 
@@ -637,6 +638,7 @@ class TactilePushEnv(gym.Env):
         """One control step: IK for the new fingertip target, 50 physics steps, taxel mean."""
         m, d = self.model, self.data
         q_next, target, ctrl = self._command(self._q_cmd, self._tip_target, act)
+        frames = self._body_frames(d)
         adr = self._taxel_adr
         acc = np.zeros(48)
         warn_before = int(d.warning.number.sum())
@@ -658,32 +660,40 @@ class TactilePushEnv(gym.Env):
             d.qpos[self._arm_qadr] = self.rest_q
             self._tactile = np.zeros((4, 4, 3), np.float32)
         mujoco.mj_forward(m, d)
-        self._slip_speed = self._compute_slip(d)
+        self._slip_speed = self._compute_slip(d, frames)
 
-    def _compute_slip(self, d: mujoco.MjData) -> float:
-        """Largest tangential speed of an object relative to the pad at a pad contact (m/s)."""
+    def _body_frames(self, d: mujoco.MjData) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+        """World pose (position, rotation matrix) of the pad and of every active object."""
+        bodies = [self._pad_body] + [self._obj[o]["body"] for o in self._active]
+        return {b: (d.xpos[b].copy(), d.xmat[b].reshape(3, 3).copy()) for b in bodies}
+
+    def _compute_slip(self, d: mujoco.MjData, start: dict) -> float:
+        """Mean tangential speed (m/s) of an object sliding along the pad over the last step.
+
+        For each pad-object contact at the end of the step, the material points of the object
+        and of the pad now at the contact point are traced back to the start of the step with
+        each body's rigid motion; their relative displacement in the contact's tangent plane,
+        over the 0.1 s, is the slip speed (insensitive to contact chatter within the step).
+        """
         m = self.model
         best = 0.0
-        v1 = np.zeros(6)
-        v2 = np.zeros(6)
         for i in range(d.ncon):
             c = d.contact[i]
             g1, g2 = c.geom1, c.geom2
             if (g1 in self._pad_geoms) == (g2 in self._pad_geoms):
                 continue
-            other = g2 if g1 in self._pad_geoms else g1
-            b_other = m.geom_bodyid[other]
-            if b_other == 0:
+            other = m.geom_bodyid[g2 if g1 in self._pad_geoms else g1]
+            if other not in start:
                 continue
-            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, b_other, v1, 0)
-            mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, self._pad_body, v2, 0)
-            p = c.pos
-            vo = v1[3:] + np.cross(v1[:3], p - d.xpos[b_other])
-            vp = v2[3:] + np.cross(v2[:3], p - d.xpos[self._pad_body])
-            rel = vo - vp
+            back = []
+            for b in (other, self._pad_body):
+                local = d.xmat[b].reshape(3, 3).T @ (c.pos - d.xpos[b])
+                p0, r0 = start[b]
+                back.append(r0 @ local + p0)
+            rel = back[1] - back[0]
             n = c.frame[:3]
             tang = rel - np.dot(rel, n) * n
-            best = max(best, float(np.linalg.norm(tang)))
+            best = max(best, float(np.linalg.norm(tang)) / scene.CONTROL_DT)
         return best
 
     def _observation(self) -> dict:
@@ -886,7 +896,9 @@ class TactilePushEnv(gym.Env):
         scratch = self._scratch
         info = self._obj[self._active[0]]
         tip = self._tip_site
+        frames0 = self._body_frames(d)
         for k in range(k_n):
+            frames = frames0
             for h in range(h_n):
                 end = states[k, (h + 1) * n_sub - 1]
                 if not np.all(np.isfinite(states[k, h * n_sub : (h + 1) * n_sub])):
@@ -905,7 +917,9 @@ class TactilePushEnv(gym.Env):
                 mujoco.mju_mat2Quat(out["ee_pose"][k, h, 3:], scratch.site_xmat[tip])
                 contact = bool(grid[..., 0].sum() > CONTACT_THRESHOLD)
                 out["contact"][k, h] = contact
-                out["slip"][k, h] = contact and self._compute_slip(scratch) > SLIP_THRESHOLD
+                slip = self._compute_slip(scratch, frames)
+                out["slip"][k, h] = contact and slip > SLIP_THRESHOLD
+                frames = self._body_frames(scratch)
         return out
 
     # ------------------------------------------------------------------ rendering
