@@ -45,8 +45,10 @@ def reference_taxels(model, data) -> np.ndarray:
 def _push(env, patch, steps, action=(1.0, 0.0), pose=(0.0, 0.0, 0.0)):
     obs, info = env.reset(seed=0, options={**PUSH, "object_pose": pose, "friction_patch": patch})
     first = obs["image"]
+    env.infos = []
     for _ in range(steps):
         obs, _, _, _, info = env.step(np.array(action, np.float32))
+        env.infos.append(info)
     return first, obs, info
 
 
@@ -105,8 +107,13 @@ def test_images_identical_whatever_the_patch(env):
 
 def test_mirrored_corner_patches_turn_the_box_opposite_ways(env):
     first_l, _, info_l = _push(env, "corner_fl", 30)
+    slips_l = [i["slip"] for i in env.infos]
     first_r, _, info_r = _push(env, "corner_fr", 30)
     _, _, info_n = _push(env, "none", 30)
+    slips_n = [i["slip"] for i in env.infos]
+    # slip: the turning box slides along the pad; the straight push does not
+    assert sum(slips_l) >= 3 and sum(slips_n) == 0
+    assert all(i["contact"] for i in env.infos[6:])
     assert np.array_equal(first_l, first_r)
     yaw_l, yaw_r = (math.degrees(i["object_pose"][2]) for i in (info_l, info_r))
     assert yaw_l > 15.0 and yaw_r < -15.0, (yaw_l, yaw_r)
