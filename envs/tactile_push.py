@@ -298,6 +298,7 @@ class TactilePushEnv(gym.Env):
         self._tip_target = np.zeros(3)
         self._goal = np.zeros(3)
         self._tactile = np.zeros((4, 4, 3), np.float32)
+        self._slip_speed = 0.0
         self._sim_error: str | None = None
         self._has_reset = False
 
