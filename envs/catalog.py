@@ -43,10 +43,11 @@ PATCH_CELLS: dict[str, tuple[int, int] | None] = {
     "none": None,
 }
 # The paper trains on some friction locations and tests mostly on unseen ones (550 of 600 test
-# pushes). Which ones were seen is not published; this split keeps one mirrored pair of corners,
-# one pair of edges and the centre for training, and holds out the other pair of each.
-SEEN_PATCHES: tuple[str, ...] = ("center", "corner_fl", "corner_fr", "edge_l", "edge_r", "none")
-UNSEEN_PATCHES: tuple[str, ...] = ("corner_bl", "corner_br", "edge_f", "edge_b")
+# pushes); which ones were seen is not published. Following the project's dataset spec, the
+# centre, the four edges and no patch are seen in training; the four corners are held out, so
+# the benchmark's default (unseen corner patches) asks the model to generalise.
+SEEN_PATCHES: tuple[str, ...] = ("center", "edge_f", "edge_b", "edge_l", "edge_r", "none")
+UNSEEN_PATCHES: tuple[str, ...] = ("corner_fl", "corner_fr", "corner_bl", "corner_br")
 
 PATCH_FRICTION = 0.9  # sandpaper (60 grit) on the box base
 BASE_FRICTION = 0.15  # bare box base
