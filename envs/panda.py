@@ -163,9 +163,18 @@ class DifferentialIK:
         return self.data.site_xpos[self.site].copy(), self.data.site_xmat[self.site].reshape(3, 3)
 
     def solve(
-        self, q0: np.ndarray, target_pos: np.ndarray, target_quat: np.ndarray, iters: int = 3
+        self,
+        q0: np.ndarray,
+        target_pos: np.ndarray,
+        target_quat: np.ndarray,
+        iters: int = 3,
+        tol: float = 0.0,
     ) -> tuple[np.ndarray, float]:
-        """Joint positions (7,) near ``q0`` reaching the target; returns (q, position error m)."""
+        """Joint positions (7,) near ``q0`` reaching the target; returns (q, position error m).
+
+        Runs ``iters`` DLS iterations, or fewer once both the position error (m) and the
+        rotation error (rad) are below ``tol`` (0: always all iterations).
+        """
         m, d = self.model, self.data
         q = np.array(q0, dtype=np.float64)
         err_norm = np.inf
@@ -185,6 +194,8 @@ class DifferentialIK:
             )
             err = err / scale
             err_norm = float(np.linalg.norm(err_pos))
+            if tol > 0 and err_norm < tol and np.linalg.norm(rot_world) < tol:
+                break
             mujoco.mj_jacSite(m, d, self._jacp, self._jacr, self.site)
             jac = np.vstack([self._jacp[:, self.dof_adr], self._jacr[:, self.dof_adr]])
             jjt = jac @ jac.T + (self.damping**2) * np.eye(6)

@@ -332,7 +332,7 @@ class TactilePushEnv(gym.Env):
     # ------------------------------------------------------------------ helpers
     def _solve_start(self, xy: np.ndarray, q0: np.ndarray, iters: int = 60):
         target = np.array([xy[0], xy[1], scene.PAD_HEIGHT])
-        q, err = self._ik.solve(q0, target, self._tip_quat, iters=iters)
+        q, err = self._ik.solve(q0, target, self._tip_quat, iters=iters, tol=1e-4)
         return q, err
 
     def _set_object_pose(self, oid: str, pose) -> None:
@@ -934,7 +934,14 @@ class TactilePushEnv(gym.Env):
                     "hangs; create vector envs with a 'spawn' or 'forkserver' context, e.g. "
                     "envs.make_vector_env(n) or AsyncVectorEnv(fns, context='spawn')"
                 )
-            r = mujoco.Renderer(self.model, size, size)
+            try:
+                r = mujoco.Renderer(self.model, size, size)
+            except Exception as exc:  # MuJoCo raises FatalError/RuntimeError without a GL
+                raise RuntimeError(
+                    f"offscreen rendering failed ({exc}). MuJoCo picks its GL backend when it is "
+                    f"first imported (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} now): set "
+                    "MUJOCO_GL=egl in the environment, or import envs before mujoco"
+                ) from exc
             _EGL_PID = os.getpid()
             r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
             r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
