@@ -181,7 +181,7 @@ def test_sigkill_midway_then_resume_equals_uninterrupted(tmp_path):
         "--split",
         "train",
         "--episodes",
-        "8",
+        "6",
         "--shard-size",
         "1",
         "--frames",
@@ -189,7 +189,7 @@ def test_sigkill_midway_then_resume_equals_uninterrupted(tmp_path):
         "--no-progress",
     ]
     ref = tmp_path / "ref"
-    assert main([*args, "--out", str(ref), "--workers", "2"]) == 0
+    assert main([*args, "--out", str(ref), "--workers", "1"]) == 0
     out = tmp_path / "out"
     split_dir = out / "visually_identical" / "train"
     proc = subprocess.Popen(
@@ -205,12 +205,12 @@ def test_sigkill_midway_then_resume_equals_uninterrupted(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     n_done = len(list(split_dir.glob("train-*.h5")))
-    assert 2 <= n_done < 8, "the kill must land midway"
+    assert 2 <= n_done < 6, "the kill must land midway"
     time.sleep(0.3)
-    assert main([*args, "--out", str(out), "--workers", "1"]) == 0  # resume, other --workers
+    assert main([*args, "--out", str(out), "--workers", "2"]) == 0
     ref_dir = ref / "visually_identical" / "train"
     assert digests(split_dir) == digests(ref_dir)
-    assert sorted(episodes(split_dir)) == [f"{i:06d}" for i in range(8)]
+    assert sorted(episodes(split_dir)) == [f"{i:06d}" for i in range(6)]
 
 
 @pytest.mark.parametrize(

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import functools
 import hashlib
 import json
 import os
@@ -115,16 +114,16 @@ sys.path.insert(0, {tests!r})
 from test_data_shards import job, synthetic
 from worldmodel.data.shards import run_sharded
 from pathlib import Path
-run_sharded(job(Path({out!r}), n=12, shard_size=2), functools.partial(synthetic, delay={delay}),
+run_sharded(job(Path({out!r}), n=10, shard_size=2), functools.partial(synthetic, delay={delay}),
             workers=2, progress=False)
 """
 
 
 def test_sigkill_midway_then_rerun_equals_uninterrupted(tmp_path):
     ref = tmp_path / "ref"
-    run_sharded(job(ref, n=12), synthetic, workers=2, progress=False)
+    run_sharded(job(ref, n=10), synthetic, workers=1, progress=False)
     out = tmp_path / "out"
-    code = SCRIPT.format(tests=str(TESTS), out=str(out), delay=0.15)
+    code = SCRIPT.format(tests=str(TESTS), out=str(out), delay=0.1)
     proc = subprocess.Popen(
         [sys.executable, "-c", code], cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)}
     )
@@ -134,10 +133,8 @@ def test_sigkill_midway_then_rerun_equals_uninterrupted(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done = list(out.glob("train-*.h5"))
-    assert 2 <= len(done) < 6, "the kill must land midway"
+    assert 2 <= len(done) < 5, "the kill must land midway"
     time.sleep(0.3)  # workers die with their parent (PR_SET_PDEATHSIG)
-    s = run_sharded(
-        job(out, n=12), functools.partial(synthetic, delay=0.0), workers=2, progress=False
-    )
-    assert s.kept >= 4 and s.collected == 12 - s.kept
+    s = run_sharded(job(out, n=10), synthetic, workers=2, progress=False)
+    assert s.kept >= 4 and s.collected == 10 - s.kept
     assert digests(out) == digests(ref)

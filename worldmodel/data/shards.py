@@ -24,6 +24,7 @@ import os
 import queue as queue_mod
 import signal
 import sys
+import threading
 import time
 import warnings
 from collections.abc import Callable, Mapping
@@ -119,17 +120,36 @@ def _write_json_atomic(path: Path, obj: Any) -> None:
 _TICKS: Any = None
 
 
-def _die_with_parent() -> None:
-    """Linux: SIGKILL this worker when the collecting process dies (kill -9 included)."""
+def _die_with_parent(parent_pid: int | None) -> None:
+    """Make this worker exit when the collecting process dies (kill -9 included).
+
+    Workers started by forkserver are children of the server, not of the collecting
+    process, so besides PR_SET_PDEATHSIG (Linux) a daemon thread checks that the collecting
+    process is alive every half second.
+    """
     if sys.platform.startswith("linux"):
         with contextlib.suppress(OSError, AttributeError):
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    if parent_pid is None:
+        return
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.5)
+            try:
+                os.kill(parent_pid, 0)
+            except ProcessLookupError:
+                os._exit(1)
+            except PermissionError:
+                pass
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
 
 
-def _worker_init(ticks: Any) -> None:
+def _worker_init(ticks: Any, parent_pid: int | None = None) -> None:
     global _TICKS
     _TICKS = ticks
-    _die_with_parent()
+    _die_with_parent(parent_pid)
 
 
 def write_shard(job: ShardJob, s: int, make_episode: EpisodeFn) -> tuple[int, str]:
@@ -329,7 +349,7 @@ def _run_pool(
         max_workers=min(workers, len(todo)),
         mp_context=ctx,
         initializer=_worker_init,
-        initargs=(ticks,),
+        initargs=(ticks, os.getpid()),
     ) as pool:
         pending = {pool.submit(write_shard, job, s, make_episode) for s in todo}
         try:
