@@ -34,6 +34,7 @@ ON_TABLE = ((-0.35, 0.35), (-0.40, 0.40))  # allowed object / goal positions in 
 SAMPLE_REGION = ((-0.06, 0.10), (-0.12, 0.12))  # sampled target positions
 CLUSTER_REGION = ((-0.16, 0.24), (-0.28, 0.28))  # sampled positions of the other objects
 FINGER_CLEARANCE = 0.02  # m, footprint radius of the fingertip for sampling free starts
+START_MARGIN = 0.002  # m, a given ee_start must be this far outside every object footprint
 
 
 # Process that created an EGL context. Mesa's EGL does not survive fork(): a forked child that
@@ -371,6 +372,20 @@ class TactilePushEnv(gym.Env):
                 return xy
         return None
 
+    def _touches(self, oid: str, pose, xy, margin: float) -> bool:
+        """Whether a fingertip at ``xy`` (table frame) is within ``margin`` of the footprint of
+        object ``oid`` at ``pose`` (rectangles for boxes, circles otherwise)."""
+        rel = np.asarray(xy, dtype=np.float64) - np.asarray(pose[:2])
+        c, s_ = math.cos(pose[2]), math.sin(pose[2])
+        local = np.array([c * rel[0] + s_ * rel[1], -s_ * rel[0] + c * rel[1]])
+        if self.scenario == "visually_identical":
+            half = np.array(cat.BOX_SIZE[:2]) / 2
+        elif cat.HOUSEHOLD_CATALOG[oid].shape == "box":
+            half = np.array(cat.HOUSEHOLD_CATALOG[oid].size[:2]) / 2
+        else:
+            return float(np.linalg.norm(rel)) < self._object_radius(oid) + margin
+        return bool(np.all(np.abs(local) < half + margin))
+
     def _object_radius(self, oid: str) -> float:
         if self.scenario == "visually_identical":
             return 0.5 * math.hypot(cat.BOX_SIZE[0], cat.BOX_SIZE[1])
@@ -570,6 +585,14 @@ class TactilePushEnv(gym.Env):
         if kept != active:
             active = kept
             self._apply_objects(active)
+        if opts.get("ee_start") is not None:
+            for oid in active:
+                if self._touches(oid, poses[oid], ee, START_MARGIN):
+                    raise ValueError(
+                        f"ee_start {tuple(float(v) for v in ee)} is on object {oid!r} at "
+                        f"{tuple(round(float(v), 4) for v in poses[oid])}; start the fingertip "
+                        f"at least {START_MARGIN} m outside the objects"
+                    )
         for oid in active:
             self._set_object_pose(oid, poses[oid])
         if self.scenario == "household":

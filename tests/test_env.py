@@ -140,6 +140,7 @@ def test_option_and_constructor_errors(vi_env, hh_env):
         (vi_env, {"object_pose": (0.9, 0.0, 0.0)}, "off the allowed region"),
         (vi_env, {"goal": (0.0, -2.0, 0.0)}, "off the allowed region"),
         (vi_env, {"ee_start": (0.3, 0.0)}, "off the allowed region"),
+        (vi_env, {"object_pose": (0.0, 0.0, 0.0), "ee_start": (0.0, 0.07)}, "on object 'box'"),
         (vi_env, {"object_pose": "abc"}, "3 numbers"),
         (vi_env, {"object_pose": (0.0, 0.0)}, "3 finite numbers"),
         (vi_env, {"goal": (0.0, np.nan, 0.0)}, "3 finite numbers"),
