@@ -72,6 +72,12 @@ def test_import_round_trip(tmp_path):
     # the training loader reads it
     ds = PushDataset(out, context=2, horizon=2, val_fraction=0.0)
     assert len(ds) == 2 * (T - 4 + 1) and ds[0]["tactile"].shape == (4, 48)
+    with pytest.raises(
+        DataFormatError,
+        match=r"ground_truth=True but \['object_pose', "
+        r"'contact', 'slip'\] are absent",
+    ):
+        PushDataset(out, val_fraction=0.0, ground_truth=True)
 
 
 def test_import_errors_and_cli(tmp_path):

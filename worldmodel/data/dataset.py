@@ -135,16 +135,26 @@ class PushDataset(Dataset):
             self.close()  # workers open their own handles
         self.normalizer = normalizer
         if self.ground_truth:
-            for t in self.trials:
-                with h5py.File(self.files[t.file], "r") as f:
-                    g = f[EPISODES_GROUP][t.name]
-                    absent = [k for k in GROUND_TRUTH if k not in g]
-                if absent:
-                    raise DataFormatError(
-                        self.files[t.file], f"ground_truth=True but {absent} are absent", t.name
-                    )
+            self._check_ground_truth()
         counts = [max(0, (t.length - self.window) // self.stride + 1) for t in self.trials]
         self._cum = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+    def _check_ground_truth(self) -> None:
+        by_file: dict[int, list[Trial]] = {}
+        for t in self.trials:
+            by_file.setdefault(t.file, []).append(t)
+        for fi, trials in by_file.items():
+            with h5py.File(self.files[fi], "r") as f:
+                for t in trials:
+                    absent = [k for k in GROUND_TRUTH if k not in f[EPISODES_GROUP][t.name]]
+                    if absent:
+                        raise DataFormatError(
+                            self.files[fi],
+                            f"ground_truth=True but {absent} "
+                            "are absent (real-robot data has no ground "
+                            "truth)",
+                            t.name,
+                        )
 
     # --- bookkeeping ----------------------------------------------------------------
     def __len__(self) -> int:

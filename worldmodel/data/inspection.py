@@ -223,6 +223,12 @@ def run_inspect(args: argparse.Namespace) -> int:
     except DataFormatError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except OSError as e:  # e.g. a read-only dataset folder for the default sheet path
+        print(
+            f"error: cannot write the sample sheet {png} ({e}); choose one with --png",
+            file=sys.stderr,
+        )
+        return 1
     print(format_report(report))
     if args.json:
         args.json.write_text(json.dumps(report, indent=1) + "\n")
