@@ -323,3 +323,32 @@ def test_marker_colours_never_clash_with_objects(hh_env):
         mask_total = cat.marker_mask(obs["image"], "a") | cat.marker_mask(obs["image"], "b")
         # Only the target's two markers (at most ~16 pixels each at this distance).
         assert mask_total.sum() <= 32, oid
+
+
+def _render_in_child(queue):
+    try:
+        TactilePushEnv().reset(seed=0)
+        queue.put("rendered")
+    except RuntimeError as exc:
+        queue.put(str(exc))
+
+
+def test_forked_worker_gets_an_error_instead_of_a_hang(vi_env):
+    import multiprocessing as mp
+
+    vi_env.reset(seed=0)  # this process has rendered with EGL
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    proc = ctx.Process(target=_render_in_child, args=(queue,))
+    proc.start()
+    try:
+        msg = queue.get(timeout=60)
+    finally:
+        proc.join(timeout=10)
+        if proc.is_alive():
+            proc.kill()
+    assert "spawn" in msg and "forked" in msg
+    with pytest.raises(ValueError, match="context"):
+        envs.make_vector_env(2, context="fork")
+    with pytest.raises(ValueError, match="num_envs"):
+        envs.make_vector_env(0)
