@@ -757,16 +757,17 @@ def example_predictions(
     return {"image": image, "tactile": tactile}
 
 
-def example_truth(dataset: Any, windows: Sequence[int]) -> dict[str, torch.Tensor]:
-    """Ground truth of the example windows: image (E, T, 3, 64, 64), raw_tactile (E, T, 4, 4, 3)."""
+def example_truth(dataset: Any, windows: Sequence[int]) -> dict[str, Any]:
+    """Ground truth of the example windows: image (E, T, 3, 64, 64), tactile (E, T, 4, 4, 3) N,
+    start (E,) first frame, trial: E trial keys."""
     from torch.utils.data import default_collate
 
     batch = default_collate([dataset[int(i)] for i in windows])
     return {
         "image": batch["image"],
         "tactile": batch["raw_tactile"],
-        "episode": batch["episode"],
         "start": batch["start"],
+        "trial": [dataset.trial_keys[int(e)] for e in batch["episode"]],
     }
 
 

@@ -159,7 +159,8 @@ def plot_taxel_traces(
 ) -> Path:
     """True (black) and predicted force traces of the centre taxels, newtons.
 
-    truth["tactile"]: (E, T, 4, 4, 3) N with T = context + h; preds[label]["tactile"]:
+    truth["tactile"]: (E, T, 4, 4, 3) N with T = context + h (optional "trial" names and
+    "start" frames for the titles); preds[label]["tactile"]:
     (E, h, 4, 4, 3) N or None (models without taxel output are left out). One block of
     3 rows (normal, shear x, shear y) x 4 centre taxels per example window.
     """
@@ -190,11 +191,9 @@ def plot_taxel_traces(
                     ax.axvline(train_horizon, color="k", lw=1.5, alpha=0.6)
                 ax.grid(alpha=0.3)
                 if a == 0:
-                    ep = _np(truth["episode"])[e] if "episode" in truth else e
-                    st = _np(truth["start"])[e] if "start" in truth else 0
-                    ax.set_title(
-                        f"window {e} (trial {int(ep)}, t0={int(st)}): taxel ({r},{c})", fontsize=8
-                    )
+                    trial = truth["trial"][e] if "trial" in truth else f"window {e}"
+                    st = int(_np(truth["start"])[e]) if "start" in truth else 0
+                    ax.set_title(f"{trial} t0={st}: taxel ({r},{c})", fontsize=8)
                 if j == 0:
                     ax.set_ylabel(f"{axis_name} (N)")
                 if e == n_ex - 1 and a == 2:
