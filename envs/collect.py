@@ -606,9 +606,12 @@ def main(argv: list[str] | None = None) -> int:
             file=sys.stderr,
         )
         return 130
-    except ValueError as e:
+    except ValueError as e:  # arguments / a folder holding another collection
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except RuntimeError as e:  # folder locked by another run, no valid push in max attempts
+        print(f"error: {e}", file=sys.stderr)
+        return 1
     print(format_summary(summaries))
     if args.summary_json:
         args.summary_json.write_text(
@@ -621,7 +624,7 @@ def main(argv: list[str] | None = None) -> int:
                         "kept": m.kept,
                         "collected": m.collected,
                         "seconds": m.seconds,
-                        "episodes_per_s": m.episodes_per_s,
+                        "episodes_per_s": m.episodes_per_s if m.collected else None,
                         "bytes": m.bytes_on_disk,
                     }
                     for s, m in summaries

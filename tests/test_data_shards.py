@@ -138,3 +138,14 @@ def test_sigkill_midway_then_rerun_equals_uninterrupted(tmp_path):
     s = run_sharded(job(out, n=10), synthetic, workers=2, progress=False)
     assert s.kept >= 4 and s.collected == 10 - s.kept
     assert digests(out) == digests(ref)
+
+
+def test_a_folder_being_written_is_locked(tmp_path):
+    import fcntl
+
+    tmp_path.mkdir(exist_ok=True)
+    with open(tmp_path / ".lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(RuntimeError, match="is being written by another collection"):
+            run_sharded(job(tmp_path), synthetic, progress=False)
+    assert run_sharded(job(tmp_path), synthetic, progress=False).collected == 7
