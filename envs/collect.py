@@ -197,7 +197,8 @@ def plan_push(
         )
         u = rng.uniform(-p.offset_frac, p.offset_frac) if offset is None else offset
         normal_yaw = side * math.pi / 2  # outward normal of the side, object frame
-        yaw = (math.pi + phi - normal_yaw + math.pi) % (2 * math.pi) - math.pi
+        # the side's outward normal points back at the finger: yaw + normal_yaw = pi + phi
+        yaw = (phi - normal_yaw + 2 * math.pi) % (2 * math.pi) - math.pi
         h_n, h_t = (dims[0], dims[1]) if side % 2 == 0 else (dims[1], dims[0])
         n_obj = np.array([math.cos(normal_yaw), math.sin(normal_yaw)])
         t_obj = np.array([-n_obj[1], n_obj[0]])
