@@ -6,8 +6,8 @@
 Collection: ``--episodes`` visually_identical training pushes (40 frames each, the small
 preset's protocol) with ``--workers`` processes into a temporary folder, timed end to end
 (process start-up included). The time for ``--target`` pushes is extrapolated as
-start-up + target / steady rate, where the steady rate comes from the same run with the
-start-up (the time of a 1-episode run) removed. Loading: PushDataset windows (context 2 +
+start-up + target / steady rate, with the steady rate and the start-up taken from two runs
+of different sizes (``--episodes`` and a quarter of it). Loading: PushDataset windows (context 2 +
 horizon 5) through a shuffled DataLoader, per ``--loader-workers`` setting. Figures
 measured on a shared machine are pessimistic; the load average is printed next to them.
 """
@@ -81,15 +81,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--loader-workers", type=int, nargs="+", default=[0, 2])
     p.add_argument("--json", type=Path, default=None)
     args = p.parse_args(argv)
-    if args.episodes < 2 or args.workers < 1:
-        p.error(f"need --episodes >= 2 and --workers >= 1, got {args.episodes}, {args.workers}")
+    if args.workers < 1 or args.episodes < 4 * args.workers:
+        p.error(
+            f"need --workers >= 1 and --episodes >= 4 x workers, got {args.episodes}, "
+            f"{args.workers}"
+        )
     torch.set_num_threads(1)
     load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        startup = time_collection(1, 1, root / "one")
+        # two runs of different size: the difference removes start-up (imports, forkserver,
+        # env construction) from the steady rate
+        n_a = max(2 * args.workers, args.episodes // 4)
+        t_a = time_collection(n_a, args.workers, root / "few")
         total = time_collection(args.episodes, args.workers, root / "many")
-        steady = args.episodes / max(total - startup, 1e-9)
+        steady = (args.episodes - n_a) / max(total - t_a, 1e-9)
+        startup = max(t_a - n_a / steady, 0.0)
         est = startup + args.target / steady
         ds = PushDataset(root / "many", context=2, horizon=5, split="train")
         rates = {w: loader_rate(ds, args.batch, w, args.batches) for w in args.loader_workers}
