@@ -32,10 +32,14 @@ class CostConfig:
     Goal: e_t = |p_t - p_goal| / pos_scale + yaw_weight * |yaw_t - yaw_goal| / yaw_scale.
       final_weight * e_{H-1} (the final step, weighted as in Visual Foresight)
       + progress_weight * mean_t e_t (prefer getting there early along the horizon).
-    approach_weight * distance (in pos_scale units) from the final fingertip position to the
-      push point, the point standoff metres behind the object on the goal-to-object line.
-      Shapes the search while the fingertip is still far from the object (where no short-horizon
-      candidate moves the object); zero once the object is within pos_scale of its goal.
+    approach_weight * (distance from the final fingertip position to the push segment, from the
+      object's centre to the point standoff metres behind it on the goal-to-object line,
+      + pull * distance to the object's centre), in pos_scale units. Shapes the search while the
+      fingertip is away from the object (no short-horizon candidate moves the object there): it
+      draws the fingertip onto the line behind the object and then into contact; pushing along
+      that line costs nothing extra. Off while the fingertip touches the object (the goal term
+      then steers, including the sideways moves that turn the object) and once the object is
+      within pos_scale of its goal.
     Slip, from predicted taxels, on taxels in contact (normal > contact_threshold), summed over
       the horizon: slip_weight * relu(|shear| / normal - mu_limit); contact_weight *
       relu(min_normal - sum normal) / min_normal while pushing (the fingertip is in contact now);
@@ -50,12 +54,13 @@ class CostConfig:
     yaw_weight: float = 0.5
     final_weight: float = 1.0
     progress_weight: float = 0.5
-    approach_weight: float = 0.3
-    standoff: float = 0.07
+    approach_weight: float = 1.0
+    standoff: float = 0.15
+    pull: float = 0.3
     slip_weight: float = 2.0
     contact_weight: float = 0.5
     force_weight: float = 1.0
-    smooth_weight: float = 0.05
+    smooth_weight: float = 0.02
     confidence_weight: float = 1.0
     mu_limit: float = 0.6
     contact_threshold: float = 0.05
@@ -77,6 +82,13 @@ def push_point(obj_xy: torch.Tensor, goal_xy: torch.Tensor, standoff: float) -> 
     d = goal_xy - obj_xy
     n = d.norm(dim=-1, keepdim=True).clamp_min(1e-6)
     return obj_xy - standoff * d / n
+
+
+def segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(...,) distance of points p (..., 2) to the segments from a (..., 2) to b (..., 2)."""
+    ab = b - a
+    t = (((p - a) * ab).sum(-1) / (ab * ab).sum(-1).clamp_min(1e-12)).clamp(0, 1)
+    return (p - (a + t[..., None] * ab)).norm(dim=-1)
 
 
 def slip_terms(tactile: torch.Tensor, cfg: CostConfig, pushing: bool) -> dict[str, torch.Tensor]:
@@ -166,10 +178,11 @@ class GoalCost:
         if ee is not None and c.approach_weight > 0:
             ee = torch.as_tensor(ee, dtype=torch.float32)
             now = self.object_pose if self.object_pose is not None else pose[0, 0]
-            far = float((now[:2] - self.goal[:2]).norm()) > c.pos_scale
-            target = push_point(pose[:, -1, :2], self.goal[:2], c.standoff)
-            dist = (ee[:, -1] - target).norm(dim=-1) / c.pos_scale
-            out["approach"] = c.approach_weight * dist * float(far)
+            far = float((now[:2] - self.goal[:2]).norm()) > c.pos_scale and not self.in_contact
+            obj = pose[:, -1, :2]
+            back = push_point(obj, self.goal[:2], c.standoff)
+            dist = segment_distance(ee[:, -1], obj, back) + c.pull * (ee[:, -1] - obj).norm(dim=-1)
+            out["approach"] = c.approach_weight * dist / c.pos_scale * float(far)
         else:
             out["approach"] = torch.zeros(k)
         tac = preds.get("tactile")

@@ -50,11 +50,17 @@ def test_progress_prefers_getting_there_earlier():
 
 
 def test_approach_term_pulls_fingertip_behind_object():
-    c = _cost()
+    c = _cost(pull=0.0)
     behind = push_point(torch.zeros(2), GOAL[:2], 0.07)
     assert float(behind @ GOAL[:2]) < 0  # behind = on the far side from the goal
-    t = c.terms(_preds([(0, 0, 0)] * 2, ee=[behind.tolist(), [0.2, 0.1]]), torch.zeros(2, 3, 2))
-    assert t["approach"][0] < 1e-5 < t["approach"][1]
+    near = 0.5 * behind  # on the push line, closer to the object
+    ee = [behind.tolist(), near.tolist(), [0.2, 0.1], [-0.05, 0.1]]
+    t = c.terms(_preds([(0, 0, 0)] * 4, ee=ee), torch.zeros(4, 3, 2))
+    assert float(t["approach"][0]) < 1e-5 and float(t["approach"][1]) < 1e-5
+    assert t["approach"][2] > t["approach"][3] > 1e-3  # off the line: penalised by distance
+    c = _cost(pull=0.3)
+    t = c.terms(_preds([(0, 0, 0)] * 2, ee=ee[:2]), torch.zeros(2, 3, 2))
+    assert t["approach"][1] < t["approach"][0]  # the pull draws it into contact
     c.set_state(GOAL, object_pose=GOAL)  # at the goal: no approach shaping
     assert (
         float(c.terms(_preds([(0, 0, 0)], ee=[[0.2, 0.1]]), torch.zeros(1, 3, 2))["approach"]) == 0
@@ -94,7 +100,7 @@ def test_slip_and_smoothness_enter_the_cost():
     assert cost[1] > cost[0]
     jerky = torch.tensor([[-0.5, 0.0], [0.5, 0.0], [-0.5, 0.0]])
     t = c.terms(_preds([(0.1, 0.05, 0.3)] * 2), torch.stack([smooth, jerky]))
-    assert float(t["smooth"][0]) == 0.0 and float(t["smooth"][1]) == pytest.approx(0.05 * 3)
+    assert float(t["smooth"][0]) == 0.0 and float(t["smooth"][1]) == pytest.approx(0.02 * 3)
     assert torch.allclose(
         sum(t.values()), c(_preds([(0.1, 0.05, 0.3)] * 2), torch.stack([smooth, jerky]))
     )
