@@ -245,3 +245,20 @@ def test_edge_case_count_and_resume_mismatch(tmp_path, capsys):
     assert main([*base, "--episodes", "1"]) == 0
     assert main([*base, "--episodes", "2"]) == 2
     assert "holds a different collection (episodes: on disk 1, now 2)" in capsys.readouterr().err
+
+
+def test_household_cluster_trials(tmp_path, capsys):
+    collect_split("household", "test_unseen", 2, tmp_path, protocol=FAST, progress=False)
+    split_dir = tmp_path / "household" / "test_unseen"
+    for e in episodes(split_dir).values():
+        objs = e["attrs"]["objects"]
+        assert set(objs) <= set(envs.UNSEEN_OBJECTS) and e["attrs"]["target"] == objs[0]
+        assert e["object_pose"].shape == (12, len(objs), 3)
+        assert e["attrs"]["friction_patch"] == ""
+        np.testing.assert_allclose(
+            e["object_pose"][0, 0], e["attrs"]["push"]["object_pose"], atol=1e-6
+        )
+    with EpisodeReader(split_dir / "test_unseen-00000.h5") as r:
+        assert r.attrs["env_config"]["kwargs"]["object_set"] == "unseen"
+    assert main(["inspect", str(split_dir), "--png", str(tmp_path / "s.png")]) == 0
+    assert "household/test_unseen 2" in capsys.readouterr().out
