@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from worldmodel.data import DataFormatError, EpisodeReader, PushDataset, import_real
+from worldmodel.data.importer import main as importer_main
 
 ROOT = Path(__file__).resolve().parents[1]
 T = 5
@@ -80,7 +79,7 @@ def test_import_round_trip(tmp_path):
         PushDataset(out, val_fraction=0.0, ground_truth=True)
 
 
-def test_import_errors_and_cli(tmp_path):
+def test_import_errors_and_cli(tmp_path, capsys):
     src = tmp_path / "src"
     write_trial(src / "t0", 0)
     (src / "t0" / "tactile_states.npy").unlink()
@@ -107,19 +106,9 @@ def test_import_errors_and_cli(tmp_path):
         import_real(tmp_path / "src" / "t0", tmp_path / "x.h5")
     good = tmp_path / "good"
     write_trial(good / "t1", 1)
-    res = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "worldmodel.data.importer",
-            str(good),
-            str(tmp_path / "g.h5"),
-            "--quat-order",
-            "wxyz",
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-    )
-    assert res.returncode == 0, res.stderr
-    assert "1 trials, 5 frames" in res.stdout
+    assert importer_main([str(good), str(tmp_path / "g.h5"), "--quat-order", "wxyz"]) == 0
+    assert "1 trials, 5 frames" in capsys.readouterr().out
+    with EpisodeReader(tmp_path / "g.h5") as r:
+        assert r.attrs["collection"]["quat_order"] == "wxyz"
+    assert importer_main([str(tmp_path / "nowhere"), str(tmp_path / "n.h5")]) == 2
+    assert "nowhere: not a directory" in capsys.readouterr().err
