@@ -10,7 +10,6 @@ import pytest
 from worldmodel.data import DataFormatError, EpisodeReader, PushDataset, import_real
 from worldmodel.data.importer import main as importer_main
 
-ROOT = Path(__file__).resolve().parents[1]
 T = 5
 
 
