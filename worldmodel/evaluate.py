@@ -98,6 +98,7 @@ class EvalConfig:
     progress: bool = True
     resume: bool = True
     persistence: bool = False  # add the copy-last-frame reference row
+    threads: int | None = None  # torch intra-op threads (None: torch's default)
 
     def __post_init__(self) -> None:
         self.checkpoints = [str(c) for c in self.checkpoints]
@@ -120,6 +121,8 @@ class EvalConfig:
             raise ValueError(f"context must be an integer >= 1 or None, got {self.context!r}")
         if self.max_windows is not None and self.max_windows < 1:
             raise ValueError(f"max_windows must be >= 1 or None, got {self.max_windows!r}")
+        if self.threads is not None and (not isinstance(self.threads, int) or self.threads < 1):
+            raise ValueError(f"threads must be an integer >= 1 or None, got {self.threads!r}")
         if self.n_examples < 0 or self.workers < 0:
             raise ValueError(
                 f"n_examples and workers must be >= 0, got {self.n_examples}, {self.workers}"
@@ -786,6 +789,8 @@ def run(
     Returns the results document (as written to results.json).
     """
     device = cfg.resolved_device()
+    if cfg.threads is not None:
+        torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     out = Path(cfg.out)
     if loaded is None:
@@ -971,6 +976,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto | cpu | cuda[:N]")
     p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
     p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch intra-op threads (default: torch's; 1 is best on a busy CPU)",
+    )
+    p.add_argument(
         "--no-resume",
         action="store_true",
         help="recompute passes even when OUT/partial holds matching results",
@@ -1009,6 +1020,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         progress=not args.no_progress,
         resume=not args.no_resume,
         persistence=args.persistence,
+        threads=args.threads,
     )
 
 

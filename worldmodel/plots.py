@@ -191,7 +191,12 @@ def plot_taxel_traces(
                     ax.axvline(train_horizon, color="k", lw=1.5, alpha=0.6)
                 ax.grid(alpha=0.3)
                 if a == 0:
-                    trial = truth["trial"][e] if "trial" in truth else f"window {e}"
+                    # "scenario/split/name" -> "split/name" keeps the title on one line
+                    trial = (
+                        "/".join(truth["trial"][e].split("/")[-2:])
+                        if "trial" in truth
+                        else f"window {e}"
+                    )
                     st = int(_np(truth["start"])[e]) if "start" in truth else 0
                     ax.set_title(f"{trial} t0={st}: taxel ({r},{c})", fontsize=8)
                 if j == 0:
