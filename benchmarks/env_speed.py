@@ -33,6 +33,7 @@ def single_process(scenario: str, steps: int, seed: int) -> dict:
         env.step(rng.uniform(-1, 1, 2).astype(np.float32))
     times = []
     done = 0
+    cpu0 = time.process_time()  # CPU time of this process (all its threads)
     while done < steps:
         t0 = time.perf_counter()
         _, _, term, trunc, _ = env.step(rng.uniform(-1, 1, 2).astype(np.float32))
@@ -40,10 +41,14 @@ def single_process(scenario: str, steps: int, seed: int) -> dict:
         done += 1
         if term or trunc:
             env.reset()
+    cpu = time.process_time() - cpu0
     env.close()
     times = np.array(times)
     return {
         "steps_per_s": float(1.0 / times.mean()),
+        # CPU time per step: what the step costs when the process has the cores to itself
+        # (wall-clock figures on a shared machine include waiting for other jobs)
+        "cpu_ms_per_step": float(1e3 * cpu / steps),
         "ms_per_step_median": float(1e3 * np.median(times)),
         "ms_per_step_mean": float(1e3 * times.mean()),
     }
@@ -120,7 +125,8 @@ def main(argv: list[str] | None = None) -> dict:
         (
             "one process, image + taxels",
             f"{s['steps_per_s']:.0f} steps/s",
-            f"median {s['ms_per_step_median']:.2f} ms/step (target >= 200 steps/s)",
+            f"median {s['ms_per_step_median']:.2f} ms/step wall, "
+            f"{s['cpu_ms_per_step']:.2f} ms CPU/step (target >= 200 steps/s)",
         ),
     ]
     if "vector" in result:

@@ -5,6 +5,7 @@ table top, x away from the robot base, y to its left, z up)."""
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -146,12 +147,12 @@ def _box_object_xml() -> str:
 </body>"""
 
 
-def _household_object_xml(oid: str, spec: cat.ObjectSpec, park: tuple[float, float]) -> str:
+def _household_object_xml(oid: str, spec: cat.ObjectSpec, target: bool) -> str:
     s = spec.size
     half_h = spec.height / 2
     rgba = f"{_fmt(spec.rgb)} 1"
     common = (
-        f'rgba="{rgba}" contype="0" conaffinity="0" group="4" '
+        f'rgba="{rgba}" contype="2" conaffinity="3" group="2" '
         f'friction="{spec.friction} 0.005 0.0001"'
     )
     geoms = []
@@ -176,27 +177,35 @@ def _household_object_xml(oid: str, spec: cat.ObjectSpec, park: tuple[float, flo
         )
     else:
         raise ValueError(f"unknown shape {spec.shape!r} of {oid!r}")
-    body = [f'<body name="obj_{oid}" pos="{park[0]:.6g} {park[1]:.6g} -3" gravcomp="0">']
+    body = [f'<body name="obj_{oid}" pos="0 0 {half_h:.6g}">']
     body.append(f'<freejoint name="obj_{oid}_joint"/>')
     for i, g in enumerate(geoms):
         body.append(f'<geom name="obj_{oid}_geom{i}" {g} {common}/>')
-    if spec.target_ok:
-        body.append(_marker_xml(f"obj_{oid}", half_h, False))
+    if target:
+        body.append(_marker_xml(f"obj_{oid}", half_h, True))
     body.append("</body>")
     return "\n".join(body)
 
 
-def build_xml(scenario: str, render_size: int = 480) -> str:
-    """The scene's MJCF for ``scenario`` ("visually_identical" | "household")."""
+def build_xml(scenario: str, render_size: int = 480, objects: Sequence[str] | None = None) -> str:
+    """The scene's MJCF for ``scenario`` ("visually_identical" | "household").
+
+    household: ``objects`` lists the catalog ids of the cluster, the first (the target) carries
+    the markers. The model holds only these objects (unused ones would cost physics time).
+    """
+    table_friction = cat.TABLE_FRICTION
     if scenario == "visually_identical":
-        objects = _box_object_xml()
-        table_friction = cat.TABLE_FRICTION
+        objects_xml = _box_object_xml()
     elif scenario == "household":
-        objects = "\n".join(
-            _household_object_xml(oid, spec, (2.0 + 0.5 * i, 0.0))
-            for i, (oid, spec) in enumerate(cat.HOUSEHOLD_CATALOG.items())
+        if not objects:
+            raise ValueError("scenario 'household' needs a non-empty list of object ids")
+        bad = [o for o in objects if o not in cat.HOUSEHOLD_CATALOG]
+        if bad:
+            raise ValueError(f"unknown object id(s) {bad}; allowed: {tuple(cat.HOUSEHOLD_CATALOG)}")
+        objects_xml = "\n".join(
+            _household_object_xml(oid, cat.HOUSEHOLD_CATALOG[oid], i == 0)
+            for i, oid in enumerate(objects)
         )
-        table_friction = cat.TABLE_FRICTION
     else:
         raise ValueError(f"scenario must be 'visually_identical' or 'household', got {scenario!r}")
     right, up = camera_axes()
@@ -244,7 +253,7 @@ def build_xml(scenario: str, render_size: int = 480) -> str:
     <camera name="{CAMERA_NAME}" pos="{_fmt(CAMERA_POS)}" xyaxes="{_fmt(right)} {_fmt(up)}"
             fovy="{CAMERA_FOVY}"/>
     {panda.arm_xml(ROBOT_BASE, _finger_xml())}
-    {objects}
+    {objects_xml}
   </worldbody>
   <sensor>
     <plugin name="taxels" plugin="mujoco.sensor.touch_grid" objtype="site" objname="taxel_site">

@@ -205,8 +205,18 @@ class TactilePushEnv(gym.Env):
         self.render_mode = render_mode
         self.render_size = render_size
 
-        self.model = mujoco.MjModel.from_xml_string(scene.build_xml(scenario, render_size))
-        self.data = mujoco.MjData(self.model)
+        if scenario == "visually_identical":
+            self.object_ids: tuple[str, ...] = ("box",)
+            self.patch_pool = cat.SEEN_PATCHES if object_set == "seen" else cat.UNSEEN_PATCHES
+            first = ["box"]
+        else:
+            self.object_ids = tuple(cat.HOUSEHOLD_CATALOG)
+            pool = cat.SEEN_OBJECTS if object_set == "seen" else cat.UNSEEN_OBJECTS
+            self.object_pool = pool
+            self.target_pool = tuple(o for o in pool if cat.HOUSEHOLD_CATALOG[o].target_ok)
+            first = [self.target_pool[0]]
+        self._built: tuple[str, ...] = ()
+        self._build(first)
         m = self.model
         self._arm_qadr = np.array([m.joint(n).qposadr[0] for n in panda.JOINT_NAMES])
         self._arm_dadr = np.array([m.joint(n).dofadr[0] for n in panda.JOINT_NAMES])
@@ -227,41 +237,6 @@ class TactilePushEnv(gym.Env):
             raise RuntimeError(f"IK failed to find the rest posture (error {err:.4f} m)")
         self._ik.rest_q = self.rest_q
 
-        # Objects: ids, bodies, joints, geoms, markers.
-        if scenario == "visually_identical":
-            self.object_ids: tuple[str, ...] = ("box",)
-        else:
-            self.object_ids = tuple(cat.HOUSEHOLD_CATALOG)
-        self._obj = {}
-        for oid in self.object_ids:
-            body = m.body(f"obj_{oid}").id
-            jnt = m.joint(f"obj_{oid}_joint")
-            geoms = [
-                g
-                for g in range(m.ngeom)
-                if m.geom_bodyid[g] == body and m.geom_contype[g] + m.geom_conaffinity[g] >= 0
-            ]
-            markers = [g for g in geoms if "_marker_" in (m.geom(g).name or "")]
-            solids = [g for g in geoms if g not in markers and m.geom_group[g] != 3]
-            self._obj[oid] = {
-                "body": body,
-                "qadr": jnt.qposadr[0],
-                "dadr": jnt.dofadr[0],
-                "solids": solids,
-                "markers": markers,
-            }
-        if scenario == "visually_identical":
-            self._supports = {
-                (ix, iy): m.geom(f"support_{ix + 1}{iy + 1}").id
-                for ix in (-1, 0, 1)
-                for iy in (-1, 0, 1)
-            }
-            self.patch_pool = cat.SEEN_PATCHES if object_set == "seen" else cat.UNSEEN_PATCHES
-        else:
-            pool = cat.SEEN_OBJECTS if object_set == "seen" else cat.UNSEEN_OBJECTS
-            self.object_pool = pool
-            self.target_pool = tuple(o for o in pool if cat.HOUSEHOLD_CATALOG[o].target_ok)
-
         # Spaces.
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         (tx, ty) = scene.TABLE_HALF
@@ -281,20 +256,15 @@ class TactilePushEnv(gym.Env):
 
         # Rendering (renderers are created lazily: EGL contexts must not cross a fork).
         self._vopt = mujoco.MjvOption()
-        self._vopt.geomgroup[:] = [1, 1, 1, 0, 0, 0]  # 3: friction supports, 4: parked / hidden
+        self._vopt.geomgroup[:] = [1, 1, 1, 0, 0, 0]  # 3: friction supports, 5: sites
         self._cam = mujoco.MjvCamera()
         self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._cam.fixedcamid = m.camera(scene.CAMERA_NAME).id
         self._renderers: dict[int, mujoco.Renderer] = {}
 
-        self._scratch = mujoco.MjData(m)
-        self._rollout_data: list[mujoco.MjData] = []
-        self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        self._nphys = mujoco.mj_stateSize(m, self._state_spec)
         self._alphas = (np.arange(1, scene.N_SUBSTEPS + 1) / scene.N_SUBSTEPS)[:, None]
         # Episode state (reset() fills it in).
         self._patch = "none"
-        self._active: list[str] = [self.object_ids[0]]
         self._q_cmd = self.rest_q.copy()
         self._tip_target = np.zeros(3)
         self._goal = np.zeros(3)
@@ -311,24 +281,36 @@ class TactilePushEnv(gym.Env):
             self.model.geom_friction[g, 0] = mu
         self._patch = patch
 
-    def _apply_objects(self, active: list[str]) -> None:
-        """Household: activate ``active`` (target first), park and hide the rest."""
+    def _build(self, active: list[str]) -> None:
+        """Compile the scene with the objects ``active`` (target first) and fresh data.
+
+        The household model holds only the cluster's objects (an unused free body still costs
+        physics time); the arm, pad, sensor and camera come first, so their ids never change.
+        Renderers are kept: the scenes are primitives only, nothing model-specific is uploaded.
+        """
+        objects = list(active) if self.scenario == "household" else None
+        self.model = mujoco.MjModel.from_xml_string(
+            scene.build_xml(self.scenario, self.render_size, objects)
+        )
+        self.data = mujoco.MjData(self.model)
         m = self.model
-        for oid in self.object_ids:
-            info = self._obj[oid]
-            on = oid in active
-            for g in info["solids"]:
-                m.geom_contype[g] = 2 if on else 0
-                m.geom_conaffinity[g] = 3 if on else 0
-                m.geom_group[g] = 2 if on else 4
-            for g in info["markers"]:
-                m.geom_group[g] = 2 if (on and oid == active[0]) else 4
-            # The broad phase filters bodies by the OR of their geoms' bits: keep it in sync.
-            m.body_contype[info["body"]] = 2 if on else 0
-            m.body_conaffinity[info["body"]] = 3 if on else 0
-            # Parked objects float (gravity compensated) out of sight and out of collision.
-            m.body_gravcomp[info["body"]] = 0.0 if on else 1.0
+        self._obj = {}
+        for oid in active:
+            body = m.body(f"obj_{oid}").id
+            jnt = m.joint(f"obj_{oid}_joint")
+            self._obj[oid] = {"body": body, "qadr": jnt.qposadr[0], "dadr": jnt.dofadr[0]}
+        if self.scenario == "visually_identical":
+            self._supports = {
+                (ix, iy): m.geom(f"support_{ix + 1}{iy + 1}").id
+                for ix in (-1, 0, 1)
+                for iy in (-1, 0, 1)
+            }
+        self._scratch = mujoco.MjData(m)
+        self._rollout_data: list[mujoco.MjData] = []
+        self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        self._nphys = mujoco.mj_stateSize(m, self._state_spec)
         self._active = list(active)
+        self._built = tuple(active)
 
     # ------------------------------------------------------------------ helpers
     def _solve_start(self, xy: np.ndarray, q0: np.ndarray, iters: int = 60):
@@ -501,8 +483,6 @@ class TactilePushEnv(gym.Env):
         super().reset(seed=seed)
         opts = self._parse_options(options)
         rng = self.np_random
-        m, d = self.model, self.data
-        mujoco.mj_resetData(m, d)
         self._sim_error = None
 
         if self.scenario == "visually_identical":
@@ -519,7 +499,6 @@ class TactilePushEnv(gym.Env):
                 others = [o for o in self.object_pool if o != target]
                 picks = rng.choice(len(others), size=n - 1, replace=False)
                 active = [target] + [others[i] for i in picks]
-            self._apply_objects(active)
         target = active[0]
 
         pose = opts.get("object_pose")
@@ -582,9 +561,11 @@ class TactilePushEnv(gym.Env):
             placed.append((xy, self._object_radius(oid)))
             poses[oid] = np.array([xy[0], xy[1], rng.uniform(-np.pi, np.pi)])
             kept.append(oid)
-        if kept != active:
-            active = kept
-            self._apply_objects(active)
+        active = kept
+        if tuple(active) != self._built:
+            self._build(active)
+        m, d = self.model, self.data
+        mujoco.mj_resetData(m, d)
         if opts.get("ee_start") is not None:
             for oid in active:
                 if self._touches(oid, poses[oid], ee, START_MARGIN):
@@ -595,12 +576,6 @@ class TactilePushEnv(gym.Env):
                     )
         for oid in active:
             self._set_object_pose(oid, poses[oid])
-        if self.scenario == "household":
-            for i, oid in enumerate(self.object_ids):  # parked objects out of sight
-                if oid not in active:
-                    self._set_object_pose(oid, (2.0 + 0.5 * i, 0.0, 0.0))
-                    self.data.qpos[self._obj[oid]["qadr"] + 2] = -3.0
-
         q, err = self._solve_start(ee, self.rest_q, iters=80)
         if err > 1e-3:
             raise ValueError(f"ee_start {tuple(ee)} is not reachable (IK error {err:.4f} m)")
@@ -792,25 +767,34 @@ class TactilePushEnv(gym.Env):
     def set_sim_state(self, state) -> None:
         """Restore a vector from :meth:`get_sim_state` of an env with the same scenario."""
         state = np.asarray(state, dtype=np.float64)
-        n = self._header_size() + self._nphys
-        if state.shape != (n,) or state[0] != STATE_VERSION:
+        if state.ndim != 1 or state.size <= self._header_size() or state[0] != STATE_VERSION:
             raise ValueError(
-                f"state must be a ({n},) vector of version {STATE_VERSION} from get_sim_state() "
+                f"state must be a 1-D vector of version {STATE_VERSION} from get_sim_state() "
                 f"of a {self.scenario!r} env, got shape {state.shape}"
             )
         head, phys = state[: self._header_size()], state[self._header_size() :]
         n_act = int(head[2])
         idx = [int(i) for i in head[3 : 3 + n_act]]
         if not 1 <= n_act <= MAX_OBJECTS or any(not 0 <= i < len(self.object_ids) for i in idx):
-            raise ValueError(f"state names invalid objects {idx} for scenario {self.scenario!r}")
+            raise ValueError(
+                f"state names objects {idx}, invalid for scenario {self.scenario!r}: pass a "
+                f"vector from get_sim_state() of a {self.scenario!r} env"
+            )
+        active = [self.object_ids[i] for i in idx]
+        if self.scenario == "household" and not cat.HOUSEHOLD_CATALOG[active[0]].target_ok:
+            raise ValueError(f"state has target {active[0]!r}, which cannot carry markers")
+        if tuple(active) != self._built:
+            self._build(active)
+        if phys.shape != (self._nphys,):
+            raise ValueError(
+                f"state must come from get_sim_state() of a {self.scenario!r} env: the physics "
+                f"part has {phys.size} values, objects {active} need {self._nphys}"
+            )
         if self.scenario == "visually_identical":
             p = int(head[1])
             if not 0 <= p < len(cat.FRICTION_PATCHES):
                 raise ValueError(f"state has an invalid friction patch index {p}")
             self._apply_patch(cat.FRICTION_PATCHES[p])
-        else:
-            self._apply_objects([self.object_ids[i] for i in idx])
-        self._active = [self.object_ids[i] for i in idx]
         k = 3 + MAX_OBJECTS
         self._q_cmd = head[k : k + 7].copy()
         self._tip_target = head[k + 7 : k + 10].copy()

@@ -352,3 +352,16 @@ def test_forked_worker_gets_an_error_instead_of_a_hang(vi_env):
         envs.make_vector_env(2, context="fork")
     with pytest.raises(ValueError, match="num_envs"):
         envs.make_vector_env(0)
+
+
+def test_renderer_reused_across_household_models(hh_env):
+    """Each cluster compiles its own model; the kept renderer draws it like a fresh one."""
+    hh_env.reset(seed=11)
+    obs, info = hh_env.reset(seed=12)
+    fresh = TactilePushEnv("household")
+    obs2, info2 = fresh.reset(seed=12)
+    assert info["objects"] == info2["objects"]
+    assert fresh.model.nbody == hh_env.model.nbody  # only the cluster's objects are simulated
+    assert fresh.model.nbody == 12 + len(info["objects"])  # world, 11 robot bodies, objects
+    np.testing.assert_array_equal(obs["image"], obs2["image"])
+    fresh.close()
