@@ -199,6 +199,16 @@ def test_async_vector_env_two_workers():
     assert rew.shape == (2,) and obs["joint_pos"].shape == (2, 7)
     assert not np.array_equal(obs["image"][0], obs["image"][1])  # different seeds
     venv.close()
+    # household clusters differ in size: the vector info pads object_poses to (6, 3)
+    venv = envs.make_vector_env(2, scenario="household")
+    _, infos = venv.reset(seed=[0, 1])
+    _, _, _, _, infos = venv.step(np.zeros((2, 2), np.float32))
+    assert infos["object_poses"].shape == (2, 6, 3)
+    for i in range(2):
+        n = len(infos["objects"][i])
+        assert np.isfinite(infos["object_poses"][i, :n]).all()
+        assert np.isnan(infos["object_poses"][i, n:]).all()
+    venv.close()
 
 
 def test_render_headless_and_video(tmp_path):
