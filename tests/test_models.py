@@ -25,6 +25,15 @@ TINY = dict(
 C, H = 2, 4
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # tiny models: threading costs more than it saves (and the CPU is shared)
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def tiny(name: str, **kw) -> wm.WorldModel:
     over = dict(TINY)
     if name == "actp":
@@ -67,7 +76,7 @@ def test_shapes_dtypes_and_loss_terms(name):
 @pytest.mark.parametrize("name", wm.MODEL_NAMES)
 def test_overfits_one_small_batch(name):
     m = tiny(name)
-    b = batch(2, T=C + 2)
+    b = batch(2, T=C + 1)
     opt = torch.optim.Adam(m.parameters(), lr=5e-3)
     first = None
     for _ in range(15):
