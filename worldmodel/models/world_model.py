@@ -325,6 +325,7 @@ class WorldModel(nn.Module):
         mode: str = "prior",
         decode: bool = True,
         generator: torch.Generator | None = None,
+        with_targets: bool = False,
     ) -> dict[str, Any]:
         """Predict frames ``c .. T-1`` of a batch of windows from its first ``c`` frames.
 
@@ -333,7 +334,8 @@ class WorldModel(nn.Module):
         time) or "posterior" (training). Returns ``image (B, T-c, 3, 64, 64) | None``,
         ``tactile (B, T-c, 48) | None``, ``object_pose (B, T-c, 4) | None`` (x, y, cos, sin of
         the target object, from the latent), ``g (B, T-c, g_dim) | None`` and, for
-        "posterior", ``kl (B, T-c)``.
+        "posterior", ``kl (B, T-c)``. ``with_targets`` (implied by "posterior") also returns
+        ``h_target (B, T-c, g_dim)``, the encodings of the true predicted frames.
         """
         if mode not in ("prior", "posterior"):
             raise ValueError(f"mode={mode!r}; allowed: 'prior', 'posterior'")
@@ -341,7 +343,7 @@ class WorldModel(nn.Module):
         image, tactile, pose = self._check_batch(batch)
         nc = c.context
         targets = None
-        if mode == "posterior" and c.scene:
+        if (mode == "posterior" or with_targets) and c.scene:
             x = image[:, 1:].flatten(0, 1)
             xt = tactile[:, 1:].flatten(0, 1) if c.tactile_image else None
             h_t, _ = self.encoder(self._scene_input(x, xt))
@@ -364,11 +366,8 @@ class WorldModel(nn.Module):
         }
         res["object_pose"] = torch.stack(out["pose"], 1) if out["pose"] else None
         if out["mu_q"]:
-            res["kl"] = kl_gaussian(
-                torch.stack(out["mu_q"], 1),
-                torch.stack(out["lv_q"], 1),
-                torch.stack(out["mu_p"], 1),
-                torch.stack(out["lv_p"], 1),
+            res["kl"] = kl_gaussian(  # in fp32 also under bf16 autocast
+                *(torch.stack(out[k], 1).float() for k in ("mu_q", "lv_q", "mu_p", "lv_p"))
             )
         if targets is not None:
             res["h_target"] = targets["h"][:, nc - 1 :]
@@ -385,7 +384,7 @@ class WorldModel(nn.Module):
         """
         c = self.config
         nc = c.context
-        r = self.rollout(batch, mode="posterior" if c.stochastic else "prior")
+        r = self.rollout(batch, mode="posterior" if c.stochastic else "prior", with_targets=True)
         terms: dict[str, Tensor] = {}
         total = torch.zeros((), device=batch["pose"].device)
         if c.scene:
