@@ -33,8 +33,10 @@ class CostConfig:
       final_weight * e_{H-1} (the final step, weighted as in Visual Foresight)
       + progress_weight * mean_t e_t (prefer getting there early along the horizon).
     approach_weight * (distance from the final fingertip position to the push segment, from the
-      object's centre to the point standoff metres behind it on the goal-to-object line,
-      + pull * distance to the object's centre), in pos_scale units. Shapes the search while the
+      object's centre to the point standoff metres behind it on the goal-to-object line, less a
+      tolerance cone of half-angle cone_deg around that line (any contact point on the back face
+      pushes roughly the right way), + pull * distance to the object's centre), in pos_scale
+      units. Shapes the search while the
       fingertip is away from the object (no short-horizon candidate moves the object there): it
       draws the fingertip onto the line behind the object and then into contact; pushing along
       that line costs nothing extra. Off while the fingertip touches the object (the goal term
@@ -57,6 +59,7 @@ class CostConfig:
     approach_weight: float = 1.0
     standoff: float = 0.15
     pull: float = 0.3
+    cone_deg: float = 30.0
     slip_weight: float = 2.0
     contact_weight: float = 0.5
     force_weight: float = 1.0
@@ -181,7 +184,13 @@ class GoalCost:
             far = float((now[:2] - self.goal[:2]).norm()) > c.pos_scale and not self.in_contact
             obj = pose[:, -1, :2]
             back = push_point(obj, self.goal[:2], c.standoff)
-            dist = segment_distance(ee[:, -1], obj, back) + c.pull * (ee[:, -1] - obj).norm(dim=-1)
+            r = ee[:, -1] - obj
+            u_goal = (obj - back) / c.standoff
+            behind = torch.relu(-(r * u_goal).sum(-1))
+            off = (
+                segment_distance(ee[:, -1], obj, back) - math.tan(math.radians(c.cone_deg)) * behind
+            )
+            dist = torch.relu(off) + c.pull * r.norm(dim=-1)
             out["approach"] = c.approach_weight * dist / c.pos_scale * float(far)
         else:
             out["approach"] = torch.zeros(k)

@@ -421,6 +421,7 @@ def sample_reachable_task(
     speed: float = 0.8,
     max_lateral: float = 0.3,
     min_travel: float = 0.03,
+    start_gap: float | None = None,
 ) -> dict:
     """Reset options of an episode whose goal a push is known to reach.
 
@@ -431,6 +432,8 @@ def sample_reachable_task(
     of the hidden friction patch. Returns ``{"object_pose", "ee_start", "goal",
     "friction_patch" (visually_identical), "objects" (household)}`` for ``env.reset(options=)``.
     Retries with derived seeds when the push does not move the object ``min_travel`` m.
+    start_gap (visually_identical only): put the fingertip this far (m) behind the box face on
+    the env's push line instead of the env's own start (short episodes for quick tests).
     """
     rng = np.random.default_rng(seed)
     for attempt in range(20):
@@ -440,6 +443,15 @@ def sample_reachable_task(
         ee = np.asarray(obs["ee_pose"][:2], dtype=np.float64).copy()
         d = start[:2] - ee
         u_dir = d / max(float(np.linalg.norm(d)), 1e-9)
+        if start_gap is not None:
+            if getattr(env.unwrapped, "scenario", "") != "visually_identical":
+                raise ValueError("start_gap needs the visually_identical scenario (a known box)")
+            h = HeuristicConfig()
+            back = _ray_extent(h.half_extents, start[2], -u_dir) + h.finger_radius + start_gap
+            ee = start[:2] - back * u_dir
+            o = {"object_pose": start.tolist(), "ee_start": ee.tolist()}
+            o["friction_patch"] = info["friction_patch"]
+            obs, info = env.reset(seed=seed, options=o)
         perp = np.array([-u_dir[1], u_dir[0]])
         lat = rng.uniform(-max_lateral, max_lateral)
         u = u_dir + lat * perp

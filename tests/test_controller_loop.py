@@ -1,0 +1,102 @@
+"""Closed loop on the real env: oracle MPC vs random shooting, heuristic, logs, benchmark stats."""
+
+import numpy as np
+import pytest
+import torch
+
+gym = pytest.importorskip("gymnasium")
+envs = pytest.importorskip("envs")
+
+from controller.mpc import (  # noqa: E402
+    HeuristicController,
+    MPCConfig,
+    MPCController,
+    RandomController,
+    run_episode,
+    sample_reachable_task,
+)
+from controller.predictors import OraclePredictor, integrate_ee  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def env():
+    torch.set_num_threads(1)
+    e = gym.make("TactilePush-v0", scenario="visually_identical", object_set="unseen")
+    yield e
+    e.close()
+
+
+@pytest.fixture(scope="module")
+def task(env):
+    # A 5 cm push whose goal is reachable by construction (seed picked once, fixed here).
+    return sample_reachable_task(
+        env,
+        3,
+        friction_patch="none",
+        push_steps=(18, 18),
+        max_lateral=0.0,
+        min_travel=0.02,
+        start_gap=0.01,
+    )
+
+
+def test_reachable_task_is_reproducible_and_moves_object(env, task):
+    again = sample_reachable_task(
+        env,
+        3,
+        friction_patch="none",
+        push_steps=(18, 18),
+        max_lateral=0.0,
+        min_travel=0.02,
+        start_gap=0.01,
+    )
+    assert again == task
+    travel = np.linalg.norm(np.subtract(task["goal"][:2], task["object_pose"][:2]))
+    assert 0.03 < travel < 0.09
+
+
+def test_oracle_mpc_reaches_goal_and_random_shooting_does_worse(env, task):
+    budget = 32  # candidates per control step for both (CEM: 16 x 2 iterations)
+    cem = MPCController(
+        OraclePredictor(),
+        MPCConfig(
+            planner="cem", planner_kwargs=dict(horizon=5, population=16, iterations=2, elites=3)
+        ),
+    )
+    rs = MPCController(
+        OraclePredictor(),
+        MPCConfig(planner="random_shooting", planner_kwargs=dict(horizon=5, population=budget)),
+    )
+    a = run_episode(env, cem, seed=3, options=task, max_steps=20)
+    b = run_episode(env, rs, seed=3, options=task, max_steps=20)
+    assert a.summary["success"], a.summary
+    assert a.summary["pos_err_m"] <= 0.02 and a.summary["yaw_err_deg"] <= 10
+    assert not b.summary["success"]
+    assert b.summary["pos_err_m"] > a.summary["pos_err_m"] + 0.01
+    # The log holds what the issue asks for, per step.
+    st = a.steps[0]
+    for key in ("u_plan", "u", "filter_status", "plan_ms", "cost_terms", "obs", "object_pose"):
+        assert key in st
+    assert {"goal_final", "approach", "slip", "smooth"} <= set(st["cost_terms"])
+    assert any("tactile_pred_mae" in s for s in a.steps)
+    # Oracle predictions of the next step match what the env then did (same simulator).
+    errs = [s["pose_pred_err_m"] for s in a.steps if "pose_pred_err_m" in s]
+    assert errs and max(errs) < 0.01
+    assert a.summary["plan_ms_median"] > 0 and a.summary["steps"] == a.summary["first_success_step"]
+
+
+def test_heuristic_and_random_run_and_record(env, task):
+    h = run_episode(env, HeuristicController(), seed=3, options=task, max_steps=40, record=True)
+    assert len(h.frames) == h.summary["steps"] + 1 and h.frames[0].shape == (64, 64, 3)
+    r1 = run_episode(env, RandomController(seed=1), seed=3, options=task, max_steps=10)
+    r2 = run_episode(env, RandomController(seed=1), seed=3, options=task, max_steps=10)
+    assert [s["u"] for s in r1.steps] == [s["u"] for s in r2.steps]
+    assert r1.summary["steps"] == 10 and not r1.summary["success"]
+
+
+def test_integrate_ee_matches_env_commands():
+    cand = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [0.0, -1.0]]])
+    xy = integrate_ee([0.21, 0.0], cand, 0.05, 0.1, ((-0.17, 0.22), (-0.25, 0.25)))
+    np.testing.assert_allclose(
+        xy[0].numpy(), [[0.215, 0.0], [0.22, 0.0], [0.22, -0.005]], atol=1e-6
+    )
