@@ -341,7 +341,13 @@ def _run_pool(
     if "forkserver" in mp.get_all_start_methods():
         ctx = mp.get_context("forkserver")
         source = getattr(make_episode, "func", make_episode)  # unwrap functools.partial
-        ctx.set_forkserver_preload([getattr(source, "__module__", None) or __name__, __name__])
+        module = getattr(source, "__module__", None) or __name__
+        main_spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+        if main_spec is not None and module == main_spec.name:
+            # each child re-runs the `python -m` module as __mp_main__; preloading that module
+            # itself would make runpy warn that it is already imported, so preload its package
+            module = module.rpartition(".")[0] or __name__
+        ctx.set_forkserver_preload([module, __name__])
     else:
         ctx = mp.get_context("spawn")
     ticks = ctx.Queue()
