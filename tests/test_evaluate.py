@@ -342,7 +342,7 @@ def test_seeded_sampling_and_resume(data_file, normalizer, tmp_path):
     assert again == a and any("reusing" in m for m in msgs)
     more, msgs = go(0, tmp_path / "a", n_samples=3)
     assert not any("reusing" in m for m in msgs) and more != a
-    (tmp_path / "a" / "partial" / "noisy__none.npz").write_bytes(b"garbage")
+    (tmp_path / "a" / "partial" / "00-noisy__none.npz").write_bytes(b"garbage")
     fresh, msgs = go(0, tmp_path / "a", n_samples=3)
     assert fresh == more and not any("reusing" in m for m in msgs)
 
@@ -476,3 +476,21 @@ def test_real_checkpoints_end_to_end_and_seeded(data_file, normalizer, tmp_path,
     assert [r["summary"] for r in d1["results"]] == [r["summary"] for r in d2["results"]]
     assert (tmp_path / "o1" / "taxel_traces.png").is_file()
     assert (tmp_path / "o1" / "frame_strips.png").is_file()
+
+
+def test_group_runs_gives_ci_over_training_runs(data_file, normalizer, tmp_path):
+    runs = [FakeModel(noise=0.02), FakeModel(noise=0.1), FakeModel(noise=0.2)]
+    loaded = [_loaded(m, f"run{i}", normalizer) for i, m in enumerate(runs)]
+    doc = E.run(_cfg(data_file, tmp_path, group_runs=True), loaded, echo=lambda s: None)
+    assert len(doc["results"]) == 1 and len(doc["runs"]) == 3
+    row = doc["results"][0]
+    assert row["label"] == "fake" and row["n_runs"] == 3  # grouped by model name
+    vals = torch.tensor(
+        [r["summary"]["scene_mae"]["mean"] for r in doc["runs"]], dtype=torch.float64
+    )
+    mean, half = M.confidence_interval(vals)
+    assert row["summary"]["scene_mae"]["mean"] == pytest.approx(float(mean), rel=1e-9)
+    assert row["summary"]["scene_mae"]["ci95"] == pytest.approx(float(half), rel=1e-9)
+    assert "over training runs" in (tmp_path / "results.md").read_text()
+    with pytest.raises(ValueError, match="duplicate labels"):
+        _cfg(data_file, tmp_path, checkpoints=["a", "b"], labels=["x", "x"])

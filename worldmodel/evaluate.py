@@ -99,6 +99,7 @@ class EvalConfig:
     resume: bool = True
     persistence: bool = False  # add the copy-last-frame reference row
     threads: int | None = None  # torch intra-op threads (None: torch's default)
+    group_runs: bool = False  # rows = training runs of one model, CI over runs (the paper's)
 
     def __post_init__(self) -> None:
         self.checkpoints = [str(c) for c in self.checkpoints]
@@ -138,6 +139,13 @@ class EvalConfig:
                 f"{len(self.labels)} labels for {len(self.checkpoints)} checkpoints; give one "
                 "label per checkpoint"
             )
+        if self.labels is not None and not self.group_runs:
+            dup = sorted({x for x in self.labels if self.labels.count(x) > 1})
+            if dup:
+                raise ValueError(
+                    f"duplicate labels {dup}; pass --group-runs to treat checkpoints that share "
+                    "a label as training runs of one model"
+                )
         if self.device not in ("auto", "cpu") and not self.device.startswith("cuda"):
             raise ValueError(f"device must be 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}")
 
@@ -443,9 +451,9 @@ def _fingerprint(cfg: EvalConfig, ld: Loaded, ablation: str, context: int, n: in
     return hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def _partial_path(out: Path, label: str, ablation: str) -> Path:
+def _partial_path(out: Path, index: int, label: str, ablation: str) -> Path:
     safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", label)
-    return out / "partial" / f"{safe}__{ablation}.npz"
+    return out / "partial" / f"{index:02d}-{safe}__{ablation}.npz"
 
 
 def _save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -575,6 +583,56 @@ def summarise(res: PassResult, steps: Sequence[int], confidence: float) -> dict[
     return {"summary": summary, "per_step": curves}
 
 
+def group_runs(
+    runs: list[dict[str, Any]], by_label: bool, confidence: float
+) -> list[dict[str, Any]]:
+    """Combine rows of several training runs of one model (the paper's ± over 10 runs).
+
+    Runs are grouped by label (``by_label``) or by model name, per ablation. Each run's value
+    is its mean over trials; the group's value is the mean over runs ± the Student-t
+    half-width over runs (NaN for a single run). Per-step curves likewise.
+    """
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in runs:
+        groups.setdefault((r["label"] if by_label else r["model"], r["ablation"]), []).append(r)
+    out = []
+    for (label, ablation), members in groups.items():
+        keys = [k for k in members[0]["summary"] if all(k in m["summary"] for m in members)]
+        summary = {}
+        for k in keys:
+            vals = torch.tensor([m["summary"][k]["mean"] for m in members], dtype=torch.float64)
+            mean, half = M.confidence_interval(vals, confidence)
+            summary[k] = {
+                "mean": float(mean),
+                "ci95": float(half),
+                "n_trials": members[0]["summary"][k]["n_trials"],
+                "n_runs": len(members),
+            }
+        per_step = {}
+        for k in members[0]["per_step"]:
+            if all(k in m["per_step"] for m in members):
+                vals = torch.tensor(
+                    [m["per_step"][k]["mean"] for m in members], dtype=torch.float64
+                )
+                mean, half = M.confidence_interval(vals, confidence, dim=0)
+                per_step[k] = {"mean": mean.tolist(), "ci95": half.tolist()}
+        out.append(
+            {
+                "label": label,
+                "model": members[0]["model"],
+                "checkpoint": ";".join(m["checkpoint"] for m in members),
+                "ablation": ablation,
+                "n_windows": members[0]["n_windows"],
+                "n_trials": members[0]["n_trials"],
+                "n_runs": len(members),
+                "seconds": sum(m["seconds"] for m in members),
+                "summary": summary,
+                "per_step": per_step,
+            }
+        )
+    return out
+
+
 # --- tables and files -----------------------------------------------------------------------
 
 
@@ -600,7 +658,9 @@ def table_columns(kind: str, steps: Sequence[int], horizon: int) -> list[tuple[s
     return cols
 
 
-def markdown_tables(rows: list[dict[str, Any]], steps: Sequence[int], horizon: int) -> str:
+def markdown_tables(
+    rows: list[dict[str, Any]], steps: Sequence[int], horizon: int, ci_over: str = "trials"
+) -> str:
     """Scene and tactile tables; the best value per column within one ablation is bold."""
     parts = []
     for kind, title in (("scene", "Scene prediction"), ("tactile", "Tactile prediction")):
@@ -624,7 +684,7 @@ def markdown_tables(rows: list[dict[str, Any]], steps: Sequence[int], horizon: i
                         best[key] = v
         head = ["Model", "Ablation", "Trials", *(h for _, h in cols)]
         lines = [
-            f"**{title}** (mean ± 95% CI half-width over trials)",
+            f"**{title}** (mean ± 95% CI half-width over {ci_over})",
             "",
             "| " + " | ".join(head) + " |",
             "|" + "|".join(["---"] * len(head)) + "|",
@@ -814,10 +874,10 @@ def run(
     )
     passes: list[PassResult] = []
     rows: list[dict[str, Any]] = []
-    for ld, ds in zip(loaded, datasets, strict=True):
+    for i, (ld, ds) in enumerate(zip(loaded, datasets, strict=True)):
         for ablation in cfg.conditions:
             fp = _fingerprint(cfg, ld, ablation, context, len(indices))
-            ppath = _partial_path(out, ld.label, ablation)
+            ppath = _partial_path(out, i, ld.label, ablation)
             res = _load_partial(ppath, fp, ld.label, ablation) if cfg.resume else None
             if res is None:
                 res = evaluate_pass(cfg, ld, ds, indices, context, ablation, device)
@@ -849,6 +909,12 @@ def run(
                     **agg,
                 }
             )
+    runs = None
+    ci_over = "trials"
+    if cfg.group_runs:
+        runs = rows
+        rows = group_runs(runs, by_label=cfg.labels is not None, confidence=cfg.confidence)
+        ci_over = "training runs"
     doc = {
         "results_version": RESULTS_VERSION,
         "command": list(argv) if argv is not None else None,
@@ -856,16 +922,21 @@ def run(
         "context": context,
         "horizon": cfg.horizon,
         "confidence": cfg.confidence,
-        "ci": "Student-t over trials (per-trial means of the window scores)",
+        "ci": (
+            "Student-t over training runs (each run: mean over trials)"
+            if cfg.group_runs
+            else "Student-t over trials (per-trial means of the window scores)"
+        ),
         "psnr": "data range 1 (add 48.13 dB to compare with the paper's peak-255 values)",
         "trials": ref.trial_keys,
         "results": rows,
+        **({"runs": runs} if runs is not None else {}),
     }
     paths = write_results(out, doc, rows)
     figures: list[Path] = []
     if cfg.plots or cfg.gif:
         figures = make_figures(cfg, loaded, datasets, passes, rows, indices, context, device, out)
-    table = markdown_tables(rows, cfg.steps, cfg.horizon)
+    table = markdown_tables(rows, cfg.steps, cfg.horizon, ci_over)
     _write_text(out / "results.md", table)
     echo("")
     echo(table)
@@ -887,10 +958,12 @@ def make_figures(cfg, loaded, datasets, passes, rows, indices, context, device, 
     windows = [int(indices[p]) for p in pos]
     truth = example_truth(datasets[0], windows)
     for ablation in cfg.conditions:
-        preds = {
-            ld.label: example_predictions(cfg, ld, ds, windows, context, ablation, device)
-            for ld, ds in zip(loaded, datasets, strict=True)
-        }
+        preds: dict[str, Any] = {}
+        for ld, ds in zip(loaded, datasets, strict=True):
+            if ld.label not in preds:  # with --group-runs: the first run of each model
+                preds[ld.label] = example_predictions(
+                    cfg, ld, ds, windows, context, ablation, device
+                )
         suffix = "" if ablation == "none" else f"_{ablation}"
         if cfg.plots:
             if any(p["tactile"] is not None for p in preds.values()):
@@ -988,6 +1061,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true")
     p.add_argument(
+        "--group-runs",
+        action="store_true",
+        help="checkpoints sharing a --labels label (or, without --labels, a model name) are "
+        "training runs of one model: one row per model, ± over runs",
+    )
+    p.add_argument(
         "--persistence",
         action="store_true",
         help="add a reference row that repeats the last context frame and taxels",
@@ -1021,6 +1100,7 @@ def config_from_args(args: argparse.Namespace) -> EvalConfig:
         resume=not args.no_resume,
         persistence=args.persistence,
         threads=args.threads,
+        group_runs=args.group_runs,
     )
 
 
