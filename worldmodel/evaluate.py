@@ -9,7 +9,8 @@ conditioned on the recorded robot poses) and reports, per checkpoint and ablatio
 - tactile MAE (normalised units, as the paper) averaged over the horizon, at i+5 and i+15,
   and in newtons (through the normaliser's inverse),
 - 95% Student-t confidence intervals over test *trials* (a trial's windows are averaged
-  first, so overlapping windows of one trial count once),
+  first, so overlapping windows of one trial count once), or with ``--group-runs`` over
+  training runs of one model as in the paper,
 
 as a markdown table on stdout and ``results.json`` / ``results.csv`` / ``per_step.csv`` in
 ``--out``, plus PNG plots and optionally a GIF (:mod:`worldmodel.plots`). Metrics come from
@@ -944,7 +945,19 @@ def run(
     return doc
 
 
-def make_figures(cfg, loaded, datasets, passes, rows, indices, context, device, out) -> list[Path]:
+def make_figures(
+    cfg: EvalConfig,
+    loaded: list[Loaded],
+    datasets: list[Any],
+    passes: list[PassResult],
+    rows: list[dict[str, Any]],
+    indices: np.ndarray,
+    context: int,
+    device: torch.device,
+    out: Path,
+) -> list[Path]:
+    """Metric curves of ``rows``; per ablation taxel traces, frame strips and the GIF of the
+    example windows (most ground-truth contact, one per trial). Returns the written paths."""
     from worldmodel import plots
 
     written: list[Path] = []
