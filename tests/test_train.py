@@ -12,7 +12,14 @@ import torch.multiprocessing as mp
 
 from worldmodel import checkpoint as ckpt
 from worldmodel.models.synthetic import SyntheticPushDataset, write_synthetic_h5
-from worldmodel.train import GlobalBatchSampler, RunConfig, main, train
+from worldmodel.train import (
+    GlobalBatchSampler,
+    RunConfig,
+    _pose_target_fn,
+    fit_pose_readout,
+    main,
+    train,
+)
 
 TINY = dict(nf=4, g_dim=12, rnn_size=12, z_dim=3, predictor_layers=1, posterior_layers=1,
             prior_layers=1, actp_hidden=10, horizon=3)  # fmt: skip
@@ -137,3 +144,15 @@ def test_cli_trains_on_a_real_dataset_file(tmp_path, capsys):
     bad = ["--model", "svg", "--out", str(tmp_path / "x"), "--data", str(tmp_path / "nope")]
     assert main(bad) == 2
     assert "no such file or directory" in capsys.readouterr().err
+
+
+def test_fit_readout_on_a_frozen_model(tmp_path):
+    tr, va = data()
+    train(run_cfg(tmp_path / "r", model="svg", epochs=1, pose_targets="none"), tr, va)
+    m = ckpt.load(tmp_path / "r" / "best")[0]
+    assert not m.predicts_object_pose
+    frozen = {k: v.clone() for k, v in m.state_dict().items() if not k.startswith("pose_head")}
+    stats = fit_pose_readout(m, tr, va, _pose_target_fn("batch"), epochs=30)
+    assert stats["val_pose_mse_after"] < 0.8 * stats["val_pose_mse_before"]
+    assert m.predicts_object_pose
+    assert all(torch.equal(v, m.state_dict()[k]) for k, v in frozen.items())

@@ -76,6 +76,9 @@ class ModelConfig:
     latent_weight: float = 1.0  # L1 between predicted embedding and the true frame's one
     pose_readout: bool = True  # object-pose head on the latent (trained if batches have it)
     pose_weight: float = 1.0
+    # Length unit (m) of the readout's x, y: the head regresses x / pose_scale, y / pose_scale
+    # so position and cos/sin yaw weigh alike in its MSE (1.0 = metres; the presets use 0.1).
+    pose_scale: float = 1.0
     init_std: float = 0.02  # normal(0, 0.02) initialisation as in SVG
 
     def __post_init__(self) -> None:
@@ -102,6 +105,7 @@ class ModelConfig:
         for f in ("beta", "tactile_weight", "latent_weight", "pose_weight", "init_std"):
             v = getattr(self, f)
             _check(isinstance(v, (int, float)) and v >= 0, f"{f}={v!r}; must be >= 0")
+        _check(self.pose_scale > 0, f"pose_scale={self.pose_scale!r}; must be > 0")
         _check(self.norm in ("batch", "none"), f"norm={self.norm!r}; allowed: 'batch', 'none'")
         _check(
             self.tactile_loss in ("l1", "mse"),
@@ -236,7 +240,7 @@ def model_config(name: str, preset: str = "paper", **overrides: Any) -> ModelCon
         raise ValueError(f"unknown model {name!r}; allowed: {MODEL_NAMES}")
     if preset not in PRESETS:
         raise ValueError(f"unknown preset {preset!r}; allowed: {PRESETS}")
-    kw: dict[str, Any] = {"name": name, **_SWITCHES[name]}
+    kw: dict[str, Any] = {"name": name, "pose_scale": 0.1, **_SWITCHES[name]}
     if preset == "small":
         kw.update(_SMALL)
         kw.update(_SMALL_PER_MODEL.get(name, {}))

@@ -25,7 +25,6 @@ from __future__ import annotations
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .blocks import (
@@ -319,6 +318,18 @@ class WorldModel(nn.Module):
             raise ValueError(f"tactile must be (B, T, {c.tactile_dim}); got {tuple(tactile.shape)}")
         return image, tactile, pose
 
+    def _pose_units(self, head: Tensor) -> Tensor:
+        """Readout head output (x/s, y/s, cos, sin) -> (x, y, cos, sin) with x, y in metres."""
+        s = self.config.pose_scale
+        return torch.cat([head[..., :2] * s, head[..., 2:]], -1) if s != 1.0 else head
+
+    def pose_loss(self, pred: Tensor, target: Tensor) -> Tensor:
+        """MSE of readouts ``pred (..., 4)`` (x, y in m, cos, sin) against object poses
+        ``target (..., 3|4)``, with x, y in units of ``pose_scale``."""
+        s = self.config.pose_scale
+        d = pred.float() - pose_features(target.float())
+        return torch.cat([d[..., :2] / s, d[..., 2:]], -1).pow(2).mean()
+
     def rollout(
         self,
         batch: dict[str, Tensor],
@@ -364,7 +375,7 @@ class WorldModel(nn.Module):
             k: torch.stack(out[k], 1) if out[k] else None
             for k in ("image", "tactile", "tactile_image", "g")
         }
-        res["object_pose"] = torch.stack(out["pose"], 1) if out["pose"] else None
+        res["object_pose"] = self._pose_units(torch.stack(out["pose"], 1)) if out["pose"] else None
         if out["mu_q"]:
             res["kl"] = kl_gaussian(  # in fp32 also under bf16 autocast
                 *(torch.stack(out[k], 1).float() for k in ("mu_q", "lv_q", "mu_p", "lv_p"))
@@ -404,11 +415,11 @@ class WorldModel(nn.Module):
                 terms["latent"] = (r["g"].float() - r["h_target"].detach().float()).abs().mean()
                 total = total + c.latent_weight * terms["latent"]
             if c.pose_readout and "object_pose" in batch:
-                tgt = pose_features(batch["object_pose"].float())
+                tgt = batch["object_pose"]
                 # Two readouts: of the predicted latents (what planning uses) and of the true
                 # frames' encodings (so the head reads observed scenes too).
-                lp = F.mse_loss(r["object_pose"].float(), tgt[:, nc:])
-                lo = F.mse_loss(self.pose_head(r["h_target"]).float(), tgt[:, nc:])
+                lp = self.pose_loss(r["object_pose"], tgt[:, nc:])
+                lo = self.pose_loss(self._pose_units(self.pose_head(r["h_target"])), tgt[:, nc:])
                 terms["pose"] = 0.5 * (lp + lo)
                 total = total + c.pose_weight * terms["pose"]
                 if self.training:
@@ -510,7 +521,7 @@ class WorldModel(nn.Module):
             "object_pose": None,
         }
         if out["pose"] and self.predicts_object_pose:
-            p = torch.stack(out["pose"], 1).float()
+            p = self._pose_units(torch.stack(out["pose"], 1).float())
             yaw = torch.atan2(p[..., 3], p[..., 2])
             res["object_pose"] = torch.stack([p[..., 0], p[..., 1], yaw], -1)
         return res
