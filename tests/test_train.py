@@ -151,7 +151,7 @@ def test_fit_readout_on_a_frozen_model(tmp_path):
     train(run_cfg(tmp_path / "r", model="svg", epochs=1, pose_targets="none"), tr, va)
     m = ckpt.load(tmp_path / "r" / "best")[0]
     assert not m.predicts_object_pose
-    frozen = {k: v.clone() for k, v in m.state_dict().items() if not k.startswith("pose_head")}
+    frozen = {k: v.clone() for k, v in m.state_dict().items() if not k.startswith("pose_")}
     stats = fit_pose_readout(m, tr, va, _pose_target_fn("batch"), epochs=30)
     assert stats["val_pose_mse_after"] < 0.8 * stats["val_pose_mse_before"]
     assert m.predicts_object_pose
