@@ -208,10 +208,12 @@ class SafetyFilter:
         )
         self.solve_ms: list[float] = []
         self.n_fallback = 0
-        # Compile once (cvxpy caches the DPP canonicalisation) with a feasible dummy problem.
-        self._set(np.zeros(2), np.zeros(2), np.zeros(2), None)
-        self._solve()
-        self.solve_ms.clear()
+        self._u_sol: np.ndarray | None = None
+        if c.backend == "cvxpy":
+            # Compile once (cvxpy caches the DPP canonicalisation) on a feasible dummy problem.
+            self._set(np.zeros(2), np.zeros(2), np.zeros(2), None)
+            self._solve()
+            self.solve_ms.clear()
 
     # ---- building blocks ---------------------------------------------------------------------
     def _boxes(self, u_prev: np.ndarray, ee_xy: np.ndarray):
