@@ -66,6 +66,11 @@ def summarise(episodes: list[dict]) -> dict:
     }
 
 
+def label(spec: str) -> str:
+    """Short display name: built-ins as they are, checkpoints as parent/name ("spots/best")."""
+    return spec if spec in BUILTIN else "/".join(Path(spec).parts[-2:])
+
+
 # ------------------------------------------------------------------------------- controllers
 def planner_kwargs(args, model: bool) -> dict:
     kw = {
@@ -208,7 +213,7 @@ def print_tables(summary: dict) -> None:
             succ = f"{s['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]"
             plan = f"{s['plan_ms_median']:.1f}/{s['plan_ms_p95']:.1f}"
             print(
-                f"{Path(name).name:<22} {s['episodes']:>3} {succ:>22} {s['pos_err_cm']:>10.2f} "
+                f"{label(name):<22} {s['episodes']:>3} {succ:>22} {s['pos_err_cm']:>10.2f} "
                 f"{s['yaw_err_deg']:>11.1f} {s['slip_per_episode']:>8.2f} {plan:>16} "
                 f"{s['filter_interventions']:>9.2f}"
             )
@@ -226,7 +231,7 @@ def plot_summary(summary: dict, episodes: list[dict], out_dir: Path) -> Path:
     for r, sc in enumerate(scen):
         names = list(summary[sc])
         x = np.arange(len(names))
-        labels = [Path(n).name for n in names]
+        labels = [label(n) for n in names]
         rate = [summary[sc][n]["success_rate"] for n in names]
         lo = [summary[sc][n]["success_rate"] - summary[sc][n]["success_ci"][0] for n in names]
         hi = [summary[sc][n]["success_ci"][1] - summary[sc][n]["success_rate"] for n in names]
@@ -378,14 +383,16 @@ def main(argv=None) -> dict:
 
     def finish(rec: dict) -> None:
         if "frames" in rec:
-            frames[f"{rec['scenario']}__{Path(rec['predictor']).name}"] = rec.pop("frames")
+            frames[f"{rec['scenario']}__{label(rec['predictor']).replace('/', '_')}"] = rec.pop(
+                "frames"
+            )
         rec["config_key"] = key
         records.append(rec)
         if cache is not None:
             cache.parent.mkdir(parents=True, exist_ok=True)
             with cache.open("a") as f:
                 f.write(json.dumps(rec) + "\n")
-        bar.set_postfix_str(f"{Path(rec['predictor']).name} ep{rec['episode']} ok={rec['success']}")
+        bar.set_postfix_str(f"{label(rec['predictor'])} ep{rec['episode']} ok={rec['success']}")
         bar.update(1)
 
     if args.workers == 1:

@@ -138,7 +138,11 @@ class WorldModelPredictor(BasePredictor):
         self.mode = mode
         self.n_samples = n_samples
         self.seed = seed
-        base = "model" if isinstance(checkpoint, Predictor) else Path(str(checkpoint)).name
+        base = (
+            "model"
+            if isinstance(checkpoint, Predictor)
+            else "/".join(Path(str(checkpoint)).parts[-2:])
+        )
         self.name = f"{base}-{mode}"
         self.predicts_taxels = bool(self.model.predicts_taxels)
         if mode == "fast" and not self.model.predicts_object_pose:
