@@ -23,6 +23,7 @@ every env step (world models keep the last c observations as context).
 
 from __future__ import annotations
 
+import sys
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -57,11 +58,12 @@ def integrate_ee(
 
 
 def _env_workspace(env) -> tuple | None:
-    try:
-        from envs.tactile_push import EE_WORKSPACE
-    except ImportError:
+    """The fingertip box the env clips its target to (``EE_WORKSPACE`` of the env's module),
+    read from the env object so that this module never imports ``envs`` itself."""
+    if env is None:
         return None
-    return EE_WORKSPACE if env is not None else None
+    module = sys.modules.get(type(env.unwrapped).__module__)
+    return getattr(module, "EE_WORKSPACE", None)
 
 
 class BasePredictor:
