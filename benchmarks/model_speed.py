@@ -39,7 +39,16 @@ def time_call(fn, min_time: float, max_reps: int) -> float:
     return statistics.median(times)
 
 
-def bench(name: str, preset: str, K: int, h: int, min_time: float, max_reps: int) -> list[dict]:
+def bench(
+    name: str,
+    preset: str,
+    K: int,
+    h: int,
+    min_time: float,
+    max_reps: int,
+    modes: tuple[str, ...] = ("pixel", "latent"),
+    dtypes: tuple[str, ...] = ("fp32", "bf16"),
+) -> list[dict]:
     torch.manual_seed(0)
     m = wm.make_model(name, preset).eval()
     c = m.context
@@ -52,9 +61,9 @@ def bench(name: str, preset: str, K: int, h: int, min_time: float, max_reps: int
     fut = torch.rand(K, h, 7, generator=g)
     rows = []
     for mode, decode in (("pixel", True), ("latent", False)):
-        if not m.predicts_images and mode == "latent":
-            continue  # ACTP has no pixels: both modes are the same computation
-        for dtype in ("fp32", "bf16"):
+        if mode not in modes or (not m.predicts_images and mode == "latent"):
+            continue  # (ACTP has no pixels: both modes are the same computation)
+        for dtype in dtypes:
 
             def call(decode=decode, dtype=dtype):
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=dtype == "bf16"):
@@ -92,6 +101,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     p.add_argument("--min-time", type=float, default=1.0, help="seconds of timed calls")
     p.add_argument("--max-reps", type=int, default=7)
+    p.add_argument("--modes", nargs="+", default=["pixel", "latent"], choices=["pixel", "latent"])
+    p.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     p.add_argument("--json", type=Path)
     a = p.parse_args(argv)
     if a.threads:
@@ -102,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     rows = []
     for name in a.models:
-        rows += bench(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps)
+        rows += bench(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps, a.modes, a.dtypes)
     print("\n| model | mode | dtype | ms / call | frames / s |")
     print("|---|---|---|---:|---:|")
     for r in rows:

@@ -85,7 +85,7 @@ def test_overfits_one_small_batch(name):
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(m.loss(b)[0]) < 0.75 * first
+    assert float(m.loss(b)[0].detach()) < 0.75 * first
 
 
 @pytest.mark.parametrize("name", ["svg", "svg_te", "svtg", "spots", "spots_sop", "actp"])
