@@ -14,6 +14,10 @@ sampled perturbations are held for ``r`` consecutive steps (Visual Foresight hol
 few steps), which lowers the effective dimension of the search without coarsening the mean.
 Randomness comes from a private ``torch.Generator`` seeded by ``config.seed`` (and re-seeded by
 ``reset(seed)``), so a planner is deterministic given its seed and its inputs.
+
+``plan(rollout, cost, prior=...)`` accepts prior sequences ``(P, H, A)`` (for example a scripted
+policy's plan): they replace P random samples of the first iteration (same budget), so the
+planner never returns a sequence that scores worse than the best prior (prior-policy seeding).
 """
 
 from __future__ import annotations
@@ -193,6 +197,7 @@ class _SamplingPlanner:
     def __init__(self, config: CEMConfig | MPPIConfig) -> None:
         self.config = config
         self._gen = torch.Generator()
+        self._prior: torch.Tensor | None = None
         self.reset()
 
     # ---- state ---------------------------------------------------------------------------------
@@ -221,14 +226,55 @@ class _SamplingPlanner:
     def _knots(self) -> int:
         return math.ceil(self.config.horizon / self.config.action_repeat)
 
-    def plan(self, rollout: RolloutFn, cost: CostFn, shift: bool = True) -> PlanResult:
+    def plan(
+        self,
+        rollout: RolloutFn,
+        cost: CostFn,
+        shift: bool = True,
+        prior: torch.Tensor | None = None,
+    ) -> PlanResult:
         """Optimise the plan; when shift is True the stored mean is shifted afterwards so the
-        next call starts from the remainder of this plan."""
-        result = self._plan(rollout, cost)
+        next call starts from the remainder of this plan.
+
+        prior: optional (P, H, A) or (H, A) sequences (clipped to the box) evaluated in the
+        first iteration in place of P random samples; the result is at least as good as the
+        best of them (by the cost) and, being scored with the rest, they pull the CEM elites
+        / MPPI weights toward themselves when they are good."""
+        self._prior = self._check_prior(prior)
+        try:
+            result = self._plan(rollout, cost)
+        finally:
+            self._prior = None
         self.mean = result.mean.clone()
         if shift:
             self.shift()
         return result
+
+    def _check_prior(self, prior) -> torch.Tensor | None:
+        if prior is None:
+            return None
+        c = self.config
+        p = torch.as_tensor(prior, dtype=torch.float32)
+        if p.dim() == 2:
+            p = p[None]
+        if p.dim() != 3 or tuple(p.shape[1:]) != (c.horizon, c.action_dim):
+            raise ValueError(
+                f"prior must be (P, {c.horizon}, {c.action_dim}) or ({c.horizon}, "
+                f"{c.action_dim}), got shape {tuple(p.shape)}"
+            )
+        room = c.population - int(getattr(c, "keep_mean", False))
+        if not 1 <= p.shape[0] <= room:
+            raise ValueError(f"prior must hold 1 to {room} sequences, got {p.shape[0]}")
+        if not bool(torch.isfinite(p).all()):
+            raise ValueError("prior must be finite")
+        return p.clamp(c.action_low, c.action_high)
+
+    def _insert_prior(self, cand: torch.Tensor, first: bool) -> torch.Tensor:
+        """Put the prior sequences after the kept mean (first iteration only)."""
+        if first and self._prior is not None:
+            i = int(getattr(self.config, "keep_mean", False))
+            cand[i : i + self._prior.shape[0]] = self._prior
+        return cand
 
     def _evaluate(self, rollout: RolloutFn, cost: CostFn, cand: torch.Tensor):
         preds = rollout(cand)
@@ -275,10 +321,11 @@ class CEMPlanner(_SamplingPlanner):
         best_cost, best_seq, best_pred = float("inf"), mean.clone(), None
         history: list[float] = []
         n_eval = 0
-        for _ in range(c.iterations):
+        for it in range(c.iterations):
             cand = self._sample(mean, std, c.population)
             if c.keep_mean:
                 cand[0] = mean
+            cand = self._insert_prior(cand, it == 0)
             preds, costs = self._evaluate(rollout, cost, cand)
             n_eval += cand.shape[0]
             order = torch.argsort(costs)
@@ -310,12 +357,13 @@ class MPPIPlanner(_SamplingPlanner):
         best_cost, best_seq, best_pred = float("inf"), mean.clone(), None
         history: list[float] = []
         n_eval = 0
-        for _ in range(c.iterations):
+        for it in range(c.iterations):
             eps = torch.randn(c.population, self._knots(), c.action_dim, generator=self._gen)
             eps = self._held(eps @ c._chol.T)
             cand = (mean + eps).clamp(c.action_low, c.action_high)
             if c.keep_mean:
                 cand[0] = mean
+            cand = self._insert_prior(cand, it == 0)
             preds, costs = self._evaluate(rollout, cost, cand)
             n_eval += cand.shape[0]
             finite = torch.isfinite(costs)
@@ -347,6 +395,7 @@ class RandomShootingPlanner(_SamplingPlanner):
         c = self.config
         u = torch.rand(c.population, self._knots(), c.action_dim, generator=self._gen)
         cand = self._held(c.action_low + (c.action_high - c.action_low) * u)
+        cand = self._insert_prior(cand, True)
         preds, costs = self._evaluate(rollout, cost, cand)
         i = int(torch.argmin(costs))
         best = take_candidate(preds, i)

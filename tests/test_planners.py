@@ -153,3 +153,45 @@ def test_random_shooting_is_worse_than_cem_at_equal_budget():
     a, b = cem.plan(rollout, cost), rs.plan(rollout, cost)
     assert a.n_evaluated == b.n_evaluated == 400
     assert a.cost < b.cost
+
+
+@pytest.mark.parametrize("name", [*PLANNERS, "random_shooting"])
+def test_prior_is_a_first_iteration_candidate_and_never_beaten(name):
+    ref = PLANNERS["cem"](seed=0).plan(rollout, cost)  # a good sequence to act as the prior
+    seen = []
+
+    def spy(cand):
+        seen.append(cand.clone())
+        return rollout(cand)
+
+    if name == "random_shooting":
+        p = make_planner("random_shooting", horizon=6, population=20)
+    else:
+        p = PLANNERS[name](seed=1)
+    res = p.plan(spy, cost, prior=ref.actions)
+    i = int(getattr(p.config, "keep_mean", False))
+    assert torch.equal(seen[0][i], ref.actions.clamp(-1, 1))
+    assert all(c.shape[0] == p.config.population for c in seen)  # same budget
+    assert res.cost <= float(cost(rollout(ref.actions[None]), ref.actions[None])) + 1e-6
+    # Without the prior, random shooting with 20 candidates does far worse than the prior.
+    if name == "random_shooting":
+        plain = make_planner("random_shooting", horizon=6, population=20).plan(rollout, cost)
+        assert plain.cost > res.cost
+    # Later iterations and later calls get no prior.
+    if len(seen) > 1:
+        assert not any(torch.equal(c[i], ref.actions) for c in seen[1:])
+    seen.clear()
+    p.plan(spy, cost)
+    assert not torch.equal(seen[0][i], ref.actions)
+
+
+def test_prior_validation():
+    p = PLANNERS["cem"]()
+    with pytest.raises(ValueError, match=r"prior must be \(P, 6, 2\) or \(6, 2\), got shape"):
+        p.plan(rollout, cost, prior=torch.zeros(5, 2))
+    with pytest.raises(ValueError, match="prior must hold 1 to 199 sequences, got 200"):
+        p.plan(rollout, cost, prior=torch.zeros(200, 6, 2))
+    with pytest.raises(ValueError, match="prior must be finite"):
+        p.plan(rollout, cost, prior=torch.full((6, 2), float("nan")))
+    # A refused prior leaves the planner usable without one.
+    assert p.plan(rollout, cost).actions.shape == (6, 2)
