@@ -87,6 +87,7 @@ def planner_kwargs(args, model: bool) -> dict:
 
 def make_controller(spec: str, args, seed: int):
     """A controller for a --predictor value."""
+    from controller.costs import CostConfig
     from controller.mpc import HeuristicController, MPCConfig, MPCController, RandomController
     from controller.predictors import OraclePredictor, WorldModelPredictor
     from controller.safety import SafetyConfig
@@ -95,6 +96,7 @@ def make_controller(spec: str, args, seed: int):
     safety = SafetyConfig(
         workspace_low=(EE_WORKSPACE[0][0], EE_WORKSPACE[1][0]),
         workspace_high=(EE_WORKSPACE[0][1], EE_WORKSPACE[1][1]),
+        mu_limit=CostConfig().mu_limit,  # the slip limit calibrated to the taxels (costs.py)
     )
     if spec == "heuristic":
         return HeuristicController()
@@ -103,13 +105,28 @@ def make_controller(spec: str, args, seed: int):
     if spec in ("oracle", "oracle-rs"):
         planner = "random_shooting" if spec == "oracle-rs" else args.planner
         a = argparse.Namespace(**{**vars(args), "planner": planner})
-        cfg = MPCConfig(planner=planner, planner_kwargs=planner_kwargs(a, False), safety=safety)
+        # Random shooting stays the pure "same budget, no optimiser, no prior" baseline.
+        prior = None if spec == "oracle-rs" else _prior(args)
+        cfg = MPCConfig(
+            planner=planner, planner_kwargs=planner_kwargs(a, False), safety=safety, prior=prior
+        )
         ctrl = MPCController(OraclePredictor(), cfg, seed=seed)
         ctrl.name = spec
         return ctrl
     pred = WorldModelPredictor(spec, mode=args.mode, n_samples=args.samples, seed=seed)
-    cfg = MPCConfig(planner=args.planner, planner_kwargs=planner_kwargs(args, True), safety=safety)
+    cfg = MPCConfig(
+        planner=args.planner,
+        planner_kwargs=planner_kwargs(args, True),
+        safety=safety,
+        prior=_prior(args),
+    )
     return MPCController(pred, cfg, seed=seed)
+
+
+def _prior(args) -> str | None:
+    # Old argument dicts (resumed runs) have no "prior": they planned without one.
+    p = getattr(args, "prior", "none")
+    return None if p == "none" else p
 
 
 def check_predictor(spec: str) -> str:
@@ -308,6 +325,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--horizon", type=int, default=5)
     ap.add_argument("--population", type=int, default=None, help="default 24 oracle, 64 models")
     ap.add_argument("--iterations", type=int, default=2)
+    ap.add_argument(
+        "--prior",
+        choices=("heuristic", "none"),
+        default="heuristic",
+        help="MPC prior policy: seed the planner with the heuristic's action (default) or none",
+    )
     ap.add_argument("--mode", choices=("exact", "fast"), default="exact", help="checkpoints")
     ap.add_argument("--samples", type=int, default=1, help="latent samples per candidate")
     ap.add_argument("--json", type=Path)
@@ -349,6 +372,7 @@ def main(argv=None) -> dict:
             "mode",
             "samples",
             "quick",
+            "prior",
         )
     }
     key = hashlib.sha1(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]

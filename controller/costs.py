@@ -43,10 +43,21 @@ class CostConfig:
       then steers, including the sideways moves that turn the object) and once the object is
       within pos_scale of its goal.
     Slip, from predicted taxels, on taxels in contact (normal > contact_threshold), summed over
-      the horizon: slip_weight * relu(|shear| / normal - mu_limit); contact_weight *
+      the horizon: slip_weight * sum_taxels relu(|shear| - mu_limit * normal) / max(sum_taxels
+      normal, min_normal) (the normal-weighted mean excess of |shear| / normal over mu_limit,
+      so lightly loaded fringe taxels barely count); contact_weight *
       relu(min_normal - sum normal) / min_normal while pushing (the fingertip is in contact now);
       force_weight * relu(normal - max_normal) (per taxel, N).
+    mu_limit is calibrated to the env's dome-pad taxels, not a friction coefficient: in scripted
+      pushes (4 benchmark tasks, 30 steps) the contact's |shear| / normal had median 1.1 and 90th
+      percentile 1.3 in steps without env-reported slip, median 1.85 in steps with slip.
     smooth_weight * sum_t |u_t - u_{t-1}|^2 (u_{-1} = the previous executed action).
+    prior_weight * |u_0 - u_prior|^2: deviation of the first action from a prior policy's action
+      at the current state (``set_state(prior_action=...)``; off when none is set). The prior
+      (the scripted push heuristic in MPCController) knows what a short horizon cannot see
+      (go around the object, keep pushing through the tolerance), so it acts as a cheap
+      cost-to-go surrogate; the model overrides it where it predicts a clear gain. Only the
+      first action: the prior's action is known at the current state only.
     confidence_weight * mean_t (1 - pose confidence): futures whose markers fade out (object
       leaves the view, blurred predictions) are distrusted.
     """
@@ -60,12 +71,13 @@ class CostConfig:
     standoff: float = 0.15
     pull: float = 0.3
     cone_deg: float = 30.0
-    slip_weight: float = 2.0
+    slip_weight: float = 0.5
     contact_weight: float = 0.5
     force_weight: float = 1.0
     smooth_weight: float = 0.02
+    prior_weight: float = 0.25
     confidence_weight: float = 1.0
-    mu_limit: float = 0.6
+    mu_limit: float = 1.5
     contact_threshold: float = 0.05
     min_normal: float = 0.2
     max_normal: float = 8.0
@@ -101,8 +113,13 @@ def slip_terms(tactile: torch.Tensor, cfg: CostConfig, pushing: bool) -> dict[st
     normal = t[..., 0]
     shear = t[..., 1:].norm(dim=-1)
     on = normal > cfg.contact_threshold
-    ratio = torch.where(on, shear / normal.clamp_min(1e-6), torch.zeros_like(shear))
-    slip = torch.relu(ratio - cfg.mu_limit).sum((1, 2))
+    # Tangential force outside the friction cone, as a fraction of the contact's normal force
+    # (= the normal-weighted mean of relu(ratio - mu_limit) over contacting taxels). Summing
+    # the per-taxel ratio instead lets fringe taxels (normal just above the threshold, any
+    # shear) dominate: every push then looked like slip (tens of cost units, the MPC stalled).
+    excess = torch.where(on, torch.relu(shear - cfg.mu_limit * normal), torch.zeros_like(shear))
+    load = torch.where(on, normal, torch.zeros_like(normal)).sum(-1)
+    slip = (excess.sum(-1) / load.clamp_min(max(cfg.min_normal, 1e-6))).sum(1)
     total = normal.clamp_min(0).sum(-1)  # (K, H)
     if pushing and cfg.min_normal > 0:
         loss = (torch.relu(cfg.min_normal - total) / cfg.min_normal).sum(1)
@@ -124,6 +141,7 @@ class GoalCost:
         self.object_pose = torch.zeros(3)
         self.prev_action = torch.zeros(2)
         self.in_contact = False
+        self.prior_action: torch.Tensor | None = None
 
     def set_state(
         self,
@@ -131,9 +149,11 @@ class GoalCost:
         object_pose=None,
         prev_action=None,
         in_contact: bool = False,
+        prior_action=None,
     ) -> None:
         """goal (3,) x, y, yaw; object_pose (3,) current (for the approach term's "near goal"
-        test; None = use the predictions); prev_action (2,); in_contact: fingertip touching now."""
+        test; None = use the predictions); prev_action (2,); in_contact: fingertip touching now;
+        prior_action (2,): a prior policy's action now (None = no prior term)."""
         self.goal = torch.as_tensor(goal, dtype=torch.float32).reshape(3)
         self.object_pose = (
             None
@@ -146,6 +166,11 @@ class GoalCost:
             else torch.as_tensor(prev_action, dtype=torch.float32).reshape(2)
         )
         self.in_contact = bool(in_contact)
+        self.prior_action = (
+            None
+            if prior_action is None
+            else torch.as_tensor(prior_action, dtype=torch.float32).reshape(2)
+        )
 
     def object_poses(self, preds: dict) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(K, H, 3) predicted object poses and (K, H) confidence (None when given directly)."""
@@ -204,6 +229,10 @@ class GoalCost:
             out["slip"] = out["contact_loss"] = out["force"] = torch.zeros(k)
         du = torch.diff(torch.cat([self.prev_action.expand(k, 1, 2), cand], 1), dim=1)
         out["smooth"] = c.smooth_weight * (du**2).sum((1, 2))
+        if self.prior_action is not None:
+            out["prior"] = c.prior_weight * ((cand[:, 0] - self.prior_action) ** 2).sum(-1)
+        else:
+            out["prior"] = torch.zeros(k)
         if conf is not None:
             out["confidence"] = c.confidence_weight * (
                 1 - torch.as_tensor(conf, dtype=torch.float32)

@@ -10,6 +10,13 @@ QP safety filter:
 3. the first action of the best plan passes the QP filter, the slip constraints linearised by
    finite differences through the predictor's taxel prediction (5 extra candidates);
 4. the planner's mean is shifted one step (warm start of the next call).
+
+With ``MPCConfig.prior="heuristic"`` (the default) the scripted push heuristic also runs on the
+observation each step: its action, held over the horizon, is a candidate of the first planner
+iteration (next to the shifted previous plan), and the cost's ``prior`` term penalises the first
+action's deviation from it. So the plan scores no worse than the heuristic's under the
+predictor, and the short horizon inherits the heuristic's long-range behaviour where the
+predictor sees no clear gain in deviating (prior-policy seeding of sampling MPC).
 """
 
 from __future__ import annotations
@@ -35,7 +42,10 @@ class MPCConfig:
     (horizon, population, ...); cost, safety, pose: the configs of those parts.
     use_filter: pass the first action through the QP filter. fd_eps: finite-difference step
     (action units) of the taxel Jacobian. min_pose_confidence: below this, the image pose
-    estimate of the current state is ignored and the last confident one kept."""
+    estimate of the current state is ignored and the last confident one kept.
+    prior: "heuristic" (seed the planner with the scripted push heuristic's action and add the
+    cost's prior term) or None (plan from the shifted previous plan only); prior_config: the
+    heuristic's HeuristicConfig (None = defaults)."""
 
     planner: str = "cem"
     planner_kwargs: dict = field(
@@ -47,8 +57,12 @@ class MPCConfig:
     use_filter: bool = True
     fd_eps: float = 0.1
     min_pose_confidence: float = 0.3
+    prior: str | None = "heuristic"
+    prior_config: HeuristicConfig | None = None
 
     def __post_init__(self) -> None:
+        if self.prior not in (None, "heuristic"):
+            raise ValueError(f"prior must be 'heuristic' or None, got {self.prior!r}")
         if self.planner not in ("cem", "mppi", "random_shooting"):
             raise ValueError(
                 f"planner must be 'cem', 'mppi' or 'random_shooting', got {self.planner!r}"
@@ -107,10 +121,13 @@ class MPCController(Controller):
         self.safety = SafetyFilter(c.safety) if c.use_filter else None
         self.cost: GoalCost | None = None
         self.prev_action = np.zeros(2)
+        self.prior = HeuristicController(c.prior_config, c.pose) if c.prior == "heuristic" else None
 
     def reset(self, env, obs: dict, info: dict) -> None:
         c = self.config
         self.planner.reset()
+        if self.prior is not None:
+            self.prior.reset(env, obs, info)
         self.predictor.reset(env, obs, info)
         est = _estimator_for(env, c.pose)
         self.cost = GoalCost(c.cost, est)
@@ -125,8 +142,13 @@ class MPCController(Controller):
         t0 = time.perf_counter()
         obj = self.tracker.update(obs)
         in_contact = float(np.asarray(obs["tactile"])[..., 0].sum()) > c.safety.contact_threshold
-        self.cost.set_state(obs["desired_goal"], obj, self.prev_action, in_contact)
-        plan = self.planner.plan(self.predictor.rollout, self.cost)
+        u_prior = prior_seq = None
+        if self.prior is not None:
+            u_prior, _ = self.prior.act(obs, info)
+            h = self.planner.config.horizon
+            prior_seq = torch.as_tensor(u_prior, dtype=torch.float32).expand(h, 2)
+        self.cost.set_state(obs["desired_goal"], obj, self.prev_action, in_contact, u_prior)
+        plan = self.planner.plan(self.predictor.rollout, self.cost, prior=prior_seq)
         t_plan = time.perf_counter()
         u_plan = plan.actions[0].double().numpy()
         taxels = jac = None
@@ -170,6 +192,7 @@ class MPCController(Controller):
             "pose_estimate": obj.tolist(),
             "pose_confidence": self.tracker.confidence,
             "predicted": pred_first,
+            "u_prior": None if u_prior is None else np.asarray(u_prior).tolist(),
         }
         return u, log
 

@@ -75,11 +75,17 @@ def _tac(normal, shear, k=1):
 
 
 def test_slip_terms_directions():
-    cfg = CostConfig()
+    cfg = CostConfig(mu_limit=0.6)
     low = slip_terms(_tac(1.0, 0.3), cfg, pushing=True)
     high = slip_terms(_tac(1.0, 0.9), cfg, pushing=True)
     assert float(low["slip"]) == 0.0
-    assert float(high["slip"]) == pytest.approx(4 * 3 * (0.9 - 0.6), rel=1e-5)
+    # Normal-weighted mean excess ratio per step, summed over the 3 steps.
+    assert float(high["slip"]) == pytest.approx(3 * (0.9 - 0.6), rel=1e-5)
+    # A lightly loaded fringe taxel with a huge ratio barely counts next to a loaded contact.
+    fringe = _tac(2.0, 0.0)
+    fringe[..., 0, 0, 0], fringe[..., 0, 0, 1] = 0.06, 0.5  # ratio 8.3 on 0.06 N
+    ref = 3 * (0.5 - 0.6 * 0.06) / (4 * 2.0 + 0.06)
+    assert float(slip_terms(fringe, cfg, True)["slip"]) == pytest.approx(ref, rel=1e-5)
     # Shear on taxels out of contact does not count.
     assert float(slip_terms(_tac(0.01, 0.9), cfg, pushing=True)["slip"]) == 0.0
     lost = slip_terms(_tac(0.0, 0.0), cfg, pushing=True)
@@ -93,7 +99,7 @@ def test_slip_terms_directions():
 def test_slip_and_smoothness_enter_the_cost():
     c = _cost()
     c.set_state(GOAL, object_pose=torch.zeros(3), prev_action=[0.5, 0.0], in_contact=True)
-    tac = torch.cat([_tac(1.0, 0.2), _tac(1.0, 1.0)])
+    tac = torch.cat([_tac(1.0, 0.2), _tac(1.0, 2.0)])  # ratio 2.0 > the default mu_limit 1.5
     preds = _preds([(0.1, 0.05, 0.3)] * 2, tactile=tac)
     smooth = torch.tensor([[0.5, 0.0]]).repeat(3, 1)
     cost = c(preds, torch.stack([smooth, smooth]))
@@ -114,3 +120,18 @@ def test_needs_pose_or_image_and_validates():
         c({"image": torch.zeros(1, 3, 64, 64, 3)}, torch.zeros(1, 3, 2))
     with pytest.raises(ValueError, match="slip_weight must be a finite number >= 0, got -1"):
         CostConfig(slip_weight=-1)
+
+
+def test_prior_term_penalises_first_action_deviation_only():
+    c = _cost(prior_weight=0.5)
+    preds = _preds([(0, 0, 0)] * 3)
+    cand = torch.zeros(3, 3, 2)
+    cand[1, 0] = torch.tensor([0.2, -0.6])  # first action equals the prior
+    cand[2, 1:] = 1.0  # later steps off the prior: not penalised by this term
+    assert float(c.terms(preds, cand)["prior"].abs().max()) == 0.0  # no prior set: off
+    c.set_state(GOAL, object_pose=torch.zeros(3), prior_action=[0.2, -0.6])
+    t = c.terms(preds, cand)["prior"]
+    ref = 0.5 * (0.2**2 + 0.6**2)
+    assert float(t[0]) == pytest.approx(ref, rel=1e-5)
+    assert float(t[1]) == pytest.approx(0.0, abs=1e-7)
+    assert float(t[2]) == pytest.approx(ref, rel=1e-5)

@@ -65,7 +65,11 @@ def test_oracle_mpc_reaches_goal_and_random_shooting_does_worse(env, task):
     )
     rs = MPCController(
         OraclePredictor(),
-        MPCConfig(planner="random_shooting", planner_kwargs=dict(horizon=5, population=budget)),
+        MPCConfig(
+            planner="random_shooting",
+            planner_kwargs=dict(horizon=5, population=budget),
+            prior=None,  # the pure "no optimiser, no prior" baseline
+        ),
     )
     a = run_episode(env, cem, seed=3, options=task, max_steps=20)
     b = run_episode(env, rs, seed=3, options=task, max_steps=20)
@@ -77,7 +81,8 @@ def test_oracle_mpc_reaches_goal_and_random_shooting_does_worse(env, task):
     st = a.steps[0]
     for key in ("u_plan", "u", "filter_status", "plan_ms", "cost_terms", "obs", "object_pose"):
         assert key in st
-    assert {"goal_final", "approach", "slip", "smooth"} <= set(st["cost_terms"])
+    assert {"goal_final", "approach", "slip", "smooth", "prior"} <= set(st["cost_terms"])
+    assert len(st["u_prior"]) == 2 and b.steps[0]["u_prior"] is None
     assert any("tactile_pred_mae" in s for s in a.steps)
     # Oracle predictions of the next step match what the env then did (same simulator).
     errs = [s["pose_pred_err_m"] for s in a.steps if "pose_pred_err_m" in s]
@@ -100,3 +105,10 @@ def test_integrate_ee_matches_env_commands():
     np.testing.assert_allclose(
         xy[0].numpy(), [[0.215, 0.0], [0.22, 0.0], [0.22, -0.005]], atol=1e-6
     )
+
+
+def test_mpc_prior_validation():
+    with pytest.raises(ValueError, match="prior must be 'heuristic' or None, got 'expert'"):
+        MPCConfig(prior="expert")
+    assert MPCController(OraclePredictor(), MPCConfig(prior=None)).prior is None
+    assert isinstance(MPCController(OraclePredictor()).prior, HeuristicController)
