@@ -328,8 +328,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument(
         "--prior",
         choices=("heuristic", "none"),
-        default="heuristic",
-        help="MPC prior policy: seed the planner with the heuristic's action (default) or none",
+        default="none",
+        help="MPC prior policy: seed the planner with the heuristic's action, or none (default)",
     )
     ap.add_argument("--mode", choices=("exact", "fast"), default="exact", help="checkpoints")
     ap.add_argument("--samples", type=int, default=1, help="latent samples per candidate")

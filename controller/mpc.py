@@ -11,12 +11,11 @@ QP safety filter:
    finite differences through the predictor's taxel prediction (5 extra candidates);
 4. the planner's mean is shifted one step (warm start of the next call).
 
-With ``MPCConfig.prior="heuristic"`` (the default) the scripted push heuristic also runs on the
-observation each step: its action, held over the horizon, is a candidate of the first planner
-iteration (next to the shifted previous plan), and the cost's ``prior`` term penalises the first
-action's deviation from it. So the plan scores no worse than the heuristic's under the
-predictor, and the short horizon inherits the heuristic's long-range behaviour where the
-predictor sees no clear gain in deviating (prior-policy seeding of sampling MPC).
+With ``MPCConfig.prior="heuristic"`` (off by default: no measured gain, see
+docs/controller.md) the scripted push heuristic also runs on the observation each step: its
+action, held over the horizon, is a candidate of the first planner iteration (next to the
+shifted previous plan), and the cost's ``prior`` term penalises the first action's deviation
+from it (prior-policy seeding of sampling MPC).
 """
 
 from __future__ import annotations
@@ -57,7 +56,7 @@ class MPCConfig:
     use_filter: bool = True
     fd_eps: float = 0.1
     min_pose_confidence: float = 0.3
-    prior: str | None = "heuristic"
+    prior: str | None = None
     prior_config: HeuristicConfig | None = None
 
     def __post_init__(self) -> None:

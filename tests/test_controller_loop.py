@@ -60,7 +60,9 @@ def test_oracle_mpc_reaches_goal_and_random_shooting_does_worse(env, task):
     cem = MPCController(
         OraclePredictor(),
         MPCConfig(
-            planner="cem", planner_kwargs=dict(horizon=5, population=16, iterations=2, elites=3)
+            planner="cem",
+            planner_kwargs=dict(horizon=5, population=16, iterations=2, elites=3),
+            prior="heuristic",
         ),
     )
     rs = MPCController(
@@ -110,5 +112,6 @@ def test_integrate_ee_matches_env_commands():
 def test_mpc_prior_validation():
     with pytest.raises(ValueError, match="prior must be 'heuristic' or None, got 'expert'"):
         MPCConfig(prior="expert")
-    assert MPCController(OraclePredictor(), MPCConfig(prior=None)).prior is None
-    assert isinstance(MPCController(OraclePredictor()).prior, HeuristicController)
+    assert MPCController(OraclePredictor()).prior is None  # off by default
+    ctrl = MPCController(OraclePredictor(), MPCConfig(prior="heuristic"))
+    assert isinstance(ctrl.prior, HeuristicController)
