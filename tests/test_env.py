@@ -375,3 +375,16 @@ def test_renderer_reused_across_household_models(hh_env):
     assert fresh.model.nbody == 12 + len(info["objects"])  # world, 11 robot bodies, objects
     np.testing.assert_array_equal(obs["image"], obs2["image"])
     fresh.close()
+
+
+def test_mp4_video_round_trip(tmp_path):
+    pytest.importorskip("imageio_ffmpeg")  # the `video` extra (installed by `make test`)
+    import imageio.v3 as iio
+
+    frames = [np.full((64, 64, 3), 20 * i, np.uint8) for i in range(8)]
+    path = write_video(frames, tmp_path / "ep.mp4", fps=10)
+    back = iio.imread(path)
+    assert back.shape == (8, 64, 64, 3)
+    # lossy codec: flat grey frames come back within a few levels
+    np.testing.assert_allclose(back.reshape(8, -1).mean(1), [20 * i for i in range(8)], atol=3)
+    assert not list(tmp_path.glob(".*tmp*"))
