@@ -1,0 +1,109 @@
+"""Accuracy of a checkpoint's object-pose readout over the horizon, latent vs pixel rollout.
+
+    python benchmarks/readout_accuracy.py runs/spots/best data/visually_identical/test_unseen
+        [--stride 8] [--seed 0] [--json out.json]
+
+For every window (context c, horizon h) of the trials, the model rolls out with its learned
+prior twice: in latent mode (``decode=False``, the planner's fast path) and in pixel mode
+(decoding each frame and encoding it again), and its pose readout is compared with the
+simulator's true pose of the target object (the files' ``object_pose`` ground truth, used here
+for evaluation only). The reference row "object stands still" repeats the last context pose.
+Prints position error (cm) and yaw error (deg) per horizon step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+
+def _yaw_err(a, b):
+    return (a - b).add(math.pi).remainder(2 * math.pi).sub(math.pi).abs()
+
+
+def main(argv=None) -> dict:
+    import torch
+    from torch.utils.data import DataLoader
+    from tqdm import tqdm
+
+    from worldmodel import checkpoint
+    from worldmodel.data import PushDataset
+
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("checkpoint", type=Path)
+    ap.add_argument("data", nargs="+", type=Path, help="HDF5 files or directories")
+    ap.add_argument("--stride", type=int, default=8, help="window stride")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the prior's samples")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args(argv)
+    if a.stride < 1 or a.batch_size < 1:
+        ap.error(f"--stride and --batch-size must be >= 1, got {a.stride}, {a.batch_size}")
+    torch.set_num_threads(a.threads)
+    model, norm, _ = checkpoint.load(a.checkpoint)
+    if not model.predicts_object_pose:
+        ap.error(f"{a.checkpoint} has no trained object-pose readout (predicts_object_pose)")
+    c, h = model.context, model.horizon
+    ds = PushDataset(
+        [str(p) for p in a.data], context=c, horizon=h, stride=a.stride, split="all",
+        normalizer=norm, ground_truth=True,
+    )  # fmt: skip
+    rows = ("latent", "pixel", "still")
+    pos = {k: torch.zeros(h, dtype=torch.float64) for k in rows}
+    yaw = {k: torch.zeros(h, dtype=torch.float64) for k in rows}
+    n = 0
+    model.eval()
+    for b in tqdm(DataLoader(ds, batch_size=a.batch_size), desc="windows", unit="batch"):
+        true = b["target_pose"][:, c:].double()  # (B, h, 3) x, y, yaw
+        for mode, decode in (("latent", False), ("pixel", True)):
+            g = torch.Generator().manual_seed(a.seed)
+            with torch.inference_mode():
+                p = model.rollout(b, decode=decode, generator=g)["object_pose"].double()
+            pos[mode] += (p[..., :2] - true[..., :2]).norm(dim=-1).sum(0)
+            yaw[mode] += _yaw_err(torch.atan2(p[..., 3], p[..., 2]), true[..., 2]).sum(0)
+        last = b["target_pose"][:, c - 1 : c].double()
+        pos["still"] += (last[..., :2] - true[..., :2]).norm(dim=-1).sum(0)
+        yaw["still"] += _yaw_err(last[..., 2], true[..., 2]).sum(0)
+        n += true.shape[0]
+    result = {
+        k: {
+            "pos_err_cm": [100 * float(v) / n for v in pos[k]],
+            "yaw_err_deg": [math.degrees(float(v) / n) for v in yaw[k]],
+        }
+        for k in rows
+    }
+    names = {
+        "latent": "latent (fast path)",
+        "pixel": "pixel (exact)",
+        "still": "object stands still",
+    }
+    print(f"{a.checkpoint}: {n} windows, readout vs true pose, cm / deg per step")
+    print("| rollout | " + " | ".join(f"step {i + 1}" for i in range(h)) + " |")
+    print("|---" * (h + 1) + "|")
+    for k in rows:
+        cells = [
+            f"{p:.2f} / {y:.1f}"
+            for p, y in zip(result[k]["pos_err_cm"], result[k]["yaw_err_deg"], strict=True)
+        ]
+        print(f"| {names[k]} | " + " | ".join(cells) + " |")
+    out = {"checkpoint": str(a.checkpoint), "windows": n, "seed": a.seed, "rows": result}
+    if a.json:
+        a.json.parent.mkdir(parents=True, exist_ok=True)
+        tmp = a.json.with_name(a.json.name + ".tmp")
+        tmp.write_text(json.dumps(out, indent=1))
+        tmp.replace(a.json)
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,51 @@
+"""benchmarks/readout_accuracy.py on a synthetic dataset and an untrained small SPOTS: the
+"object stands still" row equals an independent computation, and both rollout rows exist."""
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import readout_accuracy as ra  # noqa: E402
+
+import worldmodel as wm  # noqa: E402
+from worldmodel.checkpoint import save  # noqa: E402
+from worldmodel.data import EpisodeReader, Normalizer  # noqa: E402
+from worldmodel.models.synthetic import write_synthetic_h5  # noqa: E402
+
+
+def test_rows_and_reference(tmp_path):
+    data = tmp_path / "syn.h5"
+    write_synthetic_h5(data, n_trials=3, length=8)
+    torch.manual_seed(0)
+    model = wm.make_model("spots", preset="small")
+    norm = Normalizer([1.0, 0.5, 0.5], [-1, -1, -1, -1, -1, -1, -1], [1, 1, 1, 1, 1, 1, 1])
+    ck = tmp_path / "ck"
+    save(ck, model, norm)
+    with pytest.raises(SystemExit):  # no trained readout yet: a clear argument error
+        ra.main([str(ck), str(data)])
+    model.pose_readout_trained.fill_(True)
+    save(ck, model, norm)
+    out = ra.main([str(ck), str(data), "--stride", "1", "--json", str(tmp_path / "r.json")])
+    c, h = model.context, model.horizon
+    # independent reference: last context pose vs each future pose, over all windows
+    pos, n = np.zeros(h), 0
+    with EpisodeReader(data) as r:
+        for name in r.names:
+            op = r.read(name)["object_pose"][:, 0]
+            for s in range(len(op) - c - h + 1):
+                last, fut = op[s + c - 1], op[s + c : s + c + h]
+                pos += np.linalg.norm(fut[:, :2] - last[:2], axis=1)
+                n += 1
+    assert out["windows"] == n
+    np.testing.assert_allclose(out["rows"]["still"]["pos_err_cm"], 100 * pos / n, rtol=1e-5)
+    for k in ("latent", "pixel"):
+        assert len(out["rows"][k]["pos_err_cm"]) == h
+        assert all(0 <= y <= 180 for y in out["rows"][k]["yaw_err_deg"])
+        assert all(math.isfinite(p) for p in out["rows"][k]["pos_err_cm"])
+    assert (tmp_path / "r.json").exists()
