@@ -19,7 +19,7 @@ setup: $(STAMP)
 
 # The main job: the push-to-goal benchmark with its default settings.
 bench: $(STAMP)
-	$(PY) benchmarks/push_to_goal.py --json results/push_to_goal.json --csv results/push_to_goal.csv --plots results/plots
+	$(PY) benchmarks/push_to_goal.py --json results/push_to_goal.json --csv results/push_to_goal.csv --plots results/plots --gif results/gifs
 
 # The test suite (lint, format check, then pytest without the slow marker).
 test: $(STAMP)
