@@ -18,15 +18,6 @@ TINY = dict(nf=4, g_dim=16, rnn_size=16, z_dim=3, predictor_layers=1, posterior_
             prior_layers=1, actp_hidden=12)  # fmt: skip
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # tiny models: threading costs more than it saves (and the CPU is shared)
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def model(name="spots", **kw):
     torch.manual_seed(0)
     return wm.make_model(name, "small", **{**TINY, **kw})

@@ -28,15 +28,6 @@ N_EP = 4
 CTX = 2
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Small tensors: one intra-op thread is faster, and far faster on a shared, busy CPU.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _episode(rng: np.random.Generator, k: int) -> dict[str, np.ndarray]:
     image = np.full((T_EP, 64, 64, 3), 90, dtype=np.uint8)
     tactile = np.zeros((T_EP, 4, 4, 3), dtype=np.float32) + rng.normal(0, 0.01, (4, 4, 3))

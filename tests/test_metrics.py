@@ -13,15 +13,6 @@ from skimage.metrics import mean_squared_error, peak_signal_noise_ratio, structu
 from worldmodel import metrics as M
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Small tensors: one intra-op thread is faster, and far faster on a shared, busy CPU.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _pair(shape, noise=0.1, seed=0, dtype=torch.float32):
     g = torch.Generator().manual_seed(seed)
     x = torch.rand(shape, generator=g, dtype=torch.float64)

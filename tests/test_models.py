@@ -25,15 +25,6 @@ TINY = dict(
 C, H = 2, 4
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # tiny models: threading costs more than it saves (and the CPU is shared)
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def tiny(name: str, **kw) -> wm.WorldModel:
     over = dict(TINY)
     if name == "actp":

@@ -25,15 +25,6 @@ TINY = dict(nf=4, g_dim=12, rnn_size=12, z_dim=3, predictor_layers=1, posterior_
             prior_layers=1, actp_hidden=10, horizon=3)  # fmt: skip
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # tiny models: threading costs more than it saves (and the CPU is shared)
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def data():
     return SyntheticPushDataset(4, 7, 5, seed=0), SyntheticPushDataset(1, 5, 5, seed=1)
 
