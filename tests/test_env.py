@@ -39,6 +39,9 @@ def test_exports_and_registration():
     assert envs.CONTROL_DT == 0.1 and envs.PHYSICS_DT == 0.002
     assert set(envs.SEEN_PATCHES) | set(envs.UNSEEN_PATCHES) <= set(envs.FRICTION_PATCHES)
     assert not set(envs.SEEN_PATCHES) & set(envs.UNSEEN_PATCHES)
+    # the dataset split: training sees the centre, the edges and no patch; the corners are held out
+    assert set(envs.SEEN_PATCHES) == {"center", "edge_f", "edge_b", "edge_l", "edge_r", "none"}
+    assert set(envs.UNSEEN_PATCHES) == {"corner_fl", "corner_fr", "corner_bl", "corner_br"}
     assert len(envs.HOUSEHOLD_CATALOG) >= 20
     assert not set(envs.SEEN_OBJECTS) & set(envs.UNSEEN_OBJECTS)
     assert set(envs.SEEN_OBJECTS) | set(envs.UNSEEN_OBJECTS) == set(envs.HOUSEHOLD_CATALOG)
