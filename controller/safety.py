@@ -421,16 +421,3 @@ def benchmark(
             f"ms, p95 {stats['p95_ms']:.2f} ms, fallbacks (infeasible) {stats['fallbacks']}"
         )
     return stats
-
-
-if __name__ == "__main__":
-    import argparse
-
-    ap = argparse.ArgumentParser(description="Time the QP safety filter.")
-    ap.add_argument("--n", type=int, default=300)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--backend", choices=["osqp", "cvxpy", "both"], default="both")
-    args = ap.parse_args()
-    logging.basicConfig(level=logging.ERROR)
-    for b in ("osqp", "cvxpy") if args.backend == "both" else (args.backend,):
-        benchmark(args.n, args.seed, b)

@@ -1,0 +1,36 @@
+"""Solve time of the QP safety filter (controller.safety) on push-like problems.
+
+    python benchmarks/qp_speed.py [--n 300] [--seed 0] [--backend osqp|cvxpy|both]
+
+Random planned actions that break the rate limit, with a linearised taxel model of a push
+(8 contacting taxels, some over the shear/normal limit); prints median and p95 solve times and
+how many problems were infeasible (those fall back to stopping).
+"""
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from controller.safety import benchmark  # noqa: E402
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=int, default=300, help="problems to solve")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--backend", choices=["osqp", "cvxpy", "both"], default="both")
+    a = ap.parse_args(argv)
+    if a.n < 1:
+        ap.error(f"--n must be >= 1, got {a.n}")
+    logging.basicConfig(level=logging.ERROR)  # the filter logs each fallback
+    backends = ("osqp", "cvxpy") if a.backend == "both" else (a.backend,)
+    return {b: benchmark(a.n, a.seed, b) for b in backends}
+
+
+if __name__ == "__main__":
+    main()
