@@ -1,35 +1,35 @@
 """Vision + touch world models (SPOTS paper): models, training, checkpoints, inference.
 
-Importing ``worldmodel`` pulls in torch and the model code only; ``worldmodel.data``,
-``worldmodel.train``, ``worldmodel.evaluate`` and ``worldmodel.inference`` load on use.
-This package never imports MuJoCo, gymnasium or ``envs``.
+Importing ``worldmodel`` loads nothing heavy: the model API (``make_model``, ``WorldModel``,
+...) loads torch and the model code on first use, so ``worldmodel.data``, ``worldmodel.io``
+and ``worldmodel.cli`` (the dataset format, file helpers and CLI generator shared with
+``envs``) import without torch. This package never imports MuJoCo, gymnasium or ``envs``.
 """
 
 from __future__ import annotations
 
+from typing import Any
+
 __version__ = "0.1.0"
 
-from .models import (
-    MODEL_NAMES,
-    PRESETS,
-    ModelConfig,
-    TrainConfig,
-    WorldModel,
-    count_parameters,
-    make_model,
-    model_config,
-    train_config,
-)
-
-__all__ = [
+_MODEL_API = (
     "MODEL_NAMES",
     "PRESETS",
     "ModelConfig",
     "TrainConfig",
     "WorldModel",
-    "__version__",
     "count_parameters",
     "make_model",
     "model_config",
     "train_config",
-]
+)
+
+__all__ = ["__version__", *_MODEL_API]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _MODEL_API:
+        from . import models
+
+        return getattr(models, name)
+    raise AttributeError(f"module 'worldmodel' has no attribute {name!r}")
