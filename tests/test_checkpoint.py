@@ -177,3 +177,63 @@ def test_predictor_takes_raw_observations(tmp_path):
     ckpt.save(tmp_path / "n", m, None)
     with pytest.raises(ckpt.CheckpointError, match="no normaliser"):
         Predictor(tmp_path / "n")
+
+
+def test_config_json_is_covered_by_its_checksum(tmp_path):
+    d = tmp_path / "c"
+    ckpt.save(d, model("spots"), normalizer())
+    cfg = d / "config.json"
+    meta = json.loads(cfg.read_text())
+    assert meta["config_sha256"] == ckpt.config_checksum(meta)
+    # an edited model name no longer loads as that model
+    meta["model"] = "svg"
+    cfg.write_text(json.dumps(meta))
+    with pytest.raises(ckpt.CheckpointError, match=r"config\.json was modified after saving"):
+        ckpt.load(d)
+    # an edited normaliser neither
+    meta = json.loads(cfg.read_text())
+    meta["model"] = "spots"
+    meta["normalizer"]["max_speed"] = [9.0, 9.0, 9.0]
+    cfg.write_text(json.dumps(meta))
+    with pytest.raises(ckpt.CheckpointError, match=r"config\.json was modified"):
+        ckpt.read_meta(d)
+
+
+def test_a_config_from_another_checkpoint_is_a_mismatch_not_corruption(tmp_path):
+    ckpt.save(tmp_path / "a", model("spots"), normalizer())
+    ckpt.save(tmp_path / "b", model("svg"), normalizer())
+    (tmp_path / "a" / "config.json").write_bytes((tmp_path / "b" / "config.json").read_bytes())
+    with pytest.raises(
+        ckpt.CheckpointError,
+        match=r"config\.json and model\.safetensors come from different checkpoints "
+        r"\(config\.json: model 'svg', id [0-9a-f]{32}; model\.safetensors: model 'spots'",
+    ):
+        ckpt.load(tmp_path / "a")
+    # same model, another run: still a mismatch
+    ckpt.save(tmp_path / "c", model("spots", g_dim=20), normalizer())
+    ckpt.save(tmp_path / "a", model("spots"), normalizer())
+    (tmp_path / "a" / "config.json").write_bytes((tmp_path / "c" / "config.json").read_bytes())
+    with pytest.raises(ckpt.CheckpointError, match="come from different checkpoints"):
+        ckpt.load(tmp_path / "a")
+
+
+def test_old_checkpoints_without_config_checksum_load_with_a_warning(tmp_path):
+    d = tmp_path / "c"
+    m = model("svg")
+    ckpt.save(d, m, normalizer())
+    meta = json.loads((d / "config.json").read_text())
+    for key in ("config_sha256", "checkpoint_id"):
+        del meta[key]
+    meta["package_version"] = "0.0.1"
+    (d / "config.json").write_text(json.dumps(meta))
+    with pytest.warns(ckpt.CheckpointWarning, match=r"config\.json has no config_sha256 "
+                      r"\(written by package '0\.0\.1'\)"):  # fmt: skip
+        m2 = ckpt.load(d)[0]
+    assert all(torch.equal(v, m2.state_dict()[k]) for k, v in m.state_dict().items())
+    # the tensor files are still checked
+    raw = bytearray((d / "model.safetensors").read_bytes())
+    raw[-3] ^= 0xFF
+    (d / "model.safetensors").write_bytes(bytes(raw))
+    with pytest.warns(ckpt.CheckpointWarning), pytest.raises(ckpt.CheckpointError,
+                                                             match="is corrupted"):  # fmt: skip
+        ckpt.load(d)

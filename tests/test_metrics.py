@@ -155,3 +155,11 @@ def test_confidence_interval_matches_scipy():
     assert float(h) == pytest.approx(4.302652729749464 / math.sqrt(3), rel=1e-9)
     # One trial: no spread estimate.
     assert math.isnan(float(M.confidence_interval(torch.tensor([1.0]))[1]))
+
+
+def test_student_t_quantile_refuses_bad_arguments():
+    with pytest.raises(ValueError, match=r"quantile level must be in \(0, 1\), got 1.0"):
+        M.student_t_ppf(1.0, 3)
+    with pytest.raises(ValueError, match="degrees of freedom must be positive, got 0"):
+        M.student_t_ppf(0.9, 0)
+    assert M.student_t_ppf(0.5, 7) == 0.0

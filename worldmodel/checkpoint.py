@@ -5,32 +5,43 @@ Layout::
     ckpt/
       config.json           format, checkpoint schema, package version, model name + config,
                             dataset normaliser (Normalizer.to_dict()), data schema version,
-                            training provenance (``extra``), sha256 of every tensor file
-      model.safetensors     the weights (and buffers) - never a pickled module
+                            training provenance (``extra``), sha256 of every tensor file,
+                            a random ``checkpoint_id`` and ``config_sha256``, the sha256 of
+                            the canonical JSON of every other field of config.json
+      model.safetensors     the weights (and buffers) - never a pickled module; its header
+                            metadata repeats ``checkpoint_id`` and the model name
       training_state.pt     optional: optimizer / scheduler / RNG / loop counters as plain
                             tensors and dicts, read with ``torch.load(weights_only=True)``
 
 Directories are written to a temporary sibling and swapped in with ``os.replace``, so a crash
 leaves either the old or the new checkpoint, never half of one. Loading checks the format,
-the schema version, the checksums, and that the weights fit the model the config describes;
-any mismatch raises :class:`CheckpointError` naming the problem.
+the schema version, the checksums (config.json's own included, so an edited config is
+refused instead of loading as another model), that config.json and the weights were saved
+together (a config copied from another checkpoint is reported as a mismatch, not as corrupted
+weights), and that the weights fit the model the config describes; any mismatch raises
+:class:`CheckpointError` naming the problem.
+
+Checkpoints written before ``config_sha256`` existed load with a :class:`CheckpointWarning`
+(their tensor files are still checked); saving them again adds the field.
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
 import tempfile
+import uuid
+import warnings
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
+from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
 from . import __version__
+from .io import sha256_bytes, sha256_file, write_text
 from .models import ModelConfig, WorldModel
 
 FORMAT = "spots-worldmodel-checkpoint"
@@ -48,12 +59,19 @@ class CheckpointError(ValueError):
         self.path, self.problem = Path(path), problem
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+CONFIG_CHECKSUM = "config_sha256"
+
+
+class CheckpointWarning(UserWarning):
+    """A checkpoint that loads but lacks an integrity check (written by an older package)."""
+
+
+def config_checksum(meta: dict[str, Any]) -> str:
+    """sha256 of the canonical JSON (sorted keys, no whitespace) of ``meta`` without its
+    ``config_sha256`` field: what ``config.json`` stores about itself."""
+    body = {k: v for k, v in meta.items() if k != CONFIG_CHECKSUM}
+    text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+    return sha256_bytes(text.encode())
 
 
 def _data_schema_version() -> int | None:
@@ -84,12 +102,17 @@ def save(
     tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.tmp-", dir=directory.parent))
     try:
         tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-        save_file(tensors, str(tmp / WEIGHTS_FILE))
-        files = {WEIGHTS_FILE: _sha256(tmp / WEIGHTS_FILE)}
+        # The id ties the weights to the config.json written with them (a swapped config
+        # is then reported as a mismatch, not as corrupted weights).
+        checkpoint_id = uuid.uuid4().hex
+        header = {"checkpoint_id": checkpoint_id, "model": model.config.name}
+        save_file(tensors, str(tmp / WEIGHTS_FILE), metadata=header)
+        files = {WEIGHTS_FILE: sha256_file(tmp / WEIGHTS_FILE)}
         if training_state is not None:
             torch.save(training_state, tmp / STATE_FILE)
-            files[STATE_FILE] = _sha256(tmp / STATE_FILE)
+            files[STATE_FILE] = sha256_file(tmp / STATE_FILE)
         meta = {
+            "checkpoint_id": checkpoint_id,
             "format": FORMAT,
             "checkpoint_schema": CHECKPOINT_SCHEMA,
             "package_version": __version__,
@@ -101,7 +124,8 @@ def save(
             "extra": extra or {},
             "files": files,
         }
-        (tmp / CONFIG_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+        meta[CONFIG_CHECKSUM] = config_checksum(meta)
+        write_text(tmp / CONFIG_FILE, json.dumps(meta, indent=1, sort_keys=True) + "\n")
         old = None
         if directory.exists():
             old = directory.with_name(f".{directory.name}.old-{os.getpid()}")
@@ -139,10 +163,34 @@ def read_meta(directory: str | Path) -> dict[str, Any]:
             f"{meta.get('package_version')!r}; this package ({__version__}) reads schema "
             f"{CHECKPOINT_SCHEMA}",
         )
+    want = meta.get(CONFIG_CHECKSUM)
+    if want is None:
+        warnings.warn(
+            f"checkpoint {directory}: {CONFIG_FILE} has no {CONFIG_CHECKSUM} (written by package "
+            f"{meta.get('package_version')!r}), so edits to it cannot be detected; save the "
+            "checkpoint again to add it",
+            CheckpointWarning,
+            stacklevel=3,
+        )
+    elif config_checksum(meta) != want:
+        raise CheckpointError(
+            directory,
+            f"{CONFIG_FILE} was modified after saving (its content does not match its "
+            f"{CONFIG_CHECKSUM}); restore the original {CONFIG_FILE} or save the model again",
+        )
     for key in ("model", "model_config", "files"):
         if key not in meta:
             raise CheckpointError(directory, f"{CONFIG_FILE} lacks {key!r}")
     return meta
+
+
+def _weights_header(path: Path) -> dict[str, str]:
+    """The metadata of a safetensors header ({} if unreadable or absent)."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return dict(f.metadata() or {})
+    except (SafetensorError, OSError):
+        return {}
 
 
 def _verify(directory: Path, meta: dict[str, Any], name: str) -> Path:
@@ -152,7 +200,17 @@ def _verify(directory: Path, meta: dict[str, Any], name: str) -> Path:
     want = meta["files"].get(name)
     if want is None:
         raise CheckpointError(directory, f"{name} is not listed in {CONFIG_FILE}")
-    if _sha256(path) != want:
+    if sha256_file(path) != want:
+        if name == WEIGHTS_FILE and meta.get("checkpoint_id") is not None:
+            header = _weights_header(path)
+            other = header.get("checkpoint_id")
+            if other is not None and other != meta["checkpoint_id"]:
+                raise CheckpointError(
+                    directory,
+                    f"{CONFIG_FILE} and {WEIGHTS_FILE} come from different checkpoints "
+                    f"({CONFIG_FILE}: model {meta.get('model')!r}, id {meta['checkpoint_id']}; "
+                    f"{WEIGHTS_FILE}: model {header.get('model')!r}, id {other})",
+                )
         raise CheckpointError(directory, f"{name} is corrupted (sha256 does not match)")
     return path
 

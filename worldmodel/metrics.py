@@ -24,8 +24,7 @@ flat ``(..., 48)`` vector or the ``(..., 4, 4, 3)`` grid.
 
 Confidence intervals: :func:`confidence_interval` gives the mean and the half-width of a
 two-sided Student-t interval over independent trials (n - 1 degrees of freedom, sample
-standard deviation). The t quantile is computed here (regularised incomplete beta function by
-continued fraction, inverted by bisection) so the package needs no SciPy at run time.
+standard deviation); the t quantile is ``scipy.stats.t.ppf``.
 
 Note on the paper's PSNR values (~79-81 dB for an MAE of ~0.01): those are consistent with a
 peak of 255 applied to [0, 1] images (``20 log10 255 = 48.13`` dB more than the value for a
@@ -217,77 +216,16 @@ def tactile_mae(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
 # --- Student-t quantile and confidence intervals ---------------------------------------------
 
 
-def _betacf(a: float, b: float, x: float) -> float:
-    """Continued fraction of the incomplete beta function (modified Lentz)."""
-    tiny = 1e-300
-    qab, qap, qam = a + b, a + 1.0, a - 1.0
-    c = 1.0
-    d = 1.0 - qab * x / qap
-    d = 1.0 / (d if abs(d) > tiny else tiny)
-    h = d
-    for m in range(1, 500):
-        m2 = 2 * m
-        aa = m * (b - m) * x / ((qam + m2) * (a + m2))
-        d = 1.0 + aa * d
-        d = 1.0 / (d if abs(d) > tiny else tiny)
-        c = 1.0 + aa / c if abs(c) > tiny else 1.0 + aa / tiny
-        h *= d * c
-        aa = -(a + m) * (qab + m) * x / ((a + m2) * (qap + m2))
-        d = 1.0 + aa * d
-        d = 1.0 / (d if abs(d) > tiny else tiny)
-        c = 1.0 + aa / c if abs(c) > tiny else 1.0 + aa / tiny
-        delta = d * c
-        h *= delta
-        if abs(delta - 1.0) < 1e-15:
-            break
-    return h
-
-
-def _betainc(a: float, b: float, x: float) -> float:
-    """Regularised incomplete beta function I_x(a, b) for x in [0, 1]."""
-    if x <= 0.0:
-        return 0.0
-    if x >= 1.0:
-        return 1.0
-    log_front = (
-        math.lgamma(a + b) - math.lgamma(a) - math.lgamma(b) + a * math.log(x) + b * math.log1p(-x)
-    )
-    front = math.exp(log_front)
-    # The continued fraction converges fast for x < (a+1)/(a+b+2); use symmetry otherwise.
-    if x < (a + 1.0) / (a + b + 2.0):
-        return front * _betacf(a, b, x) / a
-    return 1.0 - front * _betacf(b, a, 1.0 - x) / b
-
-
-def _student_t_cdf(t: float, df: float) -> float:
-    x = df / (df + t * t)
-    tail = 0.5 * _betainc(df / 2.0, 0.5, x)
-    return 1.0 - tail if t >= 0 else tail
-
-
 def student_t_ppf(q: float, df: float) -> float:
-    """Quantile of Student's t distribution with ``df`` degrees of freedom, ``q`` in (0, 1)."""
+    """Quantile of Student's t distribution with ``df`` degrees of freedom, ``q`` in (0, 1)
+    (``scipy.stats.t.ppf`` with the arguments checked)."""
     if not 0.0 < q < 1.0:
         raise ValueError(f"quantile level must be in (0, 1), got {q}")
     if not df > 0:
         raise ValueError(f"degrees of freedom must be positive, got {df}")
-    if q == 0.5:
-        return 0.0
-    if q < 0.5:
-        return -student_t_ppf(1.0 - q, df)
-    lo, hi = 0.0, 1.0
-    while _student_t_cdf(hi, df) < q:
-        hi *= 2.0
-    # Bisection to double precision; the CDF is monotone so this always converges.
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if _student_t_cdf(mid, df) < q:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo <= 1e-13 * max(1.0, hi):
-            break
-    return 0.5 * (lo + hi)
+    from scipy.stats import t as student_t  # scipy is heavy: imported on first use
+
+    return float(student_t.ppf(q, df))
 
 
 def confidence_interval(
