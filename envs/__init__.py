@@ -18,6 +18,7 @@ from envs.catalog import (
     ObjectSpec,
     marker_mask,
 )
+from envs.limits import DEFAULT_LIMITS, EnvLimits
 from envs.scene import CONTROL_DT, PHYSICS_DT
 from envs.vector import PaddedObjectPoses, make_vector_env
 
@@ -34,6 +35,7 @@ if ENV_ID not in registry:
 
 __all__ = [
     "CONTROL_DT",
+    "DEFAULT_LIMITS",
     "ENV_ID",
     "FRICTION_PATCHES",
     "HOUSEHOLD_CATALOG",
@@ -45,6 +47,7 @@ __all__ = [
     "SEEN_PATCHES",
     "UNSEEN_OBJECTS",
     "UNSEEN_PATCHES",
+    "EnvLimits",
     "ObjectSpec",
     "PaddedObjectPoses",
     "make_vector_env",

@@ -11,9 +11,10 @@ import numpy as np
 
 from envs import catalog as cat
 from envs import panda
+from envs.limits import DEFAULT_LIMITS
 
 PHYSICS_DT = 0.002  # s
-CONTROL_DT = 0.1  # s
+CONTROL_DT = DEFAULT_LIMITS.dt  # s, an alias: EnvLimits.dt is the one definition
 N_SUBSTEPS = round(CONTROL_DT / PHYSICS_DT)
 
 TABLE_HALF = (0.40, 0.45)  # m, half extents of the table top along x, y

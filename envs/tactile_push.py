@@ -16,6 +16,7 @@ from mujoco import rollout
 
 from envs import catalog as cat
 from envs import panda, scene
+from envs.limits import DEFAULT_LIMITS, EnvLimits
 
 SCENARIOS = ("visually_identical", "household")
 OBJECT_SETS = ("seen", "unseen")
@@ -23,13 +24,12 @@ RESET_OPTIONS = ("object_pose", "ee_start", "friction_patch", "goal", "objects")
 IMAGE_SIZE = 64
 POS_WEIGHT = 10.0  # reward per metre of position error
 YAW_WEIGHT = 1.0  # reward per radian of yaw error
-CONTACT_THRESHOLD = 0.05  # N, summed mean normal force that counts as contact
-SLIP_THRESHOLD = 0.005  # m/s, tangential object-pad speed that counts as slip
 STATE_VERSION = 1
 MAX_OBJECTS = cat.CLUSTER_SIZE[1]
 
 # Regions of the table frame (x range, y range), m.
-EE_WORKSPACE = ((-0.17, 0.22), (-0.25, 0.25))  # the fingertip target is clipped to this
+# Deprecated alias for code that still imports it; the env itself reads ``self.limits``.
+EE_WORKSPACE = DEFAULT_LIMITS.ee_workspace
 ON_TABLE = ((-0.35, 0.35), (-0.40, 0.40))  # allowed object / goal positions in reset options
 SAMPLE_REGION = ((-0.06, 0.10), (-0.12, 0.12))  # sampled target positions
 CLUSTER_REGION = ((-0.16, 0.24), (-0.28, 0.28))  # sampled positions of the other objects
@@ -154,6 +154,25 @@ class TactilePushEnv(gym.Env):
     Methods for planners: ``get_sim_state`` / ``set_sim_state`` (bit-exact), ``oracle_rollout``
     (simulated outcomes of candidate action sequences) and ``camera_calibration``.
 
+    ## Limits (``env.unwrapped.limits``)
+    An ``envs.EnvLimits`` (frozen) holds every control and sensing constant the env uses; a
+    controller reads them from the env object instead of copying numbers. ``max_speed`` comes
+    from the constructor argument, the rest are the defaults:
+
+    | field | value | unit | meaning |
+    |---|---|---|---|
+    | ``dt`` | 0.1 | s | control period (one ``step``; 50 physics steps of 2 ms) |
+    | ``max_speed`` | 0.05 | m/s | fingertip speed at ``|action| = 1`` |
+    | ``ee_workspace`` | ((-0.17, 0.22), (-0.25, 0.25)) | m | box the fingertip target is
+      clipped to (and that ``ee_start`` must lie in) |
+    | ``contact_threshold`` | 0.05 | N | summed mean pad normal force -> ``info["contact"]`` |
+    | ``slip_threshold`` | 0.005 | m/s | object-pad tangential speed -> ``info["slip"]`` |
+    | ``taxel_contact_threshold`` | 0.05 | N | a single taxel counts as loaded |
+    | ``taxel_mu_limit`` | 1.5 | 1 | shear/normal ratio at which the object slides on the pad |
+    | ``taxel_min_normal`` / ``taxel_max_normal`` | 0.2 / 8.0 | N | normal force band of a push |
+
+    ``env.unwrapped.max_speed`` is a read-only alias of ``limits.max_speed``.
+
     ## Version History
     - v0: initial version.
     """
@@ -199,7 +218,8 @@ class TactilePushEnv(gym.Env):
         self.scenario = scenario
         self.object_set = object_set
         self.default_patch = friction_patch
-        self.max_speed = float(max_speed)
+        self._limits = EnvLimits(max_speed=float(max_speed))
+        self._n_sub = round(self._limits.dt / scene.PHYSICS_DT)
         self.success_pos_tol = float(success_pos_tol)
         self.success_yaw_tol = float(success_yaw_tol)
         self.render_mode = render_mode
@@ -262,7 +282,7 @@ class TactilePushEnv(gym.Env):
         self._cam.fixedcamid = m.camera(scene.CAMERA_NAME).id
         self._renderers: dict[int, mujoco.Renderer] = {}
 
-        self._alphas = (np.arange(1, scene.N_SUBSTEPS + 1) / scene.N_SUBSTEPS)[:, None]
+        self._alphas = (np.arange(1, self._n_sub + 1) / self._n_sub)[:, None]
         # Episode state (reset() fills it in).
         self._patch = "none"
         self._q_cmd = self.rest_q.copy()
@@ -272,6 +292,26 @@ class TactilePushEnv(gym.Env):
         self._slip_speed = 0.0
         self._sim_error: str | None = None
         self._has_reset = False
+
+    @property
+    def limits(self) -> EnvLimits:
+        """The env's control and sensing constants (see the table in the class docstring)."""
+        return self._limits
+
+    @limits.setter
+    def limits(self, value: EnvLimits) -> None:
+        if not isinstance(value, EnvLimits):
+            raise ValueError(f"limits must be an envs.EnvLimits, got {type(value).__name__}")
+        if value.dt != self._limits.dt:
+            raise ValueError(
+                f"limits.dt={value.dt!r}; the compiled scene fixes dt at {self._limits.dt} s"
+            )
+        self._limits = value
+
+    @property
+    def max_speed(self) -> float:
+        """m/s, the fingertip speed at ``|action| = 1`` (read-only: ``self.limits.max_speed``)."""
+        return self.limits.max_speed
 
     # ------------------------------------------------------------------ configuration
     def _apply_patch(self, patch: str) -> None:
@@ -423,7 +463,7 @@ class TactilePushEnv(gym.Env):
             out["goal"] = goal
         ee = self._vector(options, "ee_start", 2)
         if ee is not None:
-            self._check_region("ee_start", ee, EE_WORKSPACE)
+            self._check_region("ee_start", ee, self.limits.ee_workspace)
             out["ee_start"] = ee
         patch = options.get("friction_patch")
         if patch is not None:
@@ -527,7 +567,7 @@ class TactilePushEnv(gym.Env):
             for _ in range(50):
                 back = r_target + FINGER_CLEARANCE + rng.uniform(0.005, 0.03)
                 cand = pose[:2] - back * u + rng.uniform(-0.03, 0.03) * perp
-                (x0, x1), (y0, y1) = EE_WORKSPACE
+                (x0, x1), (y0, y1) = self.limits.ee_workspace
                 cand = np.clip(cand, [x0, y0], [x1, y1])
                 if np.linalg.norm(cand - pose[:2]) >= r_target + FINGER_CLEARANCE:
                     break
@@ -615,14 +655,15 @@ class TactilePushEnv(gym.Env):
         """IK of one control step: (new joint command (7,), new fingertip target (3,),
         servo targets of the 50 physics steps (50, 7)). Open loop in the commands, so it does
         not depend on the physics state (the oracle plans all candidates' controls up front)."""
-        (x0, x1), (y0, y1) = EE_WORKSPACE
+        lim = self.limits
+        (x0, x1), (y0, y1) = lim.ee_workspace
         target = tip_target.copy()
-        step = act * self.max_speed * scene.CONTROL_DT
+        step = act * lim.max_speed * lim.dt
         target[:2] = np.clip(target[:2] + step, [x0, y0], [x1, y1])
         q_new, _ = self._ik.solve(q_cmd, target, self._tip_quat, iters=2)
         # Respect the joint speed limits over the control period.
         dq = q_new - q_cmd
-        ratio = np.max(np.abs(dq) / (panda.JOINT_MAX_SPEED * scene.CONTROL_DT))
+        ratio = np.max(np.abs(dq) / (panda.JOINT_MAX_SPEED * lim.dt))
         if ratio > 1.0:
             dq /= ratio
         return q_cmd + dq, target, q_cmd + self._alphas * dq
@@ -641,13 +682,13 @@ class TactilePushEnv(gym.Env):
         adr = self._taxel_adr
         acc = np.zeros(48)
         warn_before = int(d.warning.number.sum())
-        for i in range(scene.N_SUBSTEPS):
+        for i in range(self._n_sub):
             d.ctrl[:] = ctrl[i]
             mujoco.mj_step(m, d)
             acc += d.sensordata[adr : adr + 48]
         self._q_cmd = q_next
         self._tip_target = target
-        self._tactile = self._taxel_grid(acc / scene.N_SUBSTEPS)
+        self._tactile = self._taxel_grid(acc / self._n_sub)
         warn_after = int(d.warning.number.sum())
         if warn_after > warn_before or not (
             np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))
@@ -692,7 +733,7 @@ class TactilePushEnv(gym.Env):
             rel = back[1] - back[0]
             n = c.frame[:3]
             tang = rel - np.dot(rel, n) * n
-            best = max(best, float(np.linalg.norm(tang)) / scene.CONTROL_DT)
+            best = max(best, float(np.linalg.norm(tang)) / self.limits.dt)
         return best
 
     def _observation(self) -> dict:
@@ -713,7 +754,7 @@ class TactilePushEnv(gym.Env):
         pose = poses[0]
         pos_err = float(np.linalg.norm(pose[:2] - self._goal[:2]))
         yaw_err = float(abs(_wrap(pose[2] - self._goal[2])))
-        contact = bool(self._tactile[..., 0].sum() > CONTACT_THRESHOLD)
+        contact = bool(self._tactile[..., 0].sum() > self.limits.contact_threshold)
         info = {
             "object_pose": pose,
             "object_poses": poses,
@@ -721,7 +762,7 @@ class TactilePushEnv(gym.Env):
                 pos_err <= self.success_pos_tol and yaw_err <= math.radians(self.success_yaw_tol)
             ),
             "contact": contact,
-            "slip": bool(contact and self._slip_speed > SLIP_THRESHOLD),
+            "slip": bool(contact and self._slip_speed > self.limits.slip_threshold),
             "slip_speed": float(self._slip_speed),
             "reward_pos": -POS_WEIGHT * pos_err,
             "reward_yaw": -YAW_WEIGHT * yaw_err,
@@ -865,7 +906,7 @@ class TactilePushEnv(gym.Env):
             raise ValueError("actions must be finite (found NaN or inf)")
         arr = np.clip(arr, -1.0, 1.0)
         k_n, h_n = arr.shape[:2]
-        n_sub = scene.N_SUBSTEPS
+        n_sub = self._n_sub
         m, d = self.model, self.data
         if self._sim_error is not None:
             raise RuntimeError(f"the env is in a failed state ({self._sim_error}); reset() first")
@@ -923,10 +964,10 @@ class TactilePushEnv(gym.Env):
                 out["object_pose"][k, h] = self._pose_from_qpos(scratch.qpos[a : a + 7])
                 out["ee_pose"][k, h, :3] = scratch.site_xpos[tip]
                 mujoco.mju_mat2Quat(out["ee_pose"][k, h, 3:], scratch.site_xmat[tip])
-                contact = bool(grid[..., 0].sum() > CONTACT_THRESHOLD)
+                contact = bool(grid[..., 0].sum() > self.limits.contact_threshold)
                 out["contact"][k, h] = contact
                 slip = self._compute_slip(scratch, frames)
-                out["slip"][k, h] = contact and slip > SLIP_THRESHOLD
+                out["slip"][k, h] = contact and slip > self.limits.slip_threshold
                 frames = self._body_frames(scratch)
         return out
 

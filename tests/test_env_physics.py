@@ -145,7 +145,7 @@ def test_ik_tracks_a_straight_line_at_constant_height(env):
 
 def test_joint_limits_respected_at_the_workspace_edge(env):
     env.reset(seed=0, options={"object_pose": (-0.25, 0.3, 0.0), "ee_start": (0.1, 0.0)})
-    (x0, x1), (y0, y1) = tp.EE_WORKSPACE
+    (x0, x1), (y0, y1) = env.limits.ee_workspace
     corners = []
     for action in ([1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]):
         for _ in range(60):
