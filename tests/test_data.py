@@ -249,6 +249,25 @@ def test_loader_argument_errors(two_files):
         PushDataset(two_files / "nope")
 
 
+def test_windows_longer_than_every_trial_and_empty_splits_are_refused(two_files):
+    with pytest.raises(
+        ValueError,
+        match=rf"no train windows: context\+horizon = 2\+100 = 102 frames, but the longest of "
+        rf"the 9 train trial\(s\) in 2 file\(s\) has {T + 3} frames",
+    ):
+        PushDataset(two_files, context=2, horizon=100, seed=1)
+    # exactly the longest trial: one window per long trial, none from the short ones
+    ds = PushDataset(two_files, context=2, horizon=T + 1, seed=1, split="all",
+                     normalizer=PushDataset(two_files, seed=1).normalizer)  # fmt: skip
+    assert len(ds) == 4
+    one = two_files.parent / "one"
+    write_file(one / "a.h5", [0], length=T)
+    with pytest.raises(
+        ValueError, match=r"split 'val' is empty: 1 trial\(s\) in 1 file\(s\), val_fraction=0.1"
+    ):
+        PushDataset(one, split="val")
+
+
 def test_normaliser_fitted_on_train_only_and_exactly_invertible(two_files):
     tr = PushDataset(two_files, context=2, horizon=3, split="train", val_fraction=0.3)
     va = PushDataset(two_files, context=2, horizon=3, split="val", val_fraction=0.3)

@@ -16,18 +16,19 @@ object correctly covers the yellow region with object colour, a static predictio
 the object where the mask has a hole.
 
 Figures use matplotlib's object API with the Agg canvas (no pyplot state, no display) and
-are written atomically (tmp file + os.replace).
+are written atomically (``worldmodel.io.atomic_path``).
 """
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from worldmodel.io import atomic_path
 
 CENTRE_TAXELS = ((1, 1), (1, 2), (2, 1), (2, 2))
 AXES = ("normal", "shear x", "shear y")
@@ -55,10 +56,8 @@ def _figure(width: float, height: float):
 
 def _save(fig, path: Path) -> Path:
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    fig.savefig(tmp, format="png")
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png")
     return path
 
 
@@ -360,8 +359,6 @@ def write_prediction_gif(
             draw.text((pad + col * (tile + pad), 14), name[:30], fill=(0, 0, 160))
         frames.append(np.asarray(pil))
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=frame_ms, loop=0)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=frame_ms, loop=0)
     return path

@@ -123,6 +123,9 @@ class PushDataset(Dataset):
         self._small_cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self.files, all_trials = index_trials(paths)
         self.trials = split_trials(all_trials, split, self.val_fraction, self.seed)
+        if self.ground_truth:
+            self._check_ground_truth()
+        self._check_windows(all_trials)
         if normalizer is None:
             if split == "all":
                 raise ValueError(
@@ -134,10 +137,25 @@ class PushDataset(Dataset):
             normalizer = Normalizer.fit(self._iter_arrays(train, ("tactile", "ee_pose")))
             self.close()  # workers open their own handles
         self.normalizer = normalizer
-        if self.ground_truth:
-            self._check_ground_truth()
         counts = [max(0, (t.length - self.window) // self.stride + 1) for t in self.trials]
         self._cum = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+
+    def _check_windows(self, all_trials: list[Trial]) -> None:
+        """Refuse a split that would give no window at all (instead of an empty dataset)."""
+        where = f"{len(self.files)} file(s)"
+        if not self.trials:
+            raise ValueError(
+                f"split {self.split!r} is empty: {len(all_trials)} trial(s) in {where}, "
+                f"val_fraction={self.val_fraction} (seed {self.seed}); give more trials or "
+                "another val_fraction"
+            )
+        longest = max(t.length for t in self.trials)
+        if longest < self.window:
+            raise ValueError(
+                f"no {self.split} windows: context+horizon = {self.context}+{self.horizon} = "
+                f"{self.window} frames, but the longest of the {len(self.trials)} {self.split} "
+                f"trial(s) in {where} has {longest} frames"
+            )
 
     def _check_ground_truth(self) -> None:
         by_file: dict[int, list[Trial]] = {}

@@ -16,7 +16,11 @@ quaternion order is not stated in the notes; the recordings come from ROS
 (geometry_msgs/Quaternion is x, y, z, w), so ``quat_order="xyzw"`` is the default and
 ``"wxyz"`` is accepted. Actions are derived from consecutive EE positions: the planar
 displacement per step divided by ``max_speed * dt`` (the simulator's action units: a
-fraction of the maximum fingertip speed), not clipped; the last action is zero. Tactile
+fraction of the maximum fingertip speed), not clipped; the last action is zero. The
+defaults ``REAL_MAX_SPEED`` (0.05 m/s for action 1.0) and ``REAL_DT`` (0.1 s, the 10 Hz
+recording rate) are the values of the SPOTS authors' recordings, kept here (and as the
+``--max-speed`` / ``--dt`` arguments) so the data layer needs nothing from ``envs``; pass the
+recording's own values for other data. Tactile
 values stay in sensor counts (file attribute tactile_units = "counts"): the normaliser's
 baseline subtraction and per-axis scaling make them comparable.
 
@@ -36,6 +40,10 @@ from PIL import Image
 
 from worldmodel.data.schema import DataFormatError
 from worldmodel.data.storage import EpisodeWriter
+
+# The real recordings' action scale and frame period (see the module docstring).
+REAL_MAX_SPEED = 0.05
+REAL_DT = 0.1
 
 QUAT_ORDERS = ("xyzw", "wxyz")
 ROBOT_COLUMNS = 28
@@ -95,7 +103,10 @@ def _resize(frames: np.ndarray, size: int, resample: Image.Resampling) -> np.nda
 
 
 def convert_trial(
-    folder: Path, quat_order: str = "xyzw", max_speed: float = 0.05, dt: float = 0.1
+    folder: Path,
+    quat_order: str = "xyzw",
+    max_speed: float = REAL_MAX_SPEED,
+    dt: float = REAL_DT,
 ) -> dict[str, np.ndarray]:
     """One trial folder -> arrays in our schema (see the module docstring)."""
     if quat_order not in QUAT_ORDERS:
@@ -157,8 +168,8 @@ def import_real(
     split: str = "train",
     scenario: str = "real",
     quat_order: str = "xyzw",
-    max_speed: float = 0.05,
-    dt: float = 0.1,
+    max_speed: float = REAL_MAX_SPEED,
+    dt: float = REAL_DT,
 ) -> Path:
     """Convert every trial folder under ``src`` into one HDF5 file ``out`` (atomic)."""
     src, out = Path(src), Path(out)
@@ -211,10 +222,16 @@ def add_import_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--max-speed",
         type=float,
-        default=0.05,
-        help="m/s that action 1.0 stands for (default: the simulator's 0.05)",
+        default=REAL_MAX_SPEED,
+        help="m/s that action 1.0 stands for in the recording (default: the SPOTS "
+        f"recordings' {REAL_MAX_SPEED})",
     )
-    p.add_argument("--dt", type=float, default=0.1, help="seconds per frame (10 Hz)")
+    p.add_argument(
+        "--dt",
+        type=float,
+        default=REAL_DT,
+        help=f"seconds per recorded frame (default: the SPOTS recordings' {REAL_DT}, 10 Hz)",
+    )
 
 
 def run_import(args: argparse.Namespace) -> int:

@@ -12,7 +12,6 @@ file, the episode and the problem (exit status 2). CLI::
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from collections import Counter
 from collections.abc import Iterable
@@ -23,6 +22,7 @@ import numpy as np
 
 from worldmodel.data.schema import FIELDS, DataFormatError
 from worldmodel.data.storage import EpisodeReader, find_files
+from worldmodel.io import atomic_path, write_json
 
 AXES = ("normal", "shear_x", "shear_y")
 
@@ -160,7 +160,8 @@ def write_sheet(
         ax.tick_params(labelsize=7)
         ax.set_xlabel("frame", fontsize=7)
     fig.tight_layout()
-    fig.savefig(png, dpi=80)
+    with atomic_path(png) as tmp:
+        fig.savefig(tmp, dpi=80, format="png")
     plt.close(fig)
     return png
 
@@ -231,7 +232,7 @@ def run_inspect(args: argparse.Namespace) -> int:
         return 1
     print(format_report(report))
     if args.json:
-        args.json.write_text(json.dumps(report, indent=1) + "\n")
+        write_json(args.json, report)
     return 0
 
 

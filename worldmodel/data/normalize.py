@@ -23,6 +23,8 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 
+from worldmodel.io import write_json
+
 Array = TypeVar("Array", np.ndarray, torch.Tensor)
 NORMALIZER_VERSION = 1
 
@@ -129,7 +131,7 @@ class Normalizer:
         return cls(d["tactile_scale"], d["pose_min"], d["pose_max"], d.get("n_trials", 0))
 
     def save(self, path: str | Path) -> None:
-        Path(path).write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        write_json(path, self.to_dict())
 
     @classmethod
     def load(cls, path: str | Path) -> Normalizer:

@@ -17,7 +17,6 @@ import concurrent.futures as cf
 import contextlib
 import ctypes
 import fcntl
-import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -36,6 +35,7 @@ from tqdm import tqdm
 
 from worldmodel.data.schema import SCHEMA_VERSION, DataFormatError
 from worldmodel.data.storage import MANIFEST_NAME, EpisodeReader, EpisodeWriter
+from worldmodel.io import sha256_file, write_text
 
 # make_episode(i) -> (arrays, episode attributes); must be picklable for workers > 1.
 EpisodeFn = Callable[[int], tuple[Mapping[str, Any], Mapping[str, Any]]]
@@ -101,18 +101,8 @@ class ShardSummary:
         return self.collected / self.seconds if self.seconds > 0 else float("nan")
 
 
-def sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    write_text(path, json.dumps(obj, indent=1, sort_keys=True) + "\n")
 
 
 # --- worker side ---------------------------------------------------------------------
@@ -170,7 +160,7 @@ def write_shard(job: ShardJob, s: int, make_episode: EpisodeFn) -> tuple[int, st
             w.write(arrays, index=i, **attrs)
             if _TICKS is not None:
                 _TICKS.put(1)
-    return s, sha256(path)
+    return s, sha256_file(path)
 
 
 # --- main side -----------------------------------------------------------------------
@@ -230,7 +220,7 @@ def _reconcile(job: ShardJob, manifest: dict[str, Any]) -> list[int]:
     for s in range(job.n_shards):
         path = job.shard_path(s)
         entry = shards.get(path.name)
-        if entry is not None and path.exists() and sha256(path) == entry["sha256"]:
+        if entry is not None and path.exists() and sha256_file(path) == entry["sha256"]:
             continue
         if entry is not None:
             warnings.warn(
@@ -240,7 +230,7 @@ def _reconcile(job: ShardJob, manifest: dict[str, Any]) -> list[int]:
         if entry is None and path.exists() and _shard_ok(job, s):
             # finished just before a kill, before the manifest was updated
             start, stop = job.shard_range(s)
-            shards[path.name] = {"start": start, "stop": stop, "sha256": sha256(path)}
+            shards[path.name] = {"start": start, "stop": stop, "sha256": sha256_file(path)}
             continue
         path.unlink(missing_ok=True)
         todo.append(s)

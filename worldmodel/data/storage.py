@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
-import os
 import warnings
 from collections.abc import Iterable, Iterator, Mapping
 from importlib import metadata
@@ -24,6 +24,7 @@ from worldmodel.data.schema import (
     decode_attr,
     open_h5,
 )
+from worldmodel.io import atomic_path
 
 GZIP_LEVEL = 4
 MANIFEST_NAME = "manifest.json"
@@ -80,10 +81,16 @@ class EpisodeWriter:
         extra_attrs: Mapping[str, Any] | None = None,
     ):
         self.path = Path(path)
-        self.tmp_path = self.path.with_name(self.path.name + f".tmp{os.getpid()}")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        # worldmodel.io.atomic_path owns the temporary sibling (".NAME.XXXX.tmp": never
+        # matched as a dataset file, removed by a sharded collection's restart)
+        self._atomic = contextlib.ExitStack()
+        self.tmp_path = self._atomic.enter_context(atomic_path(self.path, suffix=".tmp"))
         # libver earliest keeps the file readable by old HDF5 and the layout reproducible.
-        self._f: h5py.File | None = h5py.File(self.tmp_path, "w", libver="earliest")
+        try:
+            self._f: h5py.File | None = h5py.File(self.tmp_path, "w", libver="earliest")
+        except BaseException as e:
+            self._atomic.__exit__(type(e), e, e.__traceback__)
+            raise
         attrs = {
             "format": FORMAT_NAME,
             "schema_version": SCHEMA_VERSION,
@@ -160,9 +167,7 @@ class EpisodeWriter:
         self._f.flush()
         self._f.close()
         self._f = None
-        with open(self.tmp_path, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(self.tmp_path, self.path)
+        self._atomic.close()  # fsync + os.replace onto self.path
         return self.path
 
     def abort(self) -> None:
@@ -170,7 +175,8 @@ class EpisodeWriter:
         if self._f is not None:
             self._f.close()
             self._f = None
-        self.tmp_path.unlink(missing_ok=True)
+            # tell atomic_path the write failed: it removes the temporary file
+            self._atomic.__exit__(RuntimeError, RuntimeError("aborted"), None)
 
     def __enter__(self) -> EpisodeWriter:
         return self
