@@ -18,11 +18,21 @@ yaw_scale (rad), so 1 means "at the success tolerance".
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
+from typing import Any
 
 import torch
 
+from controller.limits import check_limits
 from controller.pose import MarkerPoseEstimator, wrap_angle
+
+# CostConfig fields taken from the env, with the EnvLimits field each comes from.
+ENV_FIELDS = {
+    "mu_limit": "taxel_mu_limit",
+    "contact_threshold": "taxel_contact_threshold",
+    "min_normal": "taxel_min_normal",
+    "max_normal": "taxel_max_normal",
+}
 
 
 @dataclass
@@ -60,6 +70,12 @@ class CostConfig:
       first action: the prior's action is known at the current state only.
     confidence_weight * mean_t (1 - pose confidence): futures whose markers fade out (object
       leaves the view, blurred predictions) are distrusted.
+
+    From the env (``None`` = the env's value, filled by :meth:`with_env` /
+    ``MPCController.reset``; ``ENV_FIELDS`` names the ``EnvLimits`` field of each): mu_limit
+    (``taxel_mu_limit``), contact_threshold (``taxel_contact_threshold``), min_normal
+    (``taxel_min_normal``), max_normal (``taxel_max_normal``). An explicit value is a deliberate
+    override of the env's taxel calibration (kept by ``with_env``).
     """
 
     pos_scale: float = 0.02
@@ -77,19 +93,39 @@ class CostConfig:
     smooth_weight: float = 0.02
     prior_weight: float = 0.25
     confidence_weight: float = 1.0
-    mu_limit: float = 1.5
-    contact_threshold: float = 0.05
-    min_normal: float = 0.2
-    max_normal: float = 8.0
+    mu_limit: float | None = None
+    contact_threshold: float | None = None
+    min_normal: float | None = None
+    max_normal: float | None = None
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
+            if v is None and f.name in ENV_FIELDS:
+                continue
             if not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
                 raise ValueError(f"{f.name} must be a finite number >= 0, got {v!r}")
         for name in ("pos_scale", "yaw_scale", "mu_limit", "max_normal"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
+            v = getattr(self, name)
+            if v is not None and v <= 0:
+                raise ValueError(f"{name} must be > 0, got {v}")
+
+    @property
+    def unbound(self) -> list[str]:
+        """The env-derived fields still None."""
+        return [f for f in ENV_FIELDS if getattr(self, f) is None]
+
+    def with_env(self, limits: Any) -> CostConfig:
+        """A copy with every None env field taken from ``limits`` (``env.unwrapped.limits``)."""
+        check_limits(limits)
+        return replace(
+            self,
+            **{
+                k: float(getattr(limits, v))
+                for k, v in ENV_FIELDS.items()
+                if getattr(self, k) is None
+            },
+        )
 
 
 def push_point(obj_xy: torch.Tensor, goal_xy: torch.Tensor, standoff: float) -> torch.Tensor:
@@ -108,7 +144,12 @@ def segment_distance(p: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch
 
 def slip_terms(tactile: torch.Tensor, cfg: CostConfig, pushing: bool) -> dict[str, torch.Tensor]:
     """tactile (K, H, 4, 4, 3) N -> per-candidate unweighted slip, contact-loss and force terms
-    (K,), each summed over the horizon."""
+    (K,), each summed over the horizon. ``cfg`` must be bound (``CostConfig.with_env``)."""
+    if cfg.unbound:
+        raise RuntimeError(
+            f"CostConfig is not bound to an env: {', '.join(cfg.unbound)} are None (from the "
+            "env); use config.with_env(env.unwrapped.limits) (MPCController.reset does)"
+        )
     t = tactile.reshape(*tactile.shape[:2], 16, 3)
     normal = t[..., 0]
     shear = t[..., 1:].norm(dim=-1)

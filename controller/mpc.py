@@ -29,9 +29,10 @@ import numpy as np
 import torch
 
 from controller.costs import CostConfig, GoalCost
+from controller.limits import env_limits
 from controller.planners import make_planner
 from controller.pose import MarkerPoseEstimator, PoseConfig
-from controller.predictors import CONTROL_DT, BasePredictor
+from controller.predictors import BasePredictor
 from controller.safety import FilterResult, SafetyConfig, SafetyFilter, linearise_taxels
 
 
@@ -128,8 +129,13 @@ class MPCController(Controller):
         if self.prior is not None:
             self.prior.reset(env, obs, info)
         self.predictor.reset(env, obs, info)
+        # The env's constants (speed, dt, workspace, taxel limits) fill every config field left
+        # None, so a hand-built config cannot disagree with the env it drives.
+        self.limits = env_limits(env)
+        if self.safety is not None:
+            self.safety.bind(self.limits)
         est = _estimator_for(env, c.pose)
-        self.cost = GoalCost(c.cost, est)
+        self.cost = GoalCost(c.cost.with_env(self.limits), est)
         self.tracker = _PoseTracker(est, c.min_pose_confidence)
         self.prev_action = np.zeros(2)
 
@@ -140,7 +146,8 @@ class MPCController(Controller):
         c = self.config
         t0 = time.perf_counter()
         obj = self.tracker.update(obs)
-        in_contact = float(np.asarray(obs["tactile"])[..., 0].sum()) > c.safety.contact_threshold
+        normal = float(np.asarray(obs["tactile"])[..., 0].sum())
+        in_contact = normal > self.limits.contact_threshold
         u_prior = prior_seq = None
         if self.prior is not None:
             u_prior, _ = self.prior.act(obs, info)
@@ -245,7 +252,8 @@ class HeuristicController(Controller):
 
     def reset(self, env, obs: dict, info: dict) -> None:
         self.tracker = _PoseTracker(_estimator_for(env, self.pose_cfg), 0.3)
-        self.max_speed = float(getattr(env.unwrapped, "max_speed", 0.05))
+        lim = env_limits(env)
+        self.step_length = lim.dt * lim.max_speed  # m per step at |u| = 1
         self.phase = "approach"
 
     def act(self, obs: dict, info: dict) -> tuple[np.ndarray, dict]:
@@ -288,7 +296,7 @@ class HeuristicController(Controller):
             if self.phase == "push":
                 # Track the contact point moving forward: pushes the object toward the goal.
                 target = contact + 0.02 * u_dir
-            v = (target - ee) / (self.max_speed * CONTROL_DT)
+            v = (target - ee) / self.step_length
             n = float(np.linalg.norm(v))
             speed = min(1.0, max(0.3, dist / 0.04)) if self.phase == "push" else 1.0
             u = v / n * min(n, speed) if n > 1e-9 else np.zeros(2)
@@ -347,13 +355,13 @@ class EpisodeLog:
     frames: list[np.ndarray] = field(default_factory=list)
 
 
-def _obs_summary(obs: dict) -> dict:
+def _obs_summary(obs: dict, limits) -> dict:
     tac = np.asarray(obs["tactile"], dtype=np.float64)
     return {
         "ee_xy": np.asarray(obs["ee_pose"][:2], dtype=np.float64).tolist(),
         "normal_sum": float(tac[..., 0].sum()),
         "shear_max": float(np.linalg.norm(tac[..., 1:], axis=-1).max()),
-        "taxels_in_contact": int((tac[..., 0] > 0.05).sum()),
+        "taxels_in_contact": int((tac[..., 0] > limits.taxel_contact_threshold).sum()),
     }
 
 
@@ -377,6 +385,7 @@ def run_episode(
     action, the predicted vs observed taxels and object pose of the next step, cost terms,
     planning time and the env's info.
     """
+    limits = env_limits(env)
     obs, info = env.reset(seed=seed, options=options)
     controller.reset(env, obs, info)
     limit = max_steps or getattr(env.spec, "max_episode_steps", None) or 80
@@ -389,7 +398,7 @@ def run_episode(
             break
         u, step = controller.act(obs, info)
         step["t"] = t
-        step["obs"] = _obs_summary(obs)
+        step["obs"] = _obs_summary(obs, limits)
         obs, reward, terminated, truncated, info = env.step(np.asarray(u, dtype=np.float32))
         controller.observe(obs, info)
         step["reward"] = float(reward)

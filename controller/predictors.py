@@ -16,14 +16,14 @@ every env step (world models keep the last c observations as context).
   current state (the upper bound).
 - ``WorldModelPredictor``: any checkpoint through ``worldmodel.inference.Predictor``. Velocity
   candidates become future fingertip poses by integrating the commanded position
-  (``dt * max_speed * u`` per step, clipped to the env's fingertip workspace, height and
-  orientation fixed); ``mode="exact"`` decodes images (pose read from the markers),
-  ``mode="fast"`` stays in latent space and uses the model's pose readout.
+  (``dt * max_speed * u`` per step, clipped to the env's fingertip workspace, all three read
+  from ``env.unwrapped.limits``; height and orientation fixed); ``mode="exact"`` decodes
+  images (pose read from the markers), ``mode="fast"`` stays in latent space and uses the
+  model's pose readout.
 """
 
 from __future__ import annotations
 
-import sys
 from collections import deque
 from pathlib import Path
 from typing import Any
@@ -31,39 +31,28 @@ from typing import Any
 import numpy as np
 import torch
 
-CONTROL_DT = 0.1  # s, the env's control period (envs.CONTROL_DT)
+from controller.limits import env_limits
 
 
-def integrate_ee(
-    ee_xy,
-    candidates: torch.Tensor,
-    max_speed: float = 0.05,
-    dt: float = CONTROL_DT,
-    workspace: tuple[tuple[float, float], tuple[float, float]] | None = None,
-) -> torch.Tensor:
+def integrate_ee(ee_xy, candidates: torch.Tensor, limits: Any) -> torch.Tensor:
     """Commanded fingertip positions (K, H, 2) from the current (2,) and velocities (K, H, 2)
-    in units of max_speed, clipped per step to workspace ((x0, x1), (y0, y1)) like the env."""
+    in units of the env's max_speed, clipped per step to its workspace like the env.
+
+    limits: the env's ``EnvLimits`` (``env.unwrapped.limits``): ``dt * max_speed`` m per step
+    at ``|u| = 1``, clipped to ``ee_workspace`` ((x0, x1), (y0, y1)).
+    """
+    step = float(limits.dt) * float(limits.max_speed)
+    (x0, x1), (y0, y1) = limits.ee_workspace
     cur = torch.as_tensor(np.asarray(ee_xy, dtype=np.float32)[:2])
     cand = torch.as_tensor(candidates, dtype=torch.float32).clamp(-1, 1)
-    if workspace is None:
-        return cur + torch.cumsum(cand * (max_speed * dt), dim=1)
-    lo = torch.tensor([workspace[0][0], workspace[1][0]], dtype=torch.float32)
-    hi = torch.tensor([workspace[0][1], workspace[1][1]], dtype=torch.float32)
+    lo = torch.tensor([x0, y0], dtype=torch.float32)
+    hi = torch.tensor([x1, y1], dtype=torch.float32)
     out = []
     p = cur.expand(cand.shape[0], 2)
     for t in range(cand.shape[1]):
-        p = torch.minimum(torch.maximum(p + cand[:, t] * (max_speed * dt), lo), hi)
+        p = torch.minimum(torch.maximum(p + cand[:, t] * step, lo), hi)
         out.append(p)
     return torch.stack(out, 1)
-
-
-def _env_workspace(env) -> tuple | None:
-    """The fingertip box the env clips its target to (``EE_WORKSPACE`` of the env's module),
-    read from the env object so that this module never imports ``envs`` itself."""
-    if env is None:
-        return None
-    module = sys.modules.get(type(env.unwrapped).__module__)
-    return getattr(module, "EE_WORKSPACE", None)
 
 
 class BasePredictor:
@@ -75,24 +64,20 @@ class BasePredictor:
     def __init__(self) -> None:
         self.env = None
         self.obs: dict | None = None
-        self.max_speed = 0.05
-        self.workspace = None
+        self.limits = None  # the env's EnvLimits, set by reset
 
     def reset(self, env, obs: dict, info: dict) -> None:
         self.env = env
         self.obs = obs
-        self.max_speed = (
-            float(getattr(env.unwrapped, "max_speed", 0.05)) if env is not None else 0.05
-        )
-        self.workspace = _env_workspace(env)
+        self.limits = env_limits(env)
 
     def observe(self, obs: dict, info: dict) -> None:
         self.obs = obs
 
     def ee_xy(self, candidates: torch.Tensor) -> torch.Tensor:
-        return integrate_ee(
-            self.obs["ee_pose"], candidates, self.max_speed, CONTROL_DT, self.workspace
-        )
+        if self.limits is None:
+            raise RuntimeError(f"{type(self).__name__}.reset(env, obs, info) was not called")
+        return integrate_ee(self.obs["ee_pose"], candidates, self.limits)
 
     def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
         raise NotImplementedError

@@ -41,7 +41,8 @@ import math
 import time
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import Any
 
 import cvxpy as cp
 import numpy as np
@@ -49,9 +50,24 @@ import osqp
 import scipy.sparse as sp
 import torch
 
+from controller.limits import check_limits, env_limits
+
 log = logging.getLogger(__name__)
 
 N_TAXELS = 16
+
+
+# SafetyConfig fields that describe the env, with the EnvLimits field each comes from.
+ENV_FIELDS = {
+    "dt": "dt",
+    "max_speed": "max_speed",
+    "workspace_low": "ee_workspace",
+    "workspace_high": "ee_workspace",
+    "mu_limit": "taxel_mu_limit",
+    "contact_threshold": "taxel_contact_threshold",
+    "min_normal": "taxel_min_normal",
+    "max_normal": "taxel_max_normal",
+}
 
 
 @dataclass
@@ -59,29 +75,38 @@ class SafetyConfig:
     """Limits of the filter.
 
     action_low/high: action box (normalised velocity). rate_limit: max change of each action
-    component between consecutive control steps. workspace_low/high: (x, y) box in metres (table
-    frame) the fingertip must stay in. dt, max_speed: action u moves the fingertip by
-    dt * max_speed * u (m) per step. mu_limit: allowed shear/normal ratio on contacting taxels
-    (below the pad-object friction so the object does not slide along the fingertip).
-    contact_threshold: a taxel is in contact when its predicted normal force exceeds this (N).
-    min_normal: total normal force (N) kept while the plan pushes. max_normal: per-taxel normal
-    force cap (N). n_facets: polygon facets of the friction-cone approximation.
-    slip_constraints: False disables the taxel constraints (e.g. for predictors without taxels).
-    feas_tol: tolerance for "the planned action is feasible" and for checking a solution.
-    backend: "osqp" (persistent OSQP workspace, fast) or "cvxpy" (DPP problem through cvxpy).
+    component between consecutive control steps. n_facets: polygon facets of the friction-cone
+    approximation. slip_constraints: False disables the taxel constraints (e.g. for predictors
+    without taxels). feas_tol: tolerance for "the planned action is feasible" and for checking a
+    solution. backend: "osqp" (persistent OSQP workspace, fast) or "cvxpy" (DPP problem through
+    cvxpy).
+
+    From the env (``None`` = take the env's value when bound, see :meth:`bind`; ``ENV_FIELDS``
+    names the ``EnvLimits`` field of each): workspace_low/high: (x, y) box in metres (table
+    frame) the fingertip must stay in (``ee_workspace``); dt, max_speed: action u moves the
+    fingertip by dt * max_speed * u (m) per step; mu_limit: allowed shear/normal ratio on
+    contacting taxels (``taxel_mu_limit``, calibrated to the taxels); contact_threshold: a taxel
+    is in contact when its predicted normal force exceeds this (N); min_normal: total normal
+    force (N) kept while the plan pushes; max_normal: per-taxel normal force cap (N).
+
+    Explicit values: ``dt`` and ``max_speed`` are facts about the env and must equal its values
+    (else :meth:`bind` refuses); a workspace must lie inside the env's (a tighter box is a
+    deliberate safety margin; a wider one is refused, the env clips there anyway); the taxel
+    limits (mu_limit, contact_threshold, min_normal, max_normal) are tuning: an explicit value
+    is a deliberate override of the env's calibration (e.g. a more conservative mu_limit).
     """
 
     action_low: float = -1.0
     action_high: float = 1.0
     rate_limit: float = 1.0
-    workspace_low: tuple[float, float] = (-0.3, -0.3)
-    workspace_high: tuple[float, float] = (0.3, 0.3)
-    dt: float = 0.1
-    max_speed: float = 0.05
-    mu_limit: float = 0.6
-    contact_threshold: float = 0.05
-    min_normal: float = 0.2
-    max_normal: float = 8.0
+    workspace_low: tuple[float, float] | None = None
+    workspace_high: tuple[float, float] | None = None
+    dt: float | None = None
+    max_speed: float | None = None
+    mu_limit: float | None = None
+    contact_threshold: float | None = None
+    min_normal: float | None = None
+    max_normal: float | None = None
     n_facets: int = 8
     slip_constraints: bool = True
     feas_tol: float = 1e-6
@@ -96,28 +121,75 @@ class SafetyConfig:
             )
         if not self.rate_limit > 0:
             raise ValueError(f"rate_limit must be > 0, got {self.rate_limit}")
-        self.workspace_low = tuple(float(v) for v in self.workspace_low)
-        self.workspace_high = tuple(float(v) for v in self.workspace_high)
-        if len(self.workspace_low) != 2 or len(self.workspace_high) != 2:
+        for name in ("workspace_low", "workspace_high"):
+            v = getattr(self, name)
+            if v is not None:
+                v = tuple(float(x) for x in v)
+                if len(v) != 2:
+                    raise ValueError(f"{name} must be (x, y), got {v}")
+                setattr(self, name, v)
+        lo, hi = self.workspace_low, self.workspace_high
+        if (lo is None) != (hi is None):
             raise ValueError(
-                f"workspace_low/high must be (x, y), got {self.workspace_low}, "
-                f"{self.workspace_high}"
+                f"workspace_low and workspace_high must both be given or both None (from the "
+                f"env), got {lo}, {hi}"
             )
-        if not all(a < b for a, b in zip(self.workspace_low, self.workspace_high, strict=True)):
-            raise ValueError(
-                f"workspace_low must be < workspace_high, got {self.workspace_low}, "
-                f"{self.workspace_high}"
-            )
+        if lo is not None and not all(a < b for a, b in zip(lo, hi, strict=True)):
+            raise ValueError(f"workspace_low must be < workspace_high, got {lo}, {hi}")
         for name in ("dt", "max_speed", "mu_limit", "max_normal", "feas_tol"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)}")
-        if self.contact_threshold < 0 or self.min_normal < 0:
-            raise ValueError(
-                f"contact_threshold and min_normal must be >= 0, got {self.contact_threshold}, "
-                f"{self.min_normal}"
-            )
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"{name} must be > 0, got {v}")
+        for name in ("contact_threshold", "min_normal"):
+            v = getattr(self, name)
+            if v is not None and v < 0:
+                raise ValueError(f"{name} must be >= 0, got {v}")
         if self.n_facets < 3:
             raise ValueError(f"n_facets must be >= 3, got {self.n_facets}")
+
+    @property
+    def unbound(self) -> list[str]:
+        """The env-derived fields still None (empty once bound or fully explicit)."""
+        return [f for f in ENV_FIELDS if getattr(self, f) is None]
+
+    def bind(self, limits: Any) -> SafetyConfig:
+        """A copy with every None field taken from ``limits`` (an ``EnvLimits``-like object,
+        ``env.unwrapped.limits``); explicit values are checked against it (see the class doc)."""
+        check_limits(limits)
+        (x0, x1), (y0, y1) = limits.ee_workspace
+        env = {
+            "dt": float(limits.dt),
+            "max_speed": float(limits.max_speed),
+            "workspace_low": (float(x0), float(y0)),
+            "workspace_high": (float(x1), float(y1)),
+            "mu_limit": float(limits.taxel_mu_limit),
+            "contact_threshold": float(limits.taxel_contact_threshold),
+            "min_normal": float(limits.taxel_min_normal),
+            "max_normal": float(limits.taxel_max_normal),
+        }
+        for name in ("dt", "max_speed"):
+            v = getattr(self, name)
+            if v is not None and not math.isclose(v, env[name], rel_tol=1e-9):
+                raise ValueError(
+                    f"SafetyConfig.{name}={v} contradicts the env's {name}={env[name]}; leave it "
+                    "None to take the env's value"
+                )
+        if self.workspace_low is not None:
+            lo, hi = np.asarray(self.workspace_low), np.asarray(self.workspace_high)
+            if np.any(lo < np.asarray(env["workspace_low"]) - 1e-12) or np.any(
+                hi > np.asarray(env["workspace_high"]) + 1e-12
+            ):
+                raise ValueError(
+                    f"SafetyConfig workspace {self.workspace_low}..{self.workspace_high} is not "
+                    f"inside the env's ee_workspace {env['workspace_low']}.."
+                    f"{env['workspace_high']}; a tighter box is allowed, None takes the env's"
+                )
+        return replace(self, **{k: v for k, v in env.items() if getattr(self, k) is None})
+
+    @classmethod
+    def from_env(cls, env: Any, **overrides: Any) -> SafetyConfig:
+        """``SafetyConfig(**overrides)`` bound to ``env.unwrapped.limits``."""
+        return cls(**overrides).bind(env_limits(env))
 
 
 @dataclass
@@ -155,10 +227,16 @@ def linearise_taxels(
 
 
 class SafetyFilter:
-    """Build once, call `filter(...)` every control step."""
+    """Build once, call `filter(...)` every control step.
+
+    A config with env-derived fields left None (the default) must be bound to an env before
+    the first ``filter`` call: ``bind(env.unwrapped.limits)`` (``MPCController.reset`` does it
+    on every episode), or build the filter from ``SafetyConfig.from_env(env)``.
+    """
 
     def __init__(self, config: SafetyConfig | None = None) -> None:
-        self.config = c = config or SafetyConfig()
+        self.requested = c = config or SafetyConfig()
+        self.config = c
         m = c.n_facets
         angles = 2 * math.pi * np.arange(m) / m
         self._dirs = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # (M, 2)
@@ -210,14 +288,37 @@ class SafetyFilter:
         self.n_fallback = 0
         self._u_sol: np.ndarray | None = None
         if c.backend == "cvxpy":
-            # Compile once (cvxpy caches the DPP canonicalisation) on a feasible dummy problem.
-            self._set(np.zeros(2), np.zeros(2), np.zeros(2), None)
+            # Compile once (cvxpy caches the DPP canonicalisation) on a feasible dummy problem;
+            # the env's limits only enter through parameter values, so it needs no binding.
+            one = np.ones(2)
+            self.p_plan.value = np.zeros(2)
+            self.p_rate_lo.value, self.p_rate_hi.value = -one, one
+            self.p_ws_lo.value, self.p_ws_hi.value = -one, one
+            self.p_G.value = np.zeros((self._n_slip_rows, 2))
+            self.p_h.value = np.ones(self._n_slip_rows)
             self._solve()
             self.solve_ms.clear()
 
+    def bind(self, limits: Any) -> SafetyFilter:
+        """Take the env-derived limits from ``limits`` (``env.unwrapped.limits``); the requested
+        config's explicit values are kept (and checked, see ``SafetyConfig.bind``). Rebinding
+        to another env starts again from the requested config."""
+        self.config = self.requested.bind(limits)
+        return self
+
     # ---- building blocks ---------------------------------------------------------------------
-    def _boxes(self, u_prev: np.ndarray, ee_xy: np.ndarray):
+    def _check_bound(self) -> SafetyConfig:
         c = self.config
+        if c.unbound:
+            raise RuntimeError(
+                f"SafetyFilter is not bound to an env: {', '.join(c.unbound)} are None (from "
+                "the env); call filter.bind(env.unwrapped.limits) or build it from "
+                "SafetyConfig.from_env(env) (MPCController.reset binds it)"
+            )
+        return c
+
+    def _boxes(self, u_prev: np.ndarray, ee_xy: np.ndarray):
+        c = self._check_bound()
         rate_lo, rate_hi = u_prev - c.rate_limit, u_prev + c.rate_limit
         step = c.dt * c.max_speed
         ws_lo = (np.asarray(c.workspace_low) - ee_xy) / step
@@ -231,7 +332,7 @@ class SafetyFilter:
 
         f0: (16, 3) or (4, 4, 3) predicted taxels at the plan; jac: (16, 3, 2) or (4, 4, 3, 2).
         """
-        c = self.config
+        c = self._check_bound()
         G = np.zeros((self._n_slip_rows, 2))
         h = np.ones(self._n_slip_rows)
         if f0 is None or jac is None or not c.slip_constraints:
@@ -404,12 +505,13 @@ def push_contact_model(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray
 
 
 def benchmark(
-    n: int = 300, seed: int = 0, backend: str = "osqp", verbose: bool = True
+    limits: Any, n: int = 300, seed: int = 0, backend: str = "osqp", verbose: bool = True
 ) -> dict[str, float]:
     """Time real QP solves: random plans that break the rate limit, with a push-like linearised
-    taxel model (8 contacting taxels, some over the ratio limit). Prints the median."""
+    taxel model (8 contacting taxels, some over the ratio limit), under the env limits
+    ``limits`` (an ``EnvLimits``). Prints the median."""
     rng = np.random.default_rng(seed)
-    f = SafetyFilter(SafetyConfig(rate_limit=0.3, backend=backend))
+    f = SafetyFilter(SafetyConfig(rate_limit=0.3, backend=backend)).bind(limits)
     for _ in range(n):
         f0, jac = push_contact_model(rng)
         u_prev = rng.uniform(-0.6, 0.6, 2)

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from controller.costs import CostConfig, GoalCost, push_point, slip_terms
+from envs.limits import DEFAULT_LIMITS, EnvLimits
 
 GOAL = torch.tensor([0.10, 0.05, 0.3])
 
@@ -23,7 +24,7 @@ def _preds(poses, ee=None, tactile=None):
 
 
 def _cost(**kw):
-    c = GoalCost(CostConfig(**kw))
+    c = GoalCost(CostConfig(**kw).with_env(DEFAULT_LIMITS))
     c.set_state(GOAL, object_pose=torch.zeros(3))
     return c
 
@@ -75,7 +76,8 @@ def _tac(normal, shear, k=1):
 
 
 def test_slip_terms_directions():
-    cfg = CostConfig(mu_limit=0.6)
+    cfg = CostConfig(mu_limit=0.6).with_env(DEFAULT_LIMITS)  # an explicit, kept override
+    assert cfg.mu_limit == 0.6 and cfg.max_normal == DEFAULT_LIMITS.taxel_max_normal
     low = slip_terms(_tac(1.0, 0.3), cfg, pushing=True)
     high = slip_terms(_tac(1.0, 0.9), cfg, pushing=True)
     assert float(low["slip"]) == 0.0
@@ -135,3 +137,23 @@ def test_prior_term_penalises_first_action_deviation_only():
     assert float(t[0]) == pytest.approx(ref, rel=1e-5)
     assert float(t[1]) == pytest.approx(0.0, abs=1e-7)
     assert float(t[2]) == pytest.approx(ref, rel=1e-5)
+
+
+def test_taxel_limits_come_from_the_env():
+    lim = EnvLimits(
+        taxel_mu_limit=1.2, taxel_contact_threshold=0.1, taxel_min_normal=0.3, taxel_max_normal=6
+    )
+    cfg = CostConfig().with_env(lim)
+    assert (cfg.mu_limit, cfg.contact_threshold, cfg.min_normal, cfg.max_normal) == (
+        1.2, 0.1, 0.3, 6.0,
+    )  # fmt: skip
+    assert cfg.unbound == [] and CostConfig().unbound == [
+        "mu_limit", "contact_threshold", "min_normal", "max_normal",
+    ]  # fmt: skip
+    # 7 N is over this env's 6 N cap (it was under the default 8 N one).
+    assert float(slip_terms(_tac(7.0, 0.0), cfg, True)["force"]) == pytest.approx(12.0)
+    msg = "CostConfig is not bound to an env: mu_limit, contact_threshold, min_normal, max_normal"
+    with pytest.raises(RuntimeError, match=msg):
+        slip_terms(_tac(1.0, 0.0), CostConfig(), True)
+    with pytest.raises(ValueError, match="env limits object lack"):
+        CostConfig().with_env(object())

@@ -101,9 +101,9 @@ def test_heuristic_and_random_run_and_record(env, task):
     assert r1.summary["steps"] == 10 and not r1.summary["success"]
 
 
-def test_integrate_ee_matches_env_commands():
+def test_integrate_ee_matches_env_commands(env):
     cand = torch.tensor([[[1.0, 0.0], [1.0, 0.0], [0.0, -1.0]]])
-    xy = integrate_ee([0.21, 0.0], cand, 0.05, 0.1, ((-0.17, 0.22), (-0.25, 0.25)))
+    xy = integrate_ee([0.21, 0.0], cand, env.unwrapped.limits)  # 5 mm per step, x <= 0.22
     np.testing.assert_allclose(
         xy[0].numpy(), [[0.215, 0.0], [0.22, 0.0], [0.22, -0.005]], atol=1e-6
     )

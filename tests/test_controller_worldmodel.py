@@ -11,8 +11,17 @@ from controller.pose import MarkerPoseEstimator
 from controller.predictors import WorldModelPredictor
 
 wm = pytest.importorskip("worldmodel")
+from envs.limits import DEFAULT_LIMITS  # noqa: E402
 from worldmodel.checkpoint import save  # noqa: E402
 from worldmodel.data import Normalizer  # noqa: E402
+
+
+class _Env:
+    # What the predictors read from an env: its limits (speed, dt, workspace).
+    unwrapped = type("Unwrapped", (), {"limits": DEFAULT_LIMITS})()
+
+
+ENV = _Env()
 
 CALIB = {
     "width": 64,
@@ -46,7 +55,7 @@ def _obs(x=0.0):
 def test_exact_and_fast_modes_shapes_and_units(ckpt):
     cand = torch.rand(3, 2, 2) * 2 - 1
     ex = WorldModelPredictor(ckpt, mode="exact")
-    ex.reset(None, _obs(), {})
+    ex.reset(ENV, _obs(), {})
     ex.observe(_obs(0.005), {})
     out = ex.rollout(cand)
     assert out["image"].shape == (3, 2, 64, 64, 3)
@@ -56,7 +65,7 @@ def test_exact_and_fast_modes_shapes_and_units(ckpt):
     np.testing.assert_allclose(fut[:, 0, :2], 0.005 * cand[:, 0].numpy() + [0.005, 0.01], atol=1e-6)
     np.testing.assert_allclose(fut[..., 2:], np.broadcast_to(_obs()["ee_pose"][2:], (3, 2, 5)))
     fa = WorldModelPredictor(ckpt, mode="fast")
-    fa.reset(None, _obs(), {})
+    fa.reset(ENV, _obs(), {})
     o2 = fa.rollout(cand)
     assert o2["object_pose"].shape == (3, 2, 3) and "image" not in o2
     assert o2["tactile"].shape == (3, 2, 4, 4, 3)
@@ -68,10 +77,10 @@ def test_exact_and_fast_modes_shapes_and_units(ckpt):
 
 def test_plans_through_the_model_deterministically(ckpt):
     p = WorldModelPredictor(ckpt, mode="exact", seed=1)
-    p.reset(None, _obs(), {})
+    p.reset(ENV, _obs(), {})
 
     def plan_once():
-        cost = GoalCost(CostConfig(), MarkerPoseEstimator(CALIB))
+        cost = GoalCost(CostConfig().with_env(DEFAULT_LIMITS), MarkerPoseEstimator(CALIB))
         cost.set_state([0.1, 0.0, 0.0], [0.05, 0.0, 0.0])
         pl = CEMPlanner(CEMConfig(horizon=1, population=3, elites=2, iterations=1))
         return pl.plan(p.rollout, cost)

@@ -13,8 +13,11 @@ from controller.safety import (
     linearise_taxels,
     push_contact_model,
 )
+from envs.limits import DEFAULT_LIMITS, EnvLimits
 
-CFG = dict(rate_limit=0.3, workspace_low=(-0.2, -0.2), workspace_high=(0.2, 0.2), mu_limit=0.5)
+# A tighter workspace than the env's (a deliberate margin) and a more conservative slip limit
+# (a deliberate override of the env's taxel_mu_limit); the rest comes from the env's limits.
+CFG = dict(rate_limit=0.3, workspace_low=(-0.15, -0.2), workspace_high=(0.2, 0.2), mu_limit=0.5)
 
 
 def _contact(normal=1.0, shear_x=0.0):
@@ -31,7 +34,7 @@ def _contact(normal=1.0, shear_x=0.0):
 
 @pytest.fixture(scope="module", params=["osqp", "cvxpy"])
 def filt(request):
-    return SafetyFilter(SafetyConfig(**CFG, backend=request.param))
+    return SafetyFilter(SafetyConfig(**CFG, backend=request.param)).bind(DEFAULT_LIMITS)
 
 
 def _feasible(c: SafetyConfig, u, u_plan, u_prev, ee, f0, jac, tol=1e-5, mu=None):
@@ -84,7 +87,7 @@ def test_violations_are_projected(filt, case):
         f0, jac = _contact(normal=8.15)  # over the 8 N cap
         u_plan = np.array([0.25, 0.0])
     else:
-        ee = np.array([-0.1995, 0.1])
+        ee = np.array([-0.1495, 0.1])
         u_prev = np.array([-0.2, 0.3])
         f0, jac = _contact(normal=0.5, shear_x=0.3)  # ratio 0.6
         u_plan = np.array([-0.5, 0.5])
@@ -143,8 +146,8 @@ def test_infeasible_falls_back_to_stop_and_logs(filt, caplog):
 
 
 def test_backends_agree():
-    a = SafetyFilter(SafetyConfig(**CFG, backend="osqp"))
-    b = SafetyFilter(SafetyConfig(**CFG, backend="cvxpy"))
+    a = SafetyFilter(SafetyConfig(**CFG, backend="osqp")).bind(DEFAULT_LIMITS)
+    b = SafetyFilter(SafetyConfig(**CFG, backend="cvxpy")).bind(DEFAULT_LIMITS)
     rng = np.random.default_rng(1)
     n_solved = 0
     for _ in range(40):
@@ -159,7 +162,7 @@ def test_backends_agree():
 
 
 def test_median_solve_time_within_budget(capsys):
-    stats = benchmark(n=150, seed=0, backend="osqp", verbose=True)
+    stats = benchmark(DEFAULT_LIMITS, n=150, seed=0, backend="osqp", verbose=True)
     assert "median" in capsys.readouterr().out
     assert stats["n"] > 100
     assert stats["median_ms"] <= 2.0
@@ -184,3 +187,97 @@ def test_config_validation():
         SafetyConfig(workspace_low=(0.1, 0.0), workspace_high=(0.0, 0.1))
     with pytest.raises(ValueError, match="rate_limit must be > 0, got -1"):
         SafetyConfig(rate_limit=-1)
+    with pytest.raises(ValueError, match=r"workspace_low and workspace_high must both be given"):
+        SafetyConfig(workspace_low=(0.0, 0.0))
+
+
+class _Env:
+    """The attribute the controller reads, nothing else (a stand-in for any env or robot)."""
+
+    def __init__(self, limits):
+        self.unwrapped = self
+        self.limits = limits
+
+
+def test_env_fields_come_from_the_env_limits():
+    lim = EnvLimits(max_speed=0.08, ee_workspace=((-0.1, 0.3), (-0.2, 0.2)), taxel_mu_limit=1.2)
+    c = SafetyConfig.from_env(_Env(lim), rate_limit=0.5)
+    assert (c.dt, c.max_speed, c.mu_limit) == (lim.dt, 0.08, 1.2)
+    assert c.workspace_low == (-0.1, -0.2) and c.workspace_high == (0.3, 0.2)
+    assert (c.contact_threshold, c.min_normal, c.max_normal) == (
+        lim.taxel_contact_threshold,
+        lim.taxel_min_normal,
+        lim.taxel_max_normal,
+    )
+    assert c.rate_limit == 0.5 and c.unbound == []
+    # The filter's workspace rows use the env's speed: 1 cm from the +x wall at 0.08 m/s * 0.1 s
+    # allows u_x <= 0.01 / 0.008 = 1.25, so u_x = 1 passes; 2 mm allows 0.25.
+    f = SafetyFilter(SafetyConfig()).bind(lim)
+    assert f.filter(np.array([1.0, 0.0]), np.array([1.0, 0.0]), np.array([0.29, 0.0])).status == (
+        "passed"
+    )
+    r = f.filter(np.array([1.0, 0.0]), np.array([1.0, 0.0]), np.array([0.298, 0.0]))
+    np.testing.assert_allclose(r.action, [0.25, 0.0], atol=1e-5)
+
+
+def test_rebinding_starts_from_the_requested_config():
+    f = SafetyFilter(SafetyConfig(mu_limit=0.7))
+    f.bind(EnvLimits(max_speed=0.08))
+    assert f.config.max_speed == 0.08 and f.config.mu_limit == 0.7
+    f.bind(DEFAULT_LIMITS)
+    assert f.config.max_speed == DEFAULT_LIMITS.max_speed and f.config.mu_limit == 0.7
+
+
+def test_real_env_limits_bind(tmp_path):
+    gym = pytest.importorskip("gymnasium")
+    import envs  # noqa: F401 - registers TactilePush-v0
+
+    env = gym.make("TactilePush-v0", max_speed=0.04)
+    try:
+        c = SafetyConfig.from_env(env)
+        assert c.max_speed == 0.04 and c.dt == env.unwrapped.limits.dt
+        (x0, x1), (y0, y1) = env.unwrapped.limits.ee_workspace
+        assert c.workspace_low == (x0, y0) and c.workspace_high == (x1, y1)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("backend", ["osqp", "cvxpy"])
+def test_unbound_filter_is_refused(backend):
+    f = SafetyFilter(SafetyConfig(backend=backend))
+    msg = (
+        "SafetyFilter is not bound to an env: dt, max_speed, workspace_low, workspace_high, "
+        "mu_limit, contact_threshold, min_normal, max_normal are None"
+    )
+    with pytest.raises(RuntimeError, match=msg):
+        f.filter(np.zeros(2), np.zeros(2), np.zeros(2))
+    f0, jac = _contact()
+    with pytest.raises(RuntimeError, match="SafetyFilter is not bound to an env"):
+        f.slip_rows(np.zeros(2), f0, jac)
+    # Fully explicit configs need no env.
+    explicit = dict(
+        workspace_low=(-0.1, -0.1), workspace_high=(0.1, 0.1), dt=0.1, max_speed=0.05,
+        mu_limit=1.0, contact_threshold=0.05, min_normal=0.2, max_normal=8.0,
+    )  # fmt: skip
+    r = SafetyFilter(SafetyConfig(**explicit, backend=backend)).filter(
+        np.array([0.5, 0.0]), np.zeros(2), np.zeros(2)
+    )
+    assert r.status == "passed"
+
+
+def test_explicit_values_that_contradict_the_env_are_refused():
+    with pytest.raises(
+        ValueError, match=r"SafetyConfig.max_speed=0.1 contradicts the env's max_speed=0.05"
+    ):
+        SafetyConfig(max_speed=0.1).bind(DEFAULT_LIMITS)
+    with pytest.raises(ValueError, match=r"SafetyConfig.dt=0.05 contradicts the env's dt=0.1"):
+        SafetyConfig(dt=0.05).bind(DEFAULT_LIMITS)
+    with pytest.raises(ValueError, match=r"is not inside the env's ee_workspace"):
+        SafetyConfig(workspace_low=(-0.3, -0.3), workspace_high=(0.3, 0.3)).bind(DEFAULT_LIMITS)
+    # Equal values and a tighter box are accepted; taxel limits are deliberate overrides.
+    c = SafetyConfig(max_speed=0.05, dt=0.1, mu_limit=0.6, max_normal=5.0).bind(DEFAULT_LIMITS)
+    assert (c.mu_limit, c.max_normal) == (0.6, 5.0)
+    with pytest.raises(ValueError, match=r"env Foo has no .unwrapped.limits"):
+        SafetyConfig.from_env(type("Foo", (), {})())
+    with pytest.raises(ValueError, match=r"env limits object lack .*taxel_mu_limit"):
+        SafetyConfig().bind(object())
