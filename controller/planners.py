@@ -1,4 +1,4 @@
-"""Sampling-based trajectory optimisers: CEM and MPPI, model-agnostic.
+"""Sampling-based trajectory optimisers: CEM (with iCEM options) and MPPI, model-agnostic.
 
 Both planners optimise an action sequence ``(H, A)`` inside a box ``[low, high]`` given
 
@@ -8,12 +8,23 @@ Both planners optimise an action sequence ``(H, A)`` inside a box ``[low, high]`
 - ``cost(predictions, candidates) -> (K,)`` float tensor, lower is better.
 
 Everything is torch (the models are torch); tensors live on the CPU in float32. Both planners
-keep their mean plan between calls and warm-start the next call by shifting it one control step
-(the last action is repeated, or replaced by ``shift_fill``). With ``action_repeat = r`` the
-sampled perturbations are held for ``r`` consecutive steps (Visual Foresight holds each action a
-few steps), which lowers the effective dimension of the search without coarsening the mean.
-Randomness comes from a private ``torch.Generator`` seeded by ``config.seed`` (and re-seeded by
-``reset(seed)``), so a planner is deterministic given its seed and its inputs.
+keep a warm start between calls and shift it one control step after each call (the last action
+is repeated, or replaced by zeros with ``shift_fill="zero"``): MPPI keeps its weighted mean, CEM
+the best sequence it found (``warm_start="best"``) together with its per-step std
+(``carry_std=True``) and, optionally, a fraction of its elites (``elite_carry``, iCEM). With
+``action_repeat = r`` the sampled perturbations are held for ``r`` consecutive steps (Visual
+Foresight holds each action a few steps), which lowers the effective dimension of the search
+without coarsening the mean. ``noise_beta > 0`` samples coloured (power-law, PSD ~ 1/f^beta)
+noise along time instead of white noise (iCEM, Pinneri et al. 2020). Randomness comes from a
+private ``torch.Generator`` seeded by ``config.seed`` (and re-seeded by ``reset(seed)``), so a
+planner is deterministic given its seed and its inputs.
+
+MPPI's weights are exp(-(cost - min) / lambda). An absolute lambda is only meaningful for one cost
+scale (lambda = 0.05 on costs of O(1-10) puts all the weight on one sample), so by default lambda
+is found per iteration by bisection such that the effective sample size ESS = 1 / sum w^2 is
+``target_ess`` times the number of candidates (``temperature_mode="ess"``); ``"normalized"``
+measures lambda in units of the median cost gap, ``"absolute"`` is the plain lambda. Each call
+reports its ESS and lambda in ``PlanResult.stats``.
 
 ``plan(rollout, cost, prior=...)`` accepts prior sequences ``(P, H, A)`` (for example a scripted
 policy's plan): they replace P random samples of the first iteration (same budget), so the
@@ -31,6 +42,10 @@ import torch
 
 RolloutFn = Callable[[torch.Tensor], Any]
 CostFn = Callable[[Any, torch.Tensor], torch.Tensor]
+
+TEMPERATURE_MODES = ("ess", "normalized", "absolute")
+# lambda when temperature is None: the old absolute value, and a moderate relative one.
+DEFAULT_TEMPERATURE = {"absolute": 0.05, "normalized": 0.25}
 
 
 @dataclass
@@ -66,16 +81,28 @@ class _CommonConfig:
         if self.shift_fill not in ("last", "zero"):
             raise ValueError(f"shift_fill must be 'last' or 'zero', got {self.shift_fill!r}")
 
+    def _validate_beta(self, beta: float) -> None:
+        if not (math.isfinite(beta) and beta >= 0):
+            raise ValueError(f"noise_beta must be a finite float >= 0 (0 = white), got {beta}")
+
 
 @dataclass
 class CEMConfig(_CommonConfig):
-    """Cross-entropy method.
+    """Cross-entropy method, with the iCEM options (Pinneri et al. 2020).
 
     population: candidates K per iteration. elites: best candidates refitted per iteration.
     iterations: refits per plan call. momentum: weight of the previous mean/std in the update
     (0 = pure refit). init_std: std of the first call and after reset, in action units.
     min_std: floor on the std so the search never collapses completely.
     keep_mean: include the current mean as candidate 0 (the shifted previous plan survives).
+    warm_start: "best" (the next call is centred on the best sequence found, shifted) or "mean"
+    (on the last refit elite mean, shifted; averaging two distinct good plans can give a bad one).
+    carry_std: the next call starts from this call's final std, shifted one step (the new last
+    step gets init_std) and floored at min_std; False restarts every call at init_std.
+    noise_beta: exponent of the power-law noise along time (0 = white, iCEM uses 2-2.5).
+    elite_carry: fraction of the elites carried over (iCEM): the best ceil(elite_carry * elites)
+    of each iteration replace the last random samples of the next iteration, and those of a
+    call's last iteration, shifted one step, those of the next call's first iteration.
     """
 
     population: int = 256
@@ -85,6 +112,10 @@ class CEMConfig(_CommonConfig):
     init_std: float = 0.5
     min_std: float = 0.05
     keep_mean: bool = True
+    warm_start: str = "best"
+    carry_std: bool = True
+    noise_beta: float = 0.0
+    elite_carry: float = 0.0
 
     def __post_init__(self) -> None:
         self._validate_common()
@@ -104,6 +135,22 @@ class CEMConfig(_CommonConfig):
             raise ValueError(
                 f"min_std must be in (0, init_std={self.init_std}], got {self.min_std}"
             )
+        if self.warm_start not in ("best", "mean"):
+            raise ValueError(f"warm_start must be 'best' or 'mean', got {self.warm_start!r}")
+        self._validate_beta(self.noise_beta)
+        if not 0.0 <= self.elite_carry <= 1.0:
+            raise ValueError(f"elite_carry must be in [0, 1], got {self.elite_carry}")
+        room = self.population - int(self.keep_mean) - 1
+        if self.n_carry > room:
+            raise ValueError(
+                f"elite_carry={self.elite_carry} carries {self.n_carry} elites but population="
+                f"{self.population} leaves room for at most {room}"
+            )
+
+    @property
+    def n_carry(self) -> int:
+        """Elites carried to the next iteration / call: ceil(elite_carry * elites)."""
+        return math.ceil(self.elite_carry * self.elites)
 
 
 @dataclass
@@ -111,17 +158,27 @@ class MPPIConfig(_CommonConfig):
     """Model-predictive path integral control.
 
     population: candidates K per iteration. iterations: weighted updates per plan call.
-    temperature: lambda of the exponential weights exp(-(cost - min) / lambda); small = greedy.
+    temperature_mode: how lambda of the weights exp(-(cost - min) / lambda) is chosen:
+    "ess" (default): bisection on lambda so that ESS = 1 / sum w^2 = target_ess * (finite
+    candidates); "normalized": lambda = temperature * median(cost - min); "absolute":
+    lambda = temperature.
+    temperature: lambda ("absolute", default 0.05) or lambda per median cost gap ("normalized",
+    default 0.25); None = that default; must stay None with "ess".
+    target_ess: the ESS fraction aimed at by "ess", in (0, 1].
     noise_std: per-dimension std of the Gaussian perturbation (length A, or one float for all),
     used when noise_cov is None. noise_cov: full (A, A) covariance, overrides noise_std.
-    Samples are clipped to the action box. keep_mean: include the current mean as candidate 0.
+    noise_beta: exponent of the power-law noise along time (0 = white).
+    Samples are clipped to the box. keep_mean: include the current mean as candidate 0.
     """
 
     population: int = 256
     iterations: int = 1
-    temperature: float = 0.05
+    temperature_mode: str = "ess"
+    temperature: float | None = None
+    target_ess: float = 0.1
     noise_std: float | list[float] = 0.5
     noise_cov: list[list[float]] | None = None
+    noise_beta: float = 0.0
     keep_mean: bool = True
     _chol: torch.Tensor = field(init=False, repr=False, compare=False)
 
@@ -131,8 +188,21 @@ class MPPIConfig(_CommonConfig):
             raise ValueError(f"population must be >= 2, got {self.population}")
         if self.iterations < 1:
             raise ValueError(f"iterations must be >= 1, got {self.iterations}")
-        if not self.temperature > 0:
+        if self.temperature is not None and not self.temperature > 0:
             raise ValueError(f"temperature must be > 0, got {self.temperature}")
+        if self.temperature_mode not in TEMPERATURE_MODES:
+            raise ValueError(
+                f"temperature_mode must be one of {TEMPERATURE_MODES}, "
+                f"got {self.temperature_mode!r}"
+            )
+        if self.temperature_mode == "ess" and self.temperature is not None:
+            raise ValueError(
+                f"temperature={self.temperature} is not used with temperature_mode='ess' "
+                "(set target_ess, or temperature_mode='absolute' / 'normalized')"
+            )
+        if not 0.0 < self.target_ess <= 1.0:
+            raise ValueError(f"target_ess must be in (0, 1], got {self.target_ess}")
+        self._validate_beta(self.noise_beta)
         a = self.action_dim
         if self.noise_cov is not None:
             cov = torch.as_tensor(self.noise_cov, dtype=torch.float64)
@@ -175,12 +245,16 @@ class PlanResult:
     """Outcome of one plan call.
 
     actions: (H, A) the best candidate sequence evaluated in this call (execute actions[0]).
-    mean: (H, A) the planner's mean after the last update (the next call's warm start, shifted).
+    mean: (H, A) the warm start the planner keeps, before the shift: MPPI's weighted mean,
+    CEM's best sequence (warm_start="best") or last refit mean ("mean"), random shooting's best.
     cost: float, cost of `actions`. cost_history: per iteration, the mean cost of the elites
     (CEM) or the weighted mean cost (MPPI).
     predictions: the rollout output for `actions` alone (leading dimension 1) when the rollout
     returns a tensor or a dict of tensors / None with leading dimension K; otherwise None.
     n_evaluated: candidates scored in total.
+    stats: per-iteration diagnostics, lists of floats: MPPI "ess" (1 / sum w^2) and
+    "temperature" (the lambda used); CEM "std" (mean sampling std) and "n_carried" (carried
+    elites in the population). Empty for random shooting.
     """
 
     actions: torch.Tensor
@@ -189,6 +263,98 @@ class PlanResult:
     cost_history: list[float]
     predictions: Any
     n_evaluated: int
+    stats: dict[str, list[float]] = field(default_factory=dict)
+
+
+def coloured_noise(
+    k: int, n: int, a: int, beta: float, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """(k, n, a) float32 Gaussian noise, stationary along n with unit variance at every step and
+    power spectral density ~ 1 / f^beta (0 = white, 1 = pink, 2 = brown), independent across k
+    and a (Pinneri et al. 2020, as the `colorednoise` package: random Fourier coefficients
+    scaled by f^(-beta/2), the zero frequency given the lowest one's scale 1/n)."""
+    m = n // 2 + 1
+    f = torch.fft.rfftfreq(n, dtype=torch.float64)
+    f[0] = 1.0 / n
+    s = f ** (-beta / 2.0)
+    re = torch.randn(k, a, m, generator=generator, dtype=torch.float64) * s
+    im = torch.randn(k, a, m, generator=generator, dtype=torch.float64) * s
+    # The zero (and, for even n, the Nyquist) coefficient of a real signal is real: give it the
+    # variance of both parts so its contribution keeps the f^-beta scale.
+    nyq = n % 2 == 0 and n > 1
+    real_idx = [0, m - 1] if nyq else [0]
+    im[..., real_idx] = 0.0
+    re[..., real_idx] *= math.sqrt(2.0)
+    y = torch.fft.irfft(torch.complex(re, im), n=n, dim=-1)
+    # Exact marginal variance of y_t (the same for every t): sum of the coefficient variances.
+    s2 = s**2
+    var = 2 * s2[0] + 4 * s2[1 : m - 1 if nyq else m].sum() + (2 * s2[m - 1] if nyq else 0.0)
+    y = y / torch.sqrt(var / n**2)
+    return y.transpose(1, 2).to(torch.float32).contiguous()
+
+
+def mppi_weights(
+    costs: torch.Tensor, mode: str, temperature: float | None = None, target_ess: float = 0.1
+) -> tuple[torch.Tensor, float, float]:
+    """Normalised MPPI weights of (K,) costs (inf = excluded, weight 0; at least one finite).
+
+    mode "absolute": w ~ exp(-(c - min) / temperature); "normalized": lambda = temperature *
+    median(c - min) (the max gap, then 1, when the median gap is 0); "ess": lambda by bisection
+    in log space so that ESS = 1 / sum w^2 = target_ess * (finite count), clamped to
+    [1, finite count]. Returns (w (K,), lambda, ESS)."""
+    finite = torch.isfinite(costs)
+    d = (costs - costs[finite].min()).double()
+    d = torch.where(finite, d, torch.inf)
+
+    def weights(lam: float) -> torch.Tensor:
+        w = torch.exp(-d / lam)
+        return w / w.sum()
+
+    def ess(w: torch.Tensor) -> float:
+        return float(1.0 / (w**2).sum())
+
+    df = d[finite]
+    if mode == "absolute":
+        lam = float(temperature if temperature is not None else DEFAULT_TEMPERATURE[mode])
+    elif mode == "normalized":
+        t = float(temperature if temperature is not None else DEFAULT_TEMPERATURE[mode])
+        scale = float(df.median())
+        if scale <= 0:
+            scale = float(df.max())
+        lam = t * (scale if scale > 0 else 1.0)
+    elif mode == "ess":
+        gap = float(df.max())
+        if gap <= 0:  # all finite costs equal: uniform weights whatever lambda
+            lam = 1.0
+        else:
+            n = int(finite.sum())
+            target = min(max(target_ess * n, 1.0), float(n))
+            # ESS rises monotonically with lambda: from the count of minima to n.
+            lo, hi = math.log(gap * 1e-8), math.log(gap * 1e4)
+            for _ in range(50):
+                mid = 0.5 * (lo + hi)
+                if ess(weights(math.exp(mid))) < target:
+                    lo = mid
+                else:
+                    hi = mid
+            lam = math.exp(0.5 * (lo + hi))
+    else:
+        raise ValueError(f"temperature mode must be one of {TEMPERATURE_MODES}, got {mode!r}")
+    w = weights(lam)
+    return w.to(torch.float32), lam, ess(w)
+
+
+def _shifted(x: torch.Tensor, fill: str | float) -> torch.Tensor:
+    """(..., H, A) -> one step later along H: the last step repeated ("last"), zeros ("zero")
+    or the given constant."""
+    last = x[..., -1:, :]
+    if fill == "last":
+        tail = last
+    elif fill == "zero":
+        tail = torch.zeros_like(last)
+    else:
+        tail = torch.full_like(last, float(fill))
+    return torch.cat([x[..., 1:, :], tail], dim=-2)
 
 
 class _SamplingPlanner:
@@ -213,10 +379,7 @@ class _SamplingPlanner:
 
     def shift(self) -> None:
         """Advance the warm start by one control step (call after executing actions[0])."""
-        fill = (
-            self.mean[-1:] if self.config.shift_fill == "last" else torch.zeros_like(self.mean[-1:])
-        )
-        self.mean = torch.cat([self.mean[1:], fill], dim=0)
+        self.mean = _shifted(self.mean, self.config.shift_fill)
 
     def _held(self, x: torch.Tensor) -> torch.Tensor:
         """(K, ceil(H / r), A) knots -> (K, H, A), each knot held r steps."""
@@ -226,6 +389,13 @@ class _SamplingPlanner:
     def _knots(self) -> int:
         return math.ceil(self.config.horizon / self.config.action_repeat)
 
+    def _gaussian_knots(self, k: int) -> torch.Tensor:
+        """(k, knots, A) standard normal noise, white or coloured along time (noise_beta)."""
+        c = self.config
+        if c.noise_beta > 0:
+            return coloured_noise(k, self._knots(), c.action_dim, c.noise_beta, self._gen)
+        return torch.randn(k, self._knots(), c.action_dim, generator=self._gen)
+
     def plan(
         self,
         rollout: RolloutFn,
@@ -233,8 +403,8 @@ class _SamplingPlanner:
         shift: bool = True,
         prior: torch.Tensor | None = None,
     ) -> PlanResult:
-        """Optimise the plan; when shift is True the stored mean is shifted afterwards so the
-        next call starts from the remainder of this plan.
+        """Optimise the plan; when shift is True the stored warm start is shifted afterwards so
+        the next call starts from the remainder of this plan.
 
         prior: optional (P, H, A) or (H, A) sequences (clipped to the box) evaluated in the
         first iteration in place of P random samples; the result is at least as good as the
@@ -250,6 +420,11 @@ class _SamplingPlanner:
             self.shift()
         return result
 
+    def _room(self) -> int:
+        """How many prior sequences fit in the first iteration's population."""
+        c = self.config
+        return c.population - int(getattr(c, "keep_mean", False)) - getattr(c, "n_carry", 0)
+
     def _check_prior(self, prior) -> torch.Tensor | None:
         if prior is None:
             return None
@@ -262,7 +437,7 @@ class _SamplingPlanner:
                 f"prior must be (P, {c.horizon}, {c.action_dim}) or ({c.horizon}, "
                 f"{c.action_dim}), got shape {tuple(p.shape)}"
             )
-        room = c.population - int(getattr(c, "keep_mean", False))
+        room = self._room()
         if not 1 <= p.shape[0] <= room:
             raise ValueError(f"prior must hold 1 to {room} sequences, got {p.shape[0]}")
         if not bool(torch.isfinite(p).all()):
@@ -293,19 +468,34 @@ class _SamplingPlanner:
 
 class CEMPlanner(_SamplingPlanner):
     """CEM with truncated-Gaussian sampling inside the action box (inverse-CDF sampling, so
-    samples are exactly inside the bounds and never piled up on them by clipping)."""
+    samples are exactly inside the bounds and never piled up on them by clipping).
+
+    Between calls it keeps `mean` (the warm start), `std` (H, A) (the carried spread) and
+    `elites` (n_carry, H, A) or None (the carried elites), all shifted by `shift()`."""
 
     config: CEMConfig
 
     def _reset_spread(self) -> None:
         c = self.config
         self.std = torch.full((c.horizon, c.action_dim), float(c.init_std))
+        self.elites: torch.Tensor | None = None
+
+    def shift(self) -> None:
+        super().shift()
+        # The new last step has not been optimised yet: it gets the initial spread.
+        self.std = _shifted(self.std, self.config.init_std)
+        if self.elites is not None:
+            self.elites = _shifted(self.elites, self.config.shift_fill)
 
     def _sample(self, mean: torch.Tensor, std: torch.Tensor, k: int) -> torch.Tensor:
         c = self.config
         # One uniform per knot, shared by the steps it is held for: the sample follows the mean
-        # inside the knot and stays inside the box at every step.
-        u = torch.rand(k, self._knots(), c.action_dim, generator=self._gen)
+        # inside the knot and stays inside the box at every step. Coloured noise enters through
+        # its Gaussian CDF (uniform marginals, the time correlation kept).
+        if c.noise_beta > 0:
+            u = torch.special.ndtr(self._gaussian_knots(k))
+        else:
+            u = torch.rand(k, self._knots(), c.action_dim, generator=self._gen)
         u = self._held(u)
         lo = torch.special.ndtr((c.action_low - mean) / std)
         hi = torch.special.ndtr((c.action_high - mean) / std)
@@ -316,16 +506,25 @@ class CEMPlanner(_SamplingPlanner):
     def _plan(self, rollout: RolloutFn, cost: CostFn) -> PlanResult:
         c = self.config
         mean = self.mean.clamp(c.action_low, c.action_high)
-        # The spread restarts each call: the warm start carries the mean, not a collapsed std.
-        std = torch.full_like(mean, float(c.init_std))
+        if c.carry_std:
+            std = self.std.clamp_min(c.min_std)
+        else:
+            std = torch.full_like(mean, float(c.init_std))
+        carried = self.elites
         best_cost, best_seq, best_pred = float("inf"), mean.clone(), None
         history: list[float] = []
+        stats: dict[str, list[float]] = {"std": [], "n_carried": []}
         n_eval = 0
         for it in range(c.iterations):
             cand = self._sample(mean, std, c.population)
             if c.keep_mean:
                 cand[0] = mean
             cand = self._insert_prior(cand, it == 0)
+            n_car = 0 if carried is None else carried.shape[0]
+            if n_car:  # iCEM: the carried elites replace the last random samples
+                cand[c.population - n_car :] = carried.clamp(c.action_low, c.action_high)
+            stats["std"].append(float(std.mean()))
+            stats["n_carried"].append(float(n_car))
             preds, costs = self._evaluate(rollout, cost, cand)
             n_eval += cand.shape[0]
             order = torch.argsort(costs)
@@ -335,6 +534,7 @@ class CEMPlanner(_SamplingPlanner):
                 best_cost = float(costs[order[0]])
                 best_seq = cand[order[0]].clone()
                 best_pred = take_candidate(preds, int(order[0]))
+            carried = elite[: c.n_carry].clone() if c.n_carry else None
             new_mean = elite.mean(0)
             new_std = elite.std(0, unbiased=False) if c.elites > 1 else std
             mean = (c.momentum * mean + (1 - c.momentum) * new_mean).clamp(
@@ -342,12 +542,15 @@ class CEMPlanner(_SamplingPlanner):
             )
             std = (c.momentum * std + (1 - c.momentum) * new_std).clamp_min(c.min_std)
         self.std = std
-        return PlanResult(best_seq, mean, best_cost, history, best_pred, n_eval)
+        self.elites = carried
+        warm = best_seq.clone() if c.warm_start == "best" else mean
+        return PlanResult(best_seq, warm, best_cost, history, best_pred, n_eval, stats)
 
 
 class MPPIPlanner(_SamplingPlanner):
-    """MPPI: Gaussian perturbations (full covariance) of the mean, clipped to the box, averaged
-    with weights exp(-(cost - min cost) / temperature)."""
+    """MPPI: Gaussian perturbations (full covariance, white or coloured in time) of the mean,
+    clipped to the box, averaged with weights exp(-(cost - min cost) / lambda), lambda chosen
+    by `temperature_mode` (see `mppi_weights`)."""
 
     config: MPPIConfig
 
@@ -356,10 +559,10 @@ class MPPIPlanner(_SamplingPlanner):
         mean = self.mean.clamp(c.action_low, c.action_high)
         best_cost, best_seq, best_pred = float("inf"), mean.clone(), None
         history: list[float] = []
+        stats: dict[str, list[float]] = {"ess": [], "temperature": []}
         n_eval = 0
         for it in range(c.iterations):
-            eps = torch.randn(c.population, self._knots(), c.action_dim, generator=self._gen)
-            eps = self._held(eps @ c._chol.T)
+            eps = self._held(self._gaussian_knots(c.population) @ c._chol.T)
             cand = (mean + eps).clamp(c.action_low, c.action_high)
             if c.keep_mean:
                 cand[0] = mean
@@ -369,10 +572,12 @@ class MPPIPlanner(_SamplingPlanner):
             finite = torch.isfinite(costs)
             if not bool(finite.any()):
                 history.append(float("inf"))
+                stats["ess"].append(0.0)
+                stats["temperature"].append(float("nan"))
                 continue
-            cmin = costs[finite].min()
-            w = torch.where(finite, torch.exp(-(costs - cmin) / c.temperature), 0.0)
-            w = w / w.sum()
+            w, lam, ess = mppi_weights(costs, c.temperature_mode, c.temperature, c.target_ess)
+            stats["ess"].append(ess)
+            stats["temperature"].append(lam)
             history.append(float((w * torch.where(finite, costs, 0.0)).sum()))
             i = int(torch.argmin(costs))
             if float(costs[i]) < best_cost:
@@ -380,7 +585,7 @@ class MPPIPlanner(_SamplingPlanner):
                 best_pred = take_candidate(preds, i)
             # Round-off of the weighted mean can leave the box by an ulp: clamp.
             mean = (w[:, None, None] * cand).sum(0).clamp(c.action_low, c.action_high)
-        return PlanResult(best_seq, mean, best_cost, history, best_pred, n_eval)
+        return PlanResult(best_seq, mean, best_cost, history, best_pred, n_eval, stats)
 
 
 class RandomShootingPlanner(_SamplingPlanner):

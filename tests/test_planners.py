@@ -1,11 +1,20 @@
 """CEM and MPPI on a small linear system with a quadratic cost."""
 
 import itertools
+import math
 
 import pytest
 import torch
 
-from controller.planners import CEMConfig, CEMPlanner, MPPIConfig, MPPIPlanner, make_planner
+from controller.planners import (
+    CEMConfig,
+    CEMPlanner,
+    MPPIConfig,
+    MPPIPlanner,
+    coloured_noise,
+    make_planner,
+    mppi_weights,
+)
 
 X0 = torch.tensor([0.0, 0.0])
 GOAL = torch.tensor([0.8, -0.5])
@@ -40,8 +49,20 @@ PLANNERS = {
     "cem": lambda **kw: CEMPlanner(
         CEMConfig(horizon=6, population=200, elites=20, iterations=6, **kw)
     ),
+    # iCEM (Pinneri et al. 2020): coloured noise and elite carry-over.
+    "icem": lambda **kw: CEMPlanner(
+        CEMConfig(
+            horizon=6,
+            population=200,
+            elites=20,
+            iterations=6,
+            noise_beta=2.0,
+            elite_carry=0.3,
+            **kw,
+        )
+    ),
     "mppi": lambda **kw: MPPIPlanner(
-        MPPIConfig(horizon=6, population=200, iterations=6, temperature=0.05, noise_std=0.4, **kw)
+        MPPIConfig(horizon=6, population=200, iterations=6, noise_std=0.4, **kw)
     ),
 }
 
@@ -99,6 +120,8 @@ def test_seed_repeats(name):
 def test_warm_start_shifts_plan(name):
     p = PLANNERS[name]()
     res = p.plan(rollout, cost, shift=True)
+    if name == "cem":  # warm_start="best": the kept warm start is the best sequence
+        assert torch.equal(res.mean, res.actions)
     assert torch.equal(p.mean[:-1], res.mean[1:])
     assert torch.equal(p.mean[-1], res.mean[-1])  # shift_fill="last"
     q = PLANNERS[name](shift_fill="zero")
@@ -195,3 +218,238 @@ def test_prior_validation():
         p.plan(rollout, cost, prior=torch.full((6, 2), float("nan")))
     # A refused prior leaves the planner usable without one.
     assert p.plan(rollout, cost).actions.shape == (6, 2)
+
+
+# ---- closed loop ----------------------------------------------------------------------------
+def _closed_loop(planner, steps: int = 8) -> tuple[list[float], list[float]]:
+    """Receding horizon on x_{t+1} = x_t + B u_t: plan from x, execute actions[0]. Returns the
+    best plan cost of each call and the distance to the goal after each step."""
+    x = X0.clone()
+    costs, dists = [], []
+    for _ in range(steps):
+        x0 = x.clone()
+        res = planner.plan(lambda c, x0=x0: {"x": x0 + torch.cumsum(c @ B.T, dim=1)}, cost)
+        assert bool((res.actions >= -1).all()) and bool((res.actions <= 1).all())
+        x = x + B @ res.actions[0]
+        costs.append(res.cost)
+        dists.append(float((x - GOAL).norm()))
+    return costs, dists
+
+
+@pytest.mark.parametrize("name", PLANNERS)
+def test_cost_falls_over_closed_loop_calls(name):
+    costs, dists = _closed_loop(PLANNERS[name]())
+    # Falls fast while far, then stays near zero (MPPI's fixed noise leaves a small floor).
+    assert all(b < 0.5 * a for a, b in itertools.pairwise(costs[:4]))
+    assert max(costs[3:]) < 0.02 * costs[0]
+    assert dists[-1] < 0.15 * float((X0 - GOAL).norm())
+
+
+# ---- MPPI temperature ---------------------------------------------------------------------
+def test_mppi_adaptive_temperature_hits_target_ess_and_absolute_one_collapses():
+    big = lambda pred, cand: 3.0 * cost(pred, cand)  # noqa: E731  costs of O(10)
+    zero = torch.zeros(1, 6, 2)
+    assert 10 < float(big(rollout(zero), zero)) < 30
+    for target in (0.05, 0.1, 0.3):
+        p = PLANNERS["mppi"](target_ess=target)
+        res = p.plan(rollout, big)
+        assert len(res.stats["ess"]) == len(res.stats["temperature"]) == 6
+        for ess in res.stats["ess"]:
+            assert ess == pytest.approx(target * 200, rel=0.01)
+    # The old absolute lambda = 0.05 puts all the weight on one sample.
+    old = PLANNERS["mppi"](temperature_mode="absolute", temperature=0.05).plan(rollout, big)
+    assert old.stats["temperature"] == [0.05] * 6
+    assert old.stats["ess"][0] < 1.5  # first iteration: costs spread over O(10)
+    # The normalised lambda follows the cost scale: same ESS at every iteration of either scale.
+    a = PLANNERS["mppi"](temperature_mode="normalized").plan(rollout, cost)
+    b = PLANNERS["mppi"](temperature_mode="normalized").plan(rollout, big)
+    assert a.stats["ess"] == pytest.approx(b.stats["ess"], rel=1e-3)
+    assert min(a.stats["ess"]) > 2.0
+
+
+def test_mppi_weights_scale_invariance_and_edge_cases():
+    c = torch.linspace(0.0, 5.0, 100)
+    for mode in ("ess", "normalized"):
+        w1, lam1, e1 = mppi_weights(c, mode)
+        w2, lam2, e2 = mppi_weights(100.0 * c + 7.0, mode)
+        assert torch.allclose(w1, w2, atol=1e-6) and lam2 == pytest.approx(100 * lam1, rel=1e-6)
+        assert e1 == pytest.approx(e2, rel=1e-5)
+        assert float(w1.sum()) == pytest.approx(1.0, abs=1e-6)
+    w, lam, e = mppi_weights(c, "absolute", 0.05)
+    assert lam == 0.05
+    assert torch.allclose(w, torch.exp(-c / 0.05) / torch.exp(-c / 0.05).sum())
+    assert e == pytest.approx(float(1 / (w.double() ** 2).sum()), rel=1e-5)
+    # Infinite costs get no weight; equal costs share it evenly.
+    ci = torch.tensor([1.0, float("inf"), 2.0, float("inf")])
+    w, _, e = mppi_weights(ci, "ess", target_ess=1.0)
+    assert float(w[1]) == float(w[3]) == 0.0 and 1.9 < e <= 2.0
+    w, _, e = mppi_weights(torch.full((8,), 3.0), "ess")
+    assert torch.allclose(w, torch.full((8,), 0.125)) and e == pytest.approx(8.0)
+    with pytest.raises(ValueError, match=r"temperature mode must be one of .* got 'hot'"):
+        mppi_weights(c, "hot")
+
+
+# ---- CEM warm start and carried std ----------------------------------------------------------
+def test_cem_warm_start_is_the_shifted_best_sequence():
+    seen = []
+    p = PLANNERS["cem"]()
+    res = p.plan(rollout, cost)
+    shifted = torch.cat([res.actions[1:], res.actions[-1:]])
+    assert torch.equal(p.mean, shifted)
+    p.plan(lambda c: (seen.append(c.clone()), rollout(c))[1], cost)
+    assert torch.equal(seen[0][0], shifted)  # keep_mean: the shifted best is candidate 0
+    z = PLANNERS["cem"](shift_fill="zero")
+    res = z.plan(rollout, cost)
+    assert torch.equal(z.mean, torch.cat([res.actions[1:], torch.zeros(1, 2)]))
+
+
+def test_cem_best_warm_start_survives_two_modes_that_the_mean_averages_away():
+    # Two goals left and right of the start: the elites split between them and their mean
+    # goes down the middle, reaching neither.
+    g = torch.tensor([[0.9, 0.0], [-0.9, 0.0]])
+    b_x = torch.tensor([[0.3, 0.0], [0.0, 0.3]])
+
+    def roll(c):
+        return {"x": torch.cumsum(c @ b_x.T, dim=1)}
+
+    def two_goals(pred, cand):
+        end = pred["x"][:, -1]
+        return ((end[:, None] - g) ** 2).sum(-1).min(1).values
+
+    def value(seq):
+        return float(two_goals(roll(seq[None]), seq[None]))
+
+    kw = dict(horizon=6, population=200, elites=40, iterations=1, momentum=0.0, seed=0)
+    best = CEMPlanner(CEMConfig(warm_start="best", **kw)).plan(roll, two_goals)
+    mean = CEMPlanner(CEMConfig(warm_start="mean", **kw)).plan(roll, two_goals)
+    assert torch.equal(best.mean, best.actions) and value(best.mean) == pytest.approx(best.cost)
+    assert torch.equal(mean.actions, best.actions)  # same seed, same samples
+    assert value(mean.mean) > value(best.mean) + 0.3
+
+
+def test_cem_carries_the_shifted_std_into_the_next_call():
+    # A wide box so the truncation does not narrow the samples.
+    kw = dict(horizon=4, population=4000, elites=100, iterations=3, momentum=0.0)
+    kw |= dict(action_low=-50.0, action_high=50.0, keep_mean=False, min_std=0.2)
+    p = CEMPlanner(CEMConfig(**kw))
+    res = p.plan(rollout, cost, shift=False)
+    std_end = p.std.clone()
+    assert res.stats["std"][0] == pytest.approx(0.5)
+    # Refitted (well below init_std) and floored at min_std (the first step would be ~0.17).
+    assert float(std_end.min()) == pytest.approx(0.2) and float(std_end.max()) < 0.35
+    p.shift()
+    assert torch.equal(p.std[:-1], std_end[1:]) and torch.equal(p.std[-1], torch.full((2,), 0.5))
+    seen = []
+    res2 = p.plan(lambda c: (seen.append(c.clone()), rollout(c))[1], cost)
+    expect = torch.cat([std_end[1:], torch.full((1, 2), 0.5)])
+    assert res2.stats["std"][0] == pytest.approx(float(expect.mean()))
+    sample_std = seen[0].std(0)
+    assert torch.allclose(sample_std, expect, rtol=0.06), (sample_std, expect)
+    # carry_std=False restarts every call at init_std.
+    q = CEMPlanner(CEMConfig(carry_std=False, **kw))
+    q.plan(rollout, cost)
+    seen.clear()
+    q.plan(lambda c: (seen.append(c.clone()), rollout(c))[1], cost)
+    assert torch.allclose(seen[0].std(0), torch.full((4, 2), 0.5), rtol=0.06)
+    # reset forgets the carried std.
+    p.reset()
+    assert torch.equal(p.std, torch.full((4, 2), 0.5)) and p.elites is None
+
+
+# ---- iCEM: coloured noise and elite carry-over -----------------------------------------------
+def _spectral_slope(y: torch.Tensor) -> float:
+    """Least-squares slope of the log-log mean periodogram of (K, T) signals (no DC/Nyquist)."""
+    t = y.shape[1]
+    power = (torch.fft.rfft(y.double(), dim=1).abs() ** 2).mean(0)[1:-1]
+    f = torch.fft.rfftfreq(t, dtype=torch.float64)[1:-1]
+    x = torch.stack([f.log(), torch.ones_like(f)], 1)
+    return float(torch.linalg.lstsq(x, power.log()[:, None]).solution[0, 0])
+
+
+@pytest.mark.parametrize("beta", [0.0, 1.0, 2.0, 2.5])
+def test_coloured_noise_has_the_power_law_slope_and_unit_variance(beta):
+    y = coloured_noise(64, 2048, 2, beta, torch.Generator().manual_seed(1))
+    assert y.shape == (64, 2048, 2) and y.dtype == torch.float32
+    for a in range(2):
+        assert _spectral_slope(y[..., a]) == pytest.approx(-beta, abs=0.1)
+    # Unit variance at every step, also for the short horizons the planners use.
+    short = coloured_noise(20000, 5, 2, beta, torch.Generator().manual_seed(2))
+    assert torch.allclose(short.var(0), torch.ones(5, 2), atol=0.05)
+    again = coloured_noise(64, 2048, 2, beta, torch.Generator().manual_seed(1))
+    assert torch.equal(y, again)
+
+
+@pytest.mark.parametrize("cls", ["cem", "mppi"])
+def test_coloured_noise_correlates_samples_in_time(cls):
+    def lag1(beta):
+        seen = []
+        kw = dict(horizon=32, population=400, noise_beta=beta, keep_mean=False)
+        if cls == "cem":
+            p = CEMPlanner(CEMConfig(elites=10, iterations=1, action_low=-9, action_high=9, **kw))
+        else:
+            p = MPPIPlanner(MPPIConfig(action_low=-9, action_high=9, **kw))
+        p.plan(lambda c: (seen.append(c.clone()), rollout(c))[1], lambda pr, c: c.sum((1, 2)))
+        x = seen[0] - seen[0].mean(0)
+        return float((x[:, 1:] * x[:, :-1]).mean() / (x**2).mean())
+
+    assert abs(lag1(0.0)) < 0.05
+    assert lag1(2.0) > 0.8
+
+
+def test_elite_carry_over_puts_the_previous_elites_into_the_population():
+    seen = []
+
+    def spy(c):
+        seen.append(c.clone())
+        return rollout(c)
+
+    p = CEMPlanner(CEMConfig(horizon=6, population=100, elites=20, iterations=3, elite_carry=0.3))
+    assert p.config.n_carry == 6
+
+    def top(c, n=6):
+        return c[torch.argsort(cost(rollout(c), c))[:n]]
+
+    res = p.plan(spy, cost)
+    assert res.stats["n_carried"] == [0.0, 6.0, 6.0]
+    # Within a call: the best 6 of iteration i are the last 6 candidates of iteration i + 1.
+    for a, b in itertools.pairwise(seen):
+        assert torch.equal(b[-6:], top(a))
+    # Across calls: the best 6 of the last iteration, shifted one step (last action repeated).
+    prev = top(seen[-1])
+    assert torch.equal(p.elites, torch.cat([prev[:, 1:], prev[:, -1:]], 1))
+    seen.clear()
+    res = p.plan(spy, cost)
+    assert res.stats["n_carried"] == [6.0, 6.0, 6.0]
+    assert torch.equal(seen[0][-6:], torch.cat([prev[:, 1:], prev[:, -1:]], 1))
+    assert all(c.shape[0] == 100 for c in seen) and res.n_evaluated == 300  # same budget
+    # Off by default: nothing is carried.
+    q = PLANNERS["cem"]()
+    q.plan(rollout, cost)
+    assert q.elites is None and q.plan(rollout, cost).stats["n_carried"] == [0.0] * 6
+
+
+def test_new_option_validation_messages():
+    with pytest.raises(
+        ValueError, match=r"temperature=0\.1 is not used with temperature_mode='ess'"
+    ):
+        MPPIConfig(temperature=0.1)
+    with pytest.raises(ValueError, match=r"temperature_mode must be one of .* got 'hot'"):
+        MPPIConfig(temperature_mode="hot")
+    with pytest.raises(ValueError, match=r"target_ess must be in \(0, 1\], got 0.0"):
+        MPPIConfig(target_ess=0.0)
+    with pytest.raises(ValueError, match=r"noise_beta must be a finite float >= 0 .* got -1\.0"):
+        CEMConfig(noise_beta=-1.0)
+    with pytest.raises(ValueError, match=r"noise_beta must be a finite float >= 0 .* got nan"):
+        MPPIConfig(noise_beta=math.nan)
+    with pytest.raises(ValueError, match="warm_start must be 'best' or 'mean', got 'median'"):
+        CEMConfig(warm_start="median")
+    with pytest.raises(ValueError, match=r"elite_carry must be in \[0, 1\], got 1.5"):
+        CEMConfig(elite_carry=1.5)
+    with pytest.raises(ValueError, match="carries 10 elites but population=10 leaves room for"):
+        CEMConfig(population=10, elites=10, elite_carry=1.0)
+    p = CEMPlanner(CEMConfig(horizon=6, population=20, elites=10, elite_carry=0.5))
+    with pytest.raises(ValueError, match="prior must hold 1 to 14 sequences, got 15"):
+        p.plan(rollout, cost, prior=torch.zeros(15, 6, 2))
+    # The options reach the configs through make_planner (MPCConfig.planner_kwargs).
+    m = make_planner("mppi", temperature_mode="absolute", temperature=0.2, noise_beta=1.0)
+    assert m.config.temperature == 0.2 and m.config.noise_beta == 1.0
