@@ -5,7 +5,6 @@ table top, x away from the robot base, y to its left, z up)."""
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 
 import numpy as np
 
@@ -110,7 +109,7 @@ def _finger_xml() -> str:
 </body>"""
 
 
-def _marker_xml(prefix: str, top: float, visible: bool) -> str:
+def marker_xml(prefix: str, top: float, visible: bool) -> str:
     group = 2 if visible else 4
     z = top + cat.MARKER_THICKNESS / 2
     rows = []
@@ -124,7 +123,7 @@ def _marker_xml(prefix: str, top: float, visible: bool) -> str:
     return "\n".join(rows)
 
 
-def _box_object_xml() -> str:
+def box_object_xml() -> str:
     sx, sy, sz = (0.5 * s for s in cat.BOX_SIZE)
     supports = []
     for ix in (-1, 0, 1):
@@ -144,11 +143,11 @@ def _box_object_xml() -> str:
         rgba="0.62 0.45 0.28 1" contype="2" conaffinity="2" group="2"
         friction="{cat.BASE_FRICTION} 0.005 0.0001"/>
   {"".join(supports)}
-  {_marker_xml("obj_box", sz, True)}
+  {marker_xml("obj_box", sz, True)}
 </body>"""
 
 
-def _household_object_xml(oid: str, spec: cat.ObjectSpec, target: bool) -> str:
+def household_object_xml(oid: str, spec: cat.ObjectSpec, target: bool) -> str:
     s = spec.size
     half_h = spec.height / 2
     rgba = f"{_fmt(spec.rgb)} 1"
@@ -183,32 +182,15 @@ def _household_object_xml(oid: str, spec: cat.ObjectSpec, target: bool) -> str:
     for i, g in enumerate(geoms):
         body.append(f'<geom name="obj_{oid}_geom{i}" {g} {common}/>')
     if target:
-        body.append(_marker_xml(f"obj_{oid}", half_h, True))
+        body.append(marker_xml(f"obj_{oid}", half_h, True))
     body.append("</body>")
     return "\n".join(body)
 
 
-def build_xml(scenario: str, render_size: int = 480, objects: Sequence[str] | None = None) -> str:
-    """The scene's MJCF for ``scenario`` ("visually_identical" | "household").
-
-    household: ``objects`` lists the catalog ids of the cluster, the first (the target) carries
-    the markers. The model holds only these objects (unused ones would cost physics time).
-    """
+def build_xml(objects_xml: str, render_size: int = 480, name: str = "scene") -> str:
+    """The scene's MJCF: table, robot, camera and sensor, then ``objects_xml`` (the scenario's
+    object bodies, last, so the robot's ids never depend on the objects)."""
     table_friction = cat.TABLE_FRICTION
-    if scenario == "visually_identical":
-        objects_xml = _box_object_xml()
-    elif scenario == "household":
-        if not objects:
-            raise ValueError("scenario 'household' needs a non-empty list of object ids")
-        bad = [o for o in objects if o not in cat.HOUSEHOLD_CATALOG]
-        if bad:
-            raise ValueError(f"unknown object id(s) {bad}; allowed: {tuple(cat.HOUSEHOLD_CATALOG)}")
-        objects_xml = "\n".join(
-            _household_object_xml(oid, cat.HOUSEHOLD_CATALOG[oid], i == 0)
-            for i, oid in enumerate(objects)
-        )
-    else:
-        raise ValueError(f"scenario must be 'visually_identical' or 'household', got {scenario!r}")
     right, up = camera_axes()
     tx, ty = TABLE_HALF
     legs = "\n".join(
@@ -221,7 +203,7 @@ def build_xml(scenario: str, render_size: int = 480, objects: Sequence[str] | No
     fov = taxel_fov_deg()
     size = max(int(render_size), 64)
     return f"""
-<mujoco model="tactile_push_{scenario}">
+<mujoco model="tactile_push_{name}">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{PHYSICS_DT}" integrator="implicitfast" gravity="0 0 -9.81"/>
   <size memory="20M"/>

@@ -1,4 +1,10 @@
-"""The tactile pushing environment ``TactilePush-v0`` (gymnasium + MuJoCo)."""
+"""The tactile pushing environment ``TactilePush-v0`` (gymnasium + MuJoCo).
+
+The robot, the sensor, the gymnasium API, rewards and the planner interface live here; what
+depends on the objects is the scenario's (``envs.scenarios``); option checks are in
+``envs.options``, physics read-outs in ``envs.physics``, rendering in ``envs.rendering`` and the
+batched oracle in ``envs.oracle``.
+"""
 
 from __future__ import annotations
 
@@ -12,42 +18,26 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 from gymnasium import spaces
-from mujoco import rollout
 
 from envs import catalog as cat
-from envs import panda, scene
+from envs import options as opt
+from envs import panda, physics, scene
 from envs.limits import DEFAULT_LIMITS, EnvLimits
+from envs.oracle import oracle_rollout
+from envs.rendering import CameraRenderer
+from envs.scenarios import OBJECT_SETS, SCENARIOS, ObjectHandle, Scenario
 
-SCENARIOS = ("visually_identical", "household")
-OBJECT_SETS = ("seen", "unseen")
-RESET_OPTIONS = ("object_pose", "ee_start", "friction_patch", "goal", "objects")
 IMAGE_SIZE = 64
 POS_WEIGHT = 10.0  # reward per metre of position error
 YAW_WEIGHT = 1.0  # reward per radian of yaw error
 STATE_VERSION = 1
 MAX_OBJECTS = cat.CLUSTER_SIZE[1]
-
-# Regions of the table frame (x range, y range), m.
 # Deprecated alias for code that still imports it; the env itself reads ``self.limits``.
 EE_WORKSPACE = DEFAULT_LIMITS.ee_workspace
-ON_TABLE = ((-0.35, 0.35), (-0.40, 0.40))  # allowed object / goal positions in reset options
+ON_TABLE = opt.ON_TABLE
 SAMPLE_REGION = ((-0.06, 0.10), (-0.12, 0.12))  # sampled target positions
-CLUSTER_REGION = ((-0.16, 0.24), (-0.28, 0.28))  # sampled positions of the other objects
 FINGER_CLEARANCE = 0.02  # m, footprint radius of the fingertip for sampling free starts
 START_MARGIN = 0.002  # m, a given ee_start must be this far outside every object footprint
-
-
-# Process that created an EGL context. Mesa's EGL does not survive fork(): a forked child that
-# renders would hang, so it gets a clear error instead (use a "spawn"/"forkserver" context).
-_EGL_PID: int | None = None
-
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2 * math.pi) - math.pi
-
-
-def _yaw_quat(yaw: float) -> np.ndarray:
-    return np.array([math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)])
 
 
 class TactilePushEnv(gym.Env):
@@ -80,6 +70,8 @@ class TactilePushEnv(gym.Env):
       boxes, cylinders, a mug, fruit), sampled from ``object_set`` ("seen": 15 training objects,
       "unseen": 8 held-out objects). The first object is the target and carries the markers;
       targets are drawn from objects whose flat top fits them.
+    - more: ``envs.scenarios.register_scenario(name, cls)`` (``envs.scenarios.SCENARIOS`` lists
+      them); a scenario decides its objects, their poses, its reset options and footprints.
 
     ## Action Space
     ``Box(-1, 1, (2,), float32)``: the fingertip's planar velocity in the table frame as a
@@ -128,10 +120,20 @@ class TactilePushEnv(gym.Env):
     away from the robot) with a yaw change up to 45 deg, and the fingertip just behind the
     target on the line to the goal.
 
+    Refused with a one-line ``ValueError``: an ``object_pose`` or ``goal`` at which the target's
+    footprint (a box's half extents rotated by the yaw, a round object's radius) overhangs the
+    table top (0.8 x 0.9 m), an ``ee_start`` on an object or off the workspace, and any option
+    the scenario does not use (``friction_patch`` on household, ``objects`` or ``object_set`` on
+    visually_identical), named with the scenario. The same holds for constructor arguments.
+
     ## Episode End
     ``terminated`` when the target leaves the table. Truncation after ``max_episode_steps``
     (80 = 8 s, by the registered ``TimeLimit``). A simulator instability (MuJoCo warning, NaN
     state) truncates the episode with ``info["sim_error"]``; the next ``reset`` recovers.
+    Gymnasium leaves stepping a finished episode undefined; this env raises ``RuntimeError``
+    ("the episode ended at step N ...; call reset()") for a ``step`` after ``terminated=True``
+    or after a ``truncated=True`` from a simulator error, and for a ``step`` before any
+    ``reset``. (A ``TimeLimit`` truncation is the wrapper's: the env itself could go on.)
 
     ## Info
     ``object_pose`` (3,) of the target, ``object_poses`` (n, 3) of all objects (target first),
@@ -191,19 +193,18 @@ class TactilePushEnv(gym.Env):
         render_size: int = 480,
     ):
         if scenario not in SCENARIOS:
-            raise ValueError(f"scenario must be one of {SCENARIOS}, got {scenario!r}")
+            raise ValueError(f"scenario must be one of {tuple(SCENARIOS)}, got {scenario!r}")
         if object_set not in OBJECT_SETS:
             raise ValueError(f"object_set must be one of {OBJECT_SETS}, got {object_set!r}")
-        if friction_patch is not None and friction_patch not in cat.FRICTION_PATCHES:
-            raise ValueError(
-                f"friction_patch must be None or one of {cat.FRICTION_PATCHES}, "
-                f"got {friction_patch!r}"
-            )
-        if friction_patch is not None and scenario != "visually_identical":
-            raise ValueError(
-                f"friction_patch applies to scenario 'visually_identical' only, got "
-                f"friction_patch={friction_patch!r} with scenario={scenario!r}"
-            )
+        cls = SCENARIOS[scenario]
+        extra = {"friction_patch": friction_patch}
+        for name, value in extra.items():
+            if value is not None and name not in cls.constructor_options:
+                users = [n for n, c in SCENARIOS.items() if name in c.constructor_options]
+                raise ValueError(
+                    f"{name} applies to scenario(s) {users} only, got {name}={value!r} with "
+                    f"scenario={scenario!r}"
+                )
         for name, value in (
             ("max_speed", max_speed),
             ("success_pos_tol", success_pos_tol),
@@ -215,28 +216,21 @@ class TactilePushEnv(gym.Env):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if not (isinstance(render_size, int) and 16 <= render_size <= 2048):
             raise ValueError(f"render_size must be an int in [16, 2048], got {render_size!r}")
+        kwargs = {k: v for k, v in extra.items() if k in cls.constructor_options}
+        self.scene: Scenario = cls(object_set, **kwargs)
+        self.scene.render_size = render_size
         self.scenario = scenario
         self.object_set = object_set
-        self.default_patch = friction_patch
         self._limits = EnvLimits(max_speed=float(max_speed))
         self._n_sub = round(self._limits.dt / scene.PHYSICS_DT)
         self.success_pos_tol = float(success_pos_tol)
         self.success_yaw_tol = float(success_yaw_tol)
         self.render_mode = render_mode
         self.render_size = render_size
+        self._reset_options = opt.COMMON_OPTIONS + tuple(cls.reset_options)
 
-        if scenario == "visually_identical":
-            self.object_ids: tuple[str, ...] = ("box",)
-            self.patch_pool = cat.SEEN_PATCHES if object_set == "seen" else cat.UNSEEN_PATCHES
-            first = ["box"]
-        else:
-            self.object_ids = tuple(cat.HOUSEHOLD_CATALOG)
-            pool = cat.SEEN_OBJECTS if object_set == "seen" else cat.UNSEEN_OBJECTS
-            self.object_pool = pool
-            self.target_pool = tuple(o for o in pool if cat.HOUSEHOLD_CATALOG[o].target_ok)
-            first = [self.target_pool[0]]
-        self._built: tuple[str, ...] = ()
-        self._build(first)
+        self.model: mujoco.MjModel | None = None
+        self._use(self.scene.initial_objects())
         m = self.model
         self._arm_qadr = np.array([m.joint(n).qposadr[0] for n in panda.JOINT_NAMES])
         self._arm_dadr = np.array([m.joint(n).dofadr[0] for n in panda.JOINT_NAMES])
@@ -273,18 +267,9 @@ class TactilePushEnv(gym.Env):
                 ),
             }
         )
-
-        # Rendering (renderers are created lazily: EGL contexts must not cross a fork).
-        self._vopt = mujoco.MjvOption()
-        self._vopt.geomgroup[:] = [1, 1, 1, 0, 0, 0]  # 3: friction supports, 5: sites
-        self._cam = mujoco.MjvCamera()
-        self._cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
-        self._cam.fixedcamid = m.camera(scene.CAMERA_NAME).id
-        self._renderers: dict[int, mujoco.Renderer] = {}
-
+        self._camera = CameraRenderer(m)
         self._alphas = (np.arange(1, self._n_sub + 1) / self._n_sub)[:, None]
         # Episode state (reset() fills it in).
-        self._patch = "none"
         self._q_cmd = self.rest_q.copy()
         self._tip_target = np.zeros(3)
         self._goal = np.zeros(3)
@@ -292,7 +277,10 @@ class TactilePushEnv(gym.Env):
         self._slip_speed = 0.0
         self._sim_error: str | None = None
         self._has_reset = False
+        self._steps = 0  # control steps since the last reset
+        self._ended: str | None = None  # why the episode ended, once it has
 
+    # ------------------------------------------------------------------ configuration
     @property
     def limits(self) -> EnvLimits:
         """The env's control and sensing constants (see the table in the class docstring)."""
@@ -311,46 +299,26 @@ class TactilePushEnv(gym.Env):
     @property
     def max_speed(self) -> float:
         """m/s, the fingertip speed at ``|action| = 1`` (read-only: ``self.limits.max_speed``)."""
-        return self.limits.max_speed
+        return self._limits.max_speed
 
-    # ------------------------------------------------------------------ configuration
-    def _apply_patch(self, patch: str) -> None:
-        cell = cat.PATCH_CELLS[patch]
-        for key, g in self._supports.items():
-            mu = cat.PATCH_FRICTION if key == cell else cat.BASE_FRICTION
-            self.model.geom_friction[g, 0] = mu
-        self._patch = patch
+    @property
+    def object_ids(self) -> tuple[str, ...]:
+        """Every object id of the scenario (indices of the state vector)."""
+        return self.scene.object_ids
 
-    def _build(self, active: list[str]) -> None:
-        """Compile the scene with the objects ``active`` (target first) and fresh data.
-
-        The household model holds only the cluster's objects (an unused free body still costs
-        physics time); the arm, pad, sensor and camera come first, so their ids never change.
-        Renderers are kept: the scenes are primitives only, nothing model-specific is uploaded.
-        """
-        objects = list(active) if self.scenario == "household" else None
-        self.model = mujoco.MjModel.from_xml_string(
-            scene.build_xml(self.scenario, self.render_size, objects)
-        )
-        self.data = mujoco.MjData(self.model)
-        m = self.model
-        self._obj = {}
-        for oid in active:
-            body = m.body(f"obj_{oid}").id
-            jnt = m.joint(f"obj_{oid}_joint")
-            self._obj[oid] = {"body": body, "qadr": jnt.qposadr[0], "dadr": jnt.dofadr[0]}
-        if self.scenario == "visually_identical":
-            self._supports = {
-                (ix, iy): m.geom(f"support_{ix + 1}{iy + 1}").id
-                for ix in (-1, 0, 1)
-                for iy in (-1, 0, 1)
-            }
-        self._scratch = mujoco.MjData(m)
-        self._rollout_data: list[mujoco.MjData] = []
-        self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        self._nphys = mujoco.mj_stateSize(m, self._state_spec)
+    def _use(self, active: list[str]) -> None:
+        """Make the model simulate ``active`` (target first): the scenario's model for them,
+        with fresh data when it is a new model object."""
+        model = self.scene.model_for(active)
+        if model is not self.model:
+            self.model = model
+            self.data = mujoco.MjData(model)
+            self._scratch = mujoco.MjData(model)
+            self._rollout_data: list[mujoco.MjData] = []
+            self._state_spec = mujoco.mjtState.mjSTATE_INTEGRATION
+            self._nphys = mujoco.mj_stateSize(model, self._state_spec)
+        self._obj: dict[str, ObjectHandle] = self.scene.handles(self.model, active)
         self._active = list(active)
-        self._built = tuple(active)
 
     # ------------------------------------------------------------------ helpers
     def _solve_start(self, xy: np.ndarray, q0: np.ndarray, iters: int = 60):
@@ -359,145 +327,44 @@ class TactilePushEnv(gym.Env):
         return q, err
 
     def _set_object_pose(self, oid: str, pose) -> None:
-        info = self._obj[oid]
-        if self.scenario == "visually_identical":
-            z = cat.BOX_SIZE[2] / 2
-        else:
-            z = cat.HOUSEHOLD_CATALOG[oid].height / 2
-        a = info["qadr"]
-        self.data.qpos[a : a + 3] = [pose[0], pose[1], z]
-        self.data.qpos[a + 3 : a + 7] = _yaw_quat(pose[2])
-        self.data.qvel[info["dadr"] : info["dadr"] + 6] = 0.0
+        h = self._obj[oid]
+        self.data.qpos[h.qadr : h.qadr + 3] = [pose[0], pose[1], self.scene.rest_height(oid)]
+        self.data.qpos[h.qadr + 3 : h.qadr + 7] = physics.yaw_quat(pose[2])
+        self.data.qvel[h.dadr : h.dadr + 6] = 0.0
 
     def _object_pose(self, oid: str) -> np.ndarray:
-        a = self._obj[oid]["qadr"]
-        return self._pose_from_qpos(self.data.qpos[a : a + 7])
+        a = self._obj[oid].qadr
+        return physics.pose_from_qpos(self.data.qpos[a : a + 7])
 
-    @staticmethod
-    def _pose_from_qpos(q: np.ndarray) -> np.ndarray:
-        """(x, y, yaw) of a free joint's qpos (x, y, z, qw, qx, qy, qz)."""
-        w, x, y, z = q[3:7]
-        yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-        return np.array([q[0], q[1], yaw])
-
-    def _free_spot(self, rng, oid: str, centre, ee, placed) -> np.ndarray | None:
-        """A random position for ``oid`` near ``centre`` clear of the fingertip and ``placed``."""
-        r = self._object_radius(oid)
-        (x0, x1), (y0, y1) = CLUSTER_REGION
-        for _ in range(300):
-            xy = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
-            if np.linalg.norm(xy - centre) > 0.32:
-                continue
-            if np.linalg.norm(xy - ee) < r + FINGER_CLEARANCE + 0.005:
-                continue
-            if all(np.linalg.norm(xy - p) >= r + rp + 0.005 for p, rp in placed):
-                return xy
-        return None
-
-    def _touches(self, oid: str, pose, xy, margin: float) -> bool:
-        """Whether a fingertip at ``xy`` (table frame) is within ``margin`` of the footprint of
-        object ``oid`` at ``pose`` (rectangles for boxes, circles otherwise)."""
-        rel = np.asarray(xy, dtype=np.float64) - np.asarray(pose[:2])
-        c, s_ = math.cos(pose[2]), math.sin(pose[2])
-        local = np.array([c * rel[0] + s_ * rel[1], -s_ * rel[0] + c * rel[1]])
-        if self.scenario == "visually_identical":
-            half = np.array(cat.BOX_SIZE[:2]) / 2
-        elif cat.HOUSEHOLD_CATALOG[oid].shape == "box":
-            half = np.array(cat.HOUSEHOLD_CATALOG[oid].size[:2]) / 2
-        else:
-            return float(np.linalg.norm(rel)) < self._object_radius(oid) + margin
-        return bool(np.all(np.abs(local) < half + margin))
-
-    def _object_radius(self, oid: str) -> float:
-        if self.scenario == "visually_identical":
-            return 0.5 * math.hypot(cat.BOX_SIZE[0], cat.BOX_SIZE[1])
-        return cat.HOUSEHOLD_CATALOG[oid].radius
+    def _frame_bodies(self) -> list[int]:
+        """Bodies whose motion the slip estimate traces: the pad and every active object."""
+        return [self._pad_body] + [self._obj[o].body for o in self._active]
 
     def _marker_height(self) -> float:
         """Height of the target's marker tops above the table (m)."""
-        target = self._active[0]
-        h = cat.BOX_SIZE[2] if self.scenario == "visually_identical" else None
-        if h is None:
-            h = cat.HOUSEHOLD_CATALOG[target].height
-        return h + cat.MARKER_THICKNESS
+        return self.scene.marker_height(self._active[0])
 
     # ------------------------------------------------------------------ validation
-    @staticmethod
-    def _vector(options: dict, key: str, n: int) -> np.ndarray | None:
-        if key not in options or options[key] is None:
-            return None
-        value = options[key]
-        try:
-            arr = np.asarray(value, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"reset option {key!r} must be {n} numbers, got {value!r}") from exc
-        if arr.shape != (n,) or not np.all(np.isfinite(arr)):
-            raise ValueError(f"reset option {key!r} must be {n} finite numbers, got {value!r}")
-        return arr
-
-    @staticmethod
-    def _check_region(key: str, xy: np.ndarray, region) -> None:
-        (x0, x1), (y0, y1) = region
-        if not (x0 <= xy[0] <= x1 and y0 <= xy[1] <= y1):
-            raise ValueError(
-                f"reset option {key!r} = ({xy[0]:.4g}, {xy[1]:.4g}) is off the allowed region: "
-                f"x in [{x0}, {x1}] m, y in [{y0}, {y1}] m (table frame)"
-            )
-
     def _parse_options(self, options) -> dict:
         if options is None:
             return {}
         if not isinstance(options, dict):
             raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
-        unknown = sorted(set(options) - set(RESET_OPTIONS))
-        if unknown:
-            raise ValueError(f"unknown reset option(s) {unknown}; allowed: {RESET_OPTIONS}")
+        opt.check_keys(options, self.scenario, self._reset_options)
         out: dict = {}
-        pose = self._vector(options, "object_pose", 3)
+        pose = opt.vector(options, "object_pose", 3)
         if pose is not None:
-            self._check_region("object_pose", pose, ON_TABLE)
+            opt.check_region("object_pose", pose, opt.ON_TABLE)
             out["object_pose"] = pose
-        goal = self._vector(options, "goal", 3)
+        goal = opt.vector(options, "goal", 3)
         if goal is not None:
-            self._check_region("goal", goal, ON_TABLE)
+            opt.check_region("goal", goal, opt.ON_TABLE)
             out["goal"] = goal
-        ee = self._vector(options, "ee_start", 2)
+        ee = opt.vector(options, "ee_start", 2)
         if ee is not None:
-            self._check_region("ee_start", ee, self.limits.ee_workspace)
+            opt.check_region("ee_start", ee, self.limits.ee_workspace)
             out["ee_start"] = ee
-        patch = options.get("friction_patch")
-        if patch is not None:
-            if self.scenario != "visually_identical":
-                raise ValueError(
-                    "reset option 'friction_patch' applies to scenario 'visually_identical' only"
-                )
-            if not isinstance(patch, str) or patch not in cat.FRICTION_PATCHES:
-                raise ValueError(
-                    f"unknown friction_patch {patch!r}; allowed: {cat.FRICTION_PATCHES}"
-                )
-            out["friction_patch"] = patch
-        objs = options.get("objects")
-        if objs is not None:
-            if self.scenario != "household":
-                raise ValueError("reset option 'objects' applies to scenario 'household' only")
-            if isinstance(objs, str) or not isinstance(objs, (list, tuple)):
-                raise ValueError(f"reset option 'objects' must be a list of ids, got {objs!r}")
-            allowed = tuple(cat.HOUSEHOLD_CATALOG)
-            bad = [o for o in objs if o not in cat.HOUSEHOLD_CATALOG]
-            if bad:
-                raise ValueError(f"unknown object id(s) {bad}; allowed: {allowed}")
-            if not 1 <= len(objs) <= MAX_OBJECTS or len(set(objs)) != len(objs):
-                raise ValueError(
-                    f"reset option 'objects' must list 1 to {MAX_OBJECTS} distinct ids, "
-                    f"got {list(objs)}"
-                )
-            if not cat.HOUSEHOLD_CATALOG[objs[0]].target_ok:
-                targets = tuple(o for o in allowed if cat.HOUSEHOLD_CATALOG[o].target_ok)
-                raise ValueError(
-                    f"the first object is the target and must carry the markers; "
-                    f"{objs[0]!r} cannot. Allowed targets: {targets}"
-                )
-            out["objects"] = list(objs)
+        out.update(self.scene.parse_options(options))
         return out
 
     def _check_action(self, action) -> tuple[np.ndarray, bool]:
@@ -523,23 +390,14 @@ class TactilePushEnv(gym.Env):
         super().reset(seed=seed)
         opts = self._parse_options(options)
         rng = self.np_random
-        self._sim_error = None
-
-        if self.scenario == "visually_identical":
-            patch = opts.get("friction_patch") or self.default_patch
-            if patch is None:
-                patch = str(self.patch_pool[rng.integers(len(self.patch_pool))])
-            self._apply_patch(patch)
-            active = ["box"]
-        else:
-            active = opts.get("objects")
-            if active is None:
-                n = int(rng.integers(cat.CLUSTER_SIZE[0], cat.CLUSTER_SIZE[1] + 1))
-                target = str(self.target_pool[rng.integers(len(self.target_pool))])
-                others = [o for o in self.object_pool if o != target]
-                picks = rng.choice(len(others), size=n - 1, replace=False)
-                active = [target] + [others[i] for i in picks]
+        scen = self.scene
+        active = scen.begin_episode(rng, opts)
         target = active[0]
+        if "object_pose" in opts:
+            opt.check_on_table("object_pose", target, opts["object_pose"], scen.footprint(target))
+        if "goal" in opts:
+            opt.check_on_table("goal", target, opts["goal"], scen.footprint(target))
+        self._sim_error = None
 
         pose = opts.get("object_pose")
         if pose is None:
@@ -550,15 +408,17 @@ class TactilePushEnv(gym.Env):
         if goal is None:
             dist = rng.uniform(0.06, 0.15)
             gxy = pose[:2] + dist * np.array([math.cos(push_dir), math.sin(push_dir)])
-            (x0, x1), (y0, y1) = ON_TABLE
+            (x0, x1), (y0, y1) = opt.ON_TABLE
             gxy = np.clip(gxy, [x0, y0], [x1, y1])
-            goal = np.array([gxy[0], gxy[1], _wrap(pose[2] + rng.uniform(-np.pi / 4, np.pi / 4))])
+            goal = np.array(
+                [gxy[0], gxy[1], physics.wrap(pose[2] + rng.uniform(-np.pi / 4, np.pi / 4))]
+            )
         else:
             if np.linalg.norm(goal[:2] - pose[:2]) > 1e-6:
                 push_dir = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
         goal = goal.copy()
-        goal[2] = _wrap(goal[2])
-        r_target = self._object_radius(target)
+        goal[2] = physics.wrap(goal[2])
+        r_target = scen.radius(target)
 
         ee = opts.get("ee_start")
         if ee is None:
@@ -572,43 +432,15 @@ class TactilePushEnv(gym.Env):
                 if np.linalg.norm(cand - pose[:2]) >= r_target + FINGER_CLEARANCE:
                     break
             ee = cand
-        # The others of a household cluster go around the target, clear of the fingertip.
-        # Sampled clusters skip an object that finds no free spot and try the next candidate.
-        placed = [(pose[:2], r_target)]
-        poses = {target: pose}
-        named = opts.get("objects") is not None
-        if self.scenario == "visually_identical":
-            candidates, n_want = [], 0
-        elif named:
-            candidates, n_want = active[1:], len(active) - 1
-        else:
-            rest = [o for o in self.object_pool if o != target and o not in active]
-            order = rng.permutation(len(rest))
-            candidates = active[1:] + [rest[i] for i in order]
-            n_want = len(active) - 1
-        kept = [target]
-        for oid in candidates:
-            if len(kept) - 1 >= n_want:
-                break
-            xy = self._free_spot(rng, oid, pose[:2], ee, placed)
-            if xy is None:
-                if named:
-                    raise ValueError(
-                        f"could not place object {oid!r} next to the target without overlap; "
-                        "name fewer or smaller objects"
-                    )
-                continue
-            placed.append((xy, self._object_radius(oid)))
-            poses[oid] = np.array([xy[0], xy[1], rng.uniform(-np.pi, np.pi)])
-            kept.append(oid)
-        active = kept
-        if tuple(active) != self._built:
-            self._build(active)
+        active, poses = scen.place_others(rng, active, pose, ee, opts)
+        poses = {target: pose, **poses}
+        self._use(active)
+        scen.configure(self.model)
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         if opts.get("ee_start") is not None:
             for oid in active:
-                if self._touches(oid, poses[oid], ee, START_MARGIN):
+                if scen.footprint(oid).contains(poses[oid], ee, START_MARGIN):
                     raise ValueError(
                         f"ee_start {tuple(float(v) for v in ee)} is on object {oid!r} at "
                         f"{tuple(round(float(v), 4) for v in poses[oid])}; start the fingertip "
@@ -627,26 +459,36 @@ class TactilePushEnv(gym.Env):
         self._tactile = np.zeros((4, 4, 3), np.float32)
         self._slip_speed = 0.0
         self._has_reset = True
+        self._steps = 0
+        self._ended = None
         mujoco.mj_forward(m, d)
         return self._observation(), self._info(False)
 
     def step(self, action):
         if not self._has_reset:
             raise RuntimeError("call reset() before step()")
+        if self._ended is not None:
+            raise RuntimeError(
+                f"the episode ended at step {self._steps} ({self._ended}); call reset() to "
+                "start a new one"
+            )
         act, clipped = self._check_action(action)
-        if self._sim_error is None:
-            self._advance(act)
+        self._advance(act)
+        self._steps += 1
         obs = self._observation()
         info = self._info(clipped)
         reward = info["reward_pos"] + info["reward_yaw"]
         x, y, _ = info["object_pose"]
-        tz = self.data.qpos[self._obj[self._active[0]]["qadr"] + 2]
+        tz = self.data.qpos[self._obj[self._active[0]].qadr + 2]
         (tx, ty) = scene.TABLE_HALF
         terminated = bool(abs(x) > tx or abs(y) > ty or tz < -0.02)
         truncated = self._sim_error is not None
         if truncated:
             info["sim_error"] = self._sim_error
             terminated = False
+            self._ended = f"truncated: {self._sim_error}"
+        elif terminated:
+            self._ended = "terminated: the target left the table"
         return obs, float(reward), terminated, truncated, info
 
     def _command(
@@ -668,17 +510,12 @@ class TactilePushEnv(gym.Env):
             dq /= ratio
         return q_cmd + dq, target, q_cmd + self._alphas * dq
 
-    @staticmethod
-    def _taxel_grid(mean_sensor: np.ndarray) -> np.ndarray:
-        """Plugin layout [channel][row from the bottom][col] -> [row from the top][col][ch]."""
-        grid = mean_sensor.reshape(3, 4, 4).transpose(1, 2, 0)[::-1]
-        return np.ascontiguousarray(grid, dtype=np.float32)
-
     def _advance(self, act: np.ndarray) -> None:
         """One control step: IK for the new fingertip target, 50 physics steps, taxel mean."""
         m, d = self.model, self.data
         q_next, target, ctrl = self._command(self._q_cmd, self._tip_target, act)
-        frames = self._body_frames(d)
+        bodies = self._frame_bodies()
+        frames = physics.body_frames(d, bodies)
         adr = self._taxel_adr
         acc = np.zeros(48)
         warn_before = int(d.warning.number.sum())
@@ -688,7 +525,7 @@ class TactilePushEnv(gym.Env):
             acc += d.sensordata[adr : adr + 48]
         self._q_cmd = q_next
         self._tip_target = target
-        self._tactile = self._taxel_grid(acc / self._n_sub)
+        self._tactile = physics.taxel_grid(acc / self._n_sub)
         warn_after = int(d.warning.number.sum())
         if warn_after > warn_before or not (
             np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))
@@ -700,41 +537,9 @@ class TactilePushEnv(gym.Env):
             d.qpos[self._arm_qadr] = self.rest_q
             self._tactile = np.zeros((4, 4, 3), np.float32)
         mujoco.mj_forward(m, d)
-        self._slip_speed = self._compute_slip(d, frames)
-
-    def _body_frames(self, d: mujoco.MjData) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-        """World pose (position, rotation matrix) of the pad and of every active object."""
-        bodies = [self._pad_body] + [self._obj[o]["body"] for o in self._active]
-        return {b: (d.xpos[b].copy(), d.xmat[b].reshape(3, 3).copy()) for b in bodies}
-
-    def _compute_slip(self, d: mujoco.MjData, start: dict) -> float:
-        """Mean tangential speed (m/s) of an object sliding along the pad over the last step.
-
-        For each pad-object contact at the end of the step, the material points of the object
-        and of the pad now at the contact point are traced back to the start of the step with
-        each body's rigid motion; their relative displacement in the contact's tangent plane,
-        over the 0.1 s, is the slip speed (insensitive to contact chatter within the step).
-        """
-        m = self.model
-        best = 0.0
-        for i in range(d.ncon):
-            c = d.contact[i]
-            g1, g2 = c.geom1, c.geom2
-            if (g1 in self._pad_geoms) == (g2 in self._pad_geoms):
-                continue
-            other = m.geom_bodyid[g2 if g1 in self._pad_geoms else g1]
-            if other not in start:
-                continue
-            back = []
-            for b in (other, self._pad_body):
-                local = d.xmat[b].reshape(3, 3).T @ (c.pos - d.xpos[b])
-                p0, r0 = start[b]
-                back.append(r0 @ local + p0)
-            rel = back[1] - back[0]
-            n = c.frame[:3]
-            tang = rel - np.dot(rel, n) * n
-            best = max(best, float(np.linalg.norm(tang)) / self.limits.dt)
-        return best
+        self._slip_speed = physics.slip_speed(
+            m, d, frames, self._pad_body, self._pad_geoms, self.limits.dt
+        )
 
     def _observation(self) -> dict:
         d = self.data
@@ -742,7 +547,7 @@ class TactilePushEnv(gym.Env):
         ee[:3] = d.site_xpos[self._tip_site]
         mujoco.mju_mat2Quat(ee[3:], d.site_xmat[self._tip_site])
         return {
-            "image": self._render(IMAGE_SIZE),
+            "image": self._camera.render(self.model, self.data, IMAGE_SIZE),
             "tactile": self._tactile.copy(),
             "joint_pos": d.qpos[self._arm_qadr].copy(),
             "ee_pose": ee,
@@ -753,7 +558,7 @@ class TactilePushEnv(gym.Env):
         poses = np.array([self._object_pose(o) for o in self._active])
         pose = poses[0]
         pos_err = float(np.linalg.norm(pose[:2] - self._goal[:2]))
-        yaw_err = float(abs(_wrap(pose[2] - self._goal[2])))
+        yaw_err = float(abs(physics.wrap(pose[2] - self._goal[2])))
         contact = bool(self._tactile[..., 0].sum() > self.limits.contact_threshold)
         info = {
             "object_pose": pose,
@@ -772,8 +577,7 @@ class TactilePushEnv(gym.Env):
             "objects": list(self._active),
             "target": self._active[0],
         }
-        if self.scenario == "visually_identical":
-            info["friction_patch"] = self._patch
+        info.update(self.scene.info())
         return info
 
     # ------------------------------------------------------------------ planner interface
@@ -783,15 +587,15 @@ class TactilePushEnv(gym.Env):
     def get_sim_state(self) -> np.ndarray:
         """Everything a step depends on, as one float64 vector.
 
-        Layout: [version, patch index, number of active objects, active object indices (6,
-        -1 padded), commanded joint positions (7), fingertip target (3), goal (3), slip speed,
-        last tactile reading (48)] + MuJoCo's ``mjSTATE_INTEGRATION`` state (time, qpos, qvel,
-        act, plugin state, controls, applied forces, mocap, solver warm start).
+        Layout: [version, the scenario's state code (e.g. the friction patch index; -1: none),
+        number of active objects, active object indices (6, -1 padded), commanded joint
+        positions (7), fingertip target (3), goal (3), slip speed, last tactile reading (48)] +
+        MuJoCo's ``mjSTATE_INTEGRATION`` state (time, qpos, qvel, act, plugin state, controls,
+        applied forces, mocap, solver warm start).
         """
         head = np.full(self._header_size(), -1.0)
         head[0] = STATE_VERSION
-        if self.scenario == "visually_identical":
-            head[1] = cat.FRICTION_PATCHES.index(self._patch)
+        head[1] = self.scene.state_code()
         head[2] = len(self._active)
         for i, oid in enumerate(self._active):
             head[3 + i] = self.object_ids.index(oid)
@@ -806,7 +610,8 @@ class TactilePushEnv(gym.Env):
         return np.concatenate([head, phys])
 
     def set_sim_state(self, state) -> None:
-        """Restore a vector from :meth:`get_sim_state` of an env with the same scenario."""
+        """Restore a vector from :meth:`get_sim_state` of an env with the same scenario (the
+        episode goes on from there: ``step`` is allowed again)."""
         state = np.asarray(state, dtype=np.float64)
         if state.ndim != 1 or state.size <= self._header_size() or state[0] != STATE_VERSION:
             raise ValueError(
@@ -822,20 +627,15 @@ class TactilePushEnv(gym.Env):
                 f"vector from get_sim_state() of a {self.scenario!r} env"
             )
         active = [self.object_ids[i] for i in idx]
-        if self.scenario == "household" and not cat.HOUSEHOLD_CATALOG[active[0]].target_ok:
-            raise ValueError(f"state has target {active[0]!r}, which cannot carry markers")
-        if tuple(active) != self._built:
-            self._build(active)
+        self.scene.check_active(active)
+        self._use(active)
         if phys.shape != (self._nphys,):
             raise ValueError(
                 f"state must come from get_sim_state() of a {self.scenario!r} env: the physics "
                 f"part has {phys.size} values, objects {active} need {self._nphys}"
             )
-        if self.scenario == "visually_identical":
-            p = int(head[1])
-            if not 0 <= p < len(cat.FRICTION_PATCHES):
-                raise ValueError(f"state has an invalid friction patch index {p}")
-            self._apply_patch(cat.FRICTION_PATCHES[p])
+        self.scene.restore_state_code(head[1])
+        self.scene.configure(self.model)
         k = 3 + MAX_OBJECTS
         self._q_cmd = head[k : k + 7].copy()
         self._tip_target = head[k + 7 : k + 10].copy()
@@ -846,6 +646,7 @@ class TactilePushEnv(gym.Env):
         mujoco.mj_forward(self.model, self.data)
         self._sim_error = None
         self._has_reset = True
+        self._ended = None
 
     def camera_calibration(self) -> dict:
         """Pinhole model of the 64 x 64 observation camera on the plane of the marker tops.
@@ -856,7 +657,7 @@ class TactilePushEnv(gym.Env):
         the plane of the homography: the current target's marker tops)}``.
         """
         m = self.model
-        cam = self._cam.fixedcamid
+        cam = self._camera.cam.fixedcamid
         # The camera is fixed in the world; mj_camlight computes its pose.
         mujoco.mj_kinematics(m, self._scratch)
         mujoco.mj_camlight(m, self._scratch)
@@ -895,124 +696,16 @@ class TactilePushEnv(gym.Env):
         """
         if not self._has_reset:
             raise RuntimeError("call reset() before oracle_rollout()")
-        arr = np.asarray(actions)
-        if arr.dtype.kind not in "fiu" or arr.ndim != 3 or arr.shape[2] != 2 or arr.size == 0:
-            raise ValueError(
-                f"actions must be a numeric (K, H, 2) array, got shape {arr.shape} "
-                f"dtype {arr.dtype}"
-            )
-        arr = arr.astype(np.float64)
-        if not np.all(np.isfinite(arr)):
-            raise ValueError("actions must be finite (found NaN or inf)")
-        arr = np.clip(arr, -1.0, 1.0)
-        k_n, h_n = arr.shape[:2]
-        n_sub = self._n_sub
-        m, d = self.model, self.data
         if self._sim_error is not None:
             raise RuntimeError(f"the env is in a failed state ({self._sim_error}); reset() first")
-        # 1. Open-loop IK: servo targets of every physics step of every candidate.
-        ctrl = np.empty((k_n, h_n * n_sub, m.nu))
-        for k in range(k_n):
-            q_cmd, tip = self._q_cmd, self._tip_target
-            for h in range(h_n):
-                q_cmd, tip, seq = self._command(q_cmd, tip, arr[k, h])
-                ctrl[k, h * n_sub : (h + 1) * n_sub] = seq
-        # 2. Physics of all candidates in C, from the full state and warm start.
-        spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
-        init = np.empty(mujoco.mj_stateSize(m, spec))
-        mujoco.mj_getState(m, d, init, spec)
-        nthread = nthread or min(8, os.cpu_count() or 1)
-        if len(self._rollout_data) != nthread:
-            self._rollout_data = [mujoco.MjData(m) for _ in range(nthread)]
-        states, sensors = rollout.rollout(
-            m,
-            self._rollout_data,
-            init[None],
-            ctrl,
-            initial_warmstart=d.qacc_warmstart[None].copy(),
-            persistent_pool=False,
-        )
-        # 3. Per control step: the same read-out as step().
-        out = {
-            "object_pose": np.full((k_n, h_n, 3), np.nan),
-            "tactile": np.full((k_n, h_n, 4, 4, 3), np.nan, np.float32),
-            "ee_pose": np.full((k_n, h_n, 7), np.nan),
-            "contact": np.zeros((k_n, h_n), bool),
-            "slip": np.zeros((k_n, h_n), bool),
-        }
-        adr = self._taxel_adr
-        taxels = sensors[:, :, adr : adr + 48].reshape(k_n, h_n, n_sub, 48)
-        scratch = self._scratch
-        info = self._obj[self._active[0]]
-        tip = self._tip_site
-        frames0 = self._body_frames(d)
-        for k in range(k_n):
-            frames = frames0
-            for h in range(h_n):
-                end = states[k, (h + 1) * n_sub - 1]
-                if not np.all(np.isfinite(states[k, h * n_sub : (h + 1) * n_sub])):
-                    break  # instability: NaN from here on for this candidate
-                mujoco.mj_setState(m, scratch, end, spec)
-                mujoco.mj_forward(m, scratch)
-                # summed in substep order, like step(), so the mean is bit-identical
-                acc = np.zeros(48)
-                for i in range(n_sub):
-                    acc += taxels[k, h, i]
-                grid = self._taxel_grid(acc / n_sub)
-                out["tactile"][k, h] = grid
-                a = info["qadr"]
-                out["object_pose"][k, h] = self._pose_from_qpos(scratch.qpos[a : a + 7])
-                out["ee_pose"][k, h, :3] = scratch.site_xpos[tip]
-                mujoco.mju_mat2Quat(out["ee_pose"][k, h, 3:], scratch.site_xmat[tip])
-                contact = bool(grid[..., 0].sum() > self.limits.contact_threshold)
-                out["contact"][k, h] = contact
-                slip = self._compute_slip(scratch, frames)
-                out["slip"][k, h] = contact and slip > self.limits.slip_threshold
-                frames = self._body_frames(scratch)
-        return out
+        return oracle_rollout(self, actions, nthread)
 
     # ------------------------------------------------------------------ rendering
-    def _render(self, size: int) -> np.ndarray:
-        global _EGL_PID
-        r = self._renderers.get(size)
-        if r is None:
-            if _EGL_PID is not None and _EGL_PID != os.getpid():
-                raise RuntimeError(
-                    "this process was forked from one that had already rendered with EGL, which "
-                    "hangs; create vector envs with a 'spawn' or 'forkserver' context, e.g. "
-                    "envs.make_vector_env(n) or AsyncVectorEnv(fns, context='spawn')"
-                )
-            try:
-                r = mujoco.Renderer(self.model, size, size)
-            except Exception as exc:  # MuJoCo raises FatalError/RuntimeError without a GL
-                raise RuntimeError(
-                    f"offscreen rendering failed ({exc}). MuJoCo picks its GL backend when it is "
-                    f"first imported (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} now): set "
-                    "MUJOCO_GL=egl in the environment, or import envs before mujoco"
-                ) from exc
-            _EGL_PID = os.getpid()
-            r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
-            r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
-            self._renderers[size] = r
-        # Static + dynamic geoms only: no decorations (contact points, taxel boxes).
-        mujoco.mjv_updateScene(
-            self.model,
-            self.data,
-            self._vopt,
-            None,
-            self._cam,
-            int(mujoco.mjtCatBit.mjCAT_STATIC | mujoco.mjtCatBit.mjCAT_DYNAMIC),
-            r.scene,
-        )
-        return r.render().copy()
-
     def render(self):
         if self.render_mode is None:
             gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
             return None
-        return self._render(self.render_size)
+        return self._camera.render(self.model, self.data, self.render_size)
 
     def close(self):
-        for r in self._renderers.values():
-            r.close()
-        self._renderers.clear()
+        self._camera.close()

@@ -185,8 +185,8 @@ def test_sim_instability_truncates_and_reset_recovers(vi_env):
     obs, _, term, trunc, info = vi_env.step(np.zeros(2, np.float32))
     assert trunc and not term and "instability" in info["sim_error"]
     assert vi_env.observation_space.contains(obs)
-    _, _, _, trunc, info = vi_env.step(np.zeros(2, np.float32))
-    assert trunc and "sim_error" in info
+    with pytest.raises(RuntimeError, match=r"episode ended at step 1 \(truncated: MuJoCo instab"):
+        vi_env.step(np.zeros(2, np.float32))
     obs, info = vi_env.reset(seed=0, options=PUSH)
     _, _, term, trunc, info = vi_env.step(np.array([1.0, 0.0], np.float32))
     assert not trunc and "sim_error" not in info

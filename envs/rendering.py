@@ -1,0 +1,75 @@
+"""Offscreen rendering of the fixed scene camera, with a guard against EGL after fork()."""
+
+from __future__ import annotations
+
+import os
+
+import mujoco
+import numpy as np
+
+from envs import scene
+
+# Process that created an EGL context. Mesa's EGL does not survive fork(): a forked child that
+# renders would hang, so it gets a clear error instead (use a "spawn"/"forkserver" context).
+_EGL_PID: int | None = None
+
+
+class CameraRenderer:
+    """RGB frames of camera ``scene.CAMERA_NAME``, one lazily created renderer per size.
+
+    Renderers are created on first use (EGL contexts must not cross a fork) and survive a new
+    model with the same camera: the scenes are primitives only, nothing model-specific is
+    uploaded to the GL context.
+    """
+
+    def __init__(self, model: mujoco.MjModel):
+        self.vopt = mujoco.MjvOption()
+        self.vopt.geomgroup[:] = [1, 1, 1, 0, 0, 0]  # 3: friction supports / parked, 5: sites
+        self.cam = mujoco.MjvCamera()
+        self.cam.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self.cam.fixedcamid = model.camera(scene.CAMERA_NAME).id
+        self._renderers: dict[int, mujoco.Renderer] = {}
+
+    def render(self, model: mujoco.MjModel, data: mujoco.MjData, size: int) -> np.ndarray:
+        """(size, size, 3) uint8 frame of ``data``."""
+        global _EGL_PID
+        r = self._renderers.get(size)
+        if r is None:
+            if _EGL_PID is not None and _EGL_PID != os.getpid():
+                raise RuntimeError(
+                    "this process was forked from one that had already rendered with EGL, which "
+                    "hangs; create vector envs with a 'spawn' or 'forkserver' context, e.g. "
+                    "envs.make_vector_env(n) or AsyncVectorEnv(fns, context='spawn')"
+                )
+            try:
+                r = mujoco.Renderer(model, size, size)
+            except Exception as exc:  # MuJoCo raises FatalError/RuntimeError without a GL
+                raise RuntimeError(
+                    f"offscreen rendering failed ({exc}). MuJoCo picks its GL backend when it is "
+                    f"first imported (MUJOCO_GL={os.environ.get('MUJOCO_GL')!r} now): set "
+                    "MUJOCO_GL=egl in the environment, or import envs before mujoco"
+                ) from exc
+            _EGL_PID = os.getpid()
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+            r.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            self._renderers[size] = r
+        # Static + dynamic geoms only: no decorations (contact points, taxel boxes).
+        mujoco.mjv_updateScene(
+            model,
+            data,
+            self.vopt,
+            None,
+            self.cam,
+            int(mujoco.mjtCatBit.mjCAT_STATIC | mujoco.mjtCatBit.mjCAT_DYNAMIC),
+            r.scene,
+        )
+        return r.render().copy()
+
+    @property
+    def sizes(self) -> tuple[int, ...]:
+        return tuple(self._renderers)
+
+    def close(self) -> None:
+        for r in self._renderers.values():
+            r.close()
+        self._renderers.clear()
