@@ -33,6 +33,7 @@ planner never returns a sequence that scores worse than the best prior (prior-po
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -266,31 +267,43 @@ class PlanResult:
     stats: dict[str, list[float]] = field(default_factory=dict)
 
 
+@functools.lru_cache(maxsize=32)
+def _colour_map(n: int, beta: float) -> torch.Tensor:
+    """(n, c) float32 map from c white standard normals to n steps of power-law noise.
+
+    As the `colorednoise` package: Fourier coefficients with independent N(0, s_f^2) real and
+    imaginary parts, s_f = f^(-beta/2), the zero frequency given the lowest one's scale 1/n;
+    the zero (and, for even n, the Nyquist) coefficient of a real signal is real and gets the
+    variance of both parts. The inverse FFT is linear, so it is applied once to the basis."""
+    m = n // 2 + 1
+    f = torch.fft.rfftfreq(n, dtype=torch.float64)
+    f[0] = 1.0 / n
+    s = f ** (-beta / 2.0)
+    nyq = n % 2 == 0 and n > 1
+    real_only = {0, m - 1} if nyq else {0}
+    cols = []
+    for k in range(m):
+        one = torch.zeros(m, dtype=torch.complex128)
+        one[k] = s[k] * (math.sqrt(2.0) if k in real_only else 1.0)
+        cols.append(torch.fft.irfft(one, n=n))
+        if k not in real_only:
+            one[k] = 1j * s[k]
+            cols.append(torch.fft.irfft(one, n=n))
+    g = torch.stack(cols, dim=1)  # (n, c)
+    # Unit marginal variance; the process is stationary, so every row has the same norm.
+    g = g / g.norm(dim=1, keepdim=True)
+    return g.to(torch.float32)
+
+
 def coloured_noise(
     k: int, n: int, a: int, beta: float, generator: torch.Generator | None = None
 ) -> torch.Tensor:
     """(k, n, a) float32 Gaussian noise, stationary along n with unit variance at every step and
     power spectral density ~ 1 / f^beta (0 = white, 1 = pink, 2 = brown), independent across k
-    and a (Pinneri et al. 2020, as the `colorednoise` package: random Fourier coefficients
-    scaled by f^(-beta/2), the zero frequency given the lowest one's scale 1/n)."""
-    m = n // 2 + 1
-    f = torch.fft.rfftfreq(n, dtype=torch.float64)
-    f[0] = 1.0 / n
-    s = f ** (-beta / 2.0)
-    re = torch.randn(k, a, m, generator=generator, dtype=torch.float64) * s
-    im = torch.randn(k, a, m, generator=generator, dtype=torch.float64) * s
-    # The zero (and, for even n, the Nyquist) coefficient of a real signal is real: give it the
-    # variance of both parts so its contribution keeps the f^-beta scale.
-    nyq = n % 2 == 0 and n > 1
-    real_idx = [0, m - 1] if nyq else [0]
-    im[..., real_idx] = 0.0
-    re[..., real_idx] *= math.sqrt(2.0)
-    y = torch.fft.irfft(torch.complex(re, im), n=n, dim=-1)
-    # Exact marginal variance of y_t (the same for every t): sum of the coefficient variances.
-    s2 = s**2
-    var = 2 * s2[0] + 4 * s2[1 : m - 1 if nyq else m].sum() + (2 * s2[m - 1] if nyq else 0.0)
-    y = y / torch.sqrt(var / n**2)
-    return y.transpose(1, 2).to(torch.float32).contiguous()
+    and a (Pinneri et al. 2020; see `_colour_map`)."""
+    g = _colour_map(int(n), float(beta))
+    z = torch.randn(k, a, g.shape[1], generator=generator)
+    return (z @ g.T).transpose(1, 2).contiguous()
 
 
 def mppi_weights(

@@ -368,14 +368,14 @@ def _spectral_slope(y: torch.Tensor) -> float:
 
 @pytest.mark.parametrize("beta", [0.0, 1.0, 2.0, 2.5])
 def test_coloured_noise_has_the_power_law_slope_and_unit_variance(beta):
-    y = coloured_noise(64, 2048, 2, beta, torch.Generator().manual_seed(1))
-    assert y.shape == (64, 2048, 2) and y.dtype == torch.float32
+    y = coloured_noise(128, 1024, 2, beta, torch.Generator().manual_seed(1))
+    assert y.shape == (128, 1024, 2) and y.dtype == torch.float32
     for a in range(2):
         assert _spectral_slope(y[..., a]) == pytest.approx(-beta, abs=0.1)
     # Unit variance at every step, also for the short horizons the planners use.
     short = coloured_noise(20000, 5, 2, beta, torch.Generator().manual_seed(2))
     assert torch.allclose(short.var(0), torch.ones(5, 2), atol=0.05)
-    again = coloured_noise(64, 2048, 2, beta, torch.Generator().manual_seed(1))
+    again = coloured_noise(128, 1024, 2, beta, torch.Generator().manual_seed(1))
     assert torch.equal(y, again)
 
 
