@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import re
 import socket
 
 import pytest
@@ -16,8 +18,10 @@ from worldmodel.train import (
     GlobalBatchSampler,
     RunConfig,
     _pose_target_fn,
+    build_parser,
     fit_pose_readout,
     main,
+    parse_args,
     train,
 )
 
@@ -147,3 +151,152 @@ def test_fit_readout_on_a_frozen_model(tmp_path):
     assert stats["val_pose_mse_after"] < 0.8 * stats["val_pose_mse_before"]
     assert m.predicts_object_pose
     assert all(torch.equal(v, m.state_dict()[k]) for k, v in frozen.items())
+
+
+# --- nothing lost: run folder refusals, resume checks, history equality -------------------
+
+
+def _figures(history):
+    return [{k: v for k, v in r.items() if k != "time_s"} for r in history["epochs"]]
+
+
+@pytest.mark.parametrize("stop_at", [4, 3])  # inside epoch 2; exactly at the end of epoch 1
+def test_resumed_history_equals_the_uninterrupted_run(tmp_path, stop_at):
+    tr, va = data()  # 3 steps per epoch
+    full = train(run_cfg(tmp_path / "a"), tr, va)
+    train(run_cfg(tmp_path / "b", max_steps=stop_at), tr, va)
+    rest = train(run_cfg(tmp_path / "b", resume=True), tr, va)
+    assert _figures(rest["history"]) == _figures(full["history"])  # train_loss and val, exact
+    assert len(rest["history"]["epochs"]) == 2
+    saved = json.loads((tmp_path / "b" / "history.json").read_text())
+    assert _figures(saved) == _figures(full["history"])
+
+
+def test_a_non_empty_out_is_refused_unless_resume_or_overwrite(tmp_path, capsys):
+    tr, va = data()
+    out = tmp_path / "run"
+    train(run_cfg(out, epochs=1), tr, va)
+    best = (out / "best" / "model.safetensors").read_bytes()
+    with pytest.raises(ValueError, match=rf"--out {out} is not empty \(best, curves.png, "
+                       r"history.csv, history.json, last\); pass --resume to continue the run "
+                       r"there, --overwrite to replace it, or choose another --out"):  # fmt: skip
+        train(run_cfg(out, epochs=1, seed=4), tr, va)
+    assert (out / "best" / "model.safetensors").read_bytes() == best  # untouched
+    (out / "notes.txt").write_text("mine")
+    capsys.readouterr()
+    s = train(run_cfg(out, epochs=1, seed=4, overwrite=True), tr, va)
+    assert s["epochs_done"] == 1 and len(s["history"]["epochs"]) == 1
+    assert "--overwrite: removed best, last, history.json, history.csv, curves.png" in (
+        capsys.readouterr().out
+    )
+    assert (out / "best" / "model.safetensors").read_bytes() != best
+    assert (out / "notes.txt").read_text() == "mine"  # not a run output: kept
+    with pytest.raises(ValueError, match="--resume continues the run in OUT, --overwrite "
+                       "replaces it: give one of them"):  # fmt: skip
+        run_cfg(out, resume=True, overwrite=True)
+
+
+def test_resume_needs_last_in_a_non_empty_out_and_starts_fresh_in_an_empty_one(tmp_path, capsys):
+    tr, va = data()
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "results.json").write_text("{}")
+    with pytest.raises(ValueError, match=rf"--resume: {other} has no last/ checkpoint to "
+                       r"resume from but is not empty \(results.json\)"):  # fmt: skip
+        train(run_cfg(other, resume=True), tr, va)
+    assert sorted(p.name for p in other.iterdir()) == ["results.json"]
+    s = train(run_cfg(tmp_path / "new", resume=True, epochs=1), tr, va)
+    assert s["epochs_done"] == 1
+    assert f"--resume: {tmp_path / 'new'} is empty or missing, starting fresh" in (
+        capsys.readouterr().out
+    )
+
+
+def test_resume_refuses_other_data_or_settings_naming_both_values(tmp_path):
+    tr, va = data()
+    out = tmp_path / "run"
+    train(run_cfg(out, max_steps=2), tr, va)
+    with pytest.raises(ValueError, match=r"trained on other data or settings \(lr: saved "
+                       r"0\.0005, now 0\.002\)"):  # fmt: skip
+        train(run_cfg(out, resume=True, lr=2e-3), tr, va)
+    with pytest.raises(ValueError, match=r"bf16: saved False, now True; seed: saved 3, now 4"):
+        train(run_cfg(out, resume=True, bf16=True, seed=4), tr, va)
+    with pytest.raises(ValueError, match=r"overrides: saved \{.*'g_dim': 12.*\}, now \{.*"
+                       r"'g_dim': 16"):  # fmt: skip
+        train(run_cfg(out, resume=True, overrides={**TINY, "g_dim": 16}), tr, va)
+    tr5 = SyntheticPushDataset(4, 7, 5, seed=5)
+    with pytest.raises(ValueError, match=r"data_seed: saved 0, now 5; settings: saved "
+                       r"\{.*'seed': 0.*\}, now \{.*'seed': 5"):  # fmt: skip
+        train(run_cfg(out, resume=True), tr5, va)
+    with pytest.raises(ValueError, match=r"val_windows: saved 1, now 2"):
+        train(run_cfg(out, resume=True), tr, SyntheticPushDataset(2, 5, 5, seed=1))
+    # what may change: more epochs and patience, threads, progress, saving, device
+    s = train(run_cfg(out, resume=True, epochs=3, patience=9, threads=2, save_every=5,
+                      device="cpu"), tr, va)  # fmt: skip
+    assert s["epochs_done"] == 3 and s["global_step"] == 9
+
+
+def test_cli_resume_checks_the_data_files(tmp_path, capsys):
+    write_synthetic_h5(tmp_path / "data" / "syn.h5", n_trials=10, length=8)
+    args = ["--model", "actp", "--data", str(tmp_path / "data"), "--out", str(tmp_path / "run"),
+            "--epochs", "1", "--batch-size", "4", "--no-progress", "--threads", "1",
+            "--set", "actp_hidden=10", "--set", "horizon=3"]  # fmt: skip
+    assert main(args) == 0
+    assert main(args) == 2
+    assert "spots-train: error: --out" in capsys.readouterr().err
+    write_synthetic_h5(tmp_path / "data" / "syn.h5", n_trials=10, length=8, seed=1)
+    assert main([*args, "--resume", "--epochs", "2"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err
+    assert re.search(r"files: saved \[syn\.h5 \(\d+ B, sha256 [0-9a-f]{12}\)\], now \[syn\.h5 "
+                     r"\(\d+ B, sha256 [0-9a-f]{12}\)\]", err), err  # fmt: skip
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a CPU-only torch")
+def test_cuda_device_on_a_cpu_only_torch_is_one_line(tmp_path, capsys):
+    args = ["--model", "svg", "--out", str(tmp_path / "x"), "--device", "cuda:0",
+            "--data", str(tmp_path)]  # fmt: skip
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("spots-train: error: --device cuda:0: CUDA is not available (torch ")
+    assert err.count("\n") == 1 and "Traceback" not in err
+    with pytest.raises(ValueError, match="device='gpu'; allowed: auto, cpu, cuda, cuda:N"):
+        run_cfg(tmp_path, device="gpu")
+
+
+# --- the CLI is generated from RunConfig --------------------------------------------------
+
+
+def test_every_flag_has_help_and_every_field_a_flag():
+    p = build_parser()
+    actions = [a for a in p._actions if a.dest != "help"]
+    assert all(a.help and a.help.strip() for a in actions), [
+        a.option_strings for a in actions if not a.help
+    ]
+    dests = {a.dest for a in actions}
+    fields = {f.name for f in dataclasses.fields(RunConfig)}
+    assert fields - dests == {"overrides"} and dests - fields == {"set"}
+
+
+def test_parse_args_keeps_the_old_flags(tmp_path, capsys):
+    cfg = parse_args(["--model", "svg", "--out", "r", "--data", "a.h5", "b", "--no-sync-bn",
+                      "--no-progress", "--bf16", "--resume", "--lr-schedule", "cosine",
+                      "--batch-size", "8", "--max-steps", "5", "--fit-readout",
+                      "--set", "g_dim=12", "--set", "name=x"])  # fmt: skip
+    assert cfg.data == ["a.h5", "b"] and str(cfg.out) == "r"
+    assert not cfg.sync_bn and not cfg.progress and cfg.bf16 and cfg.resume and cfg.fit_readout
+    assert cfg.lr_schedule == "cosine" and cfg.batch_size == 8 and cfg.max_steps == 5
+    assert cfg.overrides == {"g_dim": 12, "name": "x"}
+    d = parse_args(["--model", "spots", "--out", "r"])
+    assert d.sync_bn and d.progress and d.epochs is None and d.preset == "small"
+    bad_args = [
+        (["--set", "g_dim"], "--set 'g_dim': expected FIELD=VALUE"),
+        (["--lr-schedule", "linear"], "invalid choice: 'linear'"),
+        (["--val-fraction", "1.5"], "val_fraction=1.5; must be in (0, 1)"),
+    ]
+    for bad, msg in bad_args:
+        with pytest.raises(SystemExit) as e:
+            parse_args(["--model", "svg", "--out", "r", *bad])
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert err.startswith("spots-train: error: ") and msg in err and err.count("\n") == 1

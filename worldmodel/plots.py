@@ -362,3 +362,22 @@ def write_prediction_gif(
     with atomic_path(path) as tmp:
         iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=frame_ms, loop=0)
     return path
+
+
+def plot_training_curves(history: Mapping[str, Any], path: str | Path) -> Path | None:
+    """Training loss and validation MAE per epoch of a ``history.json`` dict (None: no
+    epoch finished yet, nothing written)."""
+    ep = history["epochs"]
+    if not ep:
+        return None
+    fig = _figure(9, 3.2)
+    ax = fig.subplots(1, 2)
+    ax[0].plot([r["epoch"] for r in ep], [r["train_loss"] for r in ep], "o-")
+    ax[0].set(xlabel="epoch", ylabel="train loss", title=history["model"])
+    for key in ("scene_mae", "tactile_mae"):
+        if key in ep[0]:
+            ax[1].plot([r["epoch"] for r in ep], [r[key] for r in ep], "o-", label=key)
+    ax[1].set(xlabel="epoch", ylabel="validation MAE (prior)")
+    ax[1].legend()
+    fig.tight_layout()
+    return _save(fig, Path(path))

@@ -9,7 +9,9 @@ Examples::
 
 Writes ``OUT/last`` (weights + optimizer / scheduler / RNG / loop state, every epoch and
 every ``--save-every`` steps), ``OUT/best`` (best validation MAE), ``OUT/history.json``,
-``OUT/history.csv`` and ``OUT/curves.png``.
+``OUT/history.csv`` and ``OUT/curves.png``. A non-empty ``OUT`` is refused unless
+``--resume`` (continue ``OUT/last``, refused on other data or settings: see
+:func:`check_resumable`, ``RESUME_MAY_CHANGE``) or ``--overwrite`` (replace the run).
 
 Determinism: the data order of epoch e is a permutation drawn from ``seed`` and e; the
 latent noise comes from torch's global RNG seeded with ``seed``, saved and restored on
@@ -22,30 +24,36 @@ BatchNorm is per rank on CPU/gloo (as plain DDP); on CUDA it is converted to Syn
 
 from __future__ import annotations
 
-import argparse
-import csv
 import dataclasses
 import importlib
 import json
 import math
 import os
+import re
+import shutil
 import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-if __package__ in (None, ""):  # `python worldmodel/train.py` from anywhere
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 from worldmodel import __version__
 from worldmodel import checkpoint as ckpt
+from worldmodel.cli import (
+    ArgumentParser,
+    UsageError,
+    add_options,
+    config_from_namespace,
+    option,
+    run_cli,
+)
+from worldmodel.io import sha256_file, write_csv, write_json
 from worldmodel.models import (
     MODEL_NAMES,
     PRESETS,
@@ -55,46 +63,90 @@ from worldmodel.models import (
     train_config,
 )
 
+# What a run folder holds (``--overwrite`` removes exactly these).
+RUN_OUTPUTS = ("best", "last", "history.json", "history.csv", "curves.png")
+# RunConfig fields that may differ between a run and its ``--resume``: where and how fast
+# it runs, how often it saves, and how long it goes on. Every other field must match.
+RESUME_MAY_CHANGE = (
+    "out",
+    "data",  # the paths may move; the files' content is checked by the data fingerprint
+    "device",
+    "workers",
+    "threads",
+    "progress",
+    "save_every",
+    "max_steps",
+    "epochs",
+    "patience",
+    "resume",
+    "overwrite",
+    "fit_readout",
+)
+
 
 @dataclass
 class RunConfig:
-    """One training run (the CLI's arguments)."""
+    """One training run: the CLI's options, each declared once (type, default, help)."""
 
-    model: str
-    out: Path
-    data: list[str] = field(default_factory=list)
-    preset: str = "small"
-    epochs: int | None = None  # None: the preset's
-    seed: int = 0
-    batch_size: int | None = None  # global batch; None: the preset's
-    lr: float | None = None
-    patience: int | None = None
-    lr_schedule: str = "constant"
-    grad_clip: float = 0.0
-    bf16: bool = False
-    device: str = "auto"
-    workers: int = 0
-    threads: int | None = None
-    resume: bool = False
-    save_every: int = 0  # also save OUT/last every N steps (0: per epoch only)
-    max_steps: int = 0  # stop (as if interrupted) after N steps in total (0: no limit)
-    pose_targets: str = "none"  # none | batch | ground-truth | module:function
-    val_fraction: float = 0.1
-    data_seed: int = 0
-    stride: int = 1
-    sync_bn: bool = True
-    progress: bool = True
-    fit_readout: bool = False  # fit the pose readout of OUT/best instead of training
-    overrides: dict[str, Any] = field(default_factory=dict)  # ModelConfig fields
+    model: str = option(help="model to train", choices=MODEL_NAMES)
+    out: Path = option(help="run directory (OUT/best, OUT/last, OUT/history.json)")
+    data: list[str] = option(
+        default_factory=list, help="HDF5 dataset files or directories", metavar="PATH"
+    )
+    preset: str = option("small", help="model and optimiser size preset", choices=PRESETS)
+    epochs: int | None = option(None, help="epochs (default: the preset's)")
+    seed: int = option(0, help="seed of the initialisation, data order and latent noise")
+    batch_size: int | None = option(
+        None, help="global batch size over all processes (default: the preset's)"
+    )
+    lr: float | None = option(None, help="Adam learning rate (default: the preset's)")
+    patience: int | None = option(
+        None, help="early stopping patience in epochs (default: the preset's)"
+    )
+    lr_schedule: Literal["constant", "cosine"] = option(
+        "constant", help="learning-rate schedule over the run's steps"
+    )
+    grad_clip: float = option(0.0, help="clip the gradient norm to this value (0: off)")
+    bf16: bool = option(False, help="bfloat16 autocast")
+    device: str = option("auto", help="auto (CUDA if present), cpu, cuda or cuda:N")
+    workers: int = option(0, help="DataLoader worker processes")
+    threads: int | None = option(None, help="torch intra-op threads (default: torch's)")
+    resume: bool = option(False, help="continue the run in OUT from OUT/last")
+    overwrite: bool = option(
+        False, help="replace the run already in OUT (removes its best/, last/, history)"
+    )
+    save_every: int = option(0, help="also save OUT/last every N steps (0: per epoch only)")
+    max_steps: int = option(
+        0, help="stop (as if interrupted, resumable) after N steps in total (0: no limit)"
+    )
+    pose_targets: str = option(
+        "none",
+        help="object-pose readout targets: none | batch | ground-truth (simulator labels) | "
+        "module:function mapping images (B,T,3,64,64) to (B,T,3) x, y, yaw",
+    )
+    val_fraction: float = option(0.1, help="fraction of the trials held out for validation")
+    data_seed: int = option(0, help="seed of the train/validation split of the trials")
+    stride: int = option(1, help="frames between the starts of consecutive windows")
+    sync_bn: bool = option(True, help="CUDA data parallel: SyncBatchNorm across processes")
+    progress: bool = option(True, help="progress bar")
+    fit_readout: bool = option(
+        False,
+        help="instead of training: fit the pose readout of OUT/best on its frozen latents "
+        "(needs --pose-targets) and write it back to OUT/best",
+    )
+    overrides: dict[str, Any] = option(
+        default_factory=dict, help="ModelConfig field overrides (--set FIELD=VALUE)", cli=False
+    )
 
     def __post_init__(self) -> None:
         self.out = Path(self.out)
+        self.data = list(self.data)
         if self.model not in MODEL_NAMES:
             raise ValueError(f"model={self.model!r}; allowed: {MODEL_NAMES}")
         if self.preset not in PRESETS:
             raise ValueError(f"preset={self.preset!r}; allowed: {PRESETS}")
-        if self.device not in ("auto", "cpu") and not self.device.startswith("cuda"):
-            raise ValueError(f"device={self.device!r}; allowed: auto, cpu, cuda[:N]")
+        if self.device not in ("auto", "cpu") and not re.fullmatch(r"cuda(:\d+)?", self.device):
+            raise ValueError(f"device={self.device!r}; allowed: auto, cpu, cuda, cuda:N")
         for name in ("save_every", "max_steps", "workers", "stride"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)!r}; must be >= 0")
@@ -104,6 +156,10 @@ class RunConfig:
         if p not in ("none", "batch", "ground-truth") and ":" not in p:
             raise ValueError(
                 f"pose_targets={p!r}; allowed: none, batch, ground-truth or module:function"
+            )
+        if self.resume and self.overwrite:
+            raise ValueError(
+                "--resume continues the run in OUT, --overwrite replaces it: give one of them"
             )
 
 
@@ -211,76 +267,221 @@ def validate(
     return res
 
 
-def _save_last(out: Path, model: WorldModel, norm: Any, extra: dict, state: dict) -> None:
-    ckpt.save(out / "last", model, norm, extra=extra, training_state=state)
-
-
 def _write_history(out: Path, history: dict[str, Any]) -> None:
-    tmp = out / "history.json.tmp"
-    tmp.write_text(json.dumps(history, indent=1) + "\n")
-    os.replace(tmp, out / "history.json")
+    write_json(out / "history.json", history)
     rows = history["epochs"]
     if rows:
-        keys = sorted({k for r in rows for k in r})
-        tmp = out / "history.csv.tmp"
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=keys)
-            w.writeheader()
-            w.writerows(rows)
-        os.replace(tmp, out / "history.csv")
+        write_csv(out / "history.csv", rows, fieldnames=sorted({k for r in rows for k in r}))
 
 
-def _plot(out: Path, history: dict[str, Any]) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ep = history["epochs"]
-    if not ep:
-        return
-    fig, ax = plt.subplots(1, 2, figsize=(9, 3.2))
-    ax[0].plot([r["epoch"] for r in ep], [r["train_loss"] for r in ep], "o-")
-    ax[0].set(xlabel="epoch", ylabel="train loss", title=history["model"])
-    for key in ("scene_mae", "tactile_mae"):
-        if key in ep[0]:
-            ax[1].plot([r["epoch"] for r in ep], [r[key] for r in ep], "o-", label=key)
-    ax[1].set(xlabel="epoch", ylabel="validation MAE (prior)")
-    ax[1].legend()
-    fig.tight_layout()
-    fig.savefig(out / "curves.png", dpi=110)
-    plt.close(fig)
+# --- setup: device, run folder, fingerprint ------------------------------------------------
 
 
-def train(
-    cfg: RunConfig, train_ds: Dataset, val_ds: Dataset, normalizer: Any = None
-) -> dict[str, Any]:
-    """Run (or resume) a training run on ready datasets; returns the summary dict."""
-    rank, world, local_rank = _dist_env()
-    if cfg.device == "auto":
-        device = torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+def resolve_device(spec: str, local_rank: int = 0) -> torch.device:
+    """``auto`` -> this process's GPU if CUDA is available, else the CPU; a named CUDA device
+    is checked here so a CPU-only torch fails with one line, not deep inside ``.to()``."""
+    if spec == "auto":
+        return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
+    device = torch.device(spec)
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            why = "built without CUDA" if torch.version.cuda is None else "finds no GPU"
+            raise UsageError(
+                f"--device {spec}: CUDA is not available (torch {torch.__version__} {why}); "
+                "use --device cpu or auto"
+            )
+        n = torch.cuda.device_count()
+        if device.index is not None and device.index >= n:
+            raise UsageError(f"--device {spec}: this machine has {n} CUDA device(s), 0..{n - 1}")
+    return device
+
+
+def check_out(cfg: RunConfig) -> bool:
+    """Check what OUT holds against --resume / --overwrite, changing nothing; True when the
+    run resumes OUT/last.
+
+    Refuses (``UsageError``) a non-empty OUT without --resume or --overwrite (nothing of a
+    finished run is replaced by accident) and --resume into a non-empty OUT without
+    ``last/``.
+    """
+    out = cfg.out
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"--out {out}: exists and is not a directory")
+    held = sorted(p.name for p in out.iterdir()) if out.is_dir() else []
+    shown = ", ".join(held[:6]) + (", ..." if len(held) > 6 else "")
+    if cfg.resume:
+        if (out / "last").is_dir():
+            return True
+        if held:
+            raise UsageError(
+                f"--resume: {out} has no last/ checkpoint to resume from but is not empty "
+                f"({shown}); choose another --out, or replace it with --overwrite"
+            )
+    elif held and not cfg.overwrite:
+        raise UsageError(
+            f"--out {out} is not empty ({shown}); pass --resume to continue the run there, "
+            "--overwrite to replace it, or choose another --out"
+        )
+    return False
+
+
+def prepare_out(cfg: RunConfig, rank: int = 0) -> bool:
+    """:func:`check_out`, then on rank 0: the notice of a fresh --resume, or --overwrite's
+    removal of the previous run's outputs (``RUN_OUTPUTS`` only, nothing else in OUT)."""
+    resuming = check_out(cfg)
+    if rank != 0 or resuming:
+        return resuming
+    out = cfg.out
+    if cfg.resume:
+        print(f"--resume: {out} is empty or missing, starting fresh", flush=True)
+    elif cfg.overwrite and out.is_dir() and any(out.iterdir()):
+        removed = [name for name in RUN_OUTPUTS if (out / name).exists()]
+        for name in removed:
+            path = out / name
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+        print(f"--overwrite: removed {', '.join(removed) or 'nothing'} from {out}", flush=True)
+    return False
+
+
+def _jsonable(x: Any) -> Any:
+    """Tuples -> lists etc.: the form a value has after a round trip through config.json."""
+    return json.loads(json.dumps(x))
+
+
+def data_fingerprint(cfg: RunConfig, train_ds: Dataset, val_ds: Dataset) -> dict[str, Any]:
+    """What the run's windows are made of: the data files (name, size, sha256; not the
+    path, so the data may move), the window shape and the split. For other datasets (e.g.
+    ``SyntheticPushDataset``) their class and public scalar settings."""
+    fp: dict[str, Any] = {"dataset": type(train_ds).__name__}
+    files = getattr(train_ds, "files", None)
+    if files is not None:
+        fp["files"] = [
+            {"name": Path(f).name, "bytes": Path(f).stat().st_size, "sha256": sha256_file(f)}
+            for f in files
+        ]
     else:
-        device = torch.device(cfg.device)
+        fp["settings"] = {
+            k: v
+            for k, v in sorted(vars(train_ds).items())
+            if not k.startswith("_") and isinstance(v, (bool, int, float, str))
+        }
+    fp.update(
+        context=getattr(train_ds, "context", None),
+        horizon=getattr(train_ds, "horizon", None),
+        stride=getattr(train_ds, "stride", cfg.stride),
+        val_fraction=getattr(train_ds, "val_fraction", cfg.val_fraction),
+        data_seed=getattr(train_ds, "seed", cfg.data_seed),
+        ground_truth=getattr(train_ds, "ground_truth", cfg.pose_targets == "ground-truth"),
+        train_windows=len(train_ds),
+        val_windows=len(val_ds),
+    )
+    return _jsonable(fp)
+
+
+def settings_fingerprint(cfg: RunConfig, tcfg: Any) -> dict[str, Any]:
+    """The settings a resumed run must share with the saved one: every RunConfig field not
+    in ``RESUME_MAY_CHANGE`` plus the resolved optimiser settings (preset defaults filled
+    in; epochs and patience may be extended)."""
+    run = {
+        f.name: getattr(cfg, f.name)
+        for f in dataclasses.fields(cfg)
+        if f.name not in RESUME_MAY_CHANGE
+        # data-level fields are in the data fingerprint, optimiser ones resolved below
+        and f.name not in ("val_fraction", "data_seed", "stride")
+        and f.name not in ("lr", "batch_size", "lr_schedule", "grad_clip")
+    }
+    opt = {k: v for k, v in dataclasses.asdict(tcfg).items() if k not in ("epochs", "patience")}
+    return _jsonable({**run, **opt})
+
+
+def _describe(key: str, value: Any) -> str:
+    if key == "files" and isinstance(value, list):
+        return "[" + ", ".join(f"{f['name']} ({f['bytes']} B, sha256 {f['sha256'][:12]})"
+                               for f in value) + "]"  # fmt: skip
+    return repr(value)
+
+
+def check_resumable(path: Path, saved: dict[str, Any] | None, now: dict[str, Any]) -> None:
+    """Refuse to resume ``path`` when its fingerprint differs from this run's; the message
+    names every differing field with both values."""
+    if saved is None:
+        print(f"--resume: {path} predates run fingerprints; not checked", flush=True)
+        return
+    diffs = []
+    for part in ("data", "settings"):
+        a, b = saved.get(part, {}), now[part]
+        for key in sorted(set(a) | set(b)):
+            if a.get(key) != b.get(key):
+                diffs.append(
+                    f"{key}: saved {_describe(key, a.get(key))}, now {_describe(key, b.get(key))}"
+                )
+    if diffs:
+        raise UsageError(
+            f"--resume: {path} was trained on other data or settings ({'; '.join(diffs)}); "
+            "rerun with the saved values, choose another --out, or replace the run with "
+            "--overwrite"
+        )
+
+
+@dataclass
+class Run:
+    """A run in progress: what setup built and the epoch functions advance."""
+
+    cfg: RunConfig
+    tcfg: Any
+    rank: int
+    world: int
+    device: torch.device
+    model: WorldModel
+    net: torch.nn.Module
+    opt: torch.optim.Optimizer
+    sched: Any
+    pose_fn: Callable[[dict[str, torch.Tensor]], torch.Tensor | None]
+    train_ds: Dataset
+    val_ds: Dataset
+    normalizer: Any
+    steps_per_epoch: int
+    extra_base: dict[str, Any]
+    # loop counters; ep_loss_sum / ep_steps are the running sums of the current epoch, saved
+    # with them so a resumed epoch's train_loss averages all of its steps
+    st: dict[str, Any]
+    history: dict[str, Any]
+    t_start: float
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything besides the weights that an exact resume needs."""
+        cuda = self.device.type == "cuda"
+        return {
+            "optimizer": self.opt.state_dict(),
+            "scheduler": self.sched.state_dict(),
+            "rng_cpu": torch.get_rng_state(),
+            "rng_cuda": torch.cuda.get_rng_state(self.device) if cuda else None,
+            "loop": dict(self.st),
+            "history": json.dumps(self.history),
+        }
+
+    def save_last(self, extra: dict[str, Any] | None = None) -> None:
+        extra = {**self.extra_base, **self.st, **(extra or {})}
+        ckpt.save(self.cfg.out / "last", self.model, self.normalizer, extra, self.state_dict())
+
+
+def _fresh_state() -> dict[str, Any]:
+    return {"epoch": 0, "step": 0, "global_step": 0, "best": math.inf, "bad": 0,
+            "ep_loss_sum": 0.0, "ep_steps": 0}  # fmt: skip
+
+
+def setup(cfg: RunConfig, train_ds: Dataset, val_ds: Dataset, normalizer: Any = None) -> Run:
+    """Device, process group, model, optimiser, schedule and provenance of a fresh run."""
+    rank, world, local_rank = _dist_env()
+    device = resolve_device(cfg.device, local_rank)
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    tcfg = train_config(
-        cfg.model,
-        cfg.preset,
-        **{
-            k: v
-            for k, v in (
-                ("lr", cfg.lr),
-                ("batch_size", cfg.batch_size),
-                ("epochs", cfg.epochs),
-                ("patience", cfg.patience),
-                ("lr_schedule", cfg.lr_schedule),
-                ("grad_clip", cfg.grad_clip),
-            )
-            if v is not None
-        },
-    )
+    given = (("lr", cfg.lr), ("batch_size", cfg.batch_size), ("epochs", cfg.epochs),
+             ("patience", cfg.patience), ("lr_schedule", cfg.lr_schedule),
+             ("grad_clip", cfg.grad_clip))  # fmt: skip
+    tcfg = train_config(cfg.model, cfg.preset, **{k: v for k, v in given if v is not None})
     torch.manual_seed(cfg.seed)  # same on every rank: same init and the same noise stream
     model = make_model(cfg.model, cfg.preset, **cfg.overrides).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, betas=tcfg.betas)
@@ -292,26 +493,6 @@ def train(
         )
     else:
         sched = torch.optim.lr_scheduler.ConstantLR(opt, factor=1.0, total_iters=0)
-    pose_fn = _pose_target_fn(cfg.pose_targets)
-    out = cfg.out
-    st: dict[str, Any] = {"epoch": 0, "step": 0, "global_step": 0, "best": math.inf, "bad": 0}
-    history: dict[str, Any] = {"model": cfg.model, "epochs": [], "steps": []}
-    if cfg.resume and (out / "last").exists():
-        ckpt.load_state_dict_into(model, out / "last")
-        ts = ckpt.load_training_state(out / "last")
-        opt.load_state_dict(ts["optimizer"])
-        sched.load_state_dict(ts["scheduler"])
-        torch.set_rng_state(ts["rng_cpu"])
-        if device.type == "cuda" and ts.get("rng_cuda") is not None:
-            torch.cuda.set_rng_state(ts["rng_cuda"], device)
-        st = dict(ts["loop"])
-        history = json.loads(ts["history"])
-        if rank == 0:
-            print(f"resumed {out / 'last'} at epoch {st['epoch']} step {st['step']}", flush=True)
-    elif cfg.resume and rank == 0:
-        print(f"--resume: no {out / 'last'} yet, starting fresh", flush=True)
-    out.mkdir(parents=True, exist_ok=True)
-
     net: torch.nn.Module = model
     if world > 1:
         model.noise_shard = (rank, world)
@@ -330,6 +511,10 @@ def train(
             k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(cfg).items()
         },
         "train_config": dataclasses.asdict(tcfg),
+        "fingerprint": {
+            "data": data_fingerprint(cfg, train_ds, val_ds),
+            "settings": settings_fingerprint(cfg, tcfg),
+        },
         "world_size": world,
         "git_commit": _git_commit(),
         "package_version": __version__,
@@ -337,127 +522,183 @@ def train(
         "n_val_windows": len(val_ds),
         "parameters": count_parameters(model),
     }
+    return Run(cfg=cfg, tcfg=tcfg, rank=rank, world=world, device=device, model=model,
+               net=net, opt=opt, sched=sched, pose_fn=_pose_target_fn(cfg.pose_targets),
+               train_ds=train_ds, val_ds=val_ds, normalizer=normalizer,
+               steps_per_epoch=steps_per_epoch, extra_base=extra_base, st=_fresh_state(),
+               history={"model": cfg.model, "epochs": [], "steps": []},
+               t_start=time.time())  # fmt: skip
 
-    def state_dict() -> dict[str, Any]:
-        return {
-            "optimizer": opt.state_dict(),
-            "scheduler": sched.state_dict(),
-            "rng_cpu": torch.get_rng_state(),
-            "rng_cuda": torch.cuda.get_rng_state(device) if device.type == "cuda" else None,
-            "loop": dict(st),
-            "history": json.dumps(history),
-        }
 
-    autocast = torch.autocast(device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
-    stopped = "epochs"
-    t_start = time.time()
-    while st["epoch"] < tcfg.epochs:
-        sampler = GlobalBatchSampler(
-            len(train_ds), tcfg.batch_size, rank, world, cfg.seed, st["epoch"], st["step"]
+def resume(run: Run) -> None:
+    """Load OUT/last (weights, optimiser, schedule, RNG, loop counters, history) into
+    ``run`` after checking that it was trained on the same data with the same settings."""
+    last = run.cfg.out / "last"
+    meta = ckpt.read_meta(last)
+    check_resumable(last, meta.get("extra", {}).get("fingerprint"), run.extra_base["fingerprint"])
+    ckpt.load_state_dict_into(run.model, last)
+    ts = ckpt.load_training_state(last)
+    run.opt.load_state_dict(ts["optimizer"])
+    run.sched.load_state_dict(ts["scheduler"])
+    torch.set_rng_state(ts["rng_cpu"])
+    if run.device.type == "cuda" and ts.get("rng_cuda") is not None:
+        torch.cuda.set_rng_state(ts["rng_cuda"], run.device)
+    run.st = {**_fresh_state(), **ts["loop"]}
+    run.history = json.loads(ts["history"])
+    if run.rank == 0:
+        print(f"resumed {last} at epoch {run.st['epoch']} step {run.st['step']}", flush=True)
+
+
+# --- the loop -------------------------------------------------------------------------------
+
+
+def train_epoch(run: Run) -> bool:
+    """The remaining steps of the current epoch; True when stopped by --max-steps (OUT/last
+    saved at that step)."""
+    cfg, st, tcfg = run.cfg, run.st, run.tcfg
+    sampler = GlobalBatchSampler(
+        len(run.train_ds), tcfg.batch_size, run.rank, run.world, cfg.seed, st["epoch"], st["step"]
+    )
+    # A private generator: the loader must not draw from the global RNG (it would shift
+    # the latent-noise stream between an interrupted and an uninterrupted run).
+    loader = DataLoader(
+        run.train_ds,
+        batch_sampler=sampler,
+        num_workers=cfg.workers,
+        generator=torch.Generator(),
+        persistent_workers=False,
+    )
+    bar = None
+    if run.rank == 0 and cfg.progress:
+        from tqdm import tqdm
+
+        bar = tqdm(
+            total=run.steps_per_epoch,
+            initial=st["step"],
+            desc=f"{cfg.model} epoch {st['epoch'] + 1}/{tcfg.epochs}",
+            dynamic_ncols=True,
         )
-        # A private generator: the loader must not draw from the global RNG (it would shift
-        # the latent-noise stream between an interrupted and an uninterrupted run).
-        loader = DataLoader(
-            train_ds,
-            batch_sampler=sampler,
-            num_workers=cfg.workers,
-            generator=torch.Generator(),
-            persistent_workers=False,
-        )
-        bar = None
-        if rank == 0 and cfg.progress:
-            from tqdm import tqdm
-
-            bar = tqdm(
-                total=steps_per_epoch,
-                initial=st["step"],
-                desc=f"{cfg.model} epoch {st['epoch'] + 1}/{tcfg.epochs}",
-                dynamic_ncols=True,
-            )
-        model.train()
-        ep_sum, ep_n, t0, seen = 0.0, 0, time.time(), 0
+    autocast = torch.autocast(run.device.type, dtype=torch.bfloat16, enabled=cfg.bf16)
+    run.model.train()
+    t0, seen = time.time(), 0
+    try:
         for batch in loader:
-            pose = pose_fn(batch)
+            pose = run.pose_fn(batch)
             batch.pop("object_pose", None)
             if pose is not None:
                 batch["object_pose"] = pose
-            batch = _to_device(batch, device)
+            batch = _to_device(batch, run.device)
             with autocast:
-                loss, terms = net(batch)
-            opt.zero_grad(set_to_none=True)
+                loss, terms = run.net(batch)
+            run.opt.zero_grad(set_to_none=True)
             loss.backward()
             if tcfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(model.parameters(), tcfg.grad_clip)
-            opt.step()
-            sched.step()
+                torch.nn.utils.clip_grad_norm_(run.model.parameters(), tcfg.grad_clip)
+            run.opt.step()
+            run.sched.step()
             st["step"] += 1
             st["global_step"] += 1
-            history["steps"].append(terms["loss"])
-            ep_sum += terms["loss"]
-            ep_n += 1
-            seen += batch["pose"].shape[0] * world
+            st["ep_loss_sum"] += terms["loss"]
+            st["ep_steps"] += 1
+            run.history["steps"].append(terms["loss"])
+            seen += batch["pose"].shape[0] * run.world
             if bar is not None:
                 rate = seen / max(time.time() - t0, 1e-9)
                 bar.set_postfix(
                     {**{k: f"{v:.4f}" for k, v in terms.items()}, "seq/s": f"{rate:.1f}"}
                 )
                 bar.update(1)
-            interrupt = cfg.max_steps and st["global_step"] >= cfg.max_steps
-            if rank == 0 and (
-                interrupt or (cfg.save_every and st["global_step"] % cfg.save_every == 0)
-            ):
-                _save_last(out, model, normalizer, {**extra_base, **st}, state_dict())
+            interrupt = bool(cfg.max_steps) and st["global_step"] >= cfg.max_steps
+            periodic = cfg.save_every and st["global_step"] % cfg.save_every == 0
+            if run.rank == 0 and (interrupt or periodic):
+                run.save_last()
             if interrupt:
-                stopped = "max_steps"
-                break
+                return True
+    finally:
         if bar is not None:
             bar.close()
-        if stopped == "max_steps":
-            break
-        st["epoch"] += 1
-        st["step"] = 0
-        val = validate(model, val_ds, tcfg.batch_size // world or 1, device, cfg.seed)
-        improved = val["val_mae"] < st["best"]
+    return False
+
+
+def end_epoch(run: Run) -> bool:
+    """Validate, record the epoch, save OUT/best (if better) and OUT/last; True when early
+    stopping ends the run."""
+    st = run.st
+    st["epoch"] += 1
+    st["step"] = 0
+    bs = run.tcfg.batch_size // run.world or 1
+    val = validate(run.model, run.val_ds, bs, run.device, run.cfg.seed)
+    improved = val["val_mae"] < st["best"]
+    if improved:
+        st["best"], st["bad"] = val["val_mae"], 0
+    else:
+        st["bad"] += 1
+    row = {
+        "epoch": st["epoch"],
+        "train_loss": st["ep_loss_sum"] / max(st["ep_steps"], 1),
+        **val,
+        "lr": run.opt.param_groups[0]["lr"],
+        "time_s": time.time() - run.t_start,
+    }
+    st["ep_loss_sum"], st["ep_steps"] = 0.0, 0
+    run.history["epochs"].append(row)
+    if run.rank == 0:
         if improved:
-            st["best"], st["bad"] = val["val_mae"], 0
-        else:
-            st["bad"] += 1
-        row = {
-            "epoch": st["epoch"],
-            "train_loss": ep_sum / max(ep_n, 1),
-            **val,
-            "lr": opt.param_groups[0]["lr"],
-            "time_s": time.time() - t_start,
-        }
-        history["epochs"].append(row)
-        if rank == 0:
-            extra = {**extra_base, **st, "val": val}
-            if improved:
-                ckpt.save(out / "best", model, normalizer, extra=extra)
-            _save_last(out, model, normalizer, extra, state_dict())
-            _write_history(out, history)
-            msg = " ".join(f"{k}={v:.5g}" for k, v in row.items() if isinstance(v, float))
-            print(f"epoch {st['epoch']}: {msg}{' (best)' if improved else ''}", flush=True)
-        if st["bad"] >= tcfg.patience:
-            stopped = "early_stopping"
-            break
+            extra = {**run.extra_base, **st, "val": val}
+            ckpt.save(run.cfg.out / "best", run.model, run.normalizer, extra=extra)
+        run.save_last({"val": val})
+        _write_history(run.cfg.out, run.history)
+        msg = " ".join(f"{k}={v:.5g}" for k, v in row.items() if isinstance(v, float))
+        print(f"epoch {st['epoch']}: {msg}{' (best)' if improved else ''}", flush=True)
+    return st["bad"] >= run.tcfg.patience
+
+
+def finish(run: Run, stopped: str) -> dict[str, Any]:
+    """Write the history (and the curves of a finished run); the run's summary dict."""
+    st = run.st
     summary = {
-        "model": cfg.model,
-        "preset": cfg.preset,
+        "model": run.cfg.model,
+        "preset": run.cfg.preset,
         "epochs_done": st["epoch"],
         "global_step": st["global_step"],
         "best_val_mae": st["best"],
         "stopped": stopped,
-        "out": str(out),
-        "parameters": count_parameters(model),
-        "history": history,
+        "out": str(run.cfg.out),
+        "parameters": count_parameters(run.model),
+        "history": run.history,
     }
-    if rank == 0:
-        _write_history(out, history)
+    if run.rank == 0:
+        _write_history(run.cfg.out, run.history)
         if stopped != "max_steps":
-            _plot(out, history)
+            from worldmodel.plots import plot_training_curves
+
+            plot_training_curves(run.history, run.cfg.out / "curves.png")
             _print_summary(summary)
     return summary
+
+
+def train(
+    cfg: RunConfig, train_ds: Dataset, val_ds: Dataset, normalizer: Any = None
+) -> dict[str, Any]:
+    """Run (or resume) a training run on ready datasets; returns the summary dict.
+
+    Refuses a non-empty ``cfg.out`` unless resuming or overwriting (:func:`prepare_out`)
+    and a resume on other data or settings (:func:`check_resumable`)."""
+    rank, _, _ = _dist_env()
+    resuming = prepare_out(cfg, rank)
+    run = setup(cfg, train_ds, val_ds, normalizer)
+    if resuming:
+        resume(run)
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    stopped = "epochs"
+    while run.st["epoch"] < run.tcfg.epochs:
+        if train_epoch(run):
+            stopped = "max_steps"
+            break
+        if end_epoch(run):
+            stopped = "early_stopping"
+            break
+    return finish(run, stopped)
 
 
 def _readout_features(
@@ -584,84 +825,58 @@ def _parse_overrides(items: list[str]) -> dict[str, Any]:
     return res
 
 
+_MAY_CHANGE = ", ".join(
+    "--" + n.replace("_", "-")
+    for n in RESUME_MAY_CHANGE
+    if n not in ("resume", "overwrite", "fit_readout")
+)
+EPILOG = f"""\
+run folder rules:
+  a non-empty --out is refused unless --resume (continue OUT/last) or --overwrite (remove
+  the previous run's best/, last/, history and curves first); --resume into an empty or
+  missing --out starts fresh; --resume refuses a run trained on other data (file contents,
+  context, horizon, stride, val fraction, data seed, ground truth) or other settings (model,
+  preset, --set overrides, seed, batch size, lr, schedule, grad clip, bf16, pose targets,
+  sync BN). These may change on --resume: {_MAY_CHANGE}.
+"""
+
+
+def build_parser() -> ArgumentParser:
+    """The ``spots-train`` parser: RunConfig's options plus ``--set``."""
+    import argparse
+
+    p = ArgumentParser(
+        prog="spots-train",
+        description=__doc__.split("\n")[0],
+        epilog=EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_options(p, RunConfig)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        help="ModelConfig field override, VALUE as JSON (e.g. --set g_dim=64); repeatable",
+    )
+    return p
+
+
 def parse_args(argv: list[str] | None = None) -> RunConfig:
-    p = argparse.ArgumentParser(prog="spots-train", description=__doc__.split("\n")[0])
-    p.add_argument("--model", required=True, choices=MODEL_NAMES)
-    p.add_argument("--data", nargs="+", default=[], help="HDF5 files or directories")
-    p.add_argument("--out", required=True, type=Path, help="run directory")
-    p.add_argument("--preset", default="small", choices=PRESETS)
-    p.add_argument("--epochs", type=int)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--batch-size", type=int, help="global batch size (all processes)")
-    p.add_argument("--lr", type=float)
-    p.add_argument("--patience", type=int, help="early stopping patience (epochs)")
-    p.add_argument("--lr-schedule", default="constant", choices=("constant", "cosine"))
-    p.add_argument("--grad-clip", type=float, default=0.0)
-    p.add_argument("--bf16", action="store_true", help="bfloat16 autocast")
-    p.add_argument("--device", default="auto", help="auto (CUDA if present), cpu, cuda:N")
-    p.add_argument("--workers", type=int, default=0, help="DataLoader worker processes")
-    p.add_argument("--threads", type=int, help="torch intra-op threads")
-    p.add_argument("--resume", action="store_true", help="continue OUT/last")
-    p.add_argument("--save-every", type=int, default=0, help="also save OUT/last every N steps")
-    p.add_argument("--max-steps", type=int, default=0, help="stop after N steps (resumable)")
-    p.add_argument(
-        "--pose-targets",
-        default="none",
-        help="object-pose readout targets: none | batch | ground-truth (simulator labels) | "
-        "module:function mapping images (B,T,3,64,64) to (B,T,3) x, y, yaw",
-    )
-    p.add_argument("--val-fraction", type=float, default=0.1)
-    p.add_argument("--data-seed", type=int, default=0, help="seed of the trial split")
-    p.add_argument("--stride", type=int, default=1, help="window stride")
-    p.add_argument("--no-sync-bn", action="store_true", help="CUDA DDP: keep per-rank BN")
-    p.add_argument("--no-progress", action="store_true")
-    p.add_argument(
-        "--fit-readout",
-        action="store_true",
-        help="instead of training: fit the pose readout of OUT/best on its frozen latents "
-        "(needs --pose-targets) and write it back to OUT/best",
-    )
-    p.add_argument(
-        "--set", action="append", default=[], metavar="FIELD=VALUE", help="ModelConfig override"
-    )
-    a = p.parse_args(argv)
-    return RunConfig(
-        model=a.model,
-        out=a.out,
-        data=a.data,
-        preset=a.preset,
-        epochs=a.epochs,
-        seed=a.seed,
-        batch_size=a.batch_size,
-        lr=a.lr,
-        patience=a.patience,
-        lr_schedule=a.lr_schedule,
-        grad_clip=a.grad_clip,
-        bf16=a.bf16,
-        device=a.device,
-        workers=a.workers,
-        threads=a.threads,
-        resume=a.resume,
-        save_every=a.save_every,
-        max_steps=a.max_steps,
-        pose_targets=a.pose_targets,
-        val_fraction=a.val_fraction,
-        data_seed=a.data_seed,
-        stride=a.stride,
-        sync_bn=not a.no_sync_bn,
-        progress=not a.no_progress,
-        overrides=_parse_overrides(a.set),
-        fit_readout=a.fit_readout,
-    )
+    """argv -> RunConfig; bad values exit 2 with one line (argparse's or RunConfig's)."""
+    p = build_parser()
+    ns = p.parse_args(argv)
+    try:
+        return config_from_namespace(RunConfig, ns, overrides=_parse_overrides(ns.set))
+    except (ValueError, TypeError) as e:
+        p.error(str(e))
 
 
 def run_fit_readout(cfg: RunConfig, train_ds: Dataset, val_ds: Dataset) -> dict[str, float]:
     """``--fit-readout``: fit OUT/best's readout and save it back (provenance in config.json)."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    device = torch.device(
-        ("cuda" if torch.cuda.is_available() else "cpu") if cfg.device == "auto" else cfg.device
-    )
+    device = resolve_device(cfg.device)
     torch.manual_seed(cfg.seed)
     model, norm, meta = ckpt.load(cfg.out / "best", map_location=device, expected=cfg.model)
     if "pose_scale" in cfg.overrides:  # the head is refitted, so its units may change
@@ -680,23 +895,36 @@ def run_fit_readout(cfg: RunConfig, train_ds: Dataset, val_ds: Dataset) -> dict[
     return stats
 
 
-def main(argv: list[str] | None = None) -> int:
+def _main(argv: list[str] | None) -> int:
+    cfg = parse_args(argv)
+    if not cfg.fit_readout:
+        # refusals before any data is read
+        resolve_device(cfg.device, _dist_env()[2])
+        check_out(cfg)
+    probe = make_model(cfg.model, cfg.preset, **cfg.overrides)
+    train_ds, val_ds, norm = build_datasets(cfg, probe.context, probe.horizon)
+    del probe
     try:
-        cfg = parse_args(argv)
-        probe = make_model(cfg.model, cfg.preset, **cfg.overrides)
-        train_ds, val_ds, norm = build_datasets(cfg, probe.context, probe.horizon)
-        del probe
         if cfg.fit_readout:
             run_fit_readout(cfg, train_ds, val_ds)
         else:
             train(cfg, train_ds, val_ds, norm)
-    except (ValueError, ckpt.CheckpointError) as e:
-        print(f"spots-train: error: {e}", file=sys.stderr)
-        return 2
+    except KeyboardInterrupt:
+        print(
+            f"\nspots-train: interrupted; continue with the same command and --resume "
+            f"({cfg.out / 'last'} holds the last save)",
+            file=sys.stderr,
+        )
+        return 130
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        return run_cli(lambda: _main(argv), "spots-train", user_errors=(ValueError,))
     finally:
         if dist.is_initialized():
             dist.destroy_process_group()
-    return 0
 
 
 if __name__ == "__main__":
