@@ -15,7 +15,6 @@ measured on a shared machine are pessimistic; the load average is printed next t
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import sys
@@ -23,13 +22,12 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 import torch
 from torch.utils.data import DataLoader
 
 from envs.collect import PushProtocol, collect_split
 from worldmodel.data import PushDataset
+from worldmodel.io import write_json
 
 
 def time_collection(n: int, workers: int, root: Path) -> float:
@@ -136,8 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         "figures are pessimistic)"
     )
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1) + "\n")
+        write_json(args.json, result)
     return 0
 
 

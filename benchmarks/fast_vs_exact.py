@@ -4,7 +4,7 @@
         [--population 256] [--iterations 1] [--seed 0] [--json out.json]
 
 Both modes plan with the same checkpoint, planner, cost, filter and seed from the same
-observations: on each of the benchmark's paired episodes (``push_to_goal.make_tasks``, unseen
+observations: on each of the benchmark's paired episodes (``benchmarks.common.make_tasks``, unseen
 corner patches) the env is driven by the *exact* mode's action, and at every step the fast mode
 also plans from the same observation history (each mode keeps its own warm start, as it would
 in closed loop). Per decision it records the distance between the two planned first actions
@@ -16,27 +16,31 @@ modes comes from ``push_to_goal.py --mode fast`` vs ``--mode exact`` on the same
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import sys
 import time
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-HERE = Path(__file__).resolve().parent
-for p in (HERE.parent, HERE):
-    if str(p) not in sys.path:
-        sys.path.insert(0, str(p))
+import numpy as np
 
-import numpy as np  # noqa: E402
-import push_to_goal as p2g  # noqa: E402 - the benchmark's controllers and paired tasks
+from benchmarks.common import (
+    BUILTIN,
+    BenchConfig,
+    check_predictor,
+    get_env,
+    label,
+    make_controller,
+    make_tasks,
+)
+from worldmodel.cli import ArgumentParser
+from worldmodel.io import check_writable, write_json
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    ap = ArgumentParser(
+        prog="fast_vs_exact",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    ap.add_argument("checkpoint", type=p2g.check_predictor, help="a world-model checkpoint dir")
+    ap.add_argument("checkpoint", help="a world-model checkpoint dir")
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--steps", type=int, default=12, help="decisions compared per episode")
     ap.add_argument("--population", type=int, default=256)
@@ -51,8 +55,14 @@ def parse_args(argv=None) -> argparse.Namespace:
             ap.error(f"--{name} must be >= 1, got {getattr(a, name)}")
     if not a.tol > 0:
         ap.error(f"--tol must be > 0, got {a.tol}")
-    if a.checkpoint in p2g.BUILTIN:
+    if a.checkpoint in BUILTIN:
         ap.error(f"checkpoint must be a world-model checkpoint directory, got {a.checkpoint!r}")
+    try:
+        a.checkpoint = check_predictor(a.checkpoint)
+        if a.json is not None:
+            check_writable(a.json, "--json")
+    except ValueError as e:
+        ap.error(str(e))
     return a
 
 
@@ -62,19 +72,19 @@ def main(argv=None) -> dict:
 
     a = parse_args(argv)
     torch.set_num_threads(a.threads)
-    common = [
-        "--predictor", a.checkpoint, "--episodes", str(a.episodes), "--seed", str(a.seed),
-        "--population", str(a.population), "--iterations", str(a.iterations),
-    ]  # fmt: skip
-    modes = {m: p2g.parse_args([*common, "--mode", m]) for m in ("exact", "fast")}
-    tasks = p2g.make_tasks("visually_identical", modes["exact"])
-    env = p2g._env("visually_identical", modes["exact"].object_set)
+    modes = {
+        m: BenchConfig(
+            predictor=[a.checkpoint], episodes=a.episodes, seed=a.seed,
+            population=a.population, iterations=a.iterations, mode=m,
+        )
+        for m in ("exact", "fast")
+    }  # fmt: skip
+    tasks = make_tasks("visually_identical", modes["exact"])
+    env = get_env("visually_identical", modes["exact"].object_set)
     rows = []
     bar = tqdm(total=a.episodes * a.steps, desc="fast vs exact", unit="decision")
     for job in tasks:
-        ctrl = {
-            m: p2g.make_controller(a.checkpoint, ns, seed=job["seed"]) for m, ns in modes.items()
-        }
+        ctrl = {m: make_controller(a.checkpoint, cfg, seed=job["seed"]) for m, cfg in modes.items()}
         obs, info = env.reset(seed=job["seed"], options=job["task"])
         for c in ctrl.values():
             c.reset(env, obs, info)
@@ -128,12 +138,12 @@ def main(argv=None) -> dict:
     print("|---|---|---|---|---|---|---|")
     s = summary
     print(
-        f"| {p2g.label(a.checkpoint)} | {s['decisions']} | {s['agreement_rate']:.2f} "
+        f"| {label(a.checkpoint)} | {s['decisions']} | {s['agreement_rate']:.2f} "
         f"(tol {a.tol}) | {s['distance_median']:.3f} / {s['distance_mean']:.3f} "
         f"| {s['cosine_mean']:.2f} | {s['fast_ms_median']:.0f} | {s['exact_ms_median']:.0f} |"
     )
     if a.json:
-        p2g.atomic_write(a.json, json.dumps({"summary": summary, "decisions": rows}, indent=1))
+        write_json(a.json, {"summary": summary, "decisions": rows})
         print(f"wrote {a.json}")
     return summary
 

@@ -14,7 +14,6 @@ shared machine are pessimistic; the script prints the load average next to them.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -22,11 +21,10 @@ import sys
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
 import torch
 
 import worldmodel as wm
+from worldmodel.io import write_json
 
 
 def time_call(fn, min_time: float, max_reps: int) -> float:
@@ -120,8 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {r['model']} | {r['mode']} | {r['dtype']} | {r['ms_per_call']:.1f} | "
               f"{r['frames_per_s']:.0f} |")  # fmt: skip
     if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(rows, indent=1) + "\n")
+        write_json(a.json, rows)
     return 0
 
 

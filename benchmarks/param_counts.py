@@ -18,15 +18,13 @@ Why ours differ from Table 1 (all by < 0.02%):
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import torch
 
 import worldmodel as wm
+from worldmodel.io import write_json
 
 TABLE1 = {
     "svg": 18_010_027,
@@ -78,8 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     if bad:
         print(f"differences over 10%: {bad}")
     if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps(rows, indent=1) + "\n")
+        write_json(a.json, rows)
     return 0
 
 

@@ -2,179 +2,149 @@
 
     python benchmarks/push_to_goal.py                       # oracle, heuristic, random
     python benchmarks/push_to_goal.py --predictor oracle runs/spots/best --mode fast
-    python benchmarks/push_to_goal.py --quick --json out.json --csv out.csv --plots plots --gif gifs
+    python -m benchmarks.push_to_goal --quick --json out.json --csv out.csv --plots p --gif g
 
 Every predictor faces the same episodes (initial state, friction patch, goal): goals are made
 reachable by simulating a scripted push from the start (``controller.mpc.sample_reachable_task``).
 An episode succeeds when the env reports success (position within 2 cm and yaw within 10 deg)
-within the time limit; it then ends. Episode results are cached next to the JSON output
-(``<json>.episodes.jsonl``), so an interrupted run resumes where it stopped.
+within the time limit; it then ends.
+
+Before the first episode every output path is checked writable and every checkpoint is loaded
+(integrity checked); a problem is one line naming the path, exit status 2. Every finished
+episode is appended to the cache ``<cache-dir>/<key>.jsonl`` (default
+``results/.cache/push_to_goal/``), the key being a hash of the run config and the code version
+(git commit, plus a hash of uncommitted changes), so an interrupted run (Ctrl-C: exit 130) or a
+failed final write loses no episode: rerunning the same command resumes, and edited code never
+reuses old episodes.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
-import hashlib
 import json
-import math
-import os
+import multiprocessing as mp
+import signal
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
-os.environ.setdefault("MUJOCO_GL", "egl")
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+import numpy as np
 
-import numpy as np  # noqa: E402
+from benchmarks.common import (
+    BUILTIN,
+    BenchConfig,
+    code_version,
+    get_env,
+    label,
+    make_controller,
+    make_tasks,
+    mean_ci,
+    summarise,
+    wilson_interval,
+)
+from worldmodel.cli import ArgumentParser, UsageError, add_options, config_from_namespace, run_cli
+from worldmodel.io import (
+    atomic_path,
+    check_writable,
+    check_writable_dir,
+    sha256_bytes,
+    write_csv,
+    write_json,
+)
 
-BUILTIN = ("oracle", "oracle-rs", "heuristic", "random")
-SCENARIOS = ("visually_identical", "household")
-
-
-# ---------------------------------------------------------------------------------- statistics
-def wilson_interval(successes: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
-    """95 % Wilson score interval of a binomial proportion."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = successes / n
-    den = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / den
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, centre - half), min(1.0, centre + half))
-
-
-def summarise(episodes: list[dict]) -> dict:
-    """Per-predictor summary of episode records (the JSON "summary" entry)."""
-    n = len(episodes)
-    k = sum(bool(e["success"]) for e in episodes)
-    plan = np.concatenate([np.asarray(e["plan_ms"], dtype=np.float64) for e in episodes])
-    return {
-        "episodes": n,
-        "success_rate": k / n if n else float("nan"),
-        "success_ci": list(wilson_interval(k, n)),
-        "pos_err_cm": float(np.mean([100 * e["pos_err_m"] for e in episodes])),
-        "yaw_err_deg": float(np.mean([e["yaw_err_deg"] for e in episodes])),
-        "slip_per_episode": float(np.mean([e["slip_events"] for e in episodes])),
-        "plan_ms_median": float(np.median(plan)) if plan.size else float("nan"),
-        "plan_ms_p95": float(np.percentile(plan, 95)) if plan.size else float("nan"),
-        "filter_interventions": float(np.mean([e["filter_interventions"] for e in episodes])),
-        "steps": float(np.mean([e["steps"] for e in episodes])),
-    }
+PROG = "push_to_goal"
+__all__ = ["BenchConfig", "main", "mean_ci", "parse_args", "run", "wilson_interval"]
 
 
-def label(spec: str) -> str:
-    """Short display name: built-ins as they are, checkpoints as parent/name ("spots/best")."""
-    return spec if spec in BUILTIN else "/".join(Path(spec).parts[-2:])
-
-
-# ------------------------------------------------------------------------------- controllers
-def planner_kwargs(args, model: bool) -> dict:
-    kw = {
-        "horizon": args.horizon,
-        "population": args.population or (64 if model else 24),
-        "iterations": args.iterations,
-    }
-    if args.planner == "cem":
-        kw["elites"] = max(2, kw["population"] // 6)
-    if args.planner == "random_shooting":
-        kw = {"horizon": args.horizon, "population": kw["population"] * kw["iterations"]}
-    return kw
-
-
-def make_controller(spec: str, args, seed: int):
-    """A controller for a --predictor value."""
-    from controller.costs import CostConfig
-    from controller.mpc import HeuristicController, MPCConfig, MPCController, RandomController
-    from controller.predictors import OraclePredictor, WorldModelPredictor
-    from controller.safety import SafetyConfig
-    from envs.tactile_push import EE_WORKSPACE
-
-    safety = SafetyConfig(
-        workspace_low=(EE_WORKSPACE[0][0], EE_WORKSPACE[1][0]),
-        workspace_high=(EE_WORKSPACE[0][1], EE_WORKSPACE[1][1]),
-        mu_limit=CostConfig().mu_limit,  # the slip limit calibrated to the taxels (costs.py)
+def parse_args(argv: list[str] | None = None) -> BenchConfig:
+    """The run config from the command line (bad values: one line on stderr, exit 2)."""
+    ap = ArgumentParser(
+        prog=PROG,
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    if spec == "heuristic":
-        return HeuristicController()
-    if spec == "random":
-        return RandomController(seed=seed)
-    if spec in ("oracle", "oracle-rs"):
-        planner = "random_shooting" if spec == "oracle-rs" else args.planner
-        a = argparse.Namespace(**{**vars(args), "planner": planner})
-        # Random shooting stays the pure "same budget, no optimiser, no prior" baseline.
-        prior = None if spec == "oracle-rs" else _prior(args)
-        cfg = MPCConfig(
-            planner=planner, planner_kwargs=planner_kwargs(a, False), safety=safety, prior=prior
-        )
-        ctrl = MPCController(OraclePredictor(), cfg, seed=seed)
-        ctrl.name = spec
-        return ctrl
-    pred = WorldModelPredictor(spec, mode=args.mode, n_samples=args.samples, seed=seed)
-    cfg = MPCConfig(
-        planner=args.planner,
-        planner_kwargs=planner_kwargs(args, True),
-        safety=safety,
-        prior=_prior(args),
-    )
-    return MPCController(pred, cfg, seed=seed)
+    add_options(ap, BenchConfig)
+    ns = ap.parse_args(argv)
+    try:
+        return config_from_namespace(BenchConfig, ns)
+    except (ValueError, TypeError) as e:
+        ap.error(str(e))
 
 
-def _prior(args) -> str | None:
-    # Old argument dicts (resumed runs) have no "prior": they planned without one.
-    p = getattr(args, "prior", "none")
-    return None if p == "none" else p
+# ------------------------------------------------------------------------------- preflight
+def preflight(cfg: BenchConfig) -> dict:
+    """Check every output path and load every checkpoint before any episode runs.
+
+    Returns the checkpoints' identities ({spec: {file: sha256}}) for the cache key. Raises
+    UsageError naming the first bad path or checkpoint.
+    """
+    try:
+        for path, what in ((cfg.json, "--json"), (cfg.csv, "--csv")):
+            if path is not None:
+                check_writable(path, what)
+        for path, what in ((cfg.plots, "--plots"), (cfg.gif, "--gif")):
+            if path is not None:
+                check_writable_dir(path, what)
+        check_writable_dir(cfg.cache_dir, "--cache-dir")
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    idents = {}
+    for spec in cfg.predictor:
+        if spec in BUILTIN:
+            continue
+        from controller.predictors import WorldModelPredictor
+        from worldmodel.checkpoint import CheckpointError, read_meta
+
+        try:
+            # Loads and verifies config and weights (sha256), and checks the mode fits.
+            WorldModelPredictor(spec, mode=cfg.mode, n_samples=cfg.samples, device=cfg.device)
+            idents[spec] = read_meta(spec)["files"]
+        except CheckpointError as e:
+            raise UsageError(str(e)) from None
+        except (ValueError, RuntimeError) as e:
+            raise UsageError(f"checkpoint {spec}: {e}") from None
+    return idents
 
 
-def check_predictor(spec: str) -> str:
-    if spec in BUILTIN:
-        return spec
-    p = Path(spec)
-    if p.is_dir() and (p / "config.json").exists():
-        return str(p)
-    raise argparse.ArgumentTypeError(
-        f"--predictor {spec!r}: not one of {BUILTIN} and not a checkpoint directory "
-        "(a folder with config.json + model.safetensors)"
-    )
+def cache_key(cfg: BenchConfig, checkpoints: dict, version: str) -> str:
+    """Hash of everything that decides the episodes: run config, checkpoints, code version."""
+    blob = {"config": cfg.run_config(), "checkpoints": checkpoints, "code": version}
+    return sha256_bytes(json.dumps(blob, sort_keys=True, default=str).encode())[:16]
 
 
-# ------------------------------------------------------------------------------------ workers
-_ENVS: dict = {}
+def read_cache(path: Path) -> dict[tuple, dict]:
+    done: dict[tuple, dict] = {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut by an interruption
+            done[(rec["scenario"], rec["predictor"], rec["episode"])] = rec
+    return done
 
 
-def _env(scenario: str, object_set: str):
-    import gymnasium as gym
-
-    import envs  # noqa: F401 - registers TactilePush-v0
-
-    key = (scenario, object_set)
-    if key not in _ENVS:
-        _ENVS[key] = gym.make("TactilePush-v0", scenario=scenario, object_set=object_set)
-    return _ENVS[key]
+# ---------------------------------------------------------------------------------- workers
+def _ignore_sigint() -> None:
+    # Ctrl-C is handled once, by the main process (which terminates the workers).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
-def run_job(job: dict, args_dict: dict) -> dict:
+def run_job(job: dict, cfg_dict: dict) -> dict:
     """One episode of one predictor (runs in a worker process)."""
     import torch
 
     from controller.mpc import run_episode
 
     torch.set_num_threads(1)
-    args = argparse.Namespace(**args_dict)
-    env = _env(job["scenario"], args.object_set)
-    ctrl = make_controller(job["predictor"], args, seed=job["seed"])
+    cfg = BenchConfig(**cfg_dict)
+    env = get_env(job["scenario"], cfg.object_set)
+    ctrl = make_controller(job["predictor"], cfg, seed=job["seed"])
     t0 = time.perf_counter()
     log = run_episode(
-        env,
-        ctrl,
-        seed=job["seed"],
-        options=job["task"],
-        max_steps=args.max_steps,
+        env, ctrl, seed=job["seed"], options=job["task"], max_steps=cfg.max_steps,
         record=job["record"],
-    )
+    )  # fmt: skip
     rec = {k: job[k] for k in ("scenario", "predictor", "episode", "seed", "patch")}
     rec.update(log.summary)
     rec["goal"] = job["task"]["goal"]
@@ -184,8 +154,12 @@ def run_job(job: dict, args_dict: dict) -> dict:
     rec["tactile_pred_mae"] = _mean([s.get("tactile_pred_mae") for s in log.steps])
     rec["pose_pred_err_m"] = _mean([s.get("pose_pred_err_m") for s in log.steps])
     if job["record"]:
-        rec["frames"] = np.stack(log.frames).tolist()
+        rec["frames"] = np.stack(log.frames)
     return rec
+
+
+def _run_job_star(args: tuple[dict, dict]) -> dict:
+    return run_job(*args)
 
 
 def _mean(xs):
@@ -193,29 +167,7 @@ def _mean(xs):
     return float(np.mean(xs)) if xs else None
 
 
-# -------------------------------------------------------------------------------------- tasks
-def make_tasks(scenario: str, args) -> list[dict]:
-    """The paired episodes of a scenario: seed, patch and reachable goal of each."""
-    from controller.mpc import sample_reachable_task
-
-    env = _env(scenario, args.object_set)
-    tasks = []
-    for i in range(args.episodes):
-        seed = args.seed * 100_000 + i
-        patch = args.patches[i % len(args.patches)] if scenario == "visually_identical" else None
-        task = sample_reachable_task(env, seed, friction_patch=patch)
-        tasks.append({"episode": i, "seed": seed, "patch": patch, "task": task})
-    return tasks
-
-
-# ------------------------------------------------------------------------------------- output
-def atomic_write(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
+# ------------------------------------------------------------------------------------ output
 def print_tables(summary: dict) -> None:
     for scenario, rows in summary.items():
         print(f"\n## {scenario}")
@@ -242,7 +194,6 @@ def plot_summary(summary: dict, episodes: list[dict], out_dir: Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    out_dir.mkdir(parents=True, exist_ok=True)
     scen = list(summary)
     fig, axes = plt.subplots(len(scen), 3, figsize=(13, 3.6 * len(scen)), squeeze=False)
     for r, sc in enumerate(scen):
@@ -276,203 +227,131 @@ def plot_summary(summary: dict, episodes: list[dict], out_dir: Path) -> Path:
         axes[r, 0].set_xticklabels(labels, rotation=20)
     fig.tight_layout()
     path = out_dir / "push_to_goal.png"
-    tmp = path.with_name("tmp_" + path.name)
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
     plt.close(fig)
     return path
 
 
-def write_gif(frames: list, path: Path) -> None:
-    from envs.video import write_video
+def gif_path(cfg: BenchConfig, scenario: str, predictor: str) -> Path:
+    return cfg.gif / f"{scenario}__{label(predictor).replace('/', '_')}.gif"
+
+
+def write_gif(frames, path: Path) -> None:
+    from envs.video import write_video  # writes to a temporary name, then moves it into place
 
     arr = np.asarray(frames, dtype=np.uint8)
     arr = arr.repeat(4, axis=1).repeat(4, axis=2)  # 64 -> 256 px, nearest neighbour
-    path.parent.mkdir(parents=True, exist_ok=True)
     write_video(list(arr), path, fps=10)
 
 
-# --------------------------------------------------------------------------------------- main
-def parse_args(argv=None) -> argparse.Namespace:
-    import envs
-
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    ap.add_argument(
-        "--predictor",
-        nargs="+",
-        type=check_predictor,
-        default=["oracle", "heuristic", "random"],
-        help=f"any of {BUILTIN} or checkpoint directories (default: oracle heuristic random)",
-    )
-    ap.add_argument("--scenario", nargs="+", choices=SCENARIOS, default=["visually_identical"])
-    corners = [p for p in envs.UNSEEN_PATCHES if p.startswith("corner")]
-    ap.add_argument(
-        "--patches",
-        nargs="+",
-        choices=envs.FRICTION_PATCHES,
-        default=corners,
-        help=f"friction patches cycled over the episodes (default: unseen corners {corners})",
-    )
-    ap.add_argument("--object-set", choices=("seen", "unseen"), default="unseen")
-    ap.add_argument("--episodes", type=int, default=None, help="per scenario (default 10, quick 2)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
-    ap.add_argument("--quick", action="store_true", help="2 episodes, 40 steps, small planner")
-    ap.add_argument("--max-steps", type=int, default=None, help="default 80 (quick 40)")
-    ap.add_argument("--planner", choices=("cem", "mppi", "random_shooting"), default="cem")
-    ap.add_argument("--horizon", type=int, default=5)
-    ap.add_argument("--population", type=int, default=None, help="default 24 oracle, 64 models")
-    ap.add_argument("--iterations", type=int, default=2)
-    ap.add_argument(
-        "--prior",
-        choices=("heuristic", "none"),
-        default="none",
-        help="MPC prior policy: seed the planner with the heuristic's action, or none (default)",
-    )
-    ap.add_argument("--mode", choices=("exact", "fast"), default="exact", help="checkpoints")
-    ap.add_argument("--samples", type=int, default=1, help="latent samples per candidate")
-    ap.add_argument("--json", type=Path)
-    ap.add_argument("--csv", type=Path)
-    ap.add_argument("--plots", type=Path, help="folder for push_to_goal.png")
-    ap.add_argument("--gif", type=Path, help="folder for one GIF per predictor (episode 0)")
-    args = ap.parse_args(argv)
-    if args.episodes is None:
-        args.episodes = 2 if args.quick else 10
-    if args.max_steps is None:
-        args.max_steps = 40 if args.quick else 80
-    if args.quick and args.population is None:
-        args.population = 16
-    for name in ("episodes", "workers", "max_steps", "horizon", "iterations", "samples"):
-        if getattr(args, name) < 1:
-            ap.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    return args
-
-
-def main(argv=None) -> dict:
+# --------------------------------------------------------------------------------------- run
+def run(cfg: BenchConfig) -> dict:
+    """Run (or resume) the benchmark; returns {"config", "summary", "episodes"}."""
     from tqdm import tqdm
 
-    args = parse_args(argv)
-    args_dict = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
-    config = {
-        k: args_dict[k]
-        for k in (
-            "predictor",
-            "scenario",
-            "patches",
-            "object_set",
-            "episodes",
-            "seed",
-            "max_steps",
-            "planner",
-            "horizon",
-            "population",
-            "iterations",
-            "mode",
-            "samples",
-            "quick",
-            "prior",
-        )
-    }
-    key = hashlib.sha1(json.dumps(config, sort_keys=True).encode()).hexdigest()[:12]
-    cache = Path(str(args.json) + ".episodes.jsonl") if args.json else None
-    done: dict[tuple, dict] = {}
-    if cache is not None and cache.exists():
-        for line in cache.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue  # a line cut by an interruption
-            if rec.get("config_key") == key:
-                done[(rec["scenario"], rec["predictor"], rec["episode"])] = rec
+    checkpoints = preflight(cfg)
+    version = code_version()
+    key = cache_key(cfg, checkpoints, version)
+    cache = cfg.cache_dir / f"{key}.jsonl"
+    done = read_cache(cache)
+    if done:
+        print(f"resuming: {len(done)} episodes cached in {cache}")
     t0 = time.perf_counter()
     jobs = []
-    for sc in args.scenario:
-        for t in make_tasks(sc, args):
-            for p in args.predictor:
-                if (sc, p, t["episode"]) in done:
+    for sc in cfg.scenario:
+        for t in make_tasks(sc, cfg):
+            for p in cfg.predictor:
+                # Episode 0 runs again (deterministically) only to record a missing GIF.
+                record = cfg.gif is not None and t["episode"] == 0
+                if (sc, p, t["episode"]) in done and not (
+                    record and not gif_path(cfg, sc, p).exists()
+                ):
                     continue
-                jobs.append(
-                    {
-                        **t,
-                        "scenario": sc,
-                        "predictor": p,
-                        "record": bool(args.gif) and t["episode"] == 0,
-                    }
-                )
-    records = list(done.values())
-    frames: dict[str, list] = {}
+                jobs.append({**t, "scenario": sc, "predictor": p, "record": record})
+    records = dict(done)
+    cfg_dict = dict(cfg.__dict__)  # rebuilt (and re-validated) in each worker
     bar = tqdm(total=len(jobs), desc="push_to_goal episodes", unit="ep")
 
     def finish(rec: dict) -> None:
-        if "frames" in rec:
-            frames[f"{rec['scenario']}__{label(rec['predictor']).replace('/', '_')}"] = rec.pop(
-                "frames"
-            )
+        frames = rec.pop("frames", None)
         rec["config_key"] = key
-        records.append(rec)
-        if cache is not None:
-            cache.parent.mkdir(parents=True, exist_ok=True)
-            with cache.open("a") as f:
+        rec["code_version"] = version
+        k = (rec["scenario"], rec["predictor"], rec["episode"])
+        if k not in done:
+            with cache.open("a") as f:  # one JSON line per episode, appended as it ends
                 f.write(json.dumps(rec) + "\n")
+        records[k] = rec
+        if frames is not None:
+            write_gif(frames, gif_path(cfg, rec["scenario"], rec["predictor"]))
         bar.set_postfix_str(f"{label(rec['predictor'])} ep{rec['episode']} ok={rec['success']}")
         bar.update(1)
 
-    if args.workers == 1:
-        for job in jobs:
-            finish(run_job(job, args_dict))
-    else:
-        import multiprocessing as mp
-
-        with ProcessPoolExecutor(args.workers, mp_context=mp.get_context("spawn")) as pool:
-            futs = [pool.submit(run_job, job, args_dict) for job in jobs]
-            for f in as_completed(futs):
-                finish(f.result())
-    bar.close()
-    records.sort(
+    try:
+        if cfg.workers == 1 or len(jobs) <= 1:
+            for job in jobs:
+                finish(run_job(job, cfg_dict))
+        else:
+            pool = mp.get_context("spawn").Pool(min(cfg.workers, len(jobs)), _ignore_sigint)
+            try:
+                for rec in pool.imap_unordered(_run_job_star, [(j, cfg_dict) for j in jobs]):
+                    finish(rec)
+                pool.close()
+            finally:
+                pool.terminate()
+                pool.join()
+    finally:
+        bar.close()
+    recs = sorted(
+        records.values(),
         key=lambda r: (
-            args.scenario.index(r["scenario"]),
-            args.predictor.index(r["predictor"]),
-            r["episode"],
-        )
-    )
+            cfg.scenario.index(r["scenario"]), cfg.predictor.index(r["predictor"]), r["episode"],
+        ),
+    )  # fmt: skip
     summary = {
         sc: {
-            p: summarise([r for r in records if r["scenario"] == sc and r["predictor"] == p])
-            for p in args.predictor
+            p: summarise([r for r in recs if r["scenario"] == sc and r["predictor"] == p])
+            for p in cfg.predictor
         }
-        for sc in args.scenario
+        for sc in cfg.scenario
     }
     print_tables(summary)
-    print(f"\n{len(records)} episodes in {time.perf_counter() - t0:.0f} s (seed {args.seed})")
-    episodes_out = [{k: v for k, v in r.items() if k != "plan_ms"} for r in records]
+    print(f"\n{len(recs)} episodes in {time.perf_counter() - t0:.0f} s (seed {cfg.seed})")
+    episodes_out = [{k: v for k, v in r.items() if k != "plan_ms"} for r in recs]
+    config = cfg.run_config() | {"code_version": version, "cache": str(cache)}
     result = {"config": config, "summary": summary, "episodes": episodes_out}
-    if args.json:
-        atomic_write(args.json, json.dumps(result, indent=1))
-        print(f"wrote {args.json}")
-    if args.csv:
+    if cfg.json is not None:
+        write_json(cfg.json, result)
+        print(f"wrote {cfg.json}")
+    if cfg.csv is not None:
         cols = [c for c in episodes_out[0] if c not in ("goal", "start")] + ["goal", "start"]
-        args.csv.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.csv.with_name(args.csv.name + ".tmp")
-        with tmp.open("w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=cols)
-            w.writeheader()
-            for r in episodes_out:
-                w.writerow(
-                    {c: json.dumps(r[c]) if isinstance(r.get(c), list) else r.get(c) for c in cols}
-                )
-        os.replace(tmp, args.csv)
-        print(f"wrote {args.csv}")
-    if args.plots:
-        print(f"wrote {plot_summary(summary, records, args.plots)}")
-    if args.gif:
-        for name, fr in frames.items():
-            path = args.gif / f"{name}.gif"
-            write_gif(fr, path)
-            print(f"wrote {path}")
+        rows = [
+            {c: json.dumps(r[c]) if isinstance(r.get(c), list) else r.get(c) for c in cols}
+            for r in episodes_out
+        ]
+        write_csv(cfg.csv, rows, fieldnames=cols)
+        print(f"wrote {cfg.csv}")
+    if cfg.plots is not None:
+        print(f"wrote {plot_summary(summary, recs, cfg.plots)}")
+    if cfg.gif is not None:
+        for sc in cfg.scenario:
+            for p in cfg.predictor:
+                print(f"gif {gif_path(cfg, sc, p)}")
     return result
 
 
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    try:
+        cfg = parse_args(argv)
+    except SystemExit as e:  # argparse's usage errors and --help
+        return int(e.code or 0)
+
+    def body() -> None:
+        run(cfg)
+
+    return run_cli(body, PROG)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

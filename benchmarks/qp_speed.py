@@ -9,14 +9,9 @@ how many problems were infeasible (those fall back to stopping).
 
 import argparse
 import logging
-import sys
-from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from controller.safety import benchmark  # noqa: E402
+from controller.safety import benchmark
+from envs.limits import DEFAULT_LIMITS  # the env's default limits (no MuJoCo scene needed)
 
 
 def main(argv=None) -> dict:
@@ -29,7 +24,7 @@ def main(argv=None) -> dict:
         ap.error(f"--n must be >= 1, got {a.n}")
     logging.basicConfig(level=logging.ERROR)  # the filter logs each fallback
     backends = ("osqp", "cvxpy") if a.backend == "both" else (a.backend,)
-    return {b: benchmark(a.n, a.seed, b) for b in backends}
+    return {b: benchmark(DEFAULT_LIMITS, a.n, a.seed, b) for b in backends}
 
 
 if __name__ == "__main__":

@@ -14,14 +14,10 @@ Prints position error (cm) and yaw error (deg) per horizon step.
 from __future__ import annotations
 
 import argparse
-import json
 import math
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+from worldmodel.io import check_writable, write_json
 
 
 def _yaw_err(a, b):
@@ -49,6 +45,11 @@ def main(argv=None) -> dict:
     a = ap.parse_args(argv)
     if a.stride < 1 or a.batch_size < 1:
         ap.error(f"--stride and --batch-size must be >= 1, got {a.stride}, {a.batch_size}")
+    if a.json is not None:
+        try:
+            check_writable(a.json, "--json")
+        except ValueError as e:
+            ap.error(str(e))
     torch.set_num_threads(a.threads)
     model, norm, _ = checkpoint.load(a.checkpoint)
     if not model.predicts_object_pose:
@@ -98,10 +99,7 @@ def main(argv=None) -> dict:
         print(f"| {names[k]} | " + " | ".join(cells) + " |")
     out = {"checkpoint": str(a.checkpoint), "windows": n, "seed": a.seed, "rows": result}
     if a.json:
-        a.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = a.json.with_name(a.json.name + ".tmp")
-        tmp.write_text(json.dumps(out, indent=1))
-        tmp.replace(a.json)
+        write_json(a.json, out)
     return out
 
 

@@ -108,10 +108,18 @@ class WorldModelPredictor(BasePredictor):
     ``worldmodel.inference.Predictor``. mode: "exact" (decode images; the cost reads the pose
     from the markers) or "fast" (latent rollout, pose from the model's readout; needs a trained
     readout). n_samples: latent samples per candidate (their predictions are averaged). seed:
-    seeds the prior's samples at every call (deterministic planning).
+    seeds the prior's samples at every call (deterministic planning). device: torch device
+    the checkpoint is loaded on (ignored for an already built Predictor).
     """
 
-    def __init__(self, checkpoint, mode: str = "exact", n_samples: int = 1, seed: int = 0):
+    def __init__(
+        self,
+        checkpoint,
+        mode: str = "exact",
+        n_samples: int = 1,
+        seed: int = 0,
+        device: str = "cpu",
+    ):
         super().__init__()
         from worldmodel.inference import Predictor
 
@@ -120,7 +128,9 @@ class WorldModelPredictor(BasePredictor):
         if n_samples < 1:
             raise ValueError(f"n_samples must be >= 1, got {n_samples}")
         self.model = (
-            checkpoint if isinstance(checkpoint, Predictor) else Predictor(Path(checkpoint))
+            checkpoint
+            if isinstance(checkpoint, Predictor)
+            else Predictor(Path(checkpoint), device=device)
         )
         self.mode = mode
         self.n_samples = n_samples

@@ -2,16 +2,12 @@
 untrained small SPOTS checkpoint (the bookkeeping, not the model's skill)."""
 
 import json
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-import fast_vs_exact as fve  # noqa: E402
+import benchmarks.fast_vs_exact as fve
 
 wm = pytest.importorskip("worldmodel")
 from worldmodel.checkpoint import save  # noqa: E402

@@ -1,71 +1,204 @@
-"""push_to_goal benchmark: statistics, output format, pairing, resume."""
+"""push_to_goal benchmark: statistics, refusals before any episode, output, pairing, cache and
+resume (interruption, failed final write, code version), running as a script from anywhere."""
 
-import importlib.util
 import json
+import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 pytest.importorskip("envs")
+import benchmarks.common as common
+import benchmarks.push_to_goal as ptg
+from controller.planners import make_planner
+
+stats = pytest.importorskip("scipy.stats")
 ROOT = Path(__file__).resolve().parents[1]
-spec = importlib.util.spec_from_file_location(
-    "push_to_goal", ROOT / "benchmarks" / "push_to_goal.py"
-)
-ptg = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(ptg)
+SHORT = ["--predictor", "heuristic", "random", "--episodes", "2", "--max-steps", "6"]
 
 
 def test_wilson_interval_reference_values():
-    stats = pytest.importorskip("scipy.stats")
     for k, n in ((7, 10), (0, 10), (10, 10), (3, 40)):
         ref = stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
         lo, hi = ptg.wilson_interval(k, n)
         assert lo == pytest.approx(ref.low, abs=1e-9) and hi == pytest.approx(ref.high, abs=1e-9)
     assert ptg.wilson_interval(0, 0) == (0.0, 1.0)
+    ref = stats.binomtest(7, 10).proportion_ci(confidence_level=0.9, method="wilson")
+    assert ptg.wilson_interval(7, 10, level=0.9) == pytest.approx((ref.low, ref.high), abs=1e-9)
 
 
-def test_bad_predictor_is_refused():
-    with pytest.raises(SystemExit):
-        ptg.parse_args(["--predictor", "nonsense"])
+def test_mean_ci_is_the_student_t_interval():
+    x = [1.0, 2.5, 2.0, 4.0, 3.5]
+    m, lo, hi = ptg.mean_ci(x)
+    ref = stats.t.interval(0.95, len(x) - 1, loc=np.mean(x), scale=stats.sem(x))
+    assert m == pytest.approx(2.6) and (lo, hi) == pytest.approx(ref, rel=1e-12)
+    # Two values: the t quantile with 1 degree of freedom is 12.71, not the normal 1.96.
+    m, lo, hi = ptg.mean_ci([0.0, 2.0])
+    assert hi - m == pytest.approx(12.706204736174707 * 1.0, rel=1e-9)
+    assert np.isnan(ptg.mean_ci([1.0])[1]) and np.isnan(ptg.mean_ci([])[0])
 
 
-def test_run_writes_json_csv_plot_and_resumes(tmp_path, capsys):
+def _refused(argv, capsys, *, cache=None):
+    rc = ptg.main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert err.count("\n") == 1 and err.startswith("push_to_goal: error: "), err
+    if cache is not None:
+        assert not list(Path(cache).glob("*.jsonl"))  # no episode ran
+    return err
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--population", "0"], "--population 0: allowed is an integer >= 2 (cem needs >= 2"),
+        (["--population", "1"], "--population 1: allowed is an integer >= 2 (cem needs >= 2"),
+        (
+            ["--planner", "mppi", "--predictor", "oracle", "--population", "1"],
+            "--population 1: allowed is an integer >= 2 (mppi needs >= 2",
+        ),
+        (
+            ["--predictor", "oracle", "oracle-rs", "--population", "1"],
+            "(cem and random_shooting need >= 2",
+        ),
+        (["--scenario", "household", "--patches", "center"], "--patches center: friction "),
+        (["--predictor", "nonsense"], "--predictor 'nonsense': not one of oracle, oracle-rs"),
+        (["--episodes", "0"], "--episodes must be >= 1, got 0"),
+        (["--device", "tpu9"], "--device 'tpu9': not a torch device"),
+    ],
+)
+def test_bad_arguments_are_refused(argv, message, capsys):
+    assert message in _refused(argv, capsys)
+
+
+def test_population_minimum_is_what_each_planner_needs():
+    # The table's minimum runs; one less is refused by the planner itself.
+    for planner, need in common.MIN_POPULATION.items():
+        cfg = common.BenchConfig(predictor=["oracle"], planner=planner, population=need)
+        kw = common.planner_kwargs(cfg, planner, model=False)
+        p = make_planner(planner, **kw, seed=0)
+        res = p.plan(lambda c: {}, lambda preds, c: (c**2).sum((1, 2)))
+        assert res.actions.shape == (5, 2)
+        if need > 1:
+            cfg.population = need - 1
+            with pytest.raises(ValueError, match="population"):
+                make_planner(planner, **common.planner_kwargs(cfg, planner, False), seed=0)
+    # Random shooting alone (oracle-rs) accepts 1.
+    assert common.BenchConfig(predictor=["oracle-rs"], population=1).population == 1
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this torch has CUDA")
+def test_cuda_device_on_cpu_torch_is_refused(capsys):
+    err = _refused(["--device", "cuda:0"], capsys)
+    assert "--device cuda:0: this torch has no usable CUDA" in err
+
+
+def test_unwritable_outputs_are_refused_before_any_episode(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(ptg, "make_tasks", _no_episodes)
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    cache = tmp_path / "cache"
+    base = [*SHORT, "--cache-dir", str(cache)]
+    for flag, path, message in (
+        ("--json", blocker / "r.json", f"--json {blocker / 'r.json'}: cannot write there"),
+        ("--csv", tmp_path, f"--csv {tmp_path}: is a directory"),
+        ("--plots", blocker, f"--plots {blocker}: exists and is not a directory"),
+        ("--gif", blocker / "g", f"--gif {blocker / 'g'}: cannot write there"),
+    ):
+        assert message in _refused([*base, flag, str(path)], capsys, cache=cache)
+    err = _refused([*SHORT, "--cache-dir", str(blocker)], capsys)
+    assert f"--cache-dir {blocker}: exists and is not a directory" in err
+
+
+def _no_episodes(*a, **k):
+    raise AssertionError("an episode was prepared before the preflight checks")
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+    import worldmodel as wm
+    from worldmodel.checkpoint import save
+    from worldmodel.data import Normalizer
+
+    torch.manual_seed(0)
+    model = wm.make_model("spots", preset="small")
+    norm = Normalizer(
+        [1.0, 0.5, 0.5], [-0.2, -0.3, 0.0, -1, -1, -1, -1], [0.25, 0.3, 0.05, 1, 1, 1, 1]
+    )
+    d = tmp_path_factory.mktemp("ck") / "spots_small"
+    save(d, model, norm)
+    return d
+
+
+def test_bad_checkpoints_are_refused_naming_them(ckpt, tmp_path, capsys, monkeypatch):
+    import shutil
+
+    monkeypatch.setattr(ptg, "make_tasks", _no_episodes)
+    bad = tmp_path / "bad"
+    shutil.copytree(ckpt, bad)
+    w = bad / "model.safetensors"
+    data = bytearray(w.read_bytes())
+    data[-10] ^= 0xFF  # one flipped bit of a weight
+    w.write_bytes(bytes(data))
+    cache = tmp_path / "cache"
+    argv = ["--predictor", "heuristic", str(bad), "--cache-dir", str(cache)]
+    err = _refused(argv, capsys, cache=cache)
+    assert f"checkpoint {bad}: model.safetensors is corrupted" in err
+    # Mismatched: this model has no trained pose readout, so it cannot plan in fast mode.
+    err = _refused([*argv[:1], str(ckpt), *argv[3:], "--mode", "fast"], capsys, cache=cache)
+    assert f"checkpoint {ckpt}: mode='fast' needs a checkpoint with a trained" in err
+
+
+def test_cache_key_covers_config_checkpoints_and_code_version():
+    cfg = common.BenchConfig(predictor=["heuristic"])
+    k = ptg.cache_key(cfg, {}, "git:abc")
+    assert k == ptg.cache_key(common.BenchConfig(predictor=["heuristic"], workers=1), {}, "git:abc")
+    assert k == ptg.cache_key(
+        common.BenchConfig(predictor=["heuristic"], json=Path("x")), {}, "git:abc"
+    )
+    assert k != ptg.cache_key(cfg, {}, "git:abc+dirty:0123")
+    assert k != ptg.cache_key(common.BenchConfig(predictor=["heuristic"], seed=1), {}, "git:abc")
+    assert k != ptg.cache_key(cfg, {"ck": {"model.safetensors": "00"}}, "git:abc")
+
+
+def test_code_version_git_and_fallback(monkeypatch):
+    v = common.code_version()
+    assert v.startswith("git:") and len(v.split("+")[0]) == 4 + 40
+
+    def no_git(*a, **k):
+        raise FileNotFoundError("git")
+
+    monkeypatch.setattr(common.subprocess, "run", no_git)
+    from importlib.metadata import version
+
+    assert common.code_version() == f"package:{version('spots-mpc')}"
+
+
+def test_run_writes_json_csv_plot_gif_and_resumes(tmp_path, capsys, monkeypatch):
     out = tmp_path / "r.json"
+    cache = tmp_path / "cache"
     argv = [
-        "--predictor",
-        "heuristic",
-        "random",
-        "--episodes",
-        "2",
-        "--max-steps",
-        "6",
-        "--workers",
-        "1",
-        "--json",
-        str(out),
-        "--csv",
-        str(tmp_path / "r.csv"),
-        "--plots",
-        str(tmp_path / "plots"),
-        "--gif",
-        str(tmp_path / "gifs"),
-    ]
-    res = ptg.main(argv)
+        *SHORT, "--workers", "1", "--json", str(out), "--csv", str(tmp_path / "r.csv"),
+        "--plots", str(tmp_path / "plots"), "--gif", str(tmp_path / "gifs"),
+        "--cache-dir", str(cache),
+    ]  # fmt: skip
+    res = ptg.run(ptg.parse_args(argv))
     text = capsys.readouterr().out
     assert "success (95% CI)" in text and "heuristic" in text
     data = json.loads(out.read_text())
+    assert data["config"]["code_version"] == common.code_version()
     s = data["summary"]["visually_identical"]
     assert set(s) == {"heuristic", "random"}
     for key in (
-        "success_rate",
-        "success_ci",
-        "pos_err_cm",
-        "yaw_err_deg",
-        "slip_per_episode",
-        "plan_ms_median",
-        "plan_ms_p95",
+        "success_rate", "success_ci", "pos_err_cm", "pos_err_cm_ci", "yaw_err_deg",
+        "yaw_err_deg_ci", "slip_per_episode", "plan_ms_median", "plan_ms_p95",
         "filter_interventions",
-    ):
+    ):  # fmt: skip
         assert key in s["random"]
     eps = data["episodes"]
     assert len(eps) == 4
@@ -78,9 +211,97 @@ def test_run_writes_json_csv_plot_and_resumes(tmp_path, capsys):
     assert (tmp_path / "r.csv").read_text().count("\n") == 5
     assert (tmp_path / "plots" / "push_to_goal.png").stat().st_size > 1000
     assert (tmp_path / "gifs" / "visually_identical__random.gif").exists()
-    # Resume: a rerun with the same config finds every episode cached.
-    cache = Path(str(out) + ".episodes.jsonl")
-    assert len(cache.read_text().splitlines()) == 4
-    again = ptg.main(argv)
-    assert len(cache.read_text().splitlines()) == 4
+    # The cache: one file named by the key, one line per episode.
+    (file,) = cache.glob("*.jsonl")
+    assert len(file.read_text().splitlines()) == 4
+    assert data["config"]["cache"] == str(file)
+    # Resume: a rerun with the same config and code runs no episode.
+    monkeypatch.setattr(ptg, "run_job", _no_episodes)
+    again = ptg.run(ptg.parse_args(argv))
+    assert len(file.read_text().splitlines()) == 4
     assert again["summary"] == res["summary"]
+    assert "resuming: 4 episodes cached" in capsys.readouterr().out
+
+
+def test_interrupted_or_failed_run_loses_no_episode(tmp_path, capsys, monkeypatch):
+    cache = tmp_path / "cache"
+    argv = [*SHORT, "--workers", "1", "--cache-dir", str(cache), "--json", str(tmp_path / "r.json")]
+    real = ptg.run_job
+    calls = []
+
+    def interrupt_after_two(job, cfg):
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        calls.append((job["predictor"], job["episode"]))
+        return real(job, cfg)
+
+    monkeypatch.setattr(ptg, "run_job", interrupt_after_two)
+    assert ptg.main(argv) == 130
+    err = capsys.readouterr().err
+    assert "push_to_goal: interrupted, rerun the same command to resume" in err
+    assert "Traceback" not in err
+    (file,) = cache.glob("*.jsonl")
+    assert len(file.read_text().splitlines()) == 2
+    # The rerun runs only the two missing episodes; then the final write fails (disk full).
+    calls.clear()
+    monkeypatch.setattr(ptg, "run_job", lambda job, cfg: calls.append(1) or real(job, cfg))
+
+    def disk_full(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(ptg, "write_json", disk_full)
+    with pytest.raises(OSError, match="No space left"):
+        ptg.run(ptg.parse_args(argv))
+    assert len(calls) == 2 and len(file.read_text().splitlines()) == 4
+    # ... and after the failed write nothing runs again.
+    monkeypatch.undo()
+    monkeypatch.setattr(ptg, "run_job", _no_episodes)
+    assert len(ptg.run(ptg.parse_args(argv))["episodes"]) == 4
+
+
+def test_no_sys_path_edits_in_benchmarks_and_their_tests():
+    files = [*ROOT.glob("benchmarks/*.py"), *ROOT.glob("tests/test_benchmark_*.py")]
+    owned = [f for f in files if f.name != "env_speed.py"]  # the env engineer's benchmark
+    assert len(owned) >= 8
+    for f in owned:
+        if f == Path(__file__):
+            continue
+        assert "sys.path" not in f.read_text().replace("``sys.path``", ""), f
+
+
+def _script(args, cwd, **kw):
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    env.pop("PYTHONPATH", None)
+    return subprocess.run(
+        [sys.executable, *args], cwd=cwd, env=env, capture_output=True, text=True, **kw
+    )
+
+
+def test_runs_as_a_script_and_as_a_module_from_any_directory(tmp_path):
+    r = _script([str(ROOT / "benchmarks" / "push_to_goal.py"), "--help"], tmp_path)
+    assert r.returncode == 0 and "--cache-dir" in r.stdout, r.stderr
+    r = _script(["-m", "benchmarks.push_to_goal", "--population", "0"], tmp_path)
+    assert r.returncode == 2
+    assert r.stderr == (
+        "push_to_goal: error: --population 0: allowed is an integer >= 2 (cem needs >= 2; omit "
+        "it for the default) (see --help)\n"
+    )
+
+
+def test_ctrl_c_ends_with_one_line_and_exit_130(tmp_path):
+    env = {**os.environ, "MUJOCO_GL": "egl"}
+    argv = [
+        sys.executable, "-m", "benchmarks.push_to_goal", "--predictor", "oracle",
+        "--episodes", "4", "--workers", "2", "--population", "8", "--cache-dir", str(tmp_path),
+    ]  # fmt: skip
+    p = subprocess.Popen(argv, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True)
+    seen = ""
+    while "push_to_goal episodes" not in seen:  # the progress bar: episodes are running
+        ch = p.stderr.read(1)
+        assert ch, seen
+        seen += ch
+    p.send_signal(signal.SIGINT)
+    rest = p.stderr.read()
+    assert p.wait(timeout=60) == 130
+    assert "push_to_goal: interrupted, rerun the same command to resume" in rest
+    assert "Traceback" not in seen + rest and "KeyboardInterrupt" not in seen + rest

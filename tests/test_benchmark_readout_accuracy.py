@@ -2,21 +2,16 @@
 "object stands still" row equals an independent computation, and both rollout rows exist."""
 
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "benchmarks"))
-import readout_accuracy as ra  # noqa: E402
-
-import worldmodel as wm  # noqa: E402
-from worldmodel.checkpoint import save  # noqa: E402
-from worldmodel.data import EpisodeReader, Normalizer  # noqa: E402
-from worldmodel.models.synthetic import write_synthetic_h5  # noqa: E402
+import benchmarks.readout_accuracy as ra
+import worldmodel as wm
+from worldmodel.checkpoint import save
+from worldmodel.data import EpisodeReader, Normalizer
+from worldmodel.models.synthetic import write_synthetic_h5
 
 
 def test_rows_and_reference(tmp_path):

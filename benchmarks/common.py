@@ -1,0 +1,347 @@
+"""Code shared by the closed-loop benchmarks (``push_to_goal``, ``fast_vs_exact``).
+
+The benchmark's run config (one dataclass, the push-to-goal CLI is generated from it), the
+controllers for each ``--predictor`` value, the paired episodes of a scenario, the
+statistics (scipy quantiles) and the code version that keys the episode cache.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+from scipy import stats
+
+from worldmodel.cli import option
+from worldmodel.io import sha256_bytes
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+BUILTIN = ("oracle", "oracle-rs", "heuristic", "random")
+SCENARIOS = ("visually_identical", "household")
+PLANNERS = ("cem", "mppi", "random_shooting")
+# The smallest --population each planner runs with: CEM and MPPI keep the shifted plan as
+# candidate 0 and need at least one sampled candidate besides it (their configs refuse
+# population < 2, and CEM's elites = max(2, population // 6) must fit); random shooting
+# scores population x iterations sequences, any number >= 1.
+MIN_POPULATION = {"cem": 2, "mppi": 2, "random_shooting": 1}
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _unseen_corners() -> list[str]:
+    import envs
+
+    return [p for p in envs.UNSEEN_PATCHES if p.startswith("corner")]
+
+
+def _patch_names() -> tuple[str, ...]:
+    import envs
+
+    return tuple(envs.FRICTION_PATCHES)
+
+
+# ---------------------------------------------------------------------------------- config
+@dataclass
+class BenchConfig:
+    """The push-to-goal run config: everything that decides which episodes run and how.
+
+    The fields from ``predictor`` to ``device`` decide the episodes (they key the cache); the
+    output paths and ``workers`` do not.
+    """
+
+    predictor: list[str] = option(
+        default_factory=lambda: ["oracle", "heuristic", "random"],
+        help=f"any of {BUILTIN} or checkpoint directories",
+        nargs="+",
+    )
+    scenario: list[Literal["visually_identical", "household"]] = option(
+        default_factory=lambda: ["visually_identical"], help="scenarios", nargs="+"
+    )
+    patches: list[str] | None = option(
+        None,
+        help="visually_identical friction patches cycled over the episodes "
+        "(default: the unseen corners)",
+        nargs="+",
+        choices=_patch_names(),
+    )
+    object_set: Literal["seen", "unseen"] = option("unseen", help="object set")
+    episodes: int | None = option(None, help="per scenario (default 10, quick 2)")
+    seed: int = option(0, help="seed of the paired episodes")
+    quick: bool = option(False, help="2 episodes, 40 steps, population 16")
+    max_steps: int | None = option(None, help="control steps per episode (default 80, quick 40)")
+    planner: Literal["cem", "mppi", "random_shooting"] = option("cem", help="MPC planner")
+    horizon: int = option(5, help="planning horizon (steps)")
+    population: int | None = option(
+        None, help="candidates per iteration (default 24 oracle, 64 models, quick 16)"
+    )
+    iterations: int = option(2, help="planner iterations per step")
+    prior: Literal["heuristic", "none"] = option(
+        "none",
+        help="MPC prior policy: seed the planner with the heuristic's action, or none",
+    )
+    mode: Literal["exact", "fast"] = option("exact", help="planning mode of checkpoints")
+    samples: int = option(1, help="latent samples per candidate (checkpoints)")
+    device: str = option("cpu", help="torch device of checkpoint predictors (cpu, cuda:0, ...)")
+    workers: int = option(min(2, os.cpu_count() or 1), help="episode worker processes")
+    json: Path | None = option(None, help="write config, summary and episodes as JSON")
+    csv: Path | None = option(None, help="write one row per episode as CSV")
+    plots: Path | None = option(None, help="folder for push_to_goal.png")
+    gif: Path | None = option(None, help="folder for one GIF per predictor (episode 0)")
+    cache_dir: Path = option(
+        Path("results/.cache/push_to_goal"),
+        help="episode cache folder (one <key>.jsonl per run config and code version)",
+    )
+
+    def __post_init__(self) -> None:
+        self.predictor = [check_predictor(p) for p in self.predictor]
+        if self.episodes is None:
+            self.episodes = 2 if self.quick else 10
+        if self.max_steps is None:
+            self.max_steps = 40 if self.quick else 80
+        if self.quick and self.population is None:
+            self.population = 16
+        for name in ("episodes", "workers", "max_steps", "horizon", "iterations", "samples"):
+            v = getattr(self, name)
+            if v < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
+        if self.population is not None:
+            need = max(MIN_POPULATION[p] for p in self.planners_used())
+            if self.population < need:
+                used = sorted(self.planners_used())
+                verb = "needs" if len(used) == 1 else "need"
+                raise ValueError(
+                    f"--population {self.population}: allowed is an integer >= {need} "
+                    f"({' and '.join(used)} {verb} >= {need}; omit it for the default)"
+                )
+        if self.patches is not None and "visually_identical" not in self.scenario:
+            raise ValueError(
+                f"--patches {' '.join(self.patches)}: friction patches are an option of the "
+                f"visually_identical scenario; --scenario is {' '.join(self.scenario)}"
+            )
+        if self.patches is None:
+            self.patches = _unseen_corners()
+        check_device(self.device, any(p not in BUILTIN for p in self.predictor))
+
+    def planners_used(self) -> set[str]:
+        """The planners this run's predictors plan with."""
+        used = set()
+        for p in self.predictor:
+            if p == "oracle-rs":
+                used.add("random_shooting")
+            elif p not in ("heuristic", "random"):
+                used.add(self.planner)
+        return used or {self.planner}
+
+    def run_config(self) -> dict:
+        """The fields that decide the episodes (JSON-ready), i.e. all but outputs/workers."""
+        skip = {"workers", "json", "csv", "plots", "gif", "cache_dir"}
+        return {k: v for k, v in asdict(self).items() if k not in skip}
+
+
+def check_predictor(spec: str) -> str:
+    """A --predictor value: a built-in name or a checkpoint directory (else ValueError)."""
+    if spec in BUILTIN:
+        return spec
+    p = Path(spec)
+    if p.is_dir() and (p / "config.json").exists():
+        return str(p)
+    raise ValueError(
+        f"--predictor {spec!r}: not one of {', '.join(BUILTIN)} and not a checkpoint directory "
+        "(a folder with config.json + model.safetensors)"
+    )
+
+
+def check_device(device: str, needed: bool = True) -> None:
+    """Refuse a torch device this torch cannot use (ValueError naming it)."""
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise ValueError(f"--device {device!r}: not a torch device (e.g. cpu, cuda:0)") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ValueError(
+                f"--device {device}: this torch has no usable CUDA "
+                "(torch.cuda.is_available() is False); use --device cpu"
+            )
+        n = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= n:
+            raise ValueError(f"--device {device}: only {n} CUDA device(s) (cuda:0..cuda:{n - 1})")
+    elif dev.type != "cpu" and needed:
+        raise ValueError(f"--device {device}: allowed are cpu and cuda[:N]")
+
+
+def label(spec: str) -> str:
+    """Short display name: built-ins as they are, checkpoints as parent/name ("spots/best")."""
+    return spec if spec in BUILTIN else "/".join(Path(spec).parts[-2:])
+
+
+# ------------------------------------------------------------------------------ statistics
+def wilson_interval(successes: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (z from scipy's normal quantile)."""
+    if n == 0:
+        return (0.0, 1.0)
+    z = float(stats.norm.ppf(0.5 + level / 2))
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def mean_ci(values, level: float = 0.95) -> tuple[float, float, float]:
+    """(mean, low, high): Student-t interval of the mean (scipy's t quantile); nan bounds for
+    fewer than 2 values."""
+    x = np.asarray([v for v in values if v is not None], dtype=np.float64)
+    if x.size == 0:
+        return (float("nan"),) * 3
+    m = float(x.mean())
+    if x.size < 2:
+        return (m, float("nan"), float("nan"))
+    half = (
+        float(stats.t.ppf(0.5 + level / 2, x.size - 1)) * float(x.std(ddof=1)) / math.sqrt(x.size)
+    )
+    return (m, m - half, m + half)
+
+
+def summarise(episodes: list[dict]) -> dict:
+    """Per-predictor summary of episode records (the JSON "summary" entry)."""
+    n = len(episodes)
+    k = sum(bool(e["success"]) for e in episodes)
+    plan = np.concatenate([np.asarray(e["plan_ms"], dtype=np.float64) for e in episodes])
+    pos = mean_ci([100 * e["pos_err_m"] for e in episodes])
+    yaw = mean_ci([e["yaw_err_deg"] for e in episodes])
+    return {
+        "episodes": n,
+        "success_rate": k / n if n else float("nan"),
+        "success_ci": list(wilson_interval(k, n)),
+        "pos_err_cm": pos[0],
+        "pos_err_cm_ci": [pos[1], pos[2]],
+        "yaw_err_deg": yaw[0],
+        "yaw_err_deg_ci": [yaw[1], yaw[2]],
+        "slip_per_episode": float(np.mean([e["slip_events"] for e in episodes])),
+        "plan_ms_median": float(np.median(plan)) if plan.size else float("nan"),
+        "plan_ms_p95": float(np.percentile(plan, 95)) if plan.size else float("nan"),
+        "filter_interventions": float(np.mean([e["filter_interventions"] for e in episodes])),
+        "steps": float(np.mean([e["steps"] for e in episodes])),
+    }
+
+
+# --------------------------------------------------------------------------- code version
+def code_version() -> str:
+    """The code the episodes ran with: ``git:<commit>`` plus ``+dirty:<sha of the changes>``
+    when tracked or untracked files of the packages differ from it; ``package:<version>``
+    when git (or the repository) is unavailable."""
+    paths = ["envs", "controller", "worldmodel", "benchmarks", "pyproject.toml"]
+
+    def git(*args: str) -> bytes:
+        return subprocess.run(
+            ["git", *args], cwd=REPO, capture_output=True, check=True, timeout=30
+        ).stdout
+
+    try:
+        commit = git("rev-parse", "HEAD").decode().strip()
+        diff = git("diff", "HEAD", "--", *paths)
+        untracked = git("ls-files", "--others", "--exclude-standard", "-z", "--", *paths)
+    except (OSError, subprocess.SubprocessError):
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            return f"package:{version('spots-mpc')}"
+        except PackageNotFoundError:
+            return "package:unknown"
+    if not diff and not untracked:
+        return f"git:{commit}"
+    blob = bytearray(diff)
+    for name in sorted(n for n in untracked.split(b"\0") if n):
+        blob += name + b"\0"
+        try:
+            blob += (REPO / name.decode()).read_bytes()
+        except OSError:
+            continue  # removed meanwhile
+    return f"git:{commit}+dirty:{sha256_bytes(bytes(blob))[:16]}"
+
+
+# ------------------------------------------------------------------------------ controllers
+def planner_kwargs(cfg: BenchConfig, planner: str, model: bool) -> dict:
+    population = cfg.population or (64 if model else 24)
+    if planner == "random_shooting":
+        return {"horizon": cfg.horizon, "population": population * cfg.iterations}
+    kw = {"horizon": cfg.horizon, "population": population, "iterations": cfg.iterations}
+    if planner == "cem":
+        kw["elites"] = max(2, population // 6)
+    return kw
+
+
+def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
+    """A controller for a --predictor value. The safety filter and the cost take the env's
+    limits (speed, dt, workspace, calibrated taxel limits) when the controller is reset.
+    predictor: an already loaded ``worldmodel.inference.Predictor`` for a checkpoint spec."""
+    from controller.mpc import HeuristicController, MPCConfig, MPCController, RandomController
+    from controller.predictors import OraclePredictor, WorldModelPredictor
+
+    prior = None if cfg.prior == "none" else cfg.prior
+    if spec == "heuristic":
+        return HeuristicController()
+    if spec == "random":
+        return RandomController(seed=seed)
+    if spec in ("oracle", "oracle-rs"):
+        planner = "random_shooting" if spec == "oracle-rs" else cfg.planner
+        mpc = MPCConfig(
+            planner=planner,
+            planner_kwargs=planner_kwargs(cfg, planner, False),
+            # Random shooting stays the pure "same budget, no optimiser, no prior" baseline.
+            prior=None if spec == "oracle-rs" else prior,
+        )
+        ctrl = MPCController(OraclePredictor(), mpc, seed=seed)
+        ctrl.name = spec
+        return ctrl
+    pred = WorldModelPredictor(
+        predictor if predictor is not None else spec,
+        mode=cfg.mode,
+        n_samples=cfg.samples,
+        seed=seed,
+        device=cfg.device,
+    )
+    if predictor is not None:
+        pred.name = f"{label(spec)}-{cfg.mode}"
+    mpc = MPCConfig(
+        planner=cfg.planner, planner_kwargs=planner_kwargs(cfg, cfg.planner, True), prior=prior
+    )
+    return MPCController(pred, mpc, seed=seed)
+
+
+# ------------------------------------------------------------------------------- episodes
+_ENVS: dict = {}
+
+
+def get_env(scenario: str, object_set: str):
+    """One env per (scenario, object set) per process, reused across episodes."""
+    import gymnasium as gym
+
+    import envs  # noqa: F401 - registers TactilePush-v0
+
+    key = (scenario, object_set)
+    if key not in _ENVS:
+        _ENVS[key] = gym.make("TactilePush-v0", scenario=scenario, object_set=object_set)
+    return _ENVS[key]
+
+
+def make_tasks(scenario: str, cfg: BenchConfig) -> list[dict]:
+    """The paired episodes of a scenario: seed, patch and reachable goal of each."""
+    from controller.mpc import sample_reachable_task
+
+    env = get_env(scenario, cfg.object_set)
+    tasks = []
+    for i in range(cfg.episodes):
+        seed = cfg.seed * 100_000 + i
+        patch = cfg.patches[i % len(cfg.patches)] if scenario == "visually_identical" else None
+        task = sample_reachable_task(env, seed, friction_patch=patch)
+        tasks.append({"episode": i, "seed": seed, "patch": patch, "task": task})
+    return tasks
