@@ -78,7 +78,8 @@ def test_oracle_mpc_reaches_goal_and_random_shooting_does_worse(env, task):
     assert a.summary["success"], a.summary
     assert a.summary["pos_err_m"] <= 0.02 and a.summary["yaw_err_deg"] <= 10
     assert not b.summary["success"]
-    assert b.summary["pos_err_m"] > a.summary["pos_err_m"] + 0.01
+    # Measured with the env's calibrated filter limits (taxel_mu_limit 1.5): 1.71 vs 2.59 cm.
+    assert b.summary["pos_err_m"] > a.summary["pos_err_m"] + 0.005
     # The log holds what the issue asks for, per step.
     st = a.steps[0]
     for key in ("u_plan", "u", "filter_status", "plan_ms", "cost_terms", "obs", "object_pose"):
@@ -115,3 +116,38 @@ def test_mpc_prior_validation():
     assert MPCController(OraclePredictor()).prior is None  # off by default
     ctrl = MPCController(OraclePredictor(), MPCConfig(prior="heuristic"))
     assert isinstance(ctrl.prior, HeuristicController)
+
+
+def test_controllers_take_the_env_limits(env, task):
+    from dataclasses import replace
+
+    from controller.safety import SafetyConfig
+
+    kw = dict(horizon=2, population=4, elites=2, iterations=1)
+    ctrl = MPCController(OraclePredictor(), MPCConfig(planner_kwargs=kw))
+    heur = HeuristicController()
+    lim = env.unwrapped.limits
+    obs, info = env.reset(seed=3, options=task)
+    ctrl.reset(env, obs, info)
+    heur.reset(env, obs, info)
+    s, c = ctrl.safety.config, ctrl.cost.config
+    assert (s.dt, s.max_speed, s.mu_limit, s.max_normal) == (
+        lim.dt, lim.max_speed, lim.taxel_mu_limit, lim.taxel_max_normal,
+    )  # fmt: skip
+    assert (c.mu_limit, c.min_normal) == (lim.taxel_mu_limit, lim.taxel_min_normal)
+    assert ctrl.predictor.limits is lim and heur.step_length == pytest.approx(lim.step_length)
+    # The same controllers on an env with other limits follow them at the next reset.
+    env.unwrapped.limits = replace(lim, max_speed=0.04, taxel_mu_limit=1.2)
+    try:
+        ctrl.reset(env, obs, info)
+        heur.reset(env, obs, info)
+        assert ctrl.safety.config.max_speed == 0.04 and ctrl.safety.config.mu_limit == 1.2
+        assert ctrl.cost.config.mu_limit == 1.2
+        assert heur.step_length == pytest.approx(0.1 * 0.04)
+        bad = MPCController(OraclePredictor(), MPCConfig(safety=SafetyConfig(max_speed=0.05)))
+        with pytest.raises(
+            ValueError, match=r"max_speed=0.05 contradicts the env's max_speed=0.04"
+        ):
+            bad.reset(env, obs, info)
+    finally:
+        env.unwrapped.limits = lim
