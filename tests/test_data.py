@@ -252,8 +252,8 @@ def test_loader_argument_errors(two_files):
 def test_windows_longer_than_every_trial_and_empty_splits_are_refused(two_files):
     with pytest.raises(
         ValueError,
-        match=rf"no train windows: context\+horizon = 2\+100 = 102 frames, but the longest of "
-        rf"the 9 train trial\(s\) in 2 file\(s\) has {T + 3} frames",
+        match=rf"split 'train' has no window: context\+horizon = 2\+100 = 102 frames, but "
+        rf"the longest of its 9 trial\(s\) \(2 file\(s\)\) has {T + 3} frames",
     ):
         PushDataset(two_files, context=2, horizon=100, seed=1)
     # exactly the longest trial: one window per long trial, none from the short ones

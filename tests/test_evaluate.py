@@ -485,3 +485,45 @@ def test_group_runs_gives_ci_over_training_runs(data_file, normalizer, tmp_path)
     assert "over training runs" in (tmp_path / "results.md").read_text()
     with pytest.raises(ValueError, match="duplicate labels"):
         _cfg(data_file, tmp_path, checkpoints=["a", "b"], labels=["x", "x"])
+
+
+# --- the module layout and the generated CLI ----------------------------------------------
+
+
+def test_evaluate_re_exports_the_split_modules():
+    from worldmodel.evaluation import cache, config, report, windows
+
+    assert E.EvalConfig is config.EvalConfig and E.Loaded is config.Loaded
+    assert E.markdown_tables is report.markdown_tables and E.summarise is report.summarise
+    assert E.model_inputs is windows.model_inputs and E.window_indices is windows.window_indices
+    assert E.make_figures is plots.make_figures
+    assert callable(cache.fingerprint) and callable(cache.load_partial)
+    assert all(hasattr(E, name) for name in E.__all__)
+
+
+def test_every_evaluate_flag_has_help_and_the_old_flags_parse():
+    import dataclasses
+
+    p = E.build_parser()
+    actions = [a for a in p._actions if a.dest != "help"]
+    assert all(a.help and a.help.strip() for a in actions)
+    assert {a.dest for a in actions} == {f.name for f in dataclasses.fields(E.EvalConfig)}
+    argv = ["--checkpoints", "a", "b", "--labels", "A", "B", "--data", "d.h5", "--no-plots",
+            "--no-resume", "--no-progress", "--gif", "--split", "val", "--steps", "2", "4",
+            "--max-windows", "7", "--ablation", "all"]  # fmt: skip
+    cfg = E.parse_args(argv)
+    assert cfg.checkpoints == ["a", "b"] and cfg.labels == ["A", "B"] and cfg.data == ["d.h5"]
+    assert not cfg.plots and not cfg.resume and not cfg.progress and cfg.gif
+    assert cfg.split == "val" and cfg.steps == (2, 4) and cfg.max_windows == 7
+    assert cfg.conditions == E.ABLATIONS
+    d = E.parse_args(["--checkpoints", "a", "--data", "d"])
+    assert d == E.EvalConfig(checkpoints=["a"], data=["d"])
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a CPU-only torch")
+def test_cuda_on_a_cpu_only_torch_is_one_line(data_file, tmp_path, capsys):
+    rc = E.main(["--checkpoints", str(tmp_path), "--data", str(data_file), "--device", "cuda:0",
+                 "--out", str(tmp_path / "o")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1
+    assert err.startswith("spots-evaluate: error: --device cuda:0: CUDA is not available")

@@ -7,6 +7,8 @@
 - :func:`plot_frame_strips`: predicted frames at i+1 / i+3 / i+5 beside the ground truth,
   with the true object mask overlaid in yellow on the predictions (see :func:`object_mask`).
 - :func:`write_prediction_gif`: ground truth and every model's rollout side by side.
+- :func:`make_figures`: all of the above for one ``python -m worldmodel.evaluate`` run.
+- :func:`plot_training_curves`: training loss and validation MAE per epoch (training).
 
 Object mask (label free, from ground-truth frames only): a pixel belongs to the mask at step
 i+k when the *true* frame i+k differs from the last context frame i by more than 0.1 (in
@@ -381,3 +383,60 @@ def plot_training_curves(history: Mapping[str, Any], path: str | Path) -> Path |
     ax[1].legend()
     fig.tight_layout()
     return _save(fig, Path(path))
+
+
+# --- the evaluation figures (python -m worldmodel.evaluate) ---------------------------------
+
+
+def make_figures(
+    cfg: Any,
+    loaded: list[Any],
+    datasets: list[Any],
+    passes: list[Any],
+    rows: list[dict[str, Any]],
+    indices: np.ndarray,
+    context: int,
+    device: torch.device,
+    out: Path,
+) -> list[Path]:
+    """Metric curves of ``rows``; per ablation taxel traces, frame strips and the GIF of the
+    example windows (most ground-truth contact, one per trial). Returns the written paths.
+    ``cfg``, ``loaded``, ``passes``: ``worldmodel.evaluation.config`` records."""
+    from worldmodel.evaluation.windows import example_predictions, example_truth, pick_examples
+
+    written: list[Path] = []
+    train_h = int(getattr(loaded[0].model, "horizon", 0)) or None
+    if cfg.plots:
+        written.append(plot_metric_curves(rows, out / "metrics_vs_horizon.png", train_h))
+    if cfg.n_examples == 0:
+        return written
+    first = passes[0]
+    pos = pick_examples(first.activity, first.episode, cfg.n_examples)
+    windows = [int(indices[p]) for p in pos]
+    truth = example_truth(datasets[0], windows)
+    for ablation in cfg.conditions:
+        preds: dict[str, Any] = {}
+        for ld, ds in zip(loaded, datasets, strict=True):
+            if ld.label not in preds:  # with --group-runs: the first run of each model
+                preds[ld.label] = example_predictions(
+                    cfg, ld, ds, windows, context, ablation, device
+                )
+        suffix = "" if ablation == "none" else f"_{ablation}"
+        if cfg.plots:
+            if any(p["tactile"] is not None for p in preds.values()):
+                written.append(
+                    plot_taxel_traces(
+                        truth, preds, context, out / f"taxel_traces{suffix}.png", train_h
+                    )
+                )
+            if any(p["image"] is not None for p in preds.values()):
+                written.append(
+                    plot_frame_strips(
+                        truth, preds, context, cfg.strip_steps, out / f"frame_strips{suffix}.png"
+                    )
+                )
+        if cfg.gif and any(p["image"] is not None for p in preds.values()):
+            written.append(
+                write_prediction_gif(truth, preds, context, out / f"predictions{suffix}.gif")
+            )
+    return written

@@ -53,6 +53,7 @@ from worldmodel.cli import (
     option,
     run_cli,
 )
+from worldmodel.devices import DEVICE_PATTERN, resolve_device
 from worldmodel.io import sha256_file, write_csv, write_json
 from worldmodel.models import (
     MODEL_NAMES,
@@ -145,7 +146,7 @@ class RunConfig:
             raise ValueError(f"model={self.model!r}; allowed: {MODEL_NAMES}")
         if self.preset not in PRESETS:
             raise ValueError(f"preset={self.preset!r}; allowed: {PRESETS}")
-        if self.device not in ("auto", "cpu") and not re.fullmatch(r"cuda(:\d+)?", self.device):
+        if not re.fullmatch(DEVICE_PATTERN, self.device):
             raise ValueError(f"device={self.device!r}; allowed: auto, cpu, cuda, cuda:N")
         for name in ("save_every", "max_steps", "workers", "stride"):
             if getattr(self, name) < 0:
@@ -275,25 +276,6 @@ def _write_history(out: Path, history: dict[str, Any]) -> None:
 
 
 # --- setup: device, run folder, fingerprint ------------------------------------------------
-
-
-def resolve_device(spec: str, local_rank: int = 0) -> torch.device:
-    """``auto`` -> this process's GPU if CUDA is available, else the CPU; a named CUDA device
-    is checked here so a CPU-only torch fails with one line, not deep inside ``.to()``."""
-    if spec == "auto":
-        return torch.device(f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu")
-    device = torch.device(spec)
-    if device.type == "cuda":
-        if not torch.cuda.is_available():
-            why = "built without CUDA" if torch.version.cuda is None else "finds no GPU"
-            raise UsageError(
-                f"--device {spec}: CUDA is not available (torch {torch.__version__} {why}); "
-                "use --device cpu or auto"
-            )
-        n = torch.cuda.device_count()
-        if device.index is not None and device.index >= n:
-            raise UsageError(f"--device {spec}: this machine has {n} CUDA device(s), 0..{n - 1}")
-    return device
 
 
 def check_out(cfg: RunConfig) -> bool:

@@ -152,9 +152,9 @@ class PushDataset(Dataset):
         longest = max(t.length for t in self.trials)
         if longest < self.window:
             raise ValueError(
-                f"no {self.split} windows: context+horizon = {self.context}+{self.horizon} = "
-                f"{self.window} frames, but the longest of the {len(self.trials)} {self.split} "
-                f"trial(s) in {where} has {longest} frames"
+                f"split {self.split!r} has no window: context+horizon = {self.context}+"
+                f"{self.horizon} = {self.window} frames, but the longest of its "
+                f"{len(self.trials)} trial(s) ({where}) has {longest} frames"
             )
 
     def _check_ground_truth(self) -> None:
