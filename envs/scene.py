@@ -147,9 +147,10 @@ def box_object_xml() -> str:
 </body>"""
 
 
-def household_object_xml(oid: str, spec: cat.ObjectSpec, target: bool) -> str:
+def household_geoms(oid: str, spec: cat.ObjectSpec) -> list[str]:
+    """MJCF attributes of the collision geoms of a household object, one string per geom:
+    the shape's own (type, size, pos, mass) + the common ones (rgba, collision bits, friction)."""
     s = spec.size
-    half_h = spec.height / 2
     rgba = f"{_fmt(spec.rgb)} 1"
     common = (
         f'rgba="{rgba}" contype="2" conaffinity="3" group="2" '
@@ -177,19 +178,29 @@ def household_object_xml(oid: str, spec: cat.ObjectSpec, target: bool) -> str:
         )
     else:
         raise ValueError(f"unknown shape {spec.shape!r} of {oid!r}")
+    return [f"{g} {common}" for g in geoms]
+
+
+def household_object_xml(oid: str, spec: cat.ObjectSpec, target: bool) -> str:
+    """One body ``obj_<oid>`` (free joint, geoms, markers on top when ``target``)."""
+    half_h = spec.height / 2
     body = [f'<body name="obj_{oid}" pos="0 0 {half_h:.6g}">']
     body.append(f'<freejoint name="obj_{oid}_joint"/>')
-    for i, g in enumerate(geoms):
-        body.append(f'<geom name="obj_{oid}_geom{i}" {g} {common}/>')
+    for i, g in enumerate(household_geoms(oid, spec)):
+        body.append(f'<geom name="obj_{oid}_geom{i}" {g}/>')
     if target:
         body.append(marker_xml(f"obj_{oid}", half_h, True))
     body.append("</body>")
     return "\n".join(body)
 
 
-def build_xml(objects_xml: str, render_size: int = 480, name: str = "scene") -> str:
+def build_xml(
+    objects_xml: str, render_size: int = 480, name: str = "scene", statistic: str = ""
+) -> str:
     """The scene's MJCF: table, robot, camera and sensor, then ``objects_xml`` (the scenario's
-    object bodies, last, so the robot's ids never depend on the objects)."""
+    object bodies, last, so the robot's ids never depend on the objects). ``statistic``:
+    attributes of ``<statistic>`` (fixed visual scales for a model whose objects change at run
+    time)."""
     table_friction = cat.TABLE_FRICTION
     right, up = camera_axes()
     tx, ty = TABLE_HALF
@@ -207,6 +218,7 @@ def build_xml(objects_xml: str, render_size: int = 480, name: str = "scene") -> 
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{PHYSICS_DT}" integrator="implicitfast" gravity="0 0 -9.81"/>
   <size memory="20M"/>
+  <statistic {statistic}/>
   <extension>
     <plugin plugin="mujoco.sensor.touch_grid"/>
   </extension>

@@ -367,15 +367,17 @@ def test_forked_worker_gets_an_error_instead_of_a_hang(vi_env):
         envs.make_vector_env(0)
 
 
-def test_renderer_reused_across_household_models(hh_env):
-    """Each cluster compiles its own model; the kept renderer draws it like a fresh one."""
+def test_household_model_and_data_persist_across_resets(hh_env):
+    """One pooled model for every cluster: the same model/data objects, and a fresh env draws
+    the same cluster identically."""
     hh_env.reset(seed=11)
+    model, data = hh_env.model, hh_env.data
     obs, info = hh_env.reset(seed=12)
+    assert hh_env.model is model and hh_env.data is data
     fresh = TactilePushEnv("household")
     obs2, info2 = fresh.reset(seed=12)
     assert info["objects"] == info2["objects"]
-    assert fresh.model.nbody == hh_env.model.nbody  # only the cluster's objects are simulated
-    assert fresh.model.nbody == 12 + len(info["objects"])  # world, 11 robot bodies, objects
+    assert fresh.model.nbody == 12 + 6  # world, 11 robot bodies, 6 object slots
     np.testing.assert_array_equal(obs["image"], obs2["image"])
     fresh.close()
 

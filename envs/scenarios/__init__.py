@@ -33,8 +33,9 @@ def register_scenario(name: str, cls: type[Scenario]) -> type[Scenario]:
         raise ValueError(
             f"scenario {name!r} is already registered as {old.__module__}.{old.__qualname__}"
         )
-    if cls.name and cls.name != name:
-        raise ValueError(f"scenario {name!r}: {cls.__qualname__}.name is {cls.name!r}")
+    own = cls.__dict__.get("name")  # a subclass of a registered scenario inherits its name
+    if own and own != name:
+        raise ValueError(f"scenario {name!r}: {cls.__qualname__}.name is {own!r}")
     cls.name = name  # messages and state checks print it
     _REGISTRY[name] = cls
     return cls

@@ -1,17 +1,112 @@
-"""Scenario ``household``: a cluster of 3-6 catalog objects, the first one the target."""
+"""Scenario ``household``: a cluster of 3-6 catalog objects, the first one the target.
+
+One model for every cluster: it is compiled once with ``MAX_OBJECTS`` object *slots* (a free
+body with two geoms each: the shape and a mug's handle; slot 0 carries the markers). At reset
+each used slot takes the sampled object's geom types, sizes, offsets, colours and friction and
+its body mass, inertia and frames, copied from a small template model of that object compiled
+once per process (so the numbers are exactly what the MJCF compiler makes of the object). The
+unused slots are parked: out of collision (contype = conaffinity = 0), hidden (geom group 3)
+and weightless (gravcomp 1) at a fixed spot away from the table. ``mj_setConst`` then
+recomputes the constants that depend on the masses (inverse weights used by the solver).
+``slot_xml`` writes the same configuration into MJCF, which the tests compile to check every
+model field against the runtime configuration.
+"""
 
 from __future__ import annotations
 
+import mujoco
 import numpy as np
 
 from envs import catalog as cat
 from envs import scene
-from envs.scenarios.base import Footprint, Scenario
+from envs.scenarios.base import Footprint, ObjectHandle, Scenario
 
 MAX_OBJECTS = cat.CLUSTER_SIZE[1]
 CLUSTER_REGION = ((-0.16, 0.24), (-0.28, 0.28))  # sampled positions of the other objects
 CLUSTER_RADIUS = 0.32  # m, the others lie this close to the target at most
 FINGER_CLEARANCE = 0.02  # m, footprint radius of the fingertip for sampling free spots
+SLOT_GEOMS = 2  # geoms per slot: the shape, and the mug's handle (a hidden stub otherwise)
+PARK = (1.5, 1.5, 0.3)  # m, parked slot i sits at PARK + (0.3 i, 0, 0), far off the table
+# Stand-ins for a parked slot and for an unused second geom: massless where possible, never in
+# collision (contype = conaffinity = 0) and hidden (group 3 is not rendered).
+_HIDDEN = 'contype="0" conaffinity="0" group="3" rgba="0.5 0.5 0.5 1"'
+# (off-centre, so the compiled slot is never a "simple" body: the mass matrix's sparsity
+# pattern is fixed at compile time and must suit every object)
+_PARKED_GEOM = f'type="sphere" size="0.02" pos="0.005 0 0" mass="0.1" {_HIDDEN}'
+_STUB_GEOM = f'type="sphere" size="0.001" mass="0" {_HIDDEN}'
+
+# Model fields copied from an object's template into a slot, per body and per geom.
+_BODY_FIELDS = (
+    "body_mass",
+    "body_inertia",
+    "body_ipos",
+    "body_iquat",
+    "body_sameframe",
+    "body_gravcomp",
+    "body_contype",
+    "body_conaffinity",
+    "body_margin",
+    "body_subtreemass",
+)
+_GEOM_FIELDS = (
+    "geom_type",
+    "geom_size",
+    "geom_pos",
+    "geom_quat",
+    "geom_sameframe",
+    "geom_rbound",
+    "geom_aabb",
+    "geom_rgba",
+    "geom_friction",
+    "geom_contype",
+    "geom_conaffinity",
+    "geom_group",
+)
+
+
+def slot_xml(i: int, oid: str | None) -> str:
+    """MJCF of slot ``i`` holding catalog object ``oid`` (None: parked). Slot 0 carries the
+    markers (on top of its object; parked: at the stand-in's top)."""
+    if oid is None:
+        geoms, half_h, grav = [_PARKED_GEOM], 0.02, 1
+    else:
+        spec = cat.HOUSEHOLD_CATALOG[oid]
+        geoms, half_h, grav = scene.household_geoms(oid, spec), spec.height / 2, 0
+    geoms = geoms + [_STUB_GEOM] * (SLOT_GEOMS - len(geoms))
+    body = [
+        f'<body name="obj_slot{i}" pos="{PARK[0] + 0.3 * i:.6g} {PARK[1]} {PARK[2]}" '
+        f'gravcomp="{grav}">'
+    ]
+    body.append(f'<freejoint name="obj_slot{i}_joint"/>')
+    for j, g in enumerate(geoms):
+        body.append(f'<geom name="obj_slot{i}_geom{j}" {g}/>')
+    if i == 0:
+        body.append(scene.marker_xml("obj_slot0", half_h, True))
+    body.append("</body>")
+    return "\n".join(body)
+
+
+# The compiler derives these (visual scales, camera clip planes) from the masses and sizes;
+# the pooled model fixes them (typical values of a cluster) so that they do not depend on
+# which objects the slots hold. (meaninertia does not affect the simulation in MuJoCo >= 4.)
+STATISTIC = 'meanmass="1.15" meansize="0.1" extent="3.9" center="0.1 0 0.1"'
+
+_TEMPLATES: dict[str | None, dict[str, np.ndarray]] = {}
+
+
+def _template(oid: str | None) -> dict[str, np.ndarray]:
+    """Body and geom fields of ``oid`` in a slot, from a one-body model compiled once."""
+    t = _TEMPLATES.get(oid)
+    if t is None:
+        xml = (
+            '<mujoco><compiler angle="radian" autolimits="true"/><worldbody>'
+            f"{slot_xml(1, oid)}</worldbody></mujoco>"
+        )
+        m = mujoco.MjModel.from_xml_string(xml)
+        t = {f: np.array(getattr(m, f)[1]) for f in _BODY_FIELDS}
+        t.update({f: np.array(getattr(m, f)[:SLOT_GEOMS]) for f in _GEOM_FIELDS})
+        _TEMPLATES[oid] = t
+    return t
 
 
 class Household(Scenario):
@@ -36,11 +131,49 @@ class Household(Scenario):
         return [self.target_pool[0]]
 
     def objects_xml(self, active: list[str]) -> str:
-        # Only the cluster's objects: an unused free body still costs physics time.
+        """The slots holding ``active`` (target in slot 0), the others parked."""
         return "\n".join(
-            scene.household_object_xml(oid, cat.HOUSEHOLD_CATALOG[oid], i == 0)
-            for i, oid in enumerate(active)
+            slot_xml(i, active[i] if i < len(active) else None) for i in range(MAX_OBJECTS)
         )
+
+    def model_for(self, active: list[str]) -> mujoco.MjModel:
+        """The one pooled model (compiled on first use), its slots set to ``active``."""
+        if self._model is None:
+            xml = scene.build_xml(
+                self.objects_xml([]), self.render_size, self.name, statistic=STATISTIC
+            )
+            self._model = mujoco.MjModel.from_xml_string(xml)
+            self._const_data = mujoco.MjData(self._model)
+            m = self._model
+            self._slot_body = [m.body(f"obj_slot{i}").id for i in range(MAX_OBJECTS)]
+            self._slot_geom = [int(m.body_geomadr[b]) for b in self._slot_body]
+            self._markers = [m.geom(f"obj_slot0_marker_{k}").id for k in ("a", "b")]
+            self._built = ()
+        if tuple(active) != self._built:
+            self._fill_slots(list(active))
+            self._built = tuple(active)
+        return self._model
+
+    def _fill_slots(self, active: list[str]) -> None:
+        m = self._model
+        for i in range(MAX_OBJECTS):
+            t = _template(active[i] if i < len(active) else None)
+            b, g = self._slot_body[i], self._slot_geom[i]
+            for f in _BODY_FIELDS:
+                getattr(m, f)[b] = t[f]
+            for f in _GEOM_FIELDS:
+                getattr(m, f)[g : g + SLOT_GEOMS] = t[f]
+        # the markers sit on the target's top (as scene.marker_xml places them)
+        top = cat.HOUSEHOLD_CATALOG[active[0]].height / 2 if active else 0.02
+        m.geom_pos[self._markers, 2] = float(f"{top + cat.MARKER_THICKNESS / 2:.6g}")
+        mujoco.mj_setConst(m, self._const_data)
+
+    def handles(self, model: mujoco.MjModel, active: list[str]) -> dict[str, ObjectHandle]:
+        out = {}
+        for i, oid in enumerate(active):
+            jnt = model.joint(f"obj_slot{i}_joint")
+            out[oid] = ObjectHandle(self._slot_body[i], int(jnt.qposadr[0]), int(jnt.dofadr[0]))
+        return out
 
     # ------------------------------------------------------------------ options
     def parse_options(self, options: dict) -> dict:
