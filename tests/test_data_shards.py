@@ -82,11 +82,14 @@ def test_resume_repairs_partial_state(tmp_path):
     (out / "manifest.json").write_text(json.dumps(manifest))
     (out / "train-00002.h5").unlink()
     (out / "train-00003.h5.tmp999").write_bytes(b"half written")
+    # worldmodel.io temporaries of the manifest and of a shard, killed mid-write
+    (out / ".manifest.json.k1x2.tmp").write_text("{")
+    (out / ".train-00004.h5.q9z8.tmp").write_bytes(b"half written")
     with pytest.warns(UserWarning, match="train-00002.h5: missing or changed"):
         s = run_sharded(job(out), synthetic, progress=False)
     assert (s.collected, s.kept) == (2, 5)
     assert digests(out) == digests(ref)
-    assert not list(out.glob("*.tmp*"))
+    assert not list(out.glob("*.tmp*")) and [p.name for p in out.glob(".*")] == [".lock"]
     # a shard changed on disk is collected again, with a warning
     (out / "train-00000.h5").write_bytes(b"garbage")
     with pytest.warns(UserWarning, match="missing or changed"):

@@ -35,7 +35,7 @@ from tqdm import tqdm
 
 from worldmodel.data.schema import SCHEMA_VERSION, DataFormatError
 from worldmodel.data.storage import MANIFEST_NAME, EpisodeReader, EpisodeWriter
-from worldmodel.io import sha256_file, write_text
+from worldmodel.io import atomic_path, sha256_file
 
 # make_episode(i) -> (arrays, episode attributes); must be picklable for workers > 1.
 EpisodeFn = Callable[[int], tuple[Mapping[str, Any], Mapping[str, Any]]]
@@ -102,7 +102,9 @@ class ShardSummary:
 
 
 def _write_json_atomic(path: Path, obj: Any) -> None:
-    write_text(path, json.dumps(obj, indent=1, sort_keys=True) + "\n")
+    # suffix ".tmp": a leftover of a kill mid-write matches the restart's "*.tmp*" cleanup
+    with atomic_path(path, suffix=".tmp") as tmp:
+        tmp.write_text(json.dumps(obj, indent=1, sort_keys=True) + "\n")
 
 
 # --- worker side ---------------------------------------------------------------------
