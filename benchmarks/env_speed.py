@@ -1,20 +1,18 @@
-"""Speed of TactilePush-v0: control steps/s in one process (image + taxels), the speed-up of an
-AsyncVectorEnv with 2 workers, and the cost of ``oracle_rollout`` (K=64 candidates x H=5 steps).
+"""Speed of TactilePush-v0 per scenario: control steps/s in one process (image + taxels), the
+median time of a ``reset``, the speed-up of an AsyncVectorEnv with 2 workers, and the cost of
+``oracle_rollout`` (K=64 candidates x H=5 steps).
 
-    python benchmarks/env_speed.py [--steps 300] [--scenario visually_identical] [--json out.json]
+    python -m benchmarks.env_speed [--steps 300] [--scenario visually_identical household]
+        [--json out.json] [--skip-vector] [--skip-oracle]
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
-
-if __package__ in (None, ""):  # run as a script: make the repository importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -23,6 +21,45 @@ import numpy as np
 
 import envs
 from envs.tactile_push import TactilePushEnv
+from worldmodel.cli import option, parse_config
+from worldmodel.io import check_writable, write_json
+
+BUILTIN = ("visually_identical", "household")
+
+
+@dataclass
+class SpeedConfig:
+    steps: int = option(300, help="control steps per measurement (>= 10)")
+    scenario: list[str] = option(
+        default_factory=lambda: list(BUILTIN), help="scenarios to measure", choices=BUILTIN
+    )
+    seed: int = option(0, help="seed of the resets and random actions")
+    resets: int = option(20, help="resets timed per scenario (>= 3)")
+    json: Path | None = option(None, help="also write the figures here (JSON)")
+    skip_vector: bool = option(False, help="skip the AsyncVectorEnv figure")
+    skip_oracle: bool = option(False, help="skip the oracle_rollout figure")
+
+    def __post_init__(self) -> None:
+        if self.steps < 10:
+            raise ValueError(f"--steps must be >= 10, got {self.steps}")
+        if self.resets < 3:
+            raise ValueError(f"--resets must be >= 3, got {self.resets}")
+        if self.json is not None:
+            check_writable(self.json, "--json")
+
+
+def reset_time(scenario: str, resets: int, seed: int) -> dict:
+    """Median wall time of ``reset(seed=...)`` with sampled scenes (the first two are warm-up:
+    renderer creation, model templates)."""
+    env = TactilePushEnv(scenario)
+    times = []
+    for i in range(resets + 2):
+        t0 = time.perf_counter()
+        env.reset(seed=seed + i)
+        times.append(time.perf_counter() - t0)
+    env.close()
+    t = np.array(times[2:])
+    return {"reset_ms_median": float(1e3 * np.median(t)), "reset_ms_max": float(1e3 * t.max())}
 
 
 def single_process(scenario: str, steps: int, seed: int) -> dict:
@@ -90,37 +127,21 @@ def oracle(scenario: str, seed: int, k: int = 64, h: int = 5, repeats: int = 3) 
     }
 
 
-def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument("--steps", type=int, default=300, help="control steps per measurement")
-    p.add_argument(
-        "--scenario", default="visually_identical", choices=["visually_identical", "household"]
-    )
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", type=Path, default=None, help="also write the figures here")
-    p.add_argument("--skip-vector", action="store_true", help="skip the AsyncVectorEnv figure")
-    p.add_argument("--skip-oracle", action="store_true", help="skip the oracle_rollout figure")
-    args = p.parse_args(argv)
-    if args.steps < 10:
-        p.error(f"--steps must be >= 10, got {args.steps}")
-
-    result: dict = {
-        "scenario": args.scenario,
-        "steps": args.steps,
-        "seed": args.seed,
-        "cpu_count": os.cpu_count(),
-        "load_avg_1min": os.getloadavg()[0],
-    }
-    result["single"] = single_process(args.scenario, args.steps, args.seed)
-    if not args.skip_vector:
-        result["vector"] = vector(args.scenario, args.steps, args.seed)
+def measure(scenario: str, cfg: SpeedConfig) -> dict:
+    result: dict = {"single": single_process(scenario, cfg.steps, cfg.seed)}
+    result["reset"] = reset_time(scenario, cfg.resets, cfg.seed)
+    if not cfg.skip_vector:
+        result["vector"] = vector(scenario, cfg.steps, cfg.seed)
         result["vector"]["speedup"] = (
             result["vector"]["env_steps_per_s"] / result["single"]["steps_per_s"]
         )
-    if not args.skip_oracle:
-        result["oracle_rollout"] = oracle(args.scenario, args.seed)
+    if not cfg.skip_oracle:
+        result["oracle_rollout"] = oracle(scenario, cfg.seed)
+    return result
 
-    s = result["single"]
+
+def _rows(r: dict) -> list[tuple[str, str, str]]:
+    s, z = r["single"], r["reset"]
     rows = [
         (
             "one process, image + taxels",
@@ -128,9 +149,10 @@ def main(argv: list[str] | None = None) -> dict:
             f"median {s['ms_per_step_median']:.2f} ms/step wall, "
             f"{s['cpu_ms_per_step']:.2f} ms CPU/step (target >= 200 steps/s)",
         ),
+        ("reset", f"{z['reset_ms_median']:.1f} ms", f"median (max {z['reset_ms_max']:.1f} ms)"),
     ]
-    if "vector" in result:
-        v = result["vector"]
+    if "vector" in r:
+        v = r["vector"]
         rows.append(
             (
                 f"AsyncVectorEnv x{v['num_envs']}",
@@ -138,8 +160,8 @@ def main(argv: list[str] | None = None) -> dict:
                 f"speed-up {v['speedup']:.2f}x (target >= 1.6x)",
             )
         )
-    if "oracle_rollout" in result:
-        o = result["oracle_rollout"]
+    if "oracle_rollout" in r:
+        o = r["oracle_rollout"]
         rows.append(
             (
                 f"oracle_rollout K={o['K']} H={o['H']}",
@@ -147,18 +169,33 @@ def main(argv: list[str] | None = None) -> dict:
                 f"median {o['ms_median']:.0f} ms",
             )
         )
-    width = max(len(r[0]) for r in rows)
-    print(
-        f"TactilePush-v0 speed ({args.scenario}, {args.steps} steps, seed {args.seed}, "
-        f"{result['cpu_count']} CPUs, load {result['load_avg_1min']:.2f})"
-    )
-    for name, value, note in rows:
-        print(f"  {name:<{width}}  {value:>14}  {note}")
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        tmp = args.json.with_name(args.json.name + ".tmp")
-        tmp.write_text(json.dumps(result, indent=2))
-        os.replace(tmp, args.json)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> dict:
+    cfg = parse_config(SpeedConfig, argv, prog="env_speed", description=__doc__)
+    result: dict = {
+        "steps": cfg.steps,
+        "seed": cfg.seed,
+        "cpu_count": os.cpu_count(),
+        "load_avg_1min": os.getloadavg()[0],
+        "scenarios": {},
+    }
+    for scenario in cfg.scenario:
+        r = measure(scenario, cfg)
+        result["scenarios"][scenario] = r
+        rows = _rows(r)
+        width = max(len(x[0]) for x in rows)
+        print(
+            f"TactilePush-v0 speed ({scenario}, {cfg.steps} steps, seed {cfg.seed}, "
+            f"{result['cpu_count']} CPUs, load {result['load_avg_1min']:.2f})"
+        )
+        for name, value, note in rows:
+            print(f"  {name:<{width}}  {value:>14}  {note}")
+        sys.stdout.flush()
+    result["load_avg_1min_end"] = os.getloadavg()[0]
+    if cfg.json is not None:
+        write_json(cfg.json, result, indent=2)
     return result
 
 

@@ -21,7 +21,6 @@ Commands::
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
@@ -35,7 +34,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
+from worldmodel.cli import ArgumentParser, option, parse_config, run_cli
 from worldmodel.data.shards import ShardJob, ShardSummary, run_sharded
+from worldmodel.io import check_writable, check_writable_dir, write_json
 
 ENV_ID = "TactilePush-v0"
 SCENARIO_SPLITS: dict[str, tuple[str, ...]] = {
@@ -431,209 +432,170 @@ def collect_split(
 
 # --- command line --------------------------------------------------------------------
 
+_D = PushProtocol()
 
-def _positive_int(text: str) -> int:
+
+@dataclass
+class CollectConfig:
+    """Options of ``python -m envs.collect`` (one declaration each: flag, default, help)."""
+
+    scenario: str = option(
+        "visually_identical", help="scenario to collect", choices=tuple(SCENARIO_SPLITS)
+    )
+    split: str = option(
+        "all", help="train | test_seen | test_unseen | edge_case (visually_identical) | all"
+    )
+    preset: str = option(
+        "small", help="episode counts per split (paper = the paper's sizes)", choices=tuple(PRESETS)
+    )
+    episodes: int | None = option(
+        None, help="episodes of the split (overrides the preset; one split only)"
+    )
+    repeats: int | None = option(
+        None, help="edge_case: pushes, each repeated with the patch at every corner"
+    )
+    workers: int = option(1, help="worker processes")
+    seed: int = option(0, help="collection seed (every episode's draw derives from it)")
+    out: Path = option(Path("data"), help="root folder; a split goes to OUT/<scenario>/<split>/")
+    shard_size: int = option(25, help="episodes per HDF5 file (the unit of resumption)")
+    frames: int = option(_D.frames, help="frames per trial (10 per second)")
+    dir_angle: float = option(_D.dir_angle, help="max push direction angle from +x (deg)")
+    incidence: float = option(
+        _D.incidence, help="max angle between the pushed side's normal and +x (deg)"
+    )
+    offset_frac: float = option(
+        _D.offset_frac, help="contact point within this fraction of the side's half length"
+    )
+    gap: tuple[float, ...] = option(
+        _D.gap, nargs=2, metavar="M", help="fingertip start distance from the side: LOW HIGH (m)"
+    )
+    speed: tuple[float, ...] = option(
+        _D.speed, nargs=2, metavar="FRAC", help="push speed as a fraction of max_speed: LOW HIGH"
+    )
+    progress: bool = option(True, help="progress bar")
+    summary_json: Path | None = option(None, help="also write the summary table here (JSON)")
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "repeats", "workers", "shard_size", "frames"):
+            v = getattr(self, name)
+            if v is not None and v < 1:
+                flag = "--" + name.replace("_", "-")
+                raise ValueError(f"{flag}: must be a positive integer, got {v}")
+        allowed = SCENARIO_SPLITS[self.scenario]
+        if self.split != "all" and self.split not in allowed:
+            raise ValueError(
+                f"--split {self.split!r} is not a split of scenario {self.scenario!r}; "
+                f"allowed: {', '.join((*allowed, 'all'))}"
+            )
+        if self.episodes is not None and len(self.splits) > 1:
+            raise ValueError(
+                "--episodes needs a single --split (the preset sizes every split of 'all')"
+            )
+        if self.repeats is not None and "edge_case" not in self.splits:
+            raise ValueError("--repeats applies to --split edge_case only")
+        self.protocol  # noqa: B018 - validates the push bounds now, before any work
+        check_writable_dir(self.out, "--out")
+        if self.summary_json is not None:
+            check_writable(self.summary_json, "--summary-json")
+
+    @property
+    def splits(self) -> tuple[str, ...]:
+        allowed = SCENARIO_SPLITS[self.scenario]
+        return allowed if self.split == "all" else (self.split,)
+
+    @property
+    def protocol(self) -> PushProtocol:
+        return PushProtocol(
+            frames=self.frames,
+            dir_angle=self.dir_angle,
+            incidence=self.incidence,
+            offset_frac=self.offset_frac,
+            gap=(float(self.gap[0]), float(self.gap[1])),
+            speed=(float(self.speed[0]), float(self.speed[1])),
+        )
+
+    def episodes_of(self, split: str) -> int:
+        if self.episodes is not None:
+            return self.episodes
+        n = PRESETS[self.preset][self.scenario][split]
+        if split == "edge_case":
+            n = (self.repeats or n) * len(corner_patches())
+        return n
+
+
+PROG = "python -m envs.collect"
+
+
+def collect(cfg: CollectConfig) -> int:
+    """Collect every split of ``cfg`` (resuming finished shards), print the summary table."""
+    summaries = []
     try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
-    return value
-
-
-def _range(text: str) -> tuple[float, float]:
-    try:
-        lo, hi = (float(v) for v in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LOW,HIGH, got {text!r}") from None
-    return lo, hi
-
-
-def collect_parser() -> argparse.ArgumentParser:
-    d = PushProtocol()
-    p = argparse.ArgumentParser(
-        prog="python -m envs.collect",
-        description="Collect TactilePush-v0 pushing datasets (subcommands: inspect DIR, "
-        "import-real SRC OUT).",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    p.add_argument("--scenario", default="visually_identical", choices=tuple(SCENARIO_SPLITS))
-    p.add_argument(
-        "--split",
-        default="all",
-        help="train | test_seen | test_unseen | edge_case (visually_identical) | all",
-    )
-    p.add_argument(
-        "--preset",
-        default="small",
-        choices=tuple(PRESETS),
-        help="episode counts per split (paper = the paper's sizes)",
-    )
-    p.add_argument(
-        "--episodes",
-        type=_positive_int,
-        default=None,
-        help="episodes of the split (overrides the preset; one split only)",
-    )
-    p.add_argument(
-        "--repeats",
-        type=_positive_int,
-        default=None,
-        help="edge_case: pushes, each repeated with the patch at every corner",
-    )
-    p.add_argument("--workers", type=_positive_int, default=1, help="processes")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=Path("data"),
-        help="root folder; a split goes to OUT/<scenario>/<split>/",
-    )
-    p.add_argument(
-        "--shard-size",
-        type=_positive_int,
-        default=25,
-        help="episodes per HDF5 file (the unit of resumption)",
-    )
-    p.add_argument("--frames", type=_positive_int, default=d.frames, help="frames per trial")
-    p.add_argument(
-        "--dir-angle",
-        type=float,
-        default=d.dir_angle,
-        help="max push direction angle from +x (deg)",
-    )
-    p.add_argument(
-        "--incidence",
-        type=float,
-        default=d.incidence,
-        help="max angle between the pushed side's normal and +x (deg)",
-    )
-    p.add_argument(
-        "--offset-frac",
-        type=float,
-        default=d.offset_frac,
-        help="contact point within this fraction of the side's half length",
-    )
-    p.add_argument(
-        "--gap",
-        type=_range,
-        default=d.gap,
-        help="fingertip start distance from the side LOW,HIGH (m)",
-    )
-    p.add_argument(
-        "--speed",
-        type=_range,
-        default=d.speed,
-        help="push speed as a fraction of max_speed LOW,HIGH",
-    )
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--summary-json", type=Path, default=None, help="also write the summary")
-    return p
+        for split in cfg.splits:
+            summary = collect_split(
+                cfg.scenario,
+                split,
+                cfg.episodes_of(split),
+                cfg.out,
+                seed=cfg.seed,
+                workers=cfg.workers,
+                protocol=cfg.protocol,
+                shard_size=cfg.shard_size,
+                progress=cfg.progress,
+            )
+            summaries.append((split, summary))
+    except RuntimeError as e:  # folder locked by another run, no valid push in max attempts
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 1
+    print(format_summary(summaries))
+    if cfg.summary_json:
+        write_json(
+            cfg.summary_json,
+            [
+                {
+                    "split": s,
+                    "dir": str(m.out_dir),
+                    "episodes": m.episodes,
+                    "kept": m.kept,
+                    "collected": m.collected,
+                    "seconds": m.seconds,
+                    "episodes_per_s": m.episodes_per_s if m.collected else None,
+                    "bytes": m.bytes_on_disk,
+                }
+                for s, m in summaries
+            ],
+        )
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
+    """CLI entry: collection (bad values: one line, exit 2; Ctrl-C: one line, exit 130) or
+    the ``inspect`` / ``import-real`` subcommands."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "inspect":
         from worldmodel.data.inspection import add_inspect_arguments, run_inspect
 
-        p = argparse.ArgumentParser(
-            prog="python -m envs.collect inspect",
-            description="Check and summarise pushing datasets.",
+        p = ArgumentParser(
+            prog=f"{PROG} inspect", description="Check and summarise pushing datasets."
         )
         add_inspect_arguments(p)
         return run_inspect(p.parse_args(argv[1:]))
     if argv and argv[0] == "import-real":
         from worldmodel.data.importer import add_import_arguments, run_import
 
-        p = argparse.ArgumentParser(
-            prog="python -m envs.collect import-real",
-            description="Import real-robot trials (SPOTS layout).",
+        p = ArgumentParser(
+            prog=f"{PROG} import-real", description="Import real-robot trials (SPOTS layout)."
         )
         add_import_arguments(p)
         return run_import(p.parse_args(argv[1:]))
-    p = collect_parser()
-    args = p.parse_args(argv)
-    allowed = SCENARIO_SPLITS[args.scenario]
-    if args.split != "all" and args.split not in allowed:
-        p.error(
-            f"--split {args.split!r} is not a split of scenario {args.scenario!r}; "
-            f"allowed: {', '.join((*allowed, 'all'))}"
-        )
-    splits = allowed if args.split == "all" else (args.split,)
-    if args.episodes is not None and len(splits) > 1:
-        p.error("--episodes needs a single --split (the preset sizes every split of 'all')")
-    if args.repeats is not None and "edge_case" not in splits:
-        p.error("--repeats applies to --split edge_case only")
-    try:
-        protocol = PushProtocol(
-            frames=args.frames,
-            dir_angle=args.dir_angle,
-            incidence=args.incidence,
-            offset_frac=args.offset_frac,
-            gap=args.gap,
-            speed=args.speed,
-        )
-    except ValueError as e:
-        p.error(str(e))
-    n_corners = len(corner_patches())
-    summaries = []
-    try:
-        for split in splits:
-            n = PRESETS[args.preset][args.scenario][split]
-            if split == "edge_case":
-                n = (args.repeats or n) * n_corners
-            if args.episodes is not None:
-                n = args.episodes
-            summaries.append(
-                (
-                    split,
-                    collect_split(
-                        args.scenario,
-                        split,
-                        n,
-                        args.out,
-                        seed=args.seed,
-                        workers=args.workers,
-                        protocol=protocol,
-                        shard_size=args.shard_size,
-                        progress=not args.no_progress,
-                    ),
-                )
-            )
-    except KeyboardInterrupt:
-        print(
-            "\ninterrupted: finished shards are kept; rerun the same command to resume",
-            file=sys.stderr,
-        )
-        return 130
-    except ValueError as e:  # arguments / a folder holding another collection
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except RuntimeError as e:  # folder locked by another run, no valid push in max attempts
-        print(f"error: {e}", file=sys.stderr)
-        return 1
-    print(format_summary(summaries))
-    if args.summary_json:
-        args.summary_json.write_text(
-            json.dumps(
-                [
-                    {
-                        "split": s,
-                        "dir": str(m.out_dir),
-                        "episodes": m.episodes,
-                        "kept": m.kept,
-                        "collected": m.collected,
-                        "seconds": m.seconds,
-                        "episodes_per_s": m.episodes_per_s if m.collected else None,
-                        "bytes": m.bytes_on_disk,
-                    }
-                    for s, m in summaries
-                ],
-                indent=1,
-            )
-        )
-    return 0
+    cfg = parse_config(
+        CollectConfig,
+        argv,
+        prog=PROG,
+        description="Collect TactilePush-v0 pushing datasets (subcommands: inspect DIR, "
+        "import-real SRC OUT; each has its own --help).",
+    )
+    # ValueError: bad arguments found late, or a folder holding another collection
+    return run_cli(lambda: collect(cfg), PROG, user_errors=(ValueError,))
 
 
 def format_summary(rows: list[tuple[str, ShardSummary]]) -> str:

@@ -2,7 +2,7 @@
 
     python -m envs.demo                                   # the box with three friction patches
     python -m envs.demo --scenario household --seeds 0 1 2
-    python envs/demo.py --patches corner_bl corner_br --steps 40 --out results/env_demo
+    python -m envs.demo --patches corner_bl corner_br --steps 40 --out results/env_demo
 
 Writes ``OUT/<scenario>.gif`` (rendered frames, one panel per run, side by side),
 ``OUT/<scenario>_obs.png`` (the 64 x 64 observations at the start and the end of each run,
@@ -11,15 +11,10 @@ scaled x4) and ``OUT/<scenario>_summary.json``; prints the summary table.
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
-
-if __package__ in (None, ""):  # run as a script: make the repository importable
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import numpy as np
 from tqdm import tqdm
@@ -27,6 +22,38 @@ from tqdm import tqdm
 from envs.catalog import FRICTION_PATCHES
 from envs.tactile_push import TactilePushEnv
 from envs.video import write_video
+from worldmodel.cli import option, parse_config, run_cli
+from worldmodel.io import atomic_path, check_writable_dir, write_json
+
+
+@dataclass
+class DemoConfig:
+    scenario: str = option(
+        "visually_identical",
+        help="scenario to push in",
+        choices=("visually_identical", "household"),
+    )
+    patches: list[str] = option(
+        default_factory=lambda: ["corner_fl", "corner_fr", "none"],
+        help="visually_identical: friction patches to compare",
+        choices=FRICTION_PATCHES,
+    )
+    seeds: list[int] = option(
+        default_factory=lambda: [0, 1, 2], help="household: one sampled scene per seed"
+    )
+    steps: int = option(30, help="control steps per push (10 per second)")
+    render_size: int = option(240, help="side of the rendered frames (px, 16-2048)")
+    out: Path = option(Path("results/env_demo"), help="output folder")
+
+    def __post_init__(self) -> None:
+        if self.steps < 1:
+            raise ValueError(f"--steps must be >= 1, got {self.steps}")
+        if not 16 <= self.render_size <= 2048:
+            raise ValueError(f"--render-size must be in [16, 2048], got {self.render_size}")
+        if not self.patches or not self.seeds:
+            raise ValueError("--patches and --seeds need at least one value")
+        check_writable_dir(self.out, "--out")
+
 
 BOX_PUSH = {"object_pose": (0.0, 0.0, 0.0), "ee_start": (-0.075, 0.0), "goal": (0.12, 0.0, 0.0)}
 
@@ -59,33 +86,7 @@ def run(env: TactilePushEnv, options: dict | None, seed: int, steps: int) -> dic
 
 
 def main(argv: list[str] | None = None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    p.add_argument(
-        "--scenario", default="visually_identical", choices=["visually_identical", "household"]
-    )
-    p.add_argument(
-        "--patches",
-        nargs="+",
-        default=["corner_fl", "corner_fr", "none"],
-        help=f"visually_identical: friction patches to compare ({FRICTION_PATCHES})",
-    )
-    p.add_argument(
-        "--seeds",
-        nargs="+",
-        type=int,
-        default=[0, 1, 2],
-        help="household: one sampled scene per seed",
-    )
-    p.add_argument("--steps", type=int, default=30, help="control steps per push (10 per second)")
-    p.add_argument("--render-size", type=int, default=240)
-    p.add_argument("--out", type=Path, default=Path("results/env_demo"))
-    args = p.parse_args(argv)
-    if args.steps < 1:
-        p.error(f"--steps must be >= 1, got {args.steps}")
-    bad = [x for x in args.patches if x not in FRICTION_PATCHES]
-    if bad:
-        p.error(f"unknown patch(es) {bad}; allowed: {FRICTION_PATCHES}")
-
+    args = parse_config(DemoConfig, argv, prog="python -m envs.demo", description=__doc__)
     env = TactilePushEnv(args.scenario, render_mode="rgb_array", render_size=args.render_size)
     if args.scenario == "visually_identical":
         runs = {f"patch={x}": ({**BOX_PUSH, "friction_patch": x}, 0) for x in args.patches}
@@ -96,7 +97,6 @@ def main(argv: list[str] | None = None) -> dict:
         results[name] = run(env, options, seed, args.steps)
     env.close()
 
-    args.out.mkdir(parents=True, exist_ok=True)
     n = max(len(r["frames"]) for r in results.values())
     panels = [r["frames"] + [r["frames"][-1]] * (n - len(r["frames"])) for r in results.values()]
     video = [np.concatenate([p[t] for p in panels], axis=1) for t in range(n)]
@@ -106,17 +106,15 @@ def main(argv: list[str] | None = None) -> dict:
     import imageio.v2 as imageio
 
     png = args.out / f"{args.scenario}_obs.png"
-    tmp = png.with_name(".tmp_" + png.name)
-    imageio.imwrite(tmp, strip, format="PNG")
-    os.replace(tmp, png)
+    with atomic_path(png) as tmp:
+        imageio.imwrite(tmp, strip, format="PNG")
     summary = {
         name: {k: v for k, v in r.items() if k not in ("frames", "obs")}
         for name, r in results.items()
     }
     meta = {"scenario": args.scenario, "steps": args.steps, "runs": summary}
     js = args.out / f"{args.scenario}_summary.json"
-    js.with_name(".tmp_" + js.name).write_text(json.dumps(meta, indent=2))
-    os.replace(js.with_name(".tmp_" + js.name), js)
+    write_json(js, meta, indent=2)
 
     print(
         f"\n{'run':<18} {'final yaw':>10} {'final x, y (m)':>18} {'mean N':>8} "
@@ -133,4 +131,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_cli(lambda: main() and None, "python -m envs.demo", resumable=False))

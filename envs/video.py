@@ -9,6 +9,8 @@ from pathlib import Path
 import imageio.v2 as imageio
 import numpy as np
 
+from worldmodel.io import atomic_path
+
 SUFFIXES = (".gif", ".mp4")
 
 
@@ -16,8 +18,8 @@ def write_video(frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathLi
     """Save ``frames`` (T of (H, W, 3) uint8) to ``path``; the suffix picks the format.
 
     ``.gif`` is written with Pillow; ``.mp4`` needs the ``imageio-ffmpeg`` package. The file is
-    written to a temporary name first and moved into place, so a crash never leaves half a file.
-    Returns the path.
+    written to a temporary name beside it and moved into place (``worldmodel.io.atomic_path``),
+    so a crash never leaves half a file. Returns the path.
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -35,23 +37,18 @@ def write_video(frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathLi
                 f"frame {i} must be a (H, W, 3) uint8 array like frame 0 {shape}, "
                 f"got {f.shape} {f.dtype}"
             )
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{suffix}")
-    try:
+    if suffix == ".mp4":
+        try:
+            import imageio_ffmpeg  # noqa: F401
+        except ImportError as exc:
+            raise RuntimeError(
+                "writing .mp4 needs the imageio-ffmpeg package (pip install imageio-ffmpeg); "
+                "use a .gif path otherwise"
+            ) from exc
+    with atomic_path(path) as tmp:
         if suffix == ".gif":
             # Pillow's GIF writer takes the frame duration in milliseconds.
             imageio.mimsave(tmp, arr, format="GIF", duration=1000.0 / fps, loop=0)
         else:
-            try:
-                import imageio_ffmpeg  # noqa: F401
-            except ImportError as exc:
-                raise RuntimeError(
-                    "writing .mp4 needs the imageio-ffmpeg package (pip install imageio-ffmpeg); "
-                    "use a .gif path otherwise"
-                ) from exc
             imageio.mimsave(tmp, arr, format="FFMPEG", fps=fps, macro_block_size=1)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return path

@@ -228,14 +228,56 @@ def test_sigkill_midway_then_resume_equals_uninterrupted(tmp_path):
         (["--episodes", "0", "--split", "train"], "--episodes: must be a positive integer, got 0"),
         (["--workers", "-2"], "--workers: must be a positive integer, got -2"),
         (["--episodes", "5"], "--episodes needs a single --split"),
-        (["--speed", "0.5,2"], "speed is a fraction of max_speed in (0, 1]"),
+        (["--speed", "0.5", "2"], "speed is a fraction of max_speed in (0, 1]"),
+        (["--gap", "0.01"], "--gap: expected 2 arguments"),
+        (["--repeats", "2", "--split", "train"], "--repeats applies to --split edge_case only"),
+        (["--frames", "x"], "--frames: invalid int value: 'x'"),
     ],
 )
 def test_argument_errors_list_allowed_values(argv, message, capsys):
     with pytest.raises(SystemExit) as e:
         main(argv)
     assert e.value.code == 2
-    assert message in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert message in err and err.startswith("python -m envs.collect: error: ")
+    assert err.count("\n") == 1  # one line, no usage dump, no traceback
+
+
+def test_every_flag_has_help_and_default(capsys):
+    from envs.collect import CollectConfig
+
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    text = capsys.readouterr().out
+    import dataclasses
+
+    for f in dataclasses.fields(CollectConfig):
+        assert f.metadata["help"], f.name
+        assert "--" + f.name.replace("_", "-") in text
+    assert "(default: 0.01 0.03)" in text and "--no-progress" in text
+
+
+def test_out_that_is_a_file_is_refused_before_any_work(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(SystemExit) as e:
+        main(["--split", "train", "--episodes", "1", "--out", str(blocker)])
+    assert e.value.code == 2
+    assert f"--out {blocker}: exists and is not a directory" in capsys.readouterr().err
+
+
+def test_ctrl_c_prints_one_line_and_exits_130(tmp_path, capsys, monkeypatch):
+    import envs.collect as collect_mod
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(collect_mod, "collect_split", interrupted)
+    rc = main(["--split", "train", "--episodes", "1", "--out", str(tmp_path)])
+    assert rc == 130
+    err = capsys.readouterr().err.strip()
+    assert err == "python -m envs.collect: interrupted, rerun the same command to resume"
 
 
 def test_edge_case_count_and_resume_mismatch(tmp_path, capsys):
