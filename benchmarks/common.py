@@ -192,7 +192,10 @@ def wilson_interval(successes: int, n: int, level: float = 0.95) -> tuple[float,
     den = 1 + z * z / n
     centre = (p + z * z / (2 * n)) / den
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    # The bounds are exactly 0 at k = 0 and 1 at k = n; round-off must not put p outside.
+    lo = 0.0 if successes == 0 else min(p, max(0.0, centre - half))
+    hi = 1.0 if successes == n else max(p, min(1.0, centre + half))
+    return (lo, hi)
 
 
 def mean_ci(values, level: float = 0.95) -> tuple[float, float, float]:

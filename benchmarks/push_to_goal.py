@@ -201,8 +201,9 @@ def plot_summary(summary: dict, episodes: list[dict], out_dir: Path) -> Path:
         x = np.arange(len(names))
         labels = [label(n) for n in names]
         rate = [summary[sc][n]["success_rate"] for n in names]
-        lo = [summary[sc][n]["success_rate"] - summary[sc][n]["success_ci"][0] for n in names]
-        hi = [summary[sc][n]["success_ci"][1] - summary[sc][n]["success_rate"] for n in names]
+        # Error bars from the interval; never negative (matplotlib refuses them).
+        lo = [max(0.0, rate[i] - summary[sc][n]["success_ci"][0]) for i, n in enumerate(names)]
+        hi = [max(0.0, summary[sc][n]["success_ci"][1] - rate[i]) for i, n in enumerate(names)]
         ax = axes[r, 0]
         ax.bar(x, rate, yerr=[lo, hi], capsize=4, color="tab:blue")
         ax.set_ylim(0, 1)

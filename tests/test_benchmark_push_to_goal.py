@@ -28,8 +28,25 @@ def test_wilson_interval_reference_values():
         lo, hi = ptg.wilson_interval(k, n)
         assert lo == pytest.approx(ref.low, abs=1e-9) and hi == pytest.approx(ref.high, abs=1e-9)
     assert ptg.wilson_interval(0, 0) == (0.0, 1.0)
+    # Exact at the ends (round-off put the upper bound of 10/10 at 0.9999999999999999 below
+    # the rate, and the plot's error bars went negative).
+    assert ptg.wilson_interval(10, 10)[1] == 1.0 and ptg.wilson_interval(0, 10)[0] == 0.0
+    for k in range(11):
+        lo, hi = ptg.wilson_interval(k, 10)
+        assert lo <= k / 10 <= hi
     ref = stats.binomtest(7, 10).proportion_ci(confidence_level=0.9, method="wilson")
     assert ptg.wilson_interval(7, 10, level=0.9) == pytest.approx((ref.low, ref.high), abs=1e-9)
+
+
+def test_plot_survives_intervals_that_end_at_the_rate(tmp_path):
+    summary = {
+        "visually_identical": {"oracle": {"success_rate": 1.0, "success_ci": [0.72, 1.0 - 1e-16]}}
+    }
+    eps = [{"scenario": "visually_identical", "predictor": "oracle", "pos_err_m": 0.01,
+            "yaw_err_deg": 3.0}]  # fmt: skip
+    path = ptg.plot_summary(summary, eps, tmp_path)
+    assert path == tmp_path / "push_to_goal.png" and path.stat().st_size > 1000
+    assert [p.name for p in tmp_path.iterdir()] == ["push_to_goal.png"]  # no temporary left
 
 
 def test_mean_ci_is_the_student_t_interval():
