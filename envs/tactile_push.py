@@ -22,7 +22,7 @@ from gymnasium import spaces
 from envs import catalog as cat
 from envs import options as opt
 from envs import panda, physics, scene
-from envs.limits import DEFAULT_LIMITS, EnvLimits
+from envs.limits import EnvLimits
 from envs.oracle import oracle_rollout
 from envs.rendering import CameraRenderer
 from envs.scenarios import OBJECT_SETS, SCENARIOS, ObjectHandle, Scenario
@@ -32,8 +32,6 @@ POS_WEIGHT = 10.0  # reward per metre of position error
 YAW_WEIGHT = 1.0  # reward per radian of yaw error
 STATE_VERSION = 1
 MAX_OBJECTS = cat.CLUSTER_SIZE[1]
-# Deprecated alias for code that still imports it; the env itself reads ``self.limits``.
-EE_WORKSPACE = DEFAULT_LIMITS.ee_workspace
 ON_TABLE = opt.ON_TABLE
 SAMPLE_REGION = ((-0.06, 0.10), (-0.12, 0.12))  # sampled target positions
 FINGER_CLEARANCE = 0.02  # m, footprint radius of the fingertip for sampling free starts
