@@ -125,7 +125,7 @@ class BenchConfig:
             )
         if self.patches is None:
             self.patches = _unseen_corners()
-        check_device(self.device, any(p not in BUILTIN for p in self.predictor))
+        check_device(self.device)
 
     def planners_used(self) -> set[str]:
         """The planners this run's predictors plan with."""
@@ -156,25 +156,12 @@ def check_predictor(spec: str) -> str:
     )
 
 
-def check_device(device: str, needed: bool = True) -> None:
-    """Refuse a torch device this torch cannot use (ValueError naming it)."""
-    import torch
+def check_device(device: str) -> None:
+    """Refuse a torch device this torch cannot use (``worldmodel.devices``: one message for
+    every CLI of the project)."""
+    from worldmodel.devices import resolve_device
 
-    try:
-        dev = torch.device(device)
-    except (RuntimeError, ValueError):
-        raise ValueError(f"--device {device!r}: not a torch device (e.g. cpu, cuda:0)") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise ValueError(
-                f"--device {device}: this torch has no usable CUDA "
-                "(torch.cuda.is_available() is False); use --device cpu"
-            )
-        n = torch.cuda.device_count()
-        if dev.index is not None and dev.index >= n:
-            raise ValueError(f"--device {device}: only {n} CUDA device(s) (cuda:0..cuda:{n - 1})")
-    elif dev.type != "cpu" and needed:
-        raise ValueError(f"--device {device}: allowed are cpu and cuda[:N]")
+    resolve_device(device)
 
 
 def label(spec: str) -> str:

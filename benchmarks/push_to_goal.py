@@ -20,7 +20,6 @@ reuses old episodes.
 
 from __future__ import annotations
 
-import argparse
 import json
 import multiprocessing as mp
 import signal
@@ -42,7 +41,7 @@ from benchmarks.common import (
     summarise,
     wilson_interval,
 )
-from worldmodel.cli import ArgumentParser, UsageError, add_options, config_from_namespace, run_cli
+from worldmodel.cli import UsageError, parse_config, run_cli
 from worldmodel.io import (
     atomic_path,
     check_writable,
@@ -58,17 +57,7 @@ __all__ = ["BenchConfig", "main", "mean_ci", "parse_args", "run", "wilson_interv
 
 def parse_args(argv: list[str] | None = None) -> BenchConfig:
     """The run config from the command line (bad values: one line on stderr, exit 2)."""
-    ap = ArgumentParser(
-        prog=PROG,
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    add_options(ap, BenchConfig)
-    ns = ap.parse_args(argv)
-    try:
-        return config_from_namespace(BenchConfig, ns)
-    except (ValueError, TypeError) as e:
-        ap.error(str(e))
+    return parse_config(BenchConfig, argv, prog=PROG, description=__doc__)
 
 
 # ------------------------------------------------------------------------------- preflight

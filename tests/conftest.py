@@ -15,3 +15,22 @@ def _one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+# One env per scenario per test module (building one compiles the scene and its renderer).
+@pytest.fixture(scope="module")
+def vi_env():
+    from envs.tactile_push import TactilePushEnv
+
+    env = TactilePushEnv("visually_identical")
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
+def hh_env():
+    from envs.tactile_push import TactilePushEnv
+
+    env = TactilePushEnv("household")
+    yield env
+    env.close()

@@ -86,7 +86,7 @@ def _refused(argv, capsys, *, cache=None):
         (["--scenario", "household", "--patches", "center"], "--patches center: friction "),
         (["--predictor", "nonsense"], "--predictor 'nonsense': not one of oracle, oracle-rs"),
         (["--episodes", "0"], "--episodes must be >= 1, got 0"),
-        (["--device", "tpu9"], "--device 'tpu9': not a torch device"),
+        (["--device", "tpu9"], "--device 'tpu9'; allowed: auto, cpu, cuda, cuda:N"),
     ],
 )
 def test_bad_arguments_are_refused(argv, message, capsys):
@@ -112,7 +112,7 @@ def test_population_minimum_is_what_each_planner_needs():
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this torch has CUDA")
 def test_cuda_device_on_cpu_torch_is_refused(capsys):
     err = _refused(["--device", "cuda:0"], capsys)
-    assert "--device cuda:0: this torch has no usable CUDA" in err
+    assert "--device cuda:0: CUDA is not available" in err
 
 
 def test_unwritable_outputs_are_refused_before_any_episode(tmp_path, capsys, monkeypatch):

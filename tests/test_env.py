@@ -17,20 +17,6 @@ from envs.video import write_video
 PUSH = dict(object_pose=(0.0, 0.0, 0.0), ee_start=(-0.075, 0.0), goal=(0.1, 0.0, 0.0))
 
 
-@pytest.fixture(scope="module")
-def vi_env():
-    env = TactilePushEnv("visually_identical")
-    yield env
-    env.close()
-
-
-@pytest.fixture(scope="module")
-def hh_env():
-    env = TactilePushEnv("household")
-    yield env
-    env.close()
-
-
 def _same(a: dict, b: dict) -> bool:
     return all(np.array_equal(a[k], b[k]) for k in a)
 

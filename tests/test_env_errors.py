@@ -14,20 +14,6 @@ from envs.tactile_push import TactilePushEnv
 PUSH = dict(object_pose=(0.0, 0.0, 0.0), ee_start=(-0.075, 0.0), goal=(0.1, 0.0, 0.0))
 
 
-@pytest.fixture(scope="module")
-def vi_env():
-    env = TactilePushEnv("visually_identical")
-    yield env
-    env.close()
-
-
-@pytest.fixture(scope="module")
-def hh_env():
-    env = TactilePushEnv("household")
-    yield env
-    env.close()
-
-
 def test_box_footprint_over_the_table_edge_is_refused(vi_env):
     # centre (0.35, 0.4) is inside the allowed centre region, but the box's half extents
     # (0.0505, 0.0805) reach x = 0.4005 > 0.40 and y = 0.4805 > 0.45
