@@ -33,25 +33,45 @@ ENV_FIELDS = {
     "min_normal": "taxel_min_normal",
     "max_normal": "taxel_max_normal",
 }
+GOAL_FORMS = ("success", "sum")
 
 
 @dataclass
 class CostConfig:
     """Weights and limits of every cost term (all weights >= 0; 0 switches a term off).
 
-    Goal: e_t = |p_t - p_goal| / pos_scale + yaw_weight * |yaw_t - yaw_goal| / yaw_scale.
-      final_weight * e_{H-1} (the final step, weighted as in Visual Foresight)
-      + progress_weight * mean_t e_t (prefer getting there early along the horizon).
-    approach_weight * (distance from the final fingertip position to the push segment, from the
-      object's centre to the point standoff metres behind it on the goal-to-object line, less a
-      tolerance cone of half-angle cone_deg around that line (any contact point on the back face
-      pushes roughly the right way), + pull * distance to the object's centre), in pos_scale
-      units. Shapes the search while the
-      fingertip is away from the object (no short-horizon candidate moves the object there): it
-      draws the fingertip onto the line behind the object and then into contact; pushing along
-      that line costs nothing extra. Off while the fingertip touches the object (the goal term
-      then steers, including the sideways moves that turn the object) and once the object is
-      within pos_scale of its goal.
+    Goal, in tolerance units p_t = |p_t - p_goal| / pos_scale, q_t = |yaw_t - yaw_goal| /
+      yaw_scale (pos_scale, yaw_scale = the env's success_pos_tol, success_yaw_tol: success is
+      exactly max(p, q) <= 1). Per step g_t = goal_error(p_t, q_t) (:func:`goal_error`):
+      goal_form="success" (default): inside the success region (max(p, q) <= 1)
+        g = p + q - p q = 1 - (1 - p)(1 - q), in [0, 1], 1 on the boundary; outside
+        g = max(p, q) + margin + shape * min(p, q), > 1 + margin. So every passing state costs
+        less than every failing one (the old sum p + yaw_weight q scored a failing 0.5 cm /
+        13 deg at 0.90 and a passing 1.9 cm / 9 deg at 1.40), both sides still reward progress
+        in each component, and the boundary jump (margin + shape min(p, q)) is a success bonus.
+      goal_form="sum": the earlier g = p + yaw_weight * q (paper-style; kept for comparison).
+      final_weight * g'_{H-1} (the final step, weighted as in Visual Foresight)
+      + progress_weight * mean_t g'_t (prefer getting there early along the horizon), where g'
+      is g made pessimistic where the predicted pose is not trusted (:func:`pessimistic`): with
+      w_t = clip((confidence_t - conf_low) / (conf_high - conf_low), 0, 1),
+      g'_t = g_t + (1 - w_t) relu(g'_{t-1} - g_t), g'_{-1} = g of the current pose. A step
+      whose markers vanish (confidence <= conf_low) keeps the last trusted error: it cannot buy
+      goal progress. Poses given without confidence (the oracle) are trusted.
+    approach_weight * (distance from the final fingertip position to the push segment, from a
+      contact target to the point standoff metres behind it along the push direction d (goal
+      minus object, bent towards the fingertip's side near the goal), less a tolerance cone of
+      half-angle cone_deg around that line, + pull * distance to the contact target), in
+      pos_scale units. The contact target is the object's centre shifted across d, to the left
+      of d by turn_offset * sign(yaw error) * clip((|yaw error| - turn_start_deg) /
+      (turn_full_deg - turn_start_deg), 0, 1) (yaw error = object yaw - goal yaw, of the final
+      predicted pose): a push left of centre turns the object clockwise (measured in the env:
+      pushing a box along +x 3 cm to +y of its centre turned it by -34 deg in 25 steps, 3 cm
+      to -y by +32 deg), so a positive error is pushed on the left, a negative one on the
+      right, and a small one (< turn_start_deg) at the centre. Shapes the search while the
+      fingertip is away from the object (no short-horizon candidate moves the object there).
+      Off while the fingertip touches the object (the goal term then steers) and once the
+      current pose passes (max(p, q) <= 1; a good position with a yaw error still draws the
+      fingertip to the turning contact).
     Slip, from predicted taxels, on taxels in contact (normal > contact_threshold), summed over
       the horizon: slip_weight * sum_taxels relu(|shear| - mu_limit * normal) / max(sum_taxels
       normal, min_normal) (the normal-weighted mean excess of |shear| / normal over mu_limit,
@@ -69,24 +89,33 @@ class CostConfig:
       cost-to-go surrogate; the model overrides it where it predicts a clear gain. Only the
       first action: the prior's action is known at the current state only.
     confidence_weight * mean_t (1 - pose confidence): futures whose markers fade out (object
-      leaves the view, blurred predictions) are distrusted.
+      leaves the view, blurred predictions) are distrusted (on top of the pessimistic goal).
 
     From the env (``None`` = the env's value, filled by :meth:`with_env` /
     ``MPCController.reset``; ``ENV_FIELDS`` names the ``EnvLimits`` field of each): mu_limit
     (``taxel_mu_limit``), contact_threshold (``taxel_contact_threshold``), min_normal
     (``taxel_min_normal``), max_normal (``taxel_max_normal``). An explicit value is a deliberate
-    override of the env's taxel calibration (kept by ``with_env``).
+    override of the env's taxel calibration (kept by ``with_env``). pos_scale / yaw_scale are
+    not in ``EnvLimits``; their defaults are the env's default success tolerances.
     """
 
+    goal_form: str = "success"
     pos_scale: float = 0.02
     yaw_scale: float = math.radians(10.0)
     yaw_weight: float = 0.5
+    margin: float = 0.5
+    shape: float = 0.25
     final_weight: float = 1.0
     progress_weight: float = 0.5
+    conf_low: float = 0.3
+    conf_high: float = 0.7
     approach_weight: float = 1.0
     standoff: float = 0.15
     pull: float = 0.3
     cone_deg: float = 30.0
+    turn_offset: float = 0.03
+    turn_start_deg: float = 5.0
+    turn_full_deg: float = 30.0
     slip_weight: float = 0.5
     contact_weight: float = 0.5
     force_weight: float = 1.0
@@ -99,16 +128,30 @@ class CostConfig:
     max_normal: float | None = None
 
     def __post_init__(self) -> None:
+        if self.goal_form not in GOAL_FORMS:
+            raise ValueError(f"goal_form must be one of {GOAL_FORMS}, got {self.goal_form!r}")
         for f in fields(self):
             v = getattr(self, f.name)
-            if v is None and f.name in ENV_FIELDS:
+            if f.name == "goal_form" or (v is None and f.name in ENV_FIELDS):
                 continue
-            if not isinstance(v, int | float) or not math.isfinite(v) or v < 0:
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise ValueError(f"{f.name} must be a finite number >= 0, got {v!r}")
+            if v < 0:
                 raise ValueError(f"{f.name} must be a finite number >= 0, got {v!r}")
         for name in ("pos_scale", "yaw_scale", "mu_limit", "max_normal"):
             v = getattr(self, name)
             if v is not None and v <= 0:
                 raise ValueError(f"{name} must be > 0, got {v}")
+        if not self.conf_low < self.conf_high <= 1:
+            raise ValueError(
+                f"need 0 <= conf_low < conf_high <= 1, got conf_low={self.conf_low}, "
+                f"conf_high={self.conf_high}"
+            )
+        if not self.turn_start_deg < self.turn_full_deg:
+            raise ValueError(
+                f"need turn_start_deg < turn_full_deg, got {self.turn_start_deg} and "
+                f"{self.turn_full_deg}"
+            )
 
     @property
     def unbound(self) -> list[str]:
@@ -126,6 +169,65 @@ class CostConfig:
                 if getattr(self, k) is None
             },
         )
+
+
+def goal_error(p: torch.Tensor, q: torch.Tensor, cfg: CostConfig) -> torch.Tensor:
+    """Per-step goal cost g (same shape as p) of position error p and |yaw error| q, both in
+    tolerance units (>= 0; success is p <= 1 and q <= 1). See :class:`CostConfig`."""
+    if cfg.goal_form == "sum":
+        return p + cfg.yaw_weight * q
+    e = torch.maximum(p, q)
+    inside = p + q - p * q  # 1 - (1 - p)(1 - q): 0 at the goal, 1 on the whole boundary
+    outside = e + cfg.margin + cfg.shape * torch.minimum(p, q)
+    return torch.where(e <= 1, inside, outside)
+
+
+def pessimistic(
+    g: torch.Tensor, conf: torch.Tensor | None, g_now: torch.Tensor | float, cfg: CostConfig
+) -> torch.Tensor:
+    """g (K, H) per-step goal costs, conf (K, H) pose confidence or None (trusted), g_now the
+    cost of the current pose (scalar or (K,)) -> (K, H) g where an untrusted step cannot be
+    cheaper than the last trusted one: g'_t = g_t + (1 - w_t) relu(g'_{t-1} - g_t)."""
+    if conf is None:
+        return g
+    c = torch.as_tensor(conf, dtype=g.dtype)
+    w = ((c - cfg.conf_low) / (cfg.conf_high - cfg.conf_low)).clamp(0, 1)
+    ref = torch.as_tensor(g_now, dtype=g.dtype).expand(g.shape[0])
+    out = []
+    for t in range(g.shape[1]):
+        ref = g[:, t] + (1 - w[:, t]) * torch.relu(ref - g[:, t])
+        out.append(ref)
+    return torch.stack(out, 1)
+
+
+def turn_offset(yaw_err: torch.Tensor, cfg: CostConfig) -> torch.Tensor:
+    """(...,) signed contact offset (m, + = left of the push direction) for a signed yaw error
+    yaw_err (..., rad, object minus goal): a push left of centre turns the object clockwise."""
+    start, full = math.radians(cfg.turn_start_deg), math.radians(cfg.turn_full_deg)
+    ramp = ((yaw_err.abs() - start) / (full - start)).clamp(0, 1)
+    return cfg.turn_offset * torch.sign(yaw_err) * ramp
+
+
+def contact_target(
+    obj: torch.Tensor,
+    goal_xy: torch.Tensor,
+    ee: torch.Tensor,
+    yaw_err: torch.Tensor,
+    cfg: CostConfig,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """obj (K, 2) object centres, goal_xy (2,), ee (K, 2) fingertips, yaw_err (K,) -> the
+    contact target (K, 2) and the unit push direction d (K, 2).
+
+    d is goal minus object plus pos_scale / 2 towards the object from the fingertip: far from
+    the goal the goal line dominates; near it (in-place turning) the fingertip's side does,
+    so d stays defined and continuous."""
+    to_obj = obj - ee
+    v = (goal_xy - obj) + 0.5 * cfg.pos_scale * to_obj / to_obj.norm(
+        dim=-1, keepdim=True
+    ).clamp_min(1e-6)
+    d = v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+    left = torch.stack([-d[:, 1], d[:, 0]], -1)
+    return obj + turn_offset(yaw_err, cfg)[:, None] * left, d
 
 
 def push_point(obj_xy: torch.Tensor, goal_xy: torch.Tensor, standoff: float) -> torch.Tensor:
@@ -234,30 +336,35 @@ class GoalCost:
         cand = torch.as_tensor(candidates, dtype=torch.float32)
         k = cand.shape[0]
         pose, conf = self.object_poses(preds)
-        pos_err = (pose[..., :2] - self.goal[:2]).norm(dim=-1) / c.pos_scale  # (K, H)
-        yaw_err = wrap_angle(pose[..., 2] - self.goal[2]).abs() / c.yaw_scale
-        e = pos_err + c.yaw_weight * yaw_err
+        gxy, gyaw = self.goal[:2], self.goal[2]
+        g = goal_error(
+            (pose[..., :2] - gxy).norm(dim=-1) / c.pos_scale,
+            wrap_angle(pose[..., 2] - gyaw).abs() / c.yaw_scale,
+            c,
+        )  # (K, H)
+        now = self.object_pose if self.object_pose is not None else pose[0, 0]
+        p_now = (now[:2] - gxy).norm() / c.pos_scale
+        q_now = wrap_angle(now[2] - gyaw).abs() / c.yaw_scale
+        g_now = goal_error(p_now, q_now, c) if self.object_pose is not None else g[:, 0]
+        g = pessimistic(g, conf, g_now, c)
         out = {
-            "goal_final": c.final_weight * e[:, -1],
-            "goal_progress": c.progress_weight * e.mean(1),
+            "goal_final": c.final_weight * g[:, -1],
+            "goal_progress": c.progress_weight * g.mean(1),
         }
         ee = preds.get("ee_xy")
         if ee is None and preds.get("ee_pose") is not None:
             ee = torch.as_tensor(preds["ee_pose"])[..., :2]
-        if ee is not None and c.approach_weight > 0:
-            ee = torch.as_tensor(ee, dtype=torch.float32)
-            now = self.object_pose if self.object_pose is not None else pose[0, 0]
-            far = float((now[:2] - self.goal[:2]).norm()) > c.pos_scale and not self.in_contact
+        active = not self.in_contact and float(torch.maximum(p_now, q_now)) > 1
+        if ee is not None and c.approach_weight > 0 and active:
+            ee = torch.as_tensor(ee, dtype=torch.float32)[:, -1]
             obj = pose[:, -1, :2]
-            back = push_point(obj, self.goal[:2], c.standoff)
-            r = ee[:, -1] - obj
-            u_goal = (obj - back) / c.standoff
-            behind = torch.relu(-(r * u_goal).sum(-1))
-            off = (
-                segment_distance(ee[:, -1], obj, back) - math.tan(math.radians(c.cone_deg)) * behind
-            )
+            target, d = contact_target(obj, gxy, ee, wrap_angle(pose[:, -1, 2] - gyaw), c)
+            back = target - c.standoff * d
+            r = ee - target
+            behind = torch.relu(-(r * d).sum(-1))
+            off = segment_distance(ee, target, back) - math.tan(math.radians(c.cone_deg)) * behind
             dist = torch.relu(off) + c.pull * r.norm(dim=-1)
-            out["approach"] = c.approach_weight * dist / c.pos_scale * float(far)
+            out["approach"] = c.approach_weight * dist / c.pos_scale
         else:
             out["approach"] = torch.zeros(k)
         tac = preds.get("tactile")
