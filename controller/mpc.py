@@ -154,7 +154,8 @@ class MPCController(Controller):
             h = self.planner.config.horizon
             prior_seq = torch.as_tensor(u_prior, dtype=torch.float32).expand(h, 2)
         self.cost.set_state(obs["desired_goal"], obj, self.prev_action, in_contact, u_prior)
-        plan = self.planner.plan(self.predictor.rollout, self.cost, prior=prior_seq)
+        # Shifted after the filter, once the planner knows what was executed.
+        plan = self.planner.plan(self.predictor.rollout, self.cost, shift=False, prior=prior_seq)
         t_plan = time.perf_counter()
         u_plan = plan.actions[0].double().numpy()
         taxels = jac = None
@@ -172,6 +173,9 @@ class MPCController(Controller):
         t_end = time.perf_counter()
         u = np.asarray(res.action, dtype=np.float64)
         self.prev_action = u
+        if res.intervened:  # the warm start continues from the executed action
+            self.planner.notify_executed(torch.as_tensor(u, dtype=torch.float32))
+        self.planner.shift()
         terms = {}
         best = plan.predictions
         pred_first: dict[str, Any] = {}
@@ -188,6 +192,10 @@ class MPCController(Controller):
             "u": u.tolist(),
             "filter_status": res.status,
             "filter_reason": res.reason,
+            "filter_fallback": res.fallback,
+            "filter_slack": dict(res.slack),
+            "filter_soft_active": list(res.soft_active),
+            "filter_relaxed": bool(res.soft_relaxed),
             "intervened": bool(res.intervened),
             "qp_ms": res.solve_ms,
             "plan_ms": 1e3 * (t_end - t0),

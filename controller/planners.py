@@ -394,6 +394,24 @@ class _SamplingPlanner:
         """Advance the warm start by one control step (call after executing actions[0])."""
         self.mean = _shifted(self.mean, self.config.shift_fill)
 
+    def notify_executed(self, u: torch.Tensor | Any) -> None:
+        """Tell the planner which action (A,) was executed at the current step (the safety
+        filter may have changed the plan's first action): it replaces the first step of the
+        stored warm start (and of CEM's carried elites), so a shift made afterwards continues
+        from what was executed (with horizon 1 and shift_fill="last", the next call starts
+        from it). Call after ``plan(..., shift=False)`` and before ``shift()``."""
+        c = self.config
+        u = torch.as_tensor(u, dtype=torch.float32).reshape(-1)
+        if u.shape[0] != c.action_dim or not bool(torch.isfinite(u).all()):
+            raise ValueError(f"executed action must be {c.action_dim} finite floats, got {u}")
+        u = u.clamp(c.action_low, c.action_high)
+        self.mean = self.mean.clone()
+        self.mean[0] = u
+        elites = getattr(self, "elites", None)
+        if elites is not None:
+            self.elites = elites.clone()
+            self.elites[:, 0] = u
+
     def _held(self, x: torch.Tensor) -> torch.Tensor:
         """(K, ceil(H / r), A) knots -> (K, H, A), each knot held r steps."""
         r, h = self.config.action_repeat, self.config.horizon
