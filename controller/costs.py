@@ -220,7 +220,7 @@ def contact_target(
 
     d is goal minus object plus pos_scale / 2 towards the object from the fingertip: far from
     the goal the goal line dominates; near it (in-place turning) the fingertip's side does,
-    so d stays defined and continuous."""
+    so d stays defined when the object sits on the goal."""
     to_obj = obj - ee
     v = (goal_xy - obj) + 0.5 * cfg.pos_scale * to_obj / to_obj.norm(
         dim=-1, keepdim=True
