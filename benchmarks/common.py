@@ -325,13 +325,13 @@ def get_env(scenario: str, object_set: str):
 
 def make_tasks(scenario: str, cfg: BenchConfig) -> list[dict]:
     """The paired episodes of a scenario: seed, patch and reachable goal of each."""
-    from controller.mpc import sample_reachable_task
+    from envs.tasks import sample_task
 
     env = get_env(scenario, cfg.object_set)
     tasks = []
     for i in range(cfg.episodes):
         seed = cfg.seed * 100_000 + i
         patch = cfg.patches[i % len(cfg.patches)] if scenario == "visually_identical" else None
-        task = sample_reachable_task(env, seed, friction_patch=patch)
+        task = dict(sample_task(env, "reach", seed, friction_patch=patch).options)
         tasks.append({"episode": i, "seed": seed, "patch": patch, "task": task})
     return tasks

@@ -5,7 +5,7 @@
     python -m benchmarks.push_to_goal --quick --json out.json --csv out.csv --plots p --gif g
 
 Every predictor faces the same episodes (initial state, friction patch, goal): goals are made
-reachable by simulating a scripted push from the start (``controller.mpc.sample_reachable_task``).
+reachable by simulating a scripted push from the start (``envs.tasks.sample_task``, ``reach``).
 An episode succeeds when the env reports success (position within 2 cm and yaw within 10 deg)
 within the time limit; it then ends.
 

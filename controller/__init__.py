@@ -9,7 +9,6 @@ from controller.mpc import (
     MPCController,
     RandomController,
     run_episode,
-    sample_reachable_task,
 )
 from controller.planners import (
     CEMConfig,
@@ -47,5 +46,4 @@ __all__ = [
     "WorldModelPredictor",
     "make_planner",
     "run_episode",
-    "sample_reachable_task",
 ]

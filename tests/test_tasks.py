@@ -1,0 +1,81 @@
+"""envs.tasks: suites of reachable push-to-goal tasks."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from envs.tasks import SUITES, SuiteConfig, get_suite, register_suite, sample_task
+
+
+def test_reach_suite_is_registered_and_unknown_names_list_the_known():
+    assert "reach" in SUITES and get_suite("reach").budget == 80
+    with pytest.raises(ValueError, match=r"suite='nope'; allowed: .*reach"):
+        get_suite("nope")
+    with pytest.raises(ValueError, match="already registered"):
+        register_suite(SuiteConfig("reach"))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"push_steps": (10, 5)}, r"push_steps=\(10, 5\); need integers 1 <= lo <= hi"),
+        ({"speed": 1.5}, r"speed=1.5; allowed: \(0, 1\]"),
+        ({"min_travel": 0.1, "max_distance": 0.05}, "need 0 <= min_travel < max_distance"),
+        ({"min_yaw_change": 200.0}, r"min_yaw_change=200.0; allowed: \[0, 180\)"),
+        ({"budget": 0}, "budget=0; must be >= 1"),
+        ({"budget": None, "budget_factor": 0.5}, "budget_factor=0.5; must be >= 1"),
+    ],
+)
+def test_suite_config_refuses_bad_values(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        SuiteConfig("bad", **kwargs)
+
+
+def test_sample_task_is_deterministic_and_reachable(vi_env):
+    a = sample_task(vi_env, "reach", 5, friction_patch="corner_br")
+    b = sample_task(vi_env, "reach", 5, friction_patch="corner_br")
+    assert a == b
+    assert a.options["friction_patch"] == "corner_br" and a.budget == 80
+    assert set(a.options) == {"object_pose", "ee_start", "goal", "friction_patch"}
+    assert 15 <= a.push_steps <= 30 and a.distance >= 0.03
+    # Replaying the scripted push from the task's start reaches its goal.
+    _, info = vi_env.reset(seed=0, options=dict(a.options))
+    assert np.allclose(info["object_pose"], a.options["object_pose"])
+    for _ in range(a.push_steps):
+        _, _, _, _, info = vi_env.step(np.asarray(a.meta["action"], dtype=np.float32))
+    assert np.allclose(info["object_pose"], a.options["goal"], atol=1e-6)
+    assert info["is_success"]
+    assert a.to_dict()["options"]["goal"] == list(a.options["goal"])
+
+
+def test_rotation_bound_and_budget_factor(vi_env):
+    turn = SuiteConfig(
+        "turn-test", push_steps=(30, 40), min_yaw_change=15.0, budget=None, max_tries=40
+    )
+    for seed in range(2):
+        t = sample_task(vi_env, turn, seed, friction_patch="corner_fl")
+        assert abs(t.yaw_change) >= 15.0
+        assert t.budget == math.ceil(2.0 * t.push_steps)
+        dyaw = math.degrees(t.options["goal"][2] - t.options["object_pose"][2])
+        assert math.isclose((dyaw + 180) % 360 - 180, t.yaw_change, abs_tol=1e-9)
+
+
+def test_impossible_suite_says_why(vi_env):
+    never = SuiteConfig("never", push_steps=(1, 1), min_travel=0.05, max_tries=2)
+    with pytest.raises(
+        RuntimeError,
+        match=r"suite 'never': no scripted push from seed 0 met its bounds in 2 tries "
+        r"\(too short: 2\)",
+    ):
+        sample_task(vi_env, never, 0)
+
+
+def test_suite_for_another_scenario_is_refused(hh_env):
+    box_only = SuiteConfig("box-only", scenario="visually_identical")
+    with pytest.raises(ValueError, match="is for scenario 'visually_identical', the env is"):
+        sample_task(hh_env, box_only, 0)
+    t = sample_task(hh_env, "reach", 0)
+    assert t.options["objects"] and "friction_patch" not in t.options
