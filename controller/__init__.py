@@ -19,9 +19,9 @@ from controller.planners import (
     RandomShootingPlanner,
     make_planner,
 )
-from controller.pose import CameraCalibration, MarkerPoseEstimator, PoseConfig
 from controller.predictors import OraclePredictor, WorldModelPredictor
 from controller.safety import SafetyConfig, SafetyFilter
+from worldmodel.pose import CameraCalibration, MarkerPoseEstimator, PoseConfig
 
 __all__ = [
     "CEMConfig",

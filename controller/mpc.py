@@ -31,9 +31,9 @@ import torch
 from controller.costs import CostConfig, GoalCost
 from controller.limits import env_limits
 from controller.planners import make_planner
-from controller.pose import MarkerPoseEstimator, PoseConfig
 from controller.predictors import BasePredictor
 from controller.safety import FilterResult, SafetyConfig, SafetyFilter, linearise_taxels
+from worldmodel.pose import MarkerPoseEstimator, PoseConfig
 
 
 @dataclass

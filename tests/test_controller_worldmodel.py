@@ -7,8 +7,8 @@ import torch
 
 from controller.costs import CostConfig, GoalCost
 from controller.planners import CEMConfig, CEMPlanner
-from controller.pose import MarkerPoseEstimator
 from controller.predictors import WorldModelPredictor
+from worldmodel.pose import MarkerPoseEstimator
 
 wm = pytest.importorskip("worldmodel")
 from envs.limits import DEFAULT_LIMITS  # noqa: E402

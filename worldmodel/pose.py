@@ -1,5 +1,8 @@
 """Object pose (x, y, yaw) from a 64x64 image through the two coloured markers on the object.
 
+Torch only (no MuJoCo): the controller's costs, the goal-conditioned env's achieved goal and
+the world model's pose targets all read poses through this one estimator.
+
 Each marker's pixel centroid comes from a soft colour mask. Markers cover only a few pixels at
 64x64, so most of their pixels are mixtures of marker and background colour; the mask therefore
 works on chroma (RGB minus its grey level): a pixel's coverage ``alpha`` is its chroma projected
