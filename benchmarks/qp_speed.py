@@ -3,8 +3,8 @@
     python benchmarks/qp_speed.py [--n 300] [--seed 0] [--backend osqp|cvxpy|both]
 
 Random planned actions that break the rate limit, with a linearised taxel model of a push
-(8 contacting taxels, some over the shear/normal limit); prints median and p95 solve times and
-how many problems were infeasible (those fall back to stopping).
+(8 contacting taxels, some over the shear/normal limit); prints median and p95 solve times, how
+many problems had soft rows that could not all hold (relaxed by slack) and how many fell back.
 """
 
 import argparse
