@@ -123,9 +123,13 @@ class BenchConfig:
                 f"--patches {' '.join(self.patches)}: friction patches are an option of the "
                 f"visually_identical scenario; --scenario is {' '.join(self.scenario)}"
             )
-        if self.patches is None:
-            self.patches = _unseen_corners()
         check_device(self.device)
+
+    @property
+    def patch_cycle(self) -> list[str]:
+        """The patches cycled over visually_identical episodes (``--patches`` or the unseen
+        corners); the config itself keeps what the user gave, so it can be rebuilt."""
+        return list(self.patches) if self.patches is not None else _unseen_corners()
 
     def planners_used(self) -> set[str]:
         """The planners this run's predictors plan with."""
@@ -331,7 +335,9 @@ def make_tasks(scenario: str, cfg: BenchConfig) -> list[dict]:
     tasks = []
     for i in range(cfg.episodes):
         seed = cfg.seed * 100_000 + i
-        patch = cfg.patches[i % len(cfg.patches)] if scenario == "visually_identical" else None
+        patch = (
+            cfg.patch_cycle[i % len(cfg.patch_cycle)] if scenario == "visually_identical" else None
+        )
         task = dict(sample_task(env, "reach", seed, friction_patch=patch).options)
         tasks.append({"episode": i, "seed": seed, "patch": patch, "task": task})
     return tasks

@@ -1,6 +1,7 @@
 """push_to_goal benchmark: statistics, refusals before any episode, output, pairing, cache and
 resume (interruption, failed final write, code version), running as a script from anywhere."""
 
+import dataclasses
 import json
 import os
 import signal
@@ -322,3 +323,18 @@ def test_ctrl_c_ends_with_one_line_and_exit_130(tmp_path):
     assert p.wait(timeout=60) == 130
     assert "push_to_goal: interrupted, rerun the same command to resume" in rest
     assert "Traceback" not in seen + rest and "KeyboardInterrupt" not in seen + rest
+
+
+def test_household_alone_needs_no_patches_and_config_is_not_mutated():
+    from benchmarks.push_to_goal import parse_args
+
+    cfg = parse_args(["--scenario", "household"])
+    assert cfg.patches is None  # what the user gave stays; defaults are derived
+    vi = parse_args([])
+    assert vi.patches is None and vi.patch_cycle == [
+        "corner_fl",
+        "corner_fr",
+        "corner_bl",
+        "corner_br",
+    ]
+    assert dataclasses.replace(cfg) == cfg  # rebuilding the config passes its own checks
