@@ -22,7 +22,10 @@ from worldmodel.io import sha256_bytes
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-BUILTIN = ("oracle", "oracle-rs", "heuristic", "random")
+# Information brackets: the oracle plans on a simulator copy whose hidden patch is the true one
+# ("oracle"), uniform friction ("oracle-blind") or the mirrored patch ("oracle-mirror").
+ORACLES = ("oracle", "oracle-blind", "oracle-mirror", "oracle-rs")
+BUILTIN = (*ORACLES, "heuristic", "random", "idle")
 SCENARIOS = ("visually_identical", "household")
 PLANNERS = ("cem", "mppi", "random_shooting")
 # The smallest --population each planner runs with: CEM and MPPI keep the shifted plan as
@@ -118,6 +121,13 @@ class BenchConfig:
                     f"--population {self.population}: allowed is an integer >= {need} "
                     f"({' and '.join(used)} {verb} >= {need}; omit it for the default)"
                 )
+        brackets = [p for p in self.predictor if p in ("oracle-blind", "oracle-mirror")]
+        if brackets and self.scenario != ["visually_identical"]:
+            raise ValueError(
+                f"--predictor {' '.join(brackets)}: information brackets plan on a copy with "
+                f"another hidden friction patch, a visually_identical option; --scenario is "
+                f"{' '.join(self.scenario)}"
+            )
         if self.patches is not None and "visually_identical" not in self.scenario:
             raise ValueError(
                 f"--patches {' '.join(self.patches)}: friction patches are an option of the "
@@ -137,7 +147,7 @@ class BenchConfig:
         for p in self.predictor:
             if p == "oracle-rs":
                 used.add("random_shooting")
-            elif p not in ("heuristic", "random"):
+            elif p not in ("heuristic", "random", "idle"):
                 used.add(self.planner)
         return used or {self.planner}
 
@@ -277,7 +287,13 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     """A controller for a --predictor value. The safety filter and the cost take the env's
     limits (speed, dt, workspace, calibrated taxel limits) when the controller is reset.
     predictor: an already loaded ``worldmodel.inference.Predictor`` for a checkpoint spec."""
-    from controller.mpc import HeuristicController, MPCConfig, MPCController, RandomController
+    from controller.mpc import (
+        HeuristicController,
+        IdleController,
+        MPCConfig,
+        MPCController,
+        RandomController,
+    )
     from controller.predictors import OraclePredictor, WorldModelPredictor
 
     prior = None if cfg.prior == "none" else cfg.prior
@@ -285,7 +301,9 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         return HeuristicController()
     if spec == "random":
         return RandomController(seed=seed)
-    if spec in ("oracle", "oracle-rs"):
+    if spec == "idle":
+        return IdleController()
+    if spec in ORACLES:
         planner = "random_shooting" if spec == "oracle-rs" else cfg.planner
         mpc = MPCConfig(
             planner=planner,
@@ -293,7 +311,8 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
             # Random shooting stays the pure "same budget, no optimiser, no prior" baseline.
             prior=None if spec == "oracle-rs" else prior,
         )
-        ctrl = MPCController(OraclePredictor(), mpc, seed=seed)
+        belief = {"oracle-blind": "blind", "oracle-mirror": "mirror"}.get(spec, "true")
+        ctrl = MPCController(OraclePredictor(belief=belief), mpc, seed=seed)
         ctrl.name = spec
         return ctrl
     pred = WorldModelPredictor(

@@ -5,6 +5,7 @@ from controller.costs import CostConfig, GoalCost
 from controller.mpc import (
     HeuristicConfig,
     HeuristicController,
+    IdleController,
     MPCConfig,
     MPCController,
     RandomController,
@@ -31,6 +32,7 @@ __all__ = [
     "GoalCost",
     "HeuristicConfig",
     "HeuristicController",
+    "IdleController",
     "MPCConfig",
     "MPCController",
     "MPPIConfig",

@@ -321,6 +321,26 @@ class HeuristicController(Controller):
         return u, log
 
 
+class IdleController(Controller):
+    """Does nothing (zero action every step): the floor any controller must beat; its success
+    rate is the share of tasks already solved at the start."""
+
+    name = "idle"
+
+    def reset(self, env, obs: dict, info: dict) -> None:
+        pass
+
+    def act(self, obs: dict, info: dict) -> tuple[np.ndarray, dict]:
+        log = {
+            "u_plan": [0.0, 0.0],
+            "u": [0.0, 0.0],
+            "plan_ms": 0.0,
+            "intervened": False,
+            "filter_status": "off",
+        }
+        return np.zeros(2), log
+
+
 class RandomController(Controller):
     """Uniform random actions held `repeat` steps (chance-level lower bound, no model)."""
 

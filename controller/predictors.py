@@ -83,17 +83,49 @@ class BasePredictor:
         raise NotImplementedError
 
 
-class OraclePredictor(BasePredictor):
-    """Batched simulator rollouts from the env's true current state."""
+ORACLE_BELIEFS = ("true", "blind", "mirror")
 
-    name = "oracle"
+
+class OraclePredictor(BasePredictor):
+    """Batched simulator rollouts from the env's true current state.
+
+    belief: what the planning copy assumes about the hidden friction patch (the information
+    brackets of the benchmark): ``"true"`` the episode's patch (the oracle), ``"blind"``
+    uniform friction (patch ``none``: no information), ``"mirror"`` the left/right mirrored
+    patch (a confidently wrong belief). Only the rollouts see the belief; the real episode
+    keeps the true patch. Scenarios without a hidden patch (household) accept only ``"true"``.
+    """
+
     predicts_taxels = True
+
+    def __init__(self, belief: str = "true") -> None:
+        super().__init__()
+        if belief not in ORACLE_BELIEFS:
+            raise ValueError(f"belief={belief!r}; allowed: {ORACLE_BELIEFS}")
+        self.belief = belief
+        self.name = "oracle" if belief == "true" else f"oracle-{belief}"
+        self._belief: dict | None = None
+
+    def reset(self, env, obs: dict, info: dict) -> None:
+        super().reset(env, obs, info)
+        self._belief = None
+        if self.belief == "true":
+            return
+        if "friction_patch" not in info:
+            raise ValueError(
+                f"belief={self.belief!r} needs a scenario with a hidden friction patch "
+                f"(visually_identical); this env's info has none"
+            )
+        from envs.catalog import mirror_patch  # the oracle already depends on the env
+
+        patch = "none" if self.belief == "blind" else mirror_patch(info["friction_patch"])
+        self._belief = {"friction_patch": patch}
 
     def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
         cand = np.asarray(
             torch.as_tensor(candidates, dtype=torch.float32).numpy(), dtype=np.float64
         )
-        out = self.env.unwrapped.oracle_rollout(cand)
+        out = self.env.unwrapped.oracle_rollout(cand, belief=self._belief)
         res = {k: torch.as_tensor(np.asarray(v)) for k, v in out.items()}
         res["object_pose"] = res["object_pose"].float()
         res["tactile"] = res["tactile"].float()

@@ -42,6 +42,21 @@ PATCH_CELLS: dict[str, tuple[int, int] | None] = {
     "edge_r": (0, -1),
     "none": None,
 }
+
+
+def mirror_patch(patch: str) -> str:
+    """The patch mirrored left/right (object y -> -y): corner_fl <-> corner_fr,
+    corner_bl <-> corner_br, edge_l <-> edge_r; centre, front/back edges and none map to
+    themselves. A push planned under the mirror turns the box the other way."""
+    if patch not in PATCH_CELLS:
+        raise ValueError(f"unknown friction patch {patch!r}; allowed: {tuple(PATCH_CELLS)}")
+    cell = PATCH_CELLS[patch]
+    if cell is None:
+        return patch
+    mirrored = (cell[0], -cell[1])
+    return next(name for name, c in PATCH_CELLS.items() if c == mirrored)
+
+
 # The paper trains on some friction locations and tests mostly on unseen ones (550 of 600 test
 # pushes); which ones were seen is not published. Following the project's dataset spec, the
 # centre, the four edges and no patch are seen in training; the four corners are held out, so

@@ -34,9 +34,18 @@ def check_actions(actions) -> np.ndarray:
     return np.clip(arr, -1.0, 1.0)
 
 
-def oracle_rollout(env: TactilePushEnv, actions, nthread: int | None = None) -> dict:
+def oracle_rollout(
+    env: TactilePushEnv, actions, nthread: int | None = None, belief: dict | None = None
+) -> dict:
     """See ``TactilePushEnv.oracle_rollout``."""
     arr = check_actions(actions)
+    if belief:
+        with env.scene.planning_belief(env.model, belief):
+            return _rollout(env, arr, nthread)
+    return _rollout(env, arr, nthread)
+
+
+def _rollout(env: TactilePushEnv, arr: np.ndarray, nthread: int | None) -> dict:
     k_n, h_n = arr.shape[:2]
     n_sub = env._n_sub
     m, d = env.model, env.data

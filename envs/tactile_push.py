@@ -681,7 +681,9 @@ class TactilePushEnv(gym.Env):
             "marker_height": h,
         }
 
-    def oracle_rollout(self, actions, nthread: int | None = None) -> dict:
+    def oracle_rollout(
+        self, actions, nthread: int | None = None, belief: dict | None = None
+    ) -> dict:
         """Simulate candidate action sequences from the current true state; the env is unchanged.
 
         actions: (K, H, 2) in [-1, 1] (clipped like ``step``). Returns ``object_pose (K, H, 3)``
@@ -691,12 +693,15 @@ class TactilePushEnv(gym.Env):
         depend on the physics); the physics runs in ``mujoco.rollout`` on ``nthread`` threads
         (default: the CPU count, at most 8) from the full state including the solver warm start.
         A candidate that hits a simulator instability gets NaN poses and taxels from then on.
+        belief: hidden settings the rollouts assume instead of the episode's (the scenario's
+        ``belief_options``, e.g. ``{"friction_patch": "none"}``): a planning copy for the
+        benchmark's information brackets; the model is restored exactly afterwards.
         """
         if not self._has_reset:
             raise RuntimeError("call reset() before oracle_rollout()")
         if self._sim_error is not None:
             raise RuntimeError(f"the env is in a failed state ({self._sim_error}); reset() first")
-        return oracle_rollout(self, actions, nthread)
+        return oracle_rollout(self, actions, nthread, belief)
 
     # ------------------------------------------------------------------ rendering
     def render(self):

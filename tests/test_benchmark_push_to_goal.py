@@ -85,7 +85,11 @@ def _refused(argv, capsys, *, cache=None):
             "(cem and random_shooting need >= 2",
         ),
         (["--scenario", "household", "--patches", "center"], "--patches center: friction "),
-        (["--predictor", "nonsense"], "--predictor 'nonsense': not one of oracle, oracle-rs"),
+        (["--predictor", "nonsense"], "--predictor 'nonsense': not one of oracle, oracle-blind"),
+        (
+            ["--scenario", "household", "--predictor", "oracle-blind"],
+            "--predictor oracle-blind: information brackets plan on a copy",
+        ),
         (["--episodes", "0"], "--episodes must be >= 1, got 0"),
         (["--device", "tpu9"], "--device 'tpu9'; allowed: auto, cpu, cuda, cuda:N"),
     ],
@@ -338,3 +342,21 @@ def test_household_alone_needs_no_patches_and_config_is_not_mutated():
         "corner_br",
     ]
     assert dataclasses.replace(cfg) == cfg  # rebuilding the config passes its own checks
+
+
+def test_brackets_and_idle_run_on_the_same_paired_episodes(tmp_path):
+    from benchmarks.push_to_goal import main
+
+    out = tmp_path / "r.json"
+    argv = ["--predictor", "oracle-blind", "oracle-mirror", "idle", "--episodes", "1"]
+    argv += ["--population", "4", "--iterations", "1", "--max-steps", "3", "--json", str(out)]
+    argv += ["--cache-dir", str(tmp_path / "cache")]
+    assert main(argv) == 0
+    res = json.loads(out.read_text())
+    eps = res["episodes"]
+    assert sorted({e["predictor"] for e in eps}) == ["idle", "oracle-blind", "oracle-mirror"]
+    assert len({json.dumps([e["seed"], e["start"], e["goal"]]) for e in eps}) == 1  # paired
+    idle = next(e for e in eps if e["predictor"] == "idle")
+    start_err = np.linalg.norm(np.subtract(idle["start"][:2], idle["goal"][:2]))
+    assert idle["pos_err_m"] == pytest.approx(start_err, abs=1e-3)  # the box did not move
+    assert not idle["success"] and idle["steps"] == 3

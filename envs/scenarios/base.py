@@ -10,7 +10,9 @@ friction patch).
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -81,6 +83,8 @@ class Scenario:
     """Reset options of this scenario besides the common object_pose, ee_start and goal."""
     constructor_options: ClassVar[tuple[str, ...]] = ()
     """``TactilePushEnv`` keyword arguments it uses besides object_set (e.g. friction_patch)."""
+    belief_options: ClassVar[tuple[str, ...]] = ()
+    """Hidden settings a planner may assume differently from the truth (``planning_belief``)."""
 
     def __init__(self, object_set: str = "seen", **kwargs: Any):
         if object_set not in OBJECT_SETS:
@@ -165,6 +169,20 @@ class Scenario:
 
     def check_active(self, active: list[str]) -> None:
         """Refuse an object list restored from a state vector that this scenario cannot hold."""
+
+    @contextlib.contextmanager
+    def planning_belief(self, model, belief: dict) -> Iterator[None]:
+        """Inside the block, ``model`` simulates the hidden settings of ``belief`` (keys in
+        ``belief_options``) instead of the episode's; on exit the model is restored exactly.
+        The env's oracle rollouts plan on such a copy (information brackets of the benchmark).
+        """
+        unknown = sorted(set(belief) - set(self.belief_options))
+        if unknown:
+            raise ValueError(
+                f"planning belief {unknown} is not a hidden setting of scenario {self.name!r}; "
+                f"allowed: {self.belief_options}"
+            )
+        yield
 
     # ------------------------------------------------------------------ state and info
     def state_code(self) -> float:

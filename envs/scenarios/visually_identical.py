@@ -7,7 +7,9 @@ whatever the patch: only the push reveals it.
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -27,6 +29,7 @@ class VisuallyIdentical(Scenario):
     name = "visually_identical"
     reset_options = ("friction_patch",)
     constructor_options = ("friction_patch",)
+    belief_options = ("friction_patch",)
 
     def __init__(self, object_set: str = "seen", friction_patch: str | None = None):
         super().__init__(object_set)
@@ -62,6 +65,29 @@ class VisuallyIdentical(Scenario):
         cell = cat.PATCH_CELLS[self.patch]
         for key, g in self._supports.items():
             model.geom_friction[g, 0] = cat.PATCH_FRICTION if key == cell else cat.BASE_FRICTION
+
+    @contextlib.contextmanager
+    def planning_belief(self, model, belief: dict) -> Iterator[None]:
+        """``{"friction_patch": P}``: the supports' friction as if the patch were P (only
+        ``geom_friction`` of the nine supports changes; restored on exit)."""
+        with super().planning_belief(model, belief):
+            patch = belief.get("friction_patch", self.patch)
+            if patch not in cat.FRICTION_PATCHES:
+                raise ValueError(
+                    f"unknown friction_patch {patch!r} in the planning belief; "
+                    f"allowed: {cat.FRICTION_PATCHES}"
+                )
+            ids = list(self._supports.values())
+            saved = model.geom_friction[ids].copy()
+            truth = self.patch
+            try:
+                self.patch = patch
+                self.configure(model)
+                self.patch = truth
+                yield
+            finally:
+                self.patch = truth
+                model.geom_friction[ids] = saved
 
     def parse_options(self, options: dict) -> dict:
         patch = options.get("friction_patch")
