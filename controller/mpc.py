@@ -44,8 +44,10 @@ class MPCConfig:
     (action units) of the taxel Jacobian. min_pose_confidence: below this, the image pose
     estimate of the current state is ignored and the last confident one kept.
     prior: "heuristic" (seed the planner with the scripted push heuristic's action and add the
-    cost's prior term) or None (plan from the shifted previous plan only); prior_config: the
-    heuristic's HeuristicConfig (None = defaults)."""
+    cost's prior term), "policy" (seed it with a trained RL policy's plan rolled out through
+    the predictor, ``controller.rl.PolicyPrior``; prior_policy: the exported policy directory)
+    or None (plan from the shifted previous plan only); prior_config: the heuristic's
+    HeuristicConfig (None = defaults)."""
 
     planner: str = "cem"
     planner_kwargs: dict = field(
@@ -59,10 +61,16 @@ class MPCConfig:
     min_pose_confidence: float = 0.3
     prior: str | None = None
     prior_config: HeuristicConfig | None = None
+    prior_policy: str | None = None
 
     def __post_init__(self) -> None:
-        if self.prior not in (None, "heuristic"):
-            raise ValueError(f"prior must be 'heuristic' or None, got {self.prior!r}")
+        if self.prior not in (None, "heuristic", "policy"):
+            raise ValueError(f"prior must be 'heuristic', 'policy' or None, got {self.prior!r}")
+        if (self.prior == "policy") != (self.prior_policy is not None):
+            raise ValueError(
+                f"prior={self.prior!r}, prior_policy={self.prior_policy!r}: a policy directory "
+                "goes with prior='policy' and only with it"
+            )
         if self.planner not in ("cem", "mppi", "random_shooting"):
             raise ValueError(
                 f"planner must be 'cem', 'mppi' or 'random_shooting', got {self.planner!r}"
@@ -121,7 +129,7 @@ class MPCController(Controller):
         self.safety = SafetyFilter(c.safety) if c.use_filter else None
         self.cost: GoalCost | None = None
         self.prev_action = np.zeros(2)
-        self.prior = HeuristicController(c.prior_config, c.pose) if c.prior == "heuristic" else None
+        self.prior = _make_prior(c)
 
     def reset(self, env, obs: dict, info: dict) -> None:
         c = self.config
@@ -150,9 +158,7 @@ class MPCController(Controller):
         in_contact = normal > self.limits.contact_threshold
         u_prior = prior_seq = None
         if self.prior is not None:
-            u_prior, _ = self.prior.act(obs, info)
-            h = self.planner.config.horizon
-            prior_seq = torch.as_tensor(u_prior, dtype=torch.float32).expand(h, 2)
+            u_prior, prior_seq = self._prior_plan(obs, info)
         self.cost.set_state(obs["desired_goal"], obj, self.prev_action, in_contact, u_prior)
         # Shifted after the filter, once the planner knows what was executed.
         plan = self.planner.plan(self.predictor.rollout, self.cost, shift=False, prior=prior_seq)
@@ -209,6 +215,25 @@ class MPCController(Controller):
             "u_prior": None if u_prior is None else np.asarray(u_prior).tolist(),
         }
         return u, log
+
+    def _prior_plan(self, obs: dict, info: dict) -> tuple[np.ndarray, torch.Tensor]:
+        """The prior's first action (2,) and its (H, 2) sequence for the planner: the
+        heuristic's action held over the horizon, or the policy's rollout via the predictor."""
+        h = self.planner.config.horizon
+        if isinstance(self.prior, HeuristicController):
+            u_prior, _ = self.prior.act(obs, info)
+            return u_prior, torch.as_tensor(u_prior, dtype=torch.float32).expand(h, 2)
+        return self.prior.plan(obs, info, self.predictor.rollout, self.cost.object_poses, h)
+
+
+def _make_prior(c: MPCConfig):
+    if c.prior == "heuristic":
+        return HeuristicController(c.prior_config, c.pose)
+    if c.prior == "policy":
+        from controller.rl import PolicyPrior  # imports this module: load it lazily
+
+        return PolicyPrior(c.prior_policy)
+    return None
 
 
 @dataclass

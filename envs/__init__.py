@@ -23,12 +23,20 @@ from envs.scene import CONTROL_DT, PHYSICS_DT
 from envs.vector import PaddedObjectPoses, make_vector_env
 
 ENV_ID = "TactilePush-v0"
+GOAL_ENV_ID = "TactilePushGoal-v0"
 MAX_EPISODE_STEPS = 80
 
 if ENV_ID not in registry:
     register(
         id=ENV_ID,
         entry_point="envs.tactile_push:TactilePushEnv",
+        max_episode_steps=MAX_EPISODE_STEPS,
+    )
+if GOAL_ENV_ID not in registry:
+    # Goal convention for HER (envs.goal_env); episodes end at the task's budget as well.
+    register(
+        id=GOAL_ENV_ID,
+        entry_point="envs.goal_env:TactilePushGoalEnv",
         max_episode_steps=MAX_EPISODE_STEPS,
     )
 
@@ -38,6 +46,7 @@ __all__ = [
     "DEFAULT_LIMITS",
     "ENV_ID",
     "FRICTION_PATCHES",
+    "GOAL_ENV_ID",
     "HOUSEHOLD_CATALOG",
     "MARKER_OFFSET",
     "MARKER_RGB",
