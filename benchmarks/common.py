@@ -72,11 +72,18 @@ class BenchConfig:
         nargs="+",
         choices=_patch_names(),
     )
+    suite: list[str] = option(
+        default_factory=lambda: ["reach"],
+        help="task suites (envs.tasks.SUITES; each gives goals and a step budget)",
+        nargs="+",
+    )
     object_set: Literal["seen", "unseen"] = option("unseen", help="object set")
     episodes: int | None = option(None, help="per scenario (default 10, quick 2)")
     seed: int = option(0, help="seed of the paired episodes")
     quick: bool = option(False, help="2 episodes, 40 steps, population 16")
-    max_steps: int | None = option(None, help="control steps per episode (default 80, quick 40)")
+    max_steps: int | None = option(
+        None, help="control steps per episode (default: the suite's budget; quick 40)"
+    )
     planner: Literal["cem", "mppi", "random_shooting"] = option("cem", help="MPC planner")
     horizon: int = option(5, help="planning horizon (steps)")
     population: int | None = option(
@@ -104,13 +111,13 @@ class BenchConfig:
         self.predictor = [check_predictor(p) for p in self.predictor]
         if self.episodes is None:
             self.episodes = 2 if self.quick else 10
-        if self.max_steps is None:
-            self.max_steps = 40 if self.quick else 80
+        if self.max_steps is None and self.quick:
+            self.max_steps = 40
         if self.quick and self.population is None:
             self.population = 16
         for name in ("episodes", "workers", "max_steps", "horizon", "iterations", "samples"):
             v = getattr(self, name)
-            if v < 1:
+            if v is not None and v < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
         if self.population is not None:
             need = max(MIN_POPULATION[p] for p in self.planners_used())
@@ -121,6 +128,15 @@ class BenchConfig:
                     f"--population {self.population}: allowed is an integer >= {need} "
                     f"({' and '.join(used)} {verb} >= {need}; omit it for the default)"
                 )
+        from envs.tasks import get_suite
+
+        for name in self.suite:
+            suite = get_suite(name)  # unknown names: ValueError listing the known ones
+            for sc in self.scenario:
+                if suite.scenario not in (None, sc):
+                    raise ValueError(
+                        f"--suite {name}: a {suite.scenario} suite; --scenario {sc} cannot run it"
+                    )
         brackets = [p for p in self.predictor if p in ("oracle-blind", "oracle-mirror")]
         if brackets and self.scenario != ["visually_identical"]:
             raise ValueError(
@@ -346,17 +362,63 @@ def get_env(scenario: str, object_set: str):
     return _ENVS[key]
 
 
-def make_tasks(scenario: str, cfg: BenchConfig) -> list[dict]:
-    """The paired episodes of a scenario: seed, patch and reachable goal of each."""
+def make_tasks(scenario: str, suite: str, cfg: BenchConfig) -> list[dict]:
+    """The paired episodes of a scenario and suite: seed, patch, reachable goal and step
+    budget of each (``--max-steps`` overrides the suite's budget)."""
     from envs.tasks import sample_task
 
     env = get_env(scenario, cfg.object_set)
+    cycle = cfg.patch_cycle
     tasks = []
     for i in range(cfg.episodes):
         seed = cfg.seed * 100_000 + i
-        patch = (
-            cfg.patch_cycle[i % len(cfg.patch_cycle)] if scenario == "visually_identical" else None
+        patch = cycle[i % len(cycle)] if scenario == "visually_identical" else None
+        task = sample_task(env, suite, seed, friction_patch=patch)
+        tasks.append(
+            {
+                "episode": i,
+                "seed": seed,
+                "patch": patch,
+                "suite": suite,
+                "task": dict(task.options),
+                "budget": cfg.max_steps or task.budget,
+                "yaw_change": task.yaw_change,
+                "distance": task.distance,
+            }
         )
-        task = dict(sample_task(env, "reach", seed, friction_patch=patch).options)
-        tasks.append({"episode": i, "seed": seed, "patch": patch, "task": task})
     return tasks
+
+
+def group_name(scenario: str, suite: str) -> str:
+    """Key of a (scenario, suite) block of paired episodes in tables and JSON."""
+    return f"{scenario}/{suite}"
+
+
+def mcnemar(a: list[bool], b: list[bool]) -> dict:
+    """Exact McNemar test of two predictors' successes on the same paired episodes: the
+    discordant pairs (a only, b only) against a fair coin, two-sided (scipy's binomtest).
+    Returns {"n", "a_only", "b_only", "p_value"}; p = 1 without discordant pairs."""
+    from scipy.stats import binomtest
+
+    if len(a) != len(b):
+        raise ValueError(f"paired test needs equal lengths, got {len(a)} and {len(b)}")
+    a_only = sum(bool(x) and not bool(y) for x, y in zip(a, b, strict=True))
+    b_only = sum(bool(y) and not bool(x) for x, y in zip(a, b, strict=True))
+    d = a_only + b_only
+    p = 1.0 if d == 0 else float(binomtest(a_only, d, 0.5).pvalue)
+    return {"n": len(a), "a_only": a_only, "b_only": b_only, "p_value": p}
+
+
+def paired_tests(records: list[dict], predictors: list[str]) -> dict:
+    """McNemar for every pair of predictors over the episodes both ran (one group)."""
+    by = {
+        p: {r["episode"]: r["success"] for r in records if r["predictor"] == p} for p in predictors
+    }
+    out = {}
+    for i, pa in enumerate(predictors):
+        for pb in predictors[i + 1 :]:
+            common_eps = sorted(set(by[pa]) & set(by[pb]))
+            out[f"{label(pa)} vs {label(pb)}"] = mcnemar(
+                [by[pa][e] for e in common_eps], [by[pb][e] for e in common_eps]
+            )
+    return out

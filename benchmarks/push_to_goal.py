@@ -34,10 +34,12 @@ from benchmarks.common import (
     BenchConfig,
     code_version,
     get_env,
+    group_name,
     label,
     make_controller,
     make_tasks,
     mean_ci,
+    paired_tests,
     summarise,
     wilson_interval,
 )
@@ -109,7 +111,7 @@ def read_cache(path: Path) -> dict[tuple, dict]:
                 rec = json.loads(line)
             except json.JSONDecodeError:
                 continue  # a line cut by an interruption
-            done[(rec["scenario"], rec["predictor"], rec["episode"])] = rec
+            done[(rec["scenario"], rec["suite"], rec["predictor"], rec["episode"])] = rec
     return done
 
 
@@ -131,10 +133,13 @@ def run_job(job: dict, cfg_dict: dict) -> dict:
     ctrl = make_controller(job["predictor"], cfg, seed=job["seed"])
     t0 = time.perf_counter()
     log = run_episode(
-        env, ctrl, seed=job["seed"], options=job["task"], max_steps=cfg.max_steps,
+        env, ctrl, seed=job["seed"], options=job["task"], max_steps=job["budget"],
         record=job["record"],
     )  # fmt: skip
-    rec = {k: job[k] for k in ("scenario", "predictor", "episode", "seed", "patch")}
+    keys = ("scenario", "suite", "predictor", "episode", "seed", "patch", "budget")
+    rec = {k: job[k] for k in keys}
+    rec["task_yaw_change_deg"] = job["yaw_change"]
+    rec["task_distance_m"] = job["distance"]
     rec.update(log.summary)
     rec["goal"] = job["task"]["goal"]
     rec["start"] = job["task"]["object_pose"]
@@ -157,9 +162,9 @@ def _mean(xs):
 
 
 # ------------------------------------------------------------------------------------ output
-def print_tables(summary: dict) -> None:
-    for scenario, rows in summary.items():
-        print(f"\n## {scenario}")
+def print_tables(summary: dict, paired: dict | None = None) -> None:
+    for group, rows in summary.items():
+        print(f"\n## {group}")
         head = (
             f"{'predictor':<22} {'n':>3} {'success (95% CI)':>22} {'pos err cm':>10} "
             f"{'yaw err deg':>11} {'slip/ep':>8} {'plan ms med/p95':>16} {'filter/ep':>9}"
@@ -175,6 +180,11 @@ def print_tables(summary: dict) -> None:
                 f"{s['yaw_err_deg']:>11.1f} {s['slip_per_episode']:>8.2f} {plan:>16} "
                 f"{s['filter_interventions']:>9.2f}"
             )
+        tests = (paired or {}).get(group, {})
+        if tests:
+            print("\npaired (exact McNemar on the same episodes): A-only / B-only, p")
+            for pair, t in tests.items():
+                print(f"  {pair:<44} {t['a_only']:>3} / {t['b_only']:<3} p={t['p_value']:.3g}")
 
 
 def plot_summary(summary: dict, episodes: list[dict], out_dir: Path) -> Path:
@@ -204,7 +214,11 @@ def plot_summary(summary: dict, episodes: list[dict], out_dir: Path) -> Path:
         ):
             ax = axes[r, col]
             data = [
-                [scale * e[key] for e in episodes if e["scenario"] == sc and e["predictor"] == n]
+                [
+                    scale * e[key]
+                    for e in episodes
+                    if group_name(e["scenario"], e["suite"]) == sc and e["predictor"] == n
+                ]
                 for n in names
             ]
             ax.boxplot(data, showmeans=True)
@@ -223,8 +237,8 @@ def plot_summary(summary: dict, episodes: list[dict], out_dir: Path) -> Path:
     return path
 
 
-def gif_path(cfg: BenchConfig, scenario: str, predictor: str) -> Path:
-    return cfg.gif / f"{scenario}__{label(predictor).replace('/', '_')}.gif"
+def gif_path(cfg: BenchConfig, scenario: str, suite: str, predictor: str) -> Path:
+    return cfg.gif / f"{scenario}__{suite}__{label(predictor).replace('/', '_')}.gif"
 
 
 def write_gif(frames, path: Path) -> None:
@@ -249,13 +263,14 @@ def run(cfg: BenchConfig) -> dict:
         print(f"resuming: {len(done)} episodes cached in {cache}")
     t0 = time.perf_counter()
     jobs = []
-    for sc in cfg.scenario:
-        for t in make_tasks(sc, cfg):
+    groups = [(sc, su) for sc in cfg.scenario for su in cfg.suite]
+    for sc, su in groups:
+        for t in make_tasks(sc, su, cfg):
             for p in cfg.predictor:
                 # Episode 0 runs again (deterministically) only to record a missing GIF.
                 record = cfg.gif is not None and t["episode"] == 0
-                if (sc, p, t["episode"]) in done and not (
-                    record and not gif_path(cfg, sc, p).exists()
+                if (sc, su, p, t["episode"]) in done and not (
+                    record and not gif_path(cfg, sc, su, p).exists()
                 ):
                     continue
                 jobs.append({**t, "scenario": sc, "predictor": p, "record": record})
@@ -267,13 +282,13 @@ def run(cfg: BenchConfig) -> dict:
         frames = rec.pop("frames", None)
         rec["config_key"] = key
         rec["code_version"] = version
-        k = (rec["scenario"], rec["predictor"], rec["episode"])
+        k = (rec["scenario"], rec["suite"], rec["predictor"], rec["episode"])
         if k not in done:
             with cache.open("a") as f:  # one JSON line per episode, appended as it ends
                 f.write(json.dumps(rec) + "\n")
         records[k] = rec
         if frames is not None:
-            write_gif(frames, gif_path(cfg, rec["scenario"], rec["predictor"]))
+            write_gif(frames, gif_path(cfg, rec["scenario"], rec["suite"], rec["predictor"]))
         bar.set_postfix_str(f"{label(rec['predictor'])} ep{rec['episode']} ok={rec['success']}")
         bar.update(1)
 
@@ -295,21 +310,22 @@ def run(cfg: BenchConfig) -> dict:
     recs = sorted(
         records.values(),
         key=lambda r: (
-            cfg.scenario.index(r["scenario"]), cfg.predictor.index(r["predictor"]), r["episode"],
+            groups.index((r["scenario"], r["suite"])), cfg.predictor.index(r["predictor"]),
+            r["episode"],
         ),
     )  # fmt: skip
-    summary = {
-        sc: {
-            p: summarise([r for r in recs if r["scenario"] == sc and r["predictor"] == p])
-            for p in cfg.predictor
+    summary, paired = {}, {}
+    for sc, su in groups:
+        block = [r for r in recs if r["scenario"] == sc and r["suite"] == su]
+        summary[group_name(sc, su)] = {
+            p: summarise([r for r in block if r["predictor"] == p]) for p in cfg.predictor
         }
-        for sc in cfg.scenario
-    }
-    print_tables(summary)
+        paired[group_name(sc, su)] = paired_tests(block, cfg.predictor)
+    print_tables(summary, paired)
     print(f"\n{len(recs)} episodes in {time.perf_counter() - t0:.0f} s (seed {cfg.seed})")
     episodes_out = [{k: v for k, v in r.items() if k != "plan_ms"} for r in recs]
     config = cfg.run_config() | {"code_version": version, "cache": str(cache)}
-    result = {"config": config, "summary": summary, "episodes": episodes_out}
+    result = {"config": config, "summary": summary, "paired": paired, "episodes": episodes_out}
     if cfg.json is not None:
         write_json(cfg.json, result)
         print(f"wrote {cfg.json}")
@@ -324,9 +340,9 @@ def run(cfg: BenchConfig) -> dict:
     if cfg.plots is not None:
         print(f"wrote {plot_summary(summary, recs, cfg.plots)}")
     if cfg.gif is not None:
-        for sc in cfg.scenario:
+        for sc, su in groups:
             for p in cfg.predictor:
-                print(f"gif {gif_path(cfg, sc, p)}")
+                print(f"gif {gif_path(cfg, sc, su, p)}")
     return result
 
 

@@ -41,10 +41,12 @@ def test_wilson_interval_reference_values():
 
 def test_plot_survives_intervals_that_end_at_the_rate(tmp_path):
     summary = {
-        "visually_identical": {"oracle": {"success_rate": 1.0, "success_ci": [0.72, 1.0 - 1e-16]}}
+        "visually_identical/reach": {
+            "oracle": {"success_rate": 1.0, "success_ci": [0.72, 1.0 - 1e-16]}
+        }
     }
-    eps = [{"scenario": "visually_identical", "predictor": "oracle", "pos_err_m": 0.01,
-            "yaw_err_deg": 3.0}]  # fmt: skip
+    eps = [{"scenario": "visually_identical", "suite": "reach", "predictor": "oracle",
+            "pos_err_m": 0.01, "yaw_err_deg": 3.0}]  # fmt: skip
     path = ptg.plot_summary(summary, eps, tmp_path)
     assert path == tmp_path / "push_to_goal.png" and path.stat().st_size > 1000
     assert [p.name for p in tmp_path.iterdir()] == ["push_to_goal.png"]  # no temporary left
@@ -214,7 +216,7 @@ def test_run_writes_json_csv_plot_gif_and_resumes(tmp_path, capsys, monkeypatch)
     assert "success (95% CI)" in text and "heuristic" in text
     data = json.loads(out.read_text())
     assert data["config"]["code_version"] == common.code_version()
-    s = data["summary"]["visually_identical"]
+    s = data["summary"]["visually_identical/reach"]
     assert set(s) == {"heuristic", "random"}
     for key in (
         "success_rate", "success_ci", "pos_err_cm", "pos_err_cm_ci", "yaw_err_deg",
@@ -232,7 +234,7 @@ def test_run_writes_json_csv_plot_gif_and_resumes(tmp_path, capsys, monkeypatch)
     assert {e["patch"] for e in eps} == {"corner_fl", "corner_fr"}
     assert (tmp_path / "r.csv").read_text().count("\n") == 5
     assert (tmp_path / "plots" / "push_to_goal.png").stat().st_size > 1000
-    assert (tmp_path / "gifs" / "visually_identical__random.gif").exists()
+    assert (tmp_path / "gifs" / "visually_identical__reach__random.gif").exists()
     # The cache: one file named by the key, one line per episode.
     (file,) = cache.glob("*.jsonl")
     assert len(file.read_text().splitlines()) == 4
@@ -360,3 +362,35 @@ def test_brackets_and_idle_run_on_the_same_paired_episodes(tmp_path):
     start_err = np.linalg.norm(np.subtract(idle["start"][:2], idle["goal"][:2]))
     assert idle["pos_err_m"] == pytest.approx(start_err, abs=1e-3)  # the box did not move
     assert not idle["success"] and idle["steps"] == 3
+
+
+def test_mcnemar_is_the_exact_two_sided_binomial_on_discordant_pairs():
+    from math import comb
+
+    a = [True] * 9 + [False] * 3 + [True] * 5 + [False] * 3
+    b = [False] * 9 + [True] * 3 + [True] * 5 + [False] * 3
+    t = common.mcnemar(a, b)
+    assert (t["n"], t["a_only"], t["b_only"]) == (20, 9, 3)
+    ref = min(1.0, 2 * sum(comb(12, k) for k in range(4)) / 2**12)  # 0.146
+    assert t["p_value"] == pytest.approx(ref, rel=1e-12)
+    assert common.mcnemar([True, False], [True, False])["p_value"] == 1.0
+    assert common.mcnemar([True] * 8, [False] * 8)["p_value"] == pytest.approx(2 / 2**8)
+    with pytest.raises(ValueError, match="equal lengths, got 2 and 1"):
+        common.mcnemar([True, False], [True])
+
+
+def test_paired_tests_cover_every_pair_on_shared_episodes():
+    recs = [
+        {"predictor": p, "episode": e, "success": s}
+        for p, res in (("oracle", [1, 1, 1, 0]), ("random", [0, 0, 1, 0]), ("idle", [0, 0, 0]))
+        for e, s in enumerate(res)
+    ]
+    out = common.paired_tests(recs, ["oracle", "random", "idle"])
+    assert list(out) == ["oracle vs random", "oracle vs idle", "random vs idle"]
+    assert out["oracle vs random"] == {"n": 4, "a_only": 2, "b_only": 0, "p_value": 0.5}
+    assert out["random vs idle"]["n"] == 3  # only the episodes both ran
+
+
+def test_unknown_or_mismatched_suites_are_refused(capsys):
+    err = _refused(["--suite", "everest"], capsys)
+    assert "suite='everest'; allowed: " in err and "reach" in err
