@@ -223,6 +223,18 @@ class PoseReadout(nn.Module):
         return self.net(h)
 
 
+class DeltaReadout(nn.Module):
+    """Object-centric pose increment from recurrent states: (B, d) -> (B, 3) = dx / s,
+    dy / s, dyaw of the target object over one step (s = the model's ``pose_scale``)."""
+
+    def __init__(self, in_dim: int, hidden: int = 64) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, 3))
+
+    def forward(self, h: Tensor) -> Tensor:
+        return self.net(h)
+
+
 def taxels_to_image(taxels: Tensor) -> Tensor:
     """SVTG's tactile image: ``(B, 48)`` normalised taxels in [-1, 1] (layout
     ``(row*4+col)*3+axis``) -> ``(B, 3, 64, 64)`` in [0, 1] by bicubic upscaling (channels

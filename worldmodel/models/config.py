@@ -80,6 +80,28 @@ class ModelConfig:
     # so position and cos/sin yaw weigh alike in its MSE (1.0 = metres; the presets use 0.1).
     pose_scale: float = 1.0
     init_std: float = 0.02  # normal(0, 0.02) initialisation as in SVG
+    # --- training for control (issue 10; the defaults are the paper's / today's behaviour,
+    # so a checkpoint saved before these fields existed loads unchanged) -------------------
+    # "paper": windows of c + horizon, posterior z at every step, autoregressive frames.
+    # "control": filter (posterior) a whole trial up to a random step, then an open-loop
+    # prior rollout of ``overshoot`` steps from there (see WorldModel.loss_control).
+    objective: str = "paper"
+    overshoot: int = 10
+    # Decoder skips: "current" (from the encoding of the step's input frame, as the paper's
+    # code) or "last_observed" (SVG: from the last observed frame, so the decoder cannot
+    # re-render its own input).
+    skips: str = "current"
+    # Guards against the posterior shortcut: KL below ``free_bits`` nats per step (batch
+    # mean) is not penalised; ``kl_balance`` = alpha in (0, 1) trains the prior towards the
+    # posterior with weight alpha and the posterior towards the prior with 1 - alpha
+    # (DreamerV2); 0 = plain KL.
+    free_bits: float = 0.0
+    kl_balance: float = 0.0
+    # Object-centric readout: per-step pose increments (dx, dy, dyaw of the target object)
+    # from the frame predictor's and the tactile pipeline's recurrent states; their running
+    # sum is the pose change relative to the last observed pose.
+    delta_readout: bool = False
+    delta_weight: float = 1.0
 
     def __post_init__(self) -> None:
         _check(self.name in MODEL_NAMES, f"name={self.name!r}; allowed: {MODEL_NAMES}")
@@ -102,10 +124,34 @@ class ModelConfig:
             v = getattr(self, f)
             min_v = 1 if self.stochastic else 0
             _check(isinstance(v, int) and v >= min_v, f"{f}={v!r}; must be an int >= {min_v}")
-        for f in ("beta", "tactile_weight", "latent_weight", "pose_weight", "init_std"):
+        for f in (
+            "beta",
+            "tactile_weight",
+            "latent_weight",
+            "pose_weight",
+            "init_std",
+            "free_bits",
+            "delta_weight",
+        ):
             v = getattr(self, f)
             _check(isinstance(v, (int, float)) and v >= 0, f"{f}={v!r}; must be >= 0")
         _check(self.pose_scale > 0, f"pose_scale={self.pose_scale!r}; must be > 0")
+        _check(
+            self.objective in ("paper", "control"),
+            f"objective={self.objective!r}; allowed: 'paper', 'control'",
+        )
+        _check(
+            isinstance(self.overshoot, int) and self.overshoot >= 1,
+            f"overshoot={self.overshoot!r}; must be an int >= 1",
+        )
+        _check(
+            self.skips in ("current", "last_observed"),
+            f"skips={self.skips!r}; allowed: 'current', 'last_observed'",
+        )
+        _check(
+            isinstance(self.kl_balance, (int, float)) and 0 <= self.kl_balance < 1,
+            f"kl_balance={self.kl_balance!r}; must be 0 (off) or in (0, 1)",
+        )
         _check(self.norm in ("batch", "none"), f"norm={self.norm!r}; allowed: 'batch', 'none'")
         _check(
             self.tactile_loss in ("l1", "mse"),

@@ -31,6 +31,7 @@ from .blocks import (
     MMFM,
     ACTPCell,
     Decoder,
+    DeltaReadout,
     Encoder,
     GaussianLSTM,
     LSTMStack,
@@ -107,6 +108,10 @@ class WorldModel(nn.Module):
         if c.tactile_pipeline:
             actp_in = c.g_dim + td if c.scene else td
             self.actp = ACTPCell(actp_in, self.sa_dim, td, c.actp_hidden)
+        if c.delta_readout:
+            d_in = (c.rnn_size if c.scene else 0) + (c.actp_hidden if c.tactile_pipeline else 0)
+            self.delta_head = DeltaReadout(d_in)
+            self.register_buffer("delta_readout_trained", torch.zeros((), dtype=torch.bool))
         # Set once the pose head has seen targets in training; saved with the weights, so a
         # checkpoint says whether its readout means anything.
         self.register_buffer("pose_readout_trained", torch.zeros((), dtype=torch.bool))
@@ -124,6 +129,11 @@ class WorldModel(nn.Module):
     @property
     def predicts_object_pose(self) -> bool:
         return self.config.scene and self.config.pose_readout and bool(self.pose_readout_trained)
+
+    @property
+    def predicts_pose_change(self) -> bool:
+        """True when the delta readout exists and has seen targets in training."""
+        return self.config.delta_readout and bool(self.delta_readout_trained)
 
     @property
     def context(self) -> int:
@@ -170,6 +180,76 @@ class WorldModel(nn.Module):
             return torch.cat([image, taxels_to_image(tactile)], 1)
         return image
 
+    def _core_step(
+        self,
+        st: dict[str, Any],
+        h_in: Tensor | None,
+        tac_in: Tensor | None,
+        te_code: Tensor | None,
+        sa: Tensor,
+        eps: Tensor | None,
+        post_in: Tensor | None,
+        decode: bool,
+        dec_skips: list[Tensor] | None,
+    ) -> tuple[dict[str, Tensor], dict[str, Any]]:
+        """One step of every recurrent part, shared by the window rollout and the belief API.
+
+        h_in (B, g) | None: scene embedding of the input frame; tac_in (B, 48) | None: its
+        taxels; te_code (B, te_out) | None (SVG-TE); sa (B, 2 * pose_dim) = cat(pose_0,
+        pose of the frame being predicted); eps (B, z) | None: the latent noise; post_in:
+        the posterior's input (the true target frame's embedding [+ taxels]) or None (z from
+        the prior). st: the recurrent states ``pred``, ``prior``, ``post``, ``actp``; a new
+        dict is returned (the old one is not modified). Returns ``g``, ``full`` (decoded
+        frame, all channels, when ``decode``), ``tactile``, ``dpose`` (delta readout),
+        ``mu_q``, ``lv_q``, ``mu_p``, ``lv_p`` (with a posterior).
+        """
+        c = self.config
+        st = dict(st)
+        o: dict[str, Tensor] = {}
+        step_tac = None
+        if c.scene:
+            if c.mmfm:
+                hst = torch.cat([tac_in, h_in], 1)
+                ms, mt = self.mmfm_scene(hst), self.mmfm_tactile(hst)
+            else:
+                ms, mt = h_in, None
+            parts = [ms]
+            if c.stochastic:
+                pin = torch.cat([tac_in, h_in], 1) if c.prior_sees_tactile else h_in
+                z, mu_p, lv_p, st["prior"] = self.prior.step_gauss(pin, st["prior"], eps)
+                if post_in is not None:
+                    z, mu_q, lv_q, st["post"] = self.posterior.step_gauss(post_in, st["post"], eps)
+                    o.update(mu_q=mu_q, lv_q=lv_q, mu_p=mu_p, lv_p=lv_p)
+                parts.append(z)
+            parts.append(sa)
+            if te_code is not None:
+                parts.append(te_code)
+            g, st["pred"] = self.predictor.step(torch.cat(parts, 1), st["pred"])
+            o["g"] = g
+            full = self.decoder(g, dec_skips) if decode else None
+            if full is not None:
+                o["full"] = full
+            if c.tactile_pipeline:
+                step_tac, st["actp"] = self.actp.step(mt, sa, tac_in, st["actp"])
+            elif c.tactile_image and full is not None:
+                step_tac = image_to_taxels(full[:, 3:])
+        else:  # tactile-only ACTP
+            step_tac, st["actp"] = self.actp.step(tac_in, sa, tac_in, st["actp"])
+        o["tactile"] = step_tac
+        if c.delta_readout:
+            o["dpose"] = self.delta_head(self._delta_features(st))
+        return o, st
+
+    def _delta_features(self, st: dict[str, Any]) -> Tensor:
+        """The delta readout's input: top frame-predictor LSTM output and ACTP's second
+        LSTM output (whichever exist), (B, rnn_size + actp_hidden)."""
+        feats = []
+        if self.config.scene:
+            feats.append(st["pred"][-1][0])
+        if self.config.tactile_pipeline:
+            feats.append(st["actp"][1][0])
+        return torch.cat(feats, 1)
+
     def _unroll(
         self,
         ctx_image: Tensor | None,
@@ -195,7 +275,8 @@ class WorldModel(nn.Module):
         h_steps = fut_pose.shape[1]
         ref = ctx_pose
         pose0 = ctx_pose[:, 0]
-        keys = ("image", "tactile", "tactile_image", "g", "pose", "mu_q", "lv_q", "mu_p", "lv_p")
+        keys = ("image", "tactile", "tactile_image", "g", "pose", "dpose")
+        keys = (*keys, "mu_q", "lv_q", "mu_p", "lv_p")
         out: dict[str, list[Tensor]] = {k: [] for k in keys}
         st: dict[str, Any] = {}
         te_code = None
@@ -219,6 +300,7 @@ class WorldModel(nn.Module):
 
         h_in = skips = tac_in = None
         prev_g = prev_full = prev_tac = None  # outputs of the previous step
+        last_sk = None  # skips of the last context frame (skips="last_observed")
         total = nc - 1 + h_steps
         for i in range(1, total + 1):
             if i == nc and expand > 1:  # the candidates branch off after the shared context
@@ -232,6 +314,7 @@ class WorldModel(nn.Module):
                 if c.scene:
                     h_in = _tile(h_ctx[:, i - 1], B // B0)
                     skips = [_tile(s[:, i - 1], B // B0) for s in sk_ctx] if decode else None
+                    last_sk = skips
                 if ctx_tactile is not None:
                     tac_in = _tile(ctx_tactile[:, i - 1], B // B0)
             else:  # input is the model's own prediction of frame i-1
@@ -240,53 +323,33 @@ class WorldModel(nn.Module):
                     h_in, skips = self.encoder(prev_full)
                 elif c.scene:  # latent mode: feed the predicted embedding back
                     h_in, skips = prev_g, None
-
-            step_tac = None
+            eps = post_in = None
+            if c.scene and c.stochastic:
+                eps = self._randn(B, generator, ref.device, h_in.dtype)
+                if mode == "posterior":
+                    post_in = targets["h"][:, i - 1]
+                    if c.prior_sees_tactile:
+                        post_in = torch.cat([targets["tactile"][:, i - 1], post_in], 1)
+            dec_sk = skips if c.skips == "current" else last_sk
+            o, st = self._core_step(st, h_in, tac_in, te_code, sa, eps, post_in, decode, dec_sk)
             if c.scene:
-                if c.mmfm:
-                    hst = torch.cat([tac_in, h_in], 1)
-                    ms, mt = self.mmfm_scene(hst), self.mmfm_tactile(hst)
-                else:
-                    ms, mt = h_in, None
-                parts = [ms]
-                if c.stochastic:
-                    pin = torch.cat([tac_in, h_in], 1) if c.prior_sees_tactile else h_in
-                    eps = self._randn(B, generator, ref.device, h_in.dtype)
-                    z, mu_p, lv_p, st["prior"] = self.prior.step_gauss(pin, st["prior"], eps)
-                    if mode == "posterior":
-                        ht = targets["h"][:, i - 1]
-                        if c.prior_sees_tactile:
-                            ht = torch.cat([targets["tactile"][:, i - 1], ht], 1)
-                        z, mu_q, lv_q, st["post"] = self.posterior.step_gauss(ht, st["post"], eps)
-                        if i >= nc:
-                            out["mu_q"].append(mu_q)
-                            out["lv_q"].append(lv_q)
-                            out["mu_p"].append(mu_p)
-                            out["lv_p"].append(lv_p)
-                    parts.append(z)
-                parts.append(sa)
-                if te_code is not None:
-                    parts.append(te_code)
-                g, st["pred"] = self.predictor.step(torch.cat(parts, 1), st["pred"])
-                full = self.decoder(g, skips) if decode else None
-                if c.tactile_pipeline:
-                    step_tac, st["actp"] = self.actp.step(mt, sa, tac_in, st["actp"])
-                elif c.tactile_image and full is not None:
-                    step_tac = image_to_taxels(full[:, 3:])
-                prev_g, prev_full = g, full
+                prev_g, prev_full = o["g"], o.get("full")
                 if i >= nc:
-                    out["g"].append(g)
-                    if full is not None:
-                        out["image"].append(full[:, :3])
+                    if "mu_q" in o:
+                        for k in ("mu_q", "lv_q", "mu_p", "lv_p"):
+                            out[k].append(o[k])
+                    out["g"].append(o["g"])
+                    if prev_full is not None:
+                        out["image"].append(prev_full[:, :3])
                         if c.tactile_image:
-                            out["tactile_image"].append(full[:, 3:])
+                            out["tactile_image"].append(prev_full[:, 3:])
                     if c.pose_readout:
-                        out["pose"].append(self.pose_head(g))
-            else:  # tactile-only ACTP
-                step_tac, st["actp"] = self.actp.step(tac_in, sa, tac_in, st["actp"])
-            prev_tac = step_tac
-            if i >= nc and step_tac is not None:
-                out["tactile"].append(step_tac)
+                        out["pose"].append(self.pose_head(o["g"]))
+            prev_tac = o["tactile"]
+            if i >= nc and prev_tac is not None:
+                out["tactile"].append(prev_tac)
+            if i >= nc and "dpose" in o:
+                out["dpose"].append(o["dpose"])
         return out
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
@@ -377,9 +440,9 @@ class WorldModel(nn.Module):
         }
         res["object_pose"] = self._pose_units(torch.stack(out["pose"], 1)) if out["pose"] else None
         if out["mu_q"]:
-            res["kl"] = kl_gaussian(  # in fp32 also under bf16 autocast
-                *(torch.stack(out[k], 1).float() for k in ("mu_q", "lv_q", "mu_p", "lv_p"))
-            )
+            parts = tuple(torch.stack(out[k], 1) for k in ("mu_q", "lv_q", "mu_p", "lv_p"))
+            res["kl"] = kl_gaussian(*(x.float() for x in parts))  # fp32 also under bf16
+            res["kl_parts"] = parts
         if targets is not None:
             res["h_target"] = targets["h"][:, nc - 1 :]
         return res
@@ -391,9 +454,12 @@ class WorldModel(nn.Module):
         ACTP; SVTG's taxels are channels of its L1 image). Our auxiliary terms: latent L1
         (``latent_weight``) and, when the batch has ``object_pose (B, T, 3|4)``, the pose
         readout MSE (``pose_weight``). Per-step terms are averaged over the horizon.
-        Returns the scalar loss and a dict of float terms (for logging).
+        Returns the scalar loss and a dict of float terms (for logging). A model with
+        ``objective="control"`` trains with :meth:`loss_control` instead.
         """
         c = self.config
+        if c.objective == "control":
+            return self.loss_control(batch)
         nc = c.context
         r = self.rollout(batch, mode="posterior" if c.stochastic else "prior", with_targets=True)
         terms: dict[str, Tensor] = {}
@@ -409,8 +475,11 @@ class WorldModel(nn.Module):
                 terms["tactile_img_l1"] = (pred_img - tac_img).abs().mean()
                 total = total + terms["tactile_img_l1"]
             if c.stochastic:
-                terms["kl"] = r["kl"].float().mean()
-                total = total + c.beta * terms["kl"]
+                if c.free_bits > 0 or c.kl_balance > 0:
+                    kl_loss, terms["kl"] = self._kl_terms(*r["kl_parts"])
+                else:  # the paper's term
+                    kl_loss = terms["kl"] = r["kl"].float().mean()
+                total = total + c.beta * kl_loss
             if c.latent_weight > 0:
                 terms["latent"] = (r["g"].float() - r["h_target"].detach().float()).abs().mean()
                 total = total + c.latent_weight * terms["latent"]
@@ -525,3 +594,444 @@ class WorldModel(nn.Module):
             yaw = torch.atan2(p[..., 3], p[..., 2])
             res["object_pose"] = torch.stack([p[..., 0], p[..., 1], yaw], -1)
         return res
+
+    # ---------------------------------------------------------------- belief-state API
+    # A belief state is a plain dict, carried by the caller over a whole episode:
+    #   t         int, observations filtered so far (0: nothing seen yet)
+    #   batch     int, rows B (one per independent episode)
+    #   pose0     (B, pose_dim) the first observed pose: the reference of every action input
+    #             sa = cat(pose0, pose_i) (as the window's first pose in training)
+    #   pose      (B, pose_dim) the last observed pose
+    #   h         (B, g_dim) embedding of the last observed frame (scene models)
+    #   skips     4 encoder maps of the last observed frame (scene models; decoder skips)
+    #   tactile   (B, 48) the last observed normalised taxels (models that read taxels)
+    #   tac_hist  (B, c, 48) the last c taxels, oldest first (SVG-TE's encoder input)
+    #   pred, prior, post   LSTM states [(h, c)] * layers of the frame predictor, the
+    #             learned prior and the posterior (scene / stochastic models)
+    #   actp      the tactile pipeline's two LSTM states (SPOTS family, ACTP)
+    # All tensors are float32 on the model's device; nothing in a state is modified in place.
+
+    def initial_state(self, batch: int = 1) -> dict[str, Any]:
+        """An empty belief for ``batch`` episodes (``t == 0``); see the state contents above."""
+        if not isinstance(batch, int) or batch < 1:
+            raise ValueError(f"batch={batch!r}; must be an int >= 1")
+        return {"t": 0, "batch": batch}
+
+    def _encode(self, image: Tensor, tactile: Tensor | None) -> tuple[Tensor, list[Tensor]]:
+        """image (N, 3, 64, 64), tactile (N, 48) | None -> h (N, g), skips."""
+        xt = tactile if self.config.tactile_image else None
+        return self.encoder(self._scene_input(image, xt))
+
+    def _post_input(self, h: Tensor, tactile: Tensor | None) -> Tensor:
+        return torch.cat([tactile, h], 1) if self.config.prior_sees_tactile else h
+
+    def _observe_step(
+        self,
+        state: dict[str, Any],
+        enc: tuple[Tensor, list[Tensor]] | None,
+        tactile: Tensor | None,
+        pose: Tensor,
+        latent: str,
+        generator: torch.Generator | None,
+        decode: bool,
+    ) -> tuple[dict[str, Any], dict[str, Tensor]]:
+        """One filtering step on an encoded frame (h, skips) | None, taxels (B, 48) | None
+        and pose (B, 7). Returns the new state and the step's one-step predictions of this
+        frame (empty at t == 0)."""
+        c = self.config
+        B = pose.shape[0]
+        if state["t"] == 0:
+            new: dict[str, Any] = {"t": 1, "batch": B, "pose0": pose, "pose": pose}
+            if c.scene:
+                new["h"], new["skips"] = enc
+                new["pred"] = self.predictor.init_state(B, pose)
+                if c.stochastic:
+                    new["prior"] = self.prior.init_state(B, pose)
+                    new["post"] = self.posterior.init_state(B, pose)
+            if self.needs_tactile:
+                new["tactile"] = tactile
+                new["tac_hist"] = tactile[:, None].expand(B, c.context, -1)
+            if c.tactile_pipeline:
+                new["actp"] = self.actp.init_state(B, pose)
+            return new, {}
+        sa = torch.cat([state["pose0"], pose], 1)
+        tac_hist = te_code = None
+        if self.needs_tactile:
+            tac_hist = torch.cat([state["tac_hist"][:, 1:], tactile[:, None]], 1)
+            if c.tactile_encoder:
+                te_code = self.tactile_encoder(tac_hist)
+        eps = post_in = None
+        if c.scene and c.stochastic:
+            eps = self._randn(B, generator, pose.device, pose.dtype)
+            if latent == "posterior":
+                post_in = self._post_input(enc[0], tactile)
+        rec = {k: state[k] for k in ("pred", "prior", "post", "actp") if k in state}
+        o, rec = self._core_step(
+            rec, state.get("h"), state.get("tactile"), te_code, sa, eps, post_in, decode,
+            state.get("skips"),
+        )  # fmt: skip
+        new = {**state, **rec, "t": state["t"] + 1, "pose": pose}
+        if c.scene:
+            new["h"], new["skips"] = enc
+        if self.needs_tactile:
+            new["tactile"], new["tac_hist"] = tactile, tac_hist
+        return new, o
+
+    def _check_state(self, state: Any, need_obs: bool) -> None:
+        if not isinstance(state, dict) or "t" not in state or "batch" not in state:
+            raise ValueError("state must be a belief dict from initial_state() / observe()")
+        if need_obs and state["t"] < 1:
+            raise ValueError("the belief has no observation yet: call observe(state, obs) first")
+
+    def observe(
+        self,
+        state: dict[str, Any],
+        obs: dict[str, Tensor | None],
+        latent: str = "posterior",
+        generator: torch.Generator | None = None,
+    ) -> dict[str, Any]:
+        """One filtering step per real control step; returns the new belief.
+
+        obs: ``image (B, 3, 64, 64)`` float [0, 1] (scene models), ``tactile (B, 48)``
+        normalised (models that read taxels), ``pose (B, 7)`` normalised; the batch dim may
+        be left out for B = 1. ``latent``: "posterior" (z inferred from the observed frame,
+        the teacher-forced filter of training) or "prior" (z sampled from the prior; with
+        the same ``generator`` this reproduces :meth:`predict`'s context steps). Runs in
+        eval mode without gradients (the mode is restored).
+        """
+        c = self.config
+        self._check_state(state, need_obs=False)
+        if latent not in ("posterior", "prior"):
+            raise ValueError(f"latent={latent!r}; allowed: 'posterior', 'prior'")
+        dev = next(self.parameters()).device
+        B = state["batch"]
+
+        def get(key: str, shape: tuple[int, ...], needed: bool) -> Tensor | None:
+            v = obs.get(key)
+            if v is None:
+                if needed:
+                    raise ValueError(f"model {c.name!r} needs obs[{key!r}] (B, {shape})")
+                return None
+            v = torch.as_tensor(v, dtype=torch.float32, device=dev)
+            if tuple(v.shape) == shape:
+                v = v.unsqueeze(0)
+            if tuple(v.shape) != (B, *shape):
+                raise ValueError(f"obs[{key!r}] must be {(B, *shape)}; got {tuple(v.shape)}")
+            return v
+
+        pose = get("pose", (c.pose_dim,), True)
+        image = get("image", (3, 64, 64), c.scene)
+        tactile = get("tactile", (c.tactile_dim,), self.needs_tactile)
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.no_grad():
+                enc = self._encode(image, tactile) if c.scene else None
+                new, _ = self._observe_step(
+                    state, enc, tactile if self.needs_tactile else None, pose, latent,
+                    generator, decode=False,
+                )  # fmt: skip
+        finally:
+            self.train(was_training)
+        return new
+
+    def _imagine(
+        self,
+        state: dict[str, Any],
+        fut: Tensor,
+        noise_rows: int,
+        generator: torch.Generator | None,
+        decode: bool,
+        jac_rows: bool = False,
+    ) -> dict[str, list[Tensor]]:
+        """Prior rollout of N = fut.shape[0] rows from a belief of B rows (row r continues
+        belief row r % B) with ``noise_rows`` latent draws per step shared as row r ->
+        draw r % noise_rows. fut (N, H, 7). Returns per-step lists g, full, tactile, dpose
+        and, with ``jac_rows``, ``tactile_jac`` (N, 48, 2): d taxels of step 1 / d the
+        first planned pose's x, y (forward-mode AD through the tactile pipeline)."""
+        c = self.config
+        B, N, H = state["batch"], fut.shape[0], fut.shape[1]
+        if N % B or N % noise_rows:
+            raise ValueError(f"{N} rollout rows are not a multiple of {B} and {noise_rows}")
+        reps = N // B
+        rec = _tile({k: state[k] for k in ("pred", "prior", "post", "actp") if k in state}, reps)
+        pose0 = _tile(state["pose0"], reps)
+        te_code = None
+        if c.tactile_encoder:
+            te_code = _tile(self.tactile_encoder(state["tac_hist"]), reps)
+        last_h = _tile(state.get("h"), reps)
+        last_sk = _tile(state.get("skips"), reps) if decode or c.skips == "last_observed" else None
+        tac_in = _tile(state.get("tactile"), reps)
+        h_in, skips = last_h, last_sk
+        out: dict[str, list[Tensor]] = {"g": [], "full": [], "tactile": [], "dpose": []}
+        prev: dict[str, Tensor] = {}
+        for j in range(H):
+            if j > 0:
+                tac_in = prev["tactile"]
+                if c.scene and decode:
+                    h_in, skips = self.encoder(prev["full"])
+                elif c.scene:
+                    h_in, skips = prev["g"], None
+            sa = torch.cat([pose0, fut[:, j]], 1)
+            eps = None
+            if c.scene and c.stochastic:
+                draw = self._randn(noise_rows, generator, fut.device, fut.dtype)
+                eps = draw.repeat(N // noise_rows, 1)
+            dec_sk = skips if c.skips == "current" else last_sk
+            if j == 0 and jac_rows:
+                out["tactile_jac"] = self._step_taxel_jacobian(rec, h_in, tac_in, te_code, sa, eps)
+            prev, rec = self._core_step(rec, h_in, tac_in, te_code, sa, eps, None, decode, dec_sk)
+            for k in ("g", "full", "tactile", "dpose"):
+                if prev.get(k) is not None:
+                    out[k].append(prev[k])
+        return out
+
+    def _step_taxel_jacobian(
+        self,
+        rec: dict[str, Any],
+        h_in: Tensor | None,
+        tac_in: Tensor | None,
+        te_code: Tensor | None,
+        sa: Tensor,
+        eps: Tensor | None,
+    ) -> Tensor:
+        """d (predicted taxels of this step) / d (x, y of the planned pose), (N, 48, 2), by
+        forward-mode AD: two tangents through the step, no extra rollout call."""
+        c = self.config
+        if not c.tactile_pipeline:
+            raise ValueError(f"taxel_jacobian needs a tactile pipeline; model {c.name!r} has none")
+        import torch.autograd.forward_ad as fwAD
+
+        cols = []
+        for a in range(2):
+            tangent = torch.zeros_like(sa)
+            tangent[:, c.pose_dim + a] = 1.0  # sa = cat(pose0, pose_i): pose_i's x or y
+            with fwAD.dual_level():
+                o, _ = self._core_step(
+                    rec, h_in, tac_in, te_code, fwAD.make_dual(sa, tangent), eps, None,
+                    False, None,
+                )  # fmt: skip
+                cols.append(fwAD.unpack_dual(o["tactile"]).tangent.clone())
+        return torch.stack(cols, -1)
+
+    def imagine(
+        self,
+        state: dict[str, Any],
+        future_poses: Tensor,
+        n_samples: int = 1,
+        decode: bool = False,
+        generator: torch.Generator | None = None,
+        taxel_jacobian: bool = False,
+    ) -> dict[str, Tensor | None]:
+        """Roll the prior out for K candidates from one belief (B = 1), no context re-encoded.
+
+        future_poses (K, H, 7) normalised planned poses. Common random numbers: each step
+        draws ``n_samples`` latent noises, shared by all K candidates (identical candidates
+        get identical predictions). Row ``k * n + s`` is candidate k under draw s.
+        ``decode``: pixel mode (decode every frame and re-encode it) or the latent fast path.
+        ``taxel_jacobian``: also ``tactile_jacobian (K*n, 48, 2)``, d step-1 taxels /
+        d (x, y) of the first planned pose (normalised units; tactile-pipeline models).
+
+        Returns ``g (K*n, H, g_dim) | None``, ``image (K*n, H, 3, 64, 64) | None`` (decode),
+        ``tactile (K*n, H, 48) | None``, ``object_pose (K*n, H, 3) | None`` (absolute
+        readout x, y, yaw; trained readouts only), ``pose_change (K*n, H, 3) | None`` (x, y,
+        yaw change of the target object relative to its last observed pose, m / rad; trained
+        delta readouts only), all float32. Eval mode, no gradients.
+        """
+        c = self.config
+        self._check_state(state, need_obs=True)
+        if state["batch"] != 1:
+            raise ValueError(f"imagine plans from one belief (batch 1); got {state['batch']}")
+        if not isinstance(n_samples, int) or n_samples < 1:
+            raise ValueError(f"n_samples={n_samples!r}; must be an int >= 1")
+        dev = next(self.parameters()).device
+        fut = torch.as_tensor(future_poses, dtype=torch.float32, device=dev)
+        if fut.dim() != 3 or fut.shape[2] != c.pose_dim or fut.shape[1] < 1:
+            raise ValueError(f"future_poses must be (K, H, {c.pose_dim}); got {tuple(fut.shape)}")
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.no_grad():
+                o = self._imagine(
+                    state, fut.repeat_interleave(n_samples, 0), n_samples, generator, decode,
+                    jac_rows=taxel_jacobian,
+                )  # fmt: skip
+        finally:
+            self.train(was_training)
+
+        def stack(k: str) -> Tensor | None:
+            return torch.stack(o[k], 1).float() if o[k] else None
+
+        full = stack("full")
+        res: dict[str, Tensor | None] = {
+            "g": stack("g"),
+            "image": full[:, :, :3] if full is not None else None,
+            "tactile": stack("tactile"),
+            "object_pose": None,
+            "pose_change": None,
+        }
+        if res["g"] is not None and self.predicts_object_pose:
+            p = self._pose_units(self.pose_head(res["g"]))
+            res["object_pose"] = torch.stack(
+                [p[..., 0], p[..., 1], torch.atan2(p[..., 3], p[..., 2])], -1
+            )
+        if o["dpose"] and self.predicts_pose_change:
+            res["pose_change"] = self._delta_units(torch.stack(o["dpose"], 1).float()).cumsum(1)
+        if taxel_jacobian:
+            res["tactile_jacobian"] = o["tactile_jac"].float()
+        return res
+
+    def decode_latents(self, state: dict[str, Any], g: Tensor) -> Tensor:
+        """Pixels of latent-mode predictions (the best few candidates): g (N, H, g_dim) ->
+        (N, H, 3, 64, 64) float [0, 1], decoded with the skips of the last observed frame."""
+        self._check_state(state, need_obs=True)
+        if not self.config.scene:
+            raise ValueError(f"model {self.config.name!r} has no scene decoder")
+        if g.dim() != 3 or g.shape[-1] != self.config.g_dim:
+            raise ValueError(f"g must be (N, H, {self.config.g_dim}); got {tuple(g.shape)}")
+        N, H = g.shape[:2]
+        was_training = self.training
+        self.eval()
+        try:
+            with torch.no_grad():
+                sk = _tile(state["skips"], N * H // state["batch"])
+                img = self.decoder(g.flatten(0, 1), sk)[:, :3]
+        finally:
+            self.train(was_training)
+        return img.unflatten(0, (N, H)).float()
+
+    def _delta_units(self, d: Tensor) -> Tensor:
+        """Delta head output (dx / s, dy / s, dyaw) -> (dx, dy, dyaw) in m, rad."""
+        s = self.config.pose_scale
+        return torch.cat([d[..., :2] * s, d[..., 2:]], -1)
+
+    # ---------------------------------------------------------------- training for control
+    def _kl_terms(
+        self, mu_q: Tensor, lv_q: Tensor, mu_p: Tensor, lv_p: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """(B, S, z) Gaussians -> (the KL term of the loss, the plain mean KL for logging).
+
+        With ``kl_balance`` alpha: alpha * KL(sg(q) || p) + (1 - alpha) * KL(q || sg(p));
+        with ``free_bits`` f: each step's batch-mean KL counts as max(KL, f)."""
+        c = self.config
+        mu_q, lv_q, mu_p, lv_p = (x.float() for x in (mu_q, lv_q, mu_p, lv_p))
+        plain = kl_gaussian(mu_q, lv_q, mu_p, lv_p)  # (B, S)
+        if c.kl_balance > 0:
+            a = c.kl_balance
+            kl = a * kl_gaussian(mu_q.detach(), lv_q.detach(), mu_p, lv_p) + (1 - a) * kl_gaussian(
+                mu_q, lv_q, mu_p.detach(), lv_p.detach()
+            )
+        else:
+            kl = plain
+        per_step = kl.mean(0)
+        if c.free_bits > 0:
+            per_step = per_step.clamp_min(c.free_bits)
+        return per_step.mean(), plain.mean()
+
+    def delta_loss(self, pred: Tensor, target: Tensor) -> Tensor:
+        """MSE of pose changes ``pred (..., 3)`` (m, m, rad) against ``target (..., 3)``, x, y
+        in units of ``pose_scale``, the yaw error wrapped to (-pi, pi]."""
+        s = self.config.pose_scale
+        d = pred.float() - target.float()
+        yaw = torch.atan2(torch.sin(d[..., 2]), torch.cos(d[..., 2]))
+        return torch.cat([d[..., :2] / s, yaw[..., None]], -1).pow(2).mean()
+
+    def loss_control(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
+        """Training for control on whole trials (``objective="control"``).
+
+        Filter (teacher-forced posterior, one step per frame) frames ``0 .. t0-1`` with t0
+        drawn uniformly from ``[c, T - overshoot]`` (torch's global RNG), then roll the
+        prior out open loop for ``overshoot`` steps (pixel mode). Losses, each averaged over
+        every predicted frame (the filter's one-step predictions of frames 1 .. t0-1 and the
+        open-loop ones of t0 .. t0+overshoot-1): scene L1, taxels (L1 / MSE), latent L1,
+        beta * KL of the filter steps (free bits / KL balancing), and with ``object_pose
+        (B, T, 3)`` in the batch the absolute readout MSE and the delta readout's MSE on the
+        object's pose change: per step while filtering, relative to the last observed pose
+        (frame t0-1) in the open loop.
+        """
+        c = self.config
+        image, tactile, pose = self._check_batch(batch)
+        B, T = pose.shape[:2]
+        L = c.overshoot
+        if T < c.context + L:
+            raise ValueError(
+                f"objective 'control' needs trials of T >= context + overshoot = "
+                f"{c.context + L} frames; got T={T}"
+            )
+        t0 = int(torch.randint(c.context, T - L + 1, (1,)))
+        n = t0 + L  # frames used
+        enc_all = None
+        if c.scene:
+            h_all, sk_all = self._encode(
+                image[:, :n].flatten(0, 1),
+                tactile[:, :n].flatten(0, 1) if c.tactile_image else None,
+            )
+            h_all = h_all.unflatten(0, (B, n))
+            sk_all = [s.unflatten(0, (B, n)) for s in sk_all]
+        tac = tactile if self.needs_tactile else None
+        state = self.initial_state(B)
+        steps: list[dict[str, Tensor]] = []
+        latent = "posterior" if c.stochastic else "prior"
+        for t in range(t0):
+            if c.scene:
+                enc_all = (h_all[:, t], [s[:, t] for s in sk_all])
+            state, o = self._observe_step(
+                state, enc_all, tac[:, t] if tac is not None else None, pose[:, t], latent,
+                None, decode=c.scene,
+            )  # fmt: skip
+            if t > 0:
+                steps.append(o)
+        ol = self._imagine(state, pose[:, t0:n], B, None, decode=c.scene)
+
+        def cat(key: str) -> Tensor | None:
+            xs = [o[key] for o in steps if key in o and o[key] is not None] + ol.get(key, [])
+            return torch.stack(xs, 1) if xs else None
+
+        terms: dict[str, Tensor] = {}
+        total = torch.zeros((), device=pose.device)
+        if c.scene:
+            full = cat("full").float()  # (B, n-1, ch, 64, 64): frames 1 .. n-1
+            terms["scene_l1"] = (full[:, :, :3] - image[:, 1:n].float()).abs().mean()
+            total = total + terms["scene_l1"]
+            if c.tactile_image:
+                tac_img = taxels_to_image(tactile[:, 1:n].flatten(0, 1)).unflatten(0, (B, n - 1))
+                terms["tactile_img_l1"] = (full[:, :, 3:] - tac_img).abs().mean()
+                total = total + terms["tactile_img_l1"]
+            g = cat("g").float()
+            if c.latent_weight > 0:
+                terms["latent"] = (g - h_all[:, 1:n].detach().float()).abs().mean()
+                total = total + c.latent_weight * terms["latent"]
+            if c.stochastic and steps:
+                kq = [
+                    torch.stack([o[k] for o in steps], 1) for k in ("mu_q", "lv_q", "mu_p", "lv_p")
+                ]
+                kl_loss, terms["kl"] = self._kl_terms(*kq)
+                total = total + c.beta * kl_loss
+            if c.pose_readout and "object_pose" in batch:
+                tgt = batch["object_pose"][:, 1:n]
+                lp = self.pose_loss(self._pose_units(self.pose_head(g)), tgt)
+                lo = self.pose_loss(self._pose_units(self.pose_head(h_all[:, 1:n])), tgt)
+                terms["pose"] = 0.5 * (lp + lo)
+                total = total + c.pose_weight * terms["pose"]
+                if self.training:
+                    self.pose_readout_trained.fill_(True)
+        if c.tactile_pipeline:
+            d = cat("tactile").float() - tactile[:, 1:n].float()
+            terms["tactile"] = d.abs().mean() if c.tactile_loss == "l1" else (d**2).mean()
+            total = total + c.tactile_weight * terms["tactile"]
+        if c.delta_readout and "object_pose" in batch:
+            op = batch["object_pose"].float()
+            op = op[..., :3] if op.shape[-1] == 3 else None
+            if op is None:
+                raise ValueError("the delta readout needs object_pose (B, T, 3) x, y, yaw targets")
+            inc = self._delta_units(cat("dpose").float())  # (B, n-1, 3)
+            pred = torch.cat([inc[:, : t0 - 1], inc[:, t0 - 1 :].cumsum(1)], 1)
+            ref = torch.cat([op[:, : t0 - 1], op[:, t0 - 1 : t0].expand(B, L, 3)], 1)
+            terms["pose_change"] = self.delta_loss(pred, op[:, 1:n] - ref)
+            total = total + c.delta_weight * terms["pose_change"]
+            if self.training:
+                self.delta_readout_trained.fill_(True)
+        out = {k: float(v.detach()) for k, v in terms.items()}
+        out["loss"] = float(total.detach())
+        out["t0"] = float(t0)
+        return total, out
