@@ -149,7 +149,18 @@ def run_job(job: dict, cfg_dict: dict) -> dict:
     rec["pose_pred_err_m"] = _mean([s.get("pose_pred_err_m") for s in log.steps])
     if job["record"]:
         rec["frames"] = np.stack(log.frames)
+        rec["goal_outline_px"] = goal_outline_px(env, job["task"]["goal"])
     return rec
+
+
+def goal_outline_px(env, goal) -> list[list[float]]:
+    """The target's outline at the goal pose, in pixels (u, v) of the 64 x 64 camera (through
+    the camera calibration's homography on the marker-top plane): the GIFs' ghost."""
+    base = env.unwrapped
+    pts = base.target_outline(goal)
+    hom = np.asarray(base.camera_calibration()["homography"])
+    uvw = np.c_[pts, np.ones(len(pts))] @ hom.T
+    return (uvw[:, :2] / uvw[:, 2:]).tolist()
 
 
 def _run_job_star(args: tuple[dict, dict]) -> dict:
@@ -241,11 +252,24 @@ def gif_path(cfg: BenchConfig, scenario: str, suite: str, predictor: str) -> Pat
     return cfg.gif / f"{scenario}__{suite}__{label(predictor).replace('/', '_')}.gif"
 
 
-def write_gif(frames, path: Path) -> None:
+def write_gif(frames, path: Path, goal_outline: list | None = None) -> None:
+    """Frames upscaled 4x (nearest), with the goal pose drawn as a ghost outline."""
+    from PIL import Image, ImageDraw
+
     from envs.video import write_video  # writes to a temporary name, then moves it into place
 
     arr = np.asarray(frames, dtype=np.uint8)
-    arr = arr.repeat(4, axis=1).repeat(4, axis=2)  # 64 -> 256 px, nearest neighbour
+    scale = 4
+    arr = arr.repeat(scale, axis=1).repeat(scale, axis=2)  # 64 -> 256 px, nearest neighbour
+    if goal_outline:
+        # pixel centres sit at integers: u (64 px) -> (u + 0.5) * scale - 0.5 (256 px)
+        poly = [((u + 0.5) * scale - 0.5, (v + 0.5) * scale - 0.5) for u, v in goal_outline]
+        out = []
+        for frame in arr:
+            img = Image.fromarray(frame)
+            ImageDraw.Draw(img).polygon(poly, outline=(255, 255, 255), width=2)
+            out.append(np.asarray(img))
+        arr = np.stack(out)
     write_video(list(arr), path, fps=10)
 
 
@@ -280,6 +304,7 @@ def run(cfg: BenchConfig) -> dict:
 
     def finish(rec: dict) -> None:
         frames = rec.pop("frames", None)
+        outline = rec.pop("goal_outline_px", None)
         rec["config_key"] = key
         rec["code_version"] = version
         k = (rec["scenario"], rec["suite"], rec["predictor"], rec["episode"])
@@ -288,7 +313,8 @@ def run(cfg: BenchConfig) -> dict:
                 f.write(json.dumps(rec) + "\n")
         records[k] = rec
         if frames is not None:
-            write_gif(frames, gif_path(cfg, rec["scenario"], rec["suite"], rec["predictor"]))
+            path = gif_path(cfg, rec["scenario"], rec["suite"], rec["predictor"])
+            write_gif(frames, path, outline)
         bar.set_postfix_str(f"{label(rec['predictor'])} ep{rec['episode']} ok={rec['success']}")
         bar.update(1)
 

@@ -304,6 +304,27 @@ class TactilePushEnv(gym.Env):
         """Every object id of the scenario (indices of the state vector)."""
         return self.scene.object_ids
 
+    @property
+    def target(self) -> str:
+        """Id of the episode's target object (the one with the markers and the goal)."""
+        if not self._has_reset:
+            raise RuntimeError("call reset() before reading the target")
+        return self._active[0]
+
+    def target_outline(self, pose) -> np.ndarray:
+        """(n, 2) table-frame outline of the target at ``pose`` (x, y, yaw): the four corners of
+        a box footprint, 24 points of a round one."""
+        fp = self.scene.footprint(self.target)
+        if fp.half is None:
+            ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+            local = fp.radius * np.stack([np.cos(ang), np.sin(ang)], 1)
+        else:
+            hx, hy = fp.half
+            local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
+        x, y, yaw = (float(v) for v in pose)
+        rot = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+        return local @ rot.T + np.array([x, y])
+
     def _use(self, active: list[str]) -> None:
         """Make the model simulate ``active`` (target first): the scenario's model for them,
         with fresh data when it is a new model object."""

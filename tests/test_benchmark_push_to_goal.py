@@ -394,3 +394,26 @@ def test_paired_tests_cover_every_pair_on_shared_episodes():
 def test_unknown_or_mismatched_suites_are_refused(capsys):
     err = _refused(["--suite", "everest"], capsys)
     assert "suite='everest'; allowed: " in err and "reach" in err
+
+
+def test_goal_ghost_outline_frames_the_object_and_is_drawn(vi_env, tmp_path):
+    from matplotlib.path import Path as Polygon
+    from PIL import Image
+
+    from envs.catalog import marker_mask
+
+    obs, info = vi_env.reset(seed=0, options={"object_pose": (0.02, -0.03, 0.4)})
+    outline = ptg.goal_outline_px(vi_env, info["object_pose"])  # the object's own pose
+    assert len(outline) == 4
+    poly = Polygon(outline)
+    for which in ("a", "b"):
+        v, u = np.nonzero(marker_mask(obs["image"], which))
+        assert len(u) and poly.contains_points(np.c_[u, v]).all()  # markers inside the outline
+    frames = np.stack([obs["image"]] * 2)
+    ptg.write_gif(frames, tmp_path / "plain.gif")
+    ptg.write_gif(frames, tmp_path / "ghost.gif", outline)
+    plain = np.asarray(Image.open(tmp_path / "plain.gif").convert("RGB"))
+    ghost = np.asarray(Image.open(tmp_path / "ghost.gif").convert("RGB"))
+    assert plain.shape == ghost.shape == (256, 256, 3)
+    changed = np.any(plain != ghost, axis=-1)
+    assert 100 < changed.sum() < 5000  # a thin outline, not a filled box
