@@ -33,6 +33,10 @@ PLANNERS = ("cem", "mppi", "random_shooting")
 # population < 2, and CEM's elites = max(2, population // 6) must fit); random shooting
 # scores population x iterations sequences, any number >= 1.
 MIN_POPULATION = {"cem": 2, "mppi": 2, "random_shooting": 1}
+# RL policies (controller.rl): --predictor rl:<name> is checkpoints/rl/<name>/, or any folder
+# with policy.json + policy.safetensors.
+RL_PREFIX = "rl:"
+RL_DIR = Path(__file__).resolve().parents[1] / "checkpoints" / "rl"
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -59,7 +63,7 @@ class BenchConfig:
 
     predictor: list[str] = option(
         default_factory=lambda: ["oracle", "heuristic", "random"],
-        help=f"any of {BUILTIN} or checkpoint directories",
+        help=f"any of {BUILTIN}, checkpoint directories, rl:<algo> or policy directories",
         nargs="+",
     )
     scenario: list[Literal["visually_identical", "household"]] = option(
@@ -90,9 +94,13 @@ class BenchConfig:
         None, help="candidates per iteration (default 24 oracle, 64 models, quick 16)"
     )
     iterations: int = option(2, help="planner iterations per step")
-    prior: Literal["heuristic", "none"] = option(
+    prior: Literal["heuristic", "policy", "none"] = option(
         "none",
-        help="MPC prior policy: seed the planner with the heuristic's action, or none",
+        help="MPC prior policy: seed the planner with the heuristic's action, with an RL "
+        "policy's rollout through the predictor (--prior-policy), or none",
+    )
+    prior_policy: str | None = option(
+        None, help="the policy of --prior policy: rl:<algo> or a policy directory"
     )
     mode: Literal["exact", "fast"] = option("exact", help="planning mode of checkpoints")
     samples: int = option(1, help="latent samples per candidate (checkpoints)")
@@ -109,6 +117,13 @@ class BenchConfig:
 
     def __post_init__(self) -> None:
         self.predictor = [check_predictor(p) for p in self.predictor]
+        if (self.prior == "policy") != (self.prior_policy is not None):
+            raise ValueError(
+                f"--prior {self.prior} --prior-policy {self.prior_policy}: a policy goes with "
+                "--prior policy and only with it"
+            )
+        if self.prior_policy is not None:
+            self.prior_policy = check_predictor(self.prior_policy, policy_only=True)
         if self.episodes is None:
             self.episodes = 2 if self.quick else 10
         if self.max_steps is None and self.quick:
@@ -163,7 +178,7 @@ class BenchConfig:
         for p in self.predictor:
             if p == "oracle-rs":
                 used.add("random_shooting")
-            elif p not in ("heuristic", "random", "idle"):
+            elif p not in ("heuristic", "random", "idle") and not is_policy(p):
                 used.add(self.planner)
         return used or {self.planner}
 
@@ -173,8 +188,28 @@ class BenchConfig:
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 
-def check_predictor(spec: str) -> str:
-    """A --predictor value: a built-in name or a checkpoint directory (else ValueError)."""
+def is_policy(spec: str) -> bool:
+    """An RL policy spec (rl:<name> or a policy directory), not a world-model checkpoint."""
+    return spec.startswith(RL_PREFIX) or (Path(spec) / "policy.json").is_file()
+
+
+def policy_dir(spec: str) -> Path:
+    """The directory of a policy spec."""
+    return RL_DIR / spec[len(RL_PREFIX) :] if spec.startswith(RL_PREFIX) else Path(spec)
+
+
+def check_predictor(spec: str, policy_only: bool = False) -> str:
+    """A --predictor value: a built-in name, a checkpoint directory, rl:<name> (a policy in
+    checkpoints/rl/) or a policy directory (else ValueError)."""
+    if is_policy(spec) or policy_only:
+        d = policy_dir(spec)
+        if (d / "policy.json").is_file() and (d / "policy.safetensors").is_file():
+            return spec if spec.startswith(RL_PREFIX) else str(d)
+        shipped = sorted(p.parent.name for p in RL_DIR.glob("*/policy.json"))
+        raise ValueError(
+            f"policy {spec!r}: no policy.json + policy.safetensors in {d} (shipped: "
+            f"{', '.join(RL_PREFIX + n for n in shipped) or 'none'}; or a policy directory)"
+        )
     if spec in BUILTIN:
         return spec
     p = Path(spec)
@@ -196,7 +231,9 @@ def check_device(device: str) -> None:
 
 def label(spec: str) -> str:
     """Short display name: built-ins as they are, checkpoints as parent/name ("spots/best")."""
-    return spec if spec in BUILTIN else "/".join(Path(spec).parts[-2:])
+    if spec in BUILTIN or spec.startswith(RL_PREFIX):
+        return spec
+    return "/".join(Path(spec).parts[-2:])
 
 
 # ------------------------------------------------------------------------------ statistics
@@ -246,6 +283,10 @@ def summarise(episodes: list[dict]) -> dict:
         "yaw_err_deg": yaw[0],
         "yaw_err_deg_ci": [yaw[1], yaw[2]],
         "slip_per_episode": float(np.mean([e["slip_events"] for e in episodes])),
+        "contact_losses_per_episode": float(
+            np.mean([e.get("contact_losses", 0) for e in episodes])
+        ),
+        "filter_fallbacks": float(np.mean([e["filter_fallbacks"] for e in episodes])),
         "plan_ms_median": float(np.median(plan)) if plan.size else float("nan"),
         "plan_ms_p95": float(np.percentile(plan, 95)) if plan.size else float("nan"),
         "filter_interventions": float(np.mean([e["filter_interventions"] for e in episodes])),
@@ -313,6 +354,13 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     from controller.predictors import OraclePredictor, WorldModelPredictor
 
     prior = None if cfg.prior == "none" else cfg.prior
+    prior_kw = {"prior": prior}
+    if prior == "policy":
+        prior_kw["prior_policy"] = str(policy_dir(cfg.prior_policy))
+    if is_policy(spec):
+        from controller.rl import PolicyController
+
+        return PolicyController(policy_dir(spec), name=label(spec))
     if spec == "heuristic":
         return HeuristicController()
     if spec == "random":
@@ -325,7 +373,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
             planner=planner,
             planner_kwargs=planner_kwargs(cfg, planner, False),
             # Random shooting stays the pure "same budget, no optimiser, no prior" baseline.
-            prior=None if spec == "oracle-rs" else prior,
+            **({"prior": None} if spec == "oracle-rs" else prior_kw),
         )
         belief = {"oracle-blind": "blind", "oracle-mirror": "mirror"}.get(spec, "true")
         ctrl = MPCController(OraclePredictor(belief=belief), mpc, seed=seed)
@@ -341,7 +389,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     if predictor is not None:
         pred.name = f"{label(spec)}-{cfg.mode}"
     mpc = MPCConfig(
-        planner=cfg.planner, planner_kwargs=planner_kwargs(cfg, cfg.planner, True), prior=prior
+        planner=cfg.planner, planner_kwargs=planner_kwargs(cfg, cfg.planner, True), **prior_kw
     )
     return MPCController(pred, mpc, seed=seed)
 

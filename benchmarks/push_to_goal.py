@@ -35,11 +35,13 @@ from benchmarks.common import (
     code_version,
     get_env,
     group_name,
+    is_policy,
     label,
     make_controller,
     make_tasks,
     mean_ci,
     paired_tests,
+    policy_dir,
     summarise,
     wilson_interval,
 )
@@ -80,7 +82,16 @@ def preflight(cfg: BenchConfig) -> dict:
     except ValueError as e:
         raise UsageError(str(e)) from None
     idents = {}
-    for spec in cfg.predictor:
+    for spec in [*cfg.predictor, *([cfg.prior_policy] if cfg.prior_policy else [])]:
+        if is_policy(spec):
+            from controller.rl import PolicyError, load_policy, policy_files
+
+            try:  # loads the weights and checks their sha256 against policy.json
+                load_policy(policy_dir(spec))
+            except PolicyError as e:
+                raise UsageError(str(e)) from None
+            idents[spec] = policy_files(policy_dir(spec))
+            continue
         if spec in BUILTIN:
             continue
         from controller.predictors import WorldModelPredictor
@@ -178,7 +189,8 @@ def print_tables(summary: dict, paired: dict | None = None) -> None:
         print(f"\n## {group}")
         head = (
             f"{'predictor':<22} {'n':>3} {'success (95% CI)':>22} {'pos err cm':>10} "
-            f"{'yaw err deg':>11} {'slip/ep':>8} {'plan ms med/p95':>16} {'filter/ep':>9}"
+            f"{'yaw err deg':>11} {'slip/ep':>8} {'c.loss/ep':>9} {'plan ms med/p95':>16} "
+            f"{'filter/ep':>9} {'fallb/ep':>8}"
         )
         print(head)
         print("-" * len(head))
@@ -188,8 +200,9 @@ def print_tables(summary: dict, paired: dict | None = None) -> None:
             plan = f"{s['plan_ms_median']:.1f}/{s['plan_ms_p95']:.1f}"
             print(
                 f"{label(name):<22} {s['episodes']:>3} {succ:>22} {s['pos_err_cm']:>10.2f} "
-                f"{s['yaw_err_deg']:>11.1f} {s['slip_per_episode']:>8.2f} {plan:>16} "
-                f"{s['filter_interventions']:>9.2f}"
+                f"{s['yaw_err_deg']:>11.1f} {s['slip_per_episode']:>8.2f} "
+                f"{s['contact_losses_per_episode']:>9.2f} {plan:>16} "
+                f"{s['filter_interventions']:>9.2f} {s['filter_fallbacks']:>8.2f}"
             )
         tests = (paired or {}).get(group, {})
         if tests:

@@ -8,7 +8,9 @@ QP safety filter:
    the contact state, the previous action);
 2. the planner optimises (K, H, 2) candidates through ``predictor.rollout`` and the cost;
 3. the first action of the best plan passes the QP filter, the slip constraints linearised by
-   finite differences through the predictor's taxel prediction (5 extra candidates);
+   the predictor's own ``tactile_jacobian`` of the best candidate when it returns one (world
+   models: forward-mode AD inside the planning call), else by finite differences through its
+   taxel prediction (5 extra candidates);
 4. the planner's mean is shifted one step (warm start of the next call).
 
 With ``MPCConfig.prior="heuristic"`` (off by default: no measured gain, see
@@ -20,6 +22,7 @@ from it (prior-policy seeding of sampling MPC).
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from dataclasses import asdict, dataclass, field
@@ -171,8 +174,15 @@ class MPCController(Controller):
                 def taxel_fn(cand):
                     return self.predictor.rollout(cand)["tactile"]
 
-                # Only the first step's taxels are constrained: roll out one step (cheap).
-                taxels, jac = linearise_taxels(taxel_fn, plan.actions[:1], c.fd_eps)
+                best = plan.predictions
+                if best is not None and best.get("tactile_jacobian") is not None:
+                    # The predictor linearised its taxels inside the planning call (forward-
+                    # mode AD at the best candidate): no extra model call.
+                    taxels = best["tactile"][0, 0].reshape(16, 3).double().numpy()
+                    jac = best["tactile_jacobian"][0].reshape(16, 3, 2).double().numpy()
+                else:
+                    # Only the first step's taxels are constrained: roll out one step (cheap).
+                    taxels, jac = linearise_taxels(taxel_fn, plan.actions[:1], c.fd_eps)
             res = self.safety.filter(u_plan, self.prev_action, obs["ee_pose"][:2], taxels, jac)
         else:
             res = FilterResult(u_plan, "off", False)
@@ -488,6 +498,11 @@ def run_episode(
         "pos_err_m": float(info["pos_err"]),
         "yaw_err_deg": float(math.degrees(info["yaw_err"])),
         "slip_events": int(sum(s["slip"] for s in log.steps)),
+        # pushes broken off: a step in contact followed by one without
+        "contact_losses": int(
+            sum(a["contact"] and not b["contact"] for a, b in itertools.pairwise(log.steps))
+        ),
+        "filter_relaxed": int(sum(bool(s.get("filter_relaxed")) for s in log.steps)),
         "plan_ms_median": float(np.median(plan_ms)),
         "plan_ms_p95": float(np.percentile(plan_ms, 95)),
         "filter_interventions": int(sum(s["intervened"] for s in log.steps)),

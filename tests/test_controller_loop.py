@@ -100,7 +100,7 @@ def test_integrate_ee_matches_env_commands(env):
 
 
 def test_mpc_prior_validation():
-    with pytest.raises(ValueError, match="prior must be 'heuristic' or None, got 'expert'"):
+    with pytest.raises(ValueError, match="must be 'heuristic', 'policy' or None, got 'expert'"):
         MPCConfig(prior="expert")
     assert MPCController(OraclePredictor()).prior is None  # off by default
     ctrl = MPCController(OraclePredictor(), MPCConfig(prior="heuristic"))
@@ -140,3 +140,26 @@ def test_controllers_take_the_env_limits(env, task):
             bad.reset(env, obs, info)
     finally:
         env.unwrapped.limits = lim
+
+
+def test_contact_losses_count_pushes_broken_off(env, task):
+    from controller.mpc import Controller
+
+    class PushThenBack(Controller):
+        """Pushes for 6 steps, pulls back for 3, pushes again: one broken-off push."""
+
+        def reset(self, env, obs, info):
+            self.t = 0
+
+        def act(self, obs, info):
+            self.t += 1
+            u = np.array([0.8, 0.0]) if self.t <= 6 or self.t > 9 else np.array([-1.0, 0.0])
+            return u, {"u_plan": u.tolist(), "u": u.tolist(), "plan_ms": 0.0, "intervened": False}
+
+    log = run_episode(
+        env, PushThenBack(), seed=3, options=task, max_steps=16, stop_on_success=False
+    )
+    contact = [s["contact"] for s in log.steps]
+    # measured pattern: touching from step 5, released by the pull-back, touching again at 12
+    assert any(contact[:7]) and not any(contact[7:11]) and all(contact[12:])
+    assert log.summary["contact_losses"] == 1
