@@ -7,10 +7,14 @@
   trained pose readout);
 - ``image`` (K, H, 64, 64, 3) 0-255 float (world models in exact pixel mode);
 - ``tactile`` (K, H, 4, 4, 3) N (oracle; SPOTS-family world models);
-- ``contact`` / ``slip`` (K, H) bool (oracle only).
+- ``contact`` / ``slip`` (K, H) bool (oracle only);
+- ``tactile_jacobian`` (K, 4, 4, 3, 2) N per action unit: d first-step taxels / d first action
+  (tactile-pipeline world models with episode memory; the safety filter's linearisation,
+  computed inside the same call).
 
 Lifecycle: ``reset(env, obs, info)`` at the start of an episode, ``observe(obs, info)`` after
-every env step (world models keep the last c observations as context).
+every env step (world models filter a belief once per step over the whole episode, or with
+``memory="context"`` keep the last c observations as context).
 
 - ``OraclePredictor``: the simulator itself, ``env.unwrapped.oracle_rollout`` from the true
   current state (the upper bound).
@@ -139,9 +143,19 @@ class WorldModelPredictor(BasePredictor):
     checkpoint: a directory (config.json + model.safetensors + normaliser) or an already built
     ``worldmodel.inference.Predictor``. mode: "exact" (decode images; the cost reads the pose
     from the markers) or "fast" (latent rollout, pose from the model's readout; needs a trained
-    readout). n_samples: latent samples per candidate (their predictions are averaged). seed:
-    seeds the prior's samples at every call (deterministic planning). device: torch device
-    the checkpoint is loaded on (ignored for an already built Predictor).
+    readout). n_samples: latent samples (common to all candidates; their predictions are
+    averaged). seed: seeds the prior's samples at every call (deterministic planning).
+    device: torch device the checkpoint is loaded on (ignored for an already built Predictor).
+    memory: "episode" (a belief filtered once per env step over the whole episode, the
+    candidates imagined from it: ``WorldModel.observe`` / ``imagine``) or "context" (the old
+    way: a fresh rollout from the last c observations at every call). taxel_jacobian: with
+    "episode" memory and a tactile-pipeline model, every rollout also returns
+    ``tactile_jacobian`` (K, 4, 4, 3, 2), d step-1 taxels (N) / d first action (action
+    units), by forward-mode AD inside the same call (the safety filter needs no extra call).
+
+    Fast mode's ``object_pose``: with a trained pose-change readout, the last observed pose
+    (marker estimate of the observed image, the last confident one kept) plus the predicted
+    change; otherwise the absolute readout of the latent.
     """
 
     def __init__(
@@ -151,12 +165,16 @@ class WorldModelPredictor(BasePredictor):
         n_samples: int = 1,
         seed: int = 0,
         device: str = "cpu",
+        memory: str = "episode",
+        taxel_jacobian: bool = True,
     ):
         super().__init__()
         from worldmodel.inference import Predictor
 
         if mode not in ("exact", "fast"):
             raise ValueError(f"mode must be 'exact' or 'fast', got {mode!r}")
+        if memory not in ("episode", "context"):
+            raise ValueError(f"memory must be 'episode' or 'context', got {memory!r}")
         if n_samples < 1:
             raise ValueError(f"n_samples must be >= 1, got {n_samples}")
         self.model = (
@@ -165,6 +183,7 @@ class WorldModelPredictor(BasePredictor):
             else Predictor(Path(checkpoint), device=device)
         )
         self.mode = mode
+        self.memory = memory
         self.n_samples = n_samples
         self.seed = seed
         base = (
@@ -174,14 +193,24 @@ class WorldModelPredictor(BasePredictor):
         )
         self.name = f"{base}-{mode}"
         self.predicts_taxels = bool(self.model.predicts_taxels)
-        if mode == "fast" and not self.model.predicts_object_pose:
+        self.use_pose_change = (
+            mode == "fast"
+            and memory == "episode"
+            and bool(getattr(self.model, "predicts_pose_change", False))
+        )
+        if mode == "fast" and not (self.model.predicts_object_pose or self.use_pose_change):
             raise ValueError(
                 "mode='fast' needs a checkpoint with a trained object-pose readout "
                 "(predicts_object_pose is False); use mode='exact'"
             )
         if mode == "exact" and not self.model.predicts_images:
             raise ValueError("mode='exact' needs a model that predicts images; this one does not")
+        self.taxel_jacobian = bool(
+            taxel_jacobian and memory == "episode" and self.model.model.config.tactile_pipeline
+        )
         self.context: deque = deque(maxlen=self.model.context)
+        self._estimator = None
+        self.anchor: np.ndarray | None = None  # last observed object pose (x, y, yaw)
 
     def reset(self, env, obs: dict, info: dict) -> None:
         super().reset(env, obs, info)
@@ -191,10 +220,33 @@ class WorldModelPredictor(BasePredictor):
         # (the robot was at rest before the episode).
         for _ in range(self.model.context):
             self.context.append(obs)
+        if self.memory == "episode":
+            self.model.observe(obs)
+        if self.use_pose_change:
+            from worldmodel.pose import MarkerPoseEstimator, PoseConfig
+
+            calib = getattr(getattr(env, "unwrapped", env), "camera_calibration", None)
+            if calib is None:
+                raise ValueError(
+                    f"env {type(env).__name__} has no .unwrapped.camera_calibration(): fast mode "
+                    "with a pose-change readout anchors it at the observed object pose"
+                )
+            self._estimator = MarkerPoseEstimator(calib(), PoseConfig())
+            self.anchor = None
+            self._update_anchor(obs)
+
+    def _update_anchor(self, obs: dict) -> None:
+        est = self._estimator(torch.from_numpy(np.ascontiguousarray(obs["image"])))
+        if float(est["confidence"]) >= 0.3 or self.anchor is None:
+            self.anchor = est["pose"].double().numpy()
 
     def observe(self, obs: dict, info: dict) -> None:
         super().observe(obs, info)
         self.context.append(obs)
+        if self.memory == "episode":
+            self.model.observe(obs)
+        if self.use_pose_change:
+            self._update_anchor(obs)
 
     def future_poses(self, candidates: torch.Tensor) -> np.ndarray:
         """(K, H, 7) raw fingertip poses: integrated xy, current height and orientation."""
@@ -204,27 +256,58 @@ class WorldModelPredictor(BasePredictor):
         fut[..., :2] = xy
         return fut
 
+    def _action_gain(self, candidates: torch.Tensor) -> torch.Tensor:
+        """d first commanded x, y (m) / d first action (action units), (K, 2): the env's step
+        length, 0 where the workspace clip holds the fingertip."""
+        lim = self.limits
+        step = float(lim.dt) * float(lim.max_speed)
+        (x0, x1), (y0, y1) = lim.ee_workspace
+        cur = torch.as_tensor(np.asarray(self.obs["ee_pose"], dtype=np.float32)[:2])
+        u = torch.as_tensor(candidates, dtype=torch.float32)[:, 0]
+        free = u.abs() < 1  # integrate_ee clamps the action to [-1, 1]
+        p = cur + u.clamp(-1, 1) * step
+        lo, hi = torch.tensor([x0, y0]), torch.tensor([x1, y1])
+        free &= (p > lo) & (p < hi)
+        return step * free.float()
+
     def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
         k = candidates.shape[0]
-        out = self.model.predict(
-            list(self.context),
-            self.future_poses(candidates),
-            n_samples=self.n_samples,
-            seed=self.seed,
-            decode=self.mode == "exact",
-        )
-        res: dict[str, Any] = {"ee_xy": self.ee_xy(candidates)}
         n = self.n_samples
+        fut = self.future_poses(candidates)
+        decode = self.mode == "exact"
+        if self.memory == "episode":
+            out = self.model.imagine(
+                fut, n_samples=n, seed=self.seed, decode=decode, taxel_jacobian=self.taxel_jacobian
+            )
+        else:
+            out = self.model.predict(
+                list(self.context), fut, n_samples=n, seed=self.seed, decode=decode
+            )
+        res: dict[str, Any] = {"ee_xy": self.ee_xy(candidates)}
 
         def mean_over_samples(x):
             return None if x is None else x.reshape(k, n, *x.shape[1:]).mean(1)
 
-        if self.mode == "exact":
-            res["image"] = mean_over_samples(out["image"])
-        else:
-            pose = out["object_pose"].reshape(k, n, *out["object_pose"].shape[1:])
+        def circular_mean(pose):
+            pose = pose.reshape(k, n, *pose.shape[1:])
             # Average yaw on the circle, not linearly.
             yaw = torch.atan2(torch.sin(pose[..., 2]).mean(1), torch.cos(pose[..., 2]).mean(1))
-            res["object_pose"] = torch.cat([pose[..., :2].mean(1), yaw[..., None]], -1)
+            return torch.cat([pose[..., :2].mean(1), yaw[..., None]], -1)
+
+        if self.mode == "exact":
+            res["image"] = mean_over_samples(out["image"])
+        elif self.use_pose_change:
+            d = mean_over_samples(out["pose_change"])  # (K, H, 3): small angles average
+            a = torch.as_tensor(self.anchor, dtype=d.dtype)
+            pose = d + a
+            res["object_pose"] = torch.cat(
+                [pose[..., :2], torch.atan2(torch.sin(pose[..., 2:]), torch.cos(pose[..., 2:]))],
+                -1,
+            )
+        else:
+            res["object_pose"] = circular_mean(out["object_pose"])
         res["tactile"] = mean_over_samples(out.get("tactile"))
+        if out.get("tactile_jacobian") is not None:
+            jac = mean_over_samples(out["tactile_jacobian"])  # (K, 4, 4, 3, 2) N per m
+            res["tactile_jacobian"] = jac * self._action_gain(candidates)[:, None, None, None, :]
         return res

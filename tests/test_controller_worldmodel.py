@@ -94,3 +94,101 @@ def test_bad_mode_and_missing_checkpoint(ckpt, tmp_path):
         WorldModelPredictor(ckpt, mode="pixel")
     with pytest.raises((ValueError, FileNotFoundError)):
         WorldModelPredictor(tmp_path / "nothing")
+
+
+class _CamEnv:
+    unwrapped = type(
+        "Unwrapped", (), {"limits": DEFAULT_LIMITS, "camera_calibration": lambda self: CALIB}
+    )()
+
+
+def _count_calls(p):
+    calls = []
+    inner = p.model.imagine
+
+    def counted(*a, **k):
+        calls.append(a[0].shape[0])
+        return inner(*a, **k)
+
+    p.model.imagine = counted
+    return calls
+
+
+def test_episode_memory_filters_every_step_and_context_memory_does_not(ckpt):
+    ep = WorldModelPredictor(ckpt, mode="exact")
+    ep.reset(ENV, _obs(), {})
+    assert ep.model.state["t"] == 1
+    for i in range(4):
+        ep.observe(_obs(0.002 * (i + 1)), {})
+    assert ep.model.state["t"] == 5
+    cand = torch.zeros(2, 3, 2)
+    a = ep.rollout(cand)["tactile"]
+    cx = WorldModelPredictor(ckpt, mode="exact", memory="context")
+    cx.reset(ENV, _obs(), {})
+    for i in range(4):
+        cx.observe(_obs(0.002 * (i + 1)), {})
+    b = cx.rollout(cand)["tactile"]
+    assert a.shape == b.shape == (2, 3, 4, 4, 3)
+    assert torch.equal(a[0], a[1])  # common random numbers
+    assert not torch.equal(b[0], b[1])  # the old path: each candidate its own noise
+    assert (a - b).abs().max() > 1e-6  # the belief remembers more than the last 2 frames
+    with pytest.raises(ValueError, match="memory must be 'episode' or 'context', got 'none'"):
+        WorldModelPredictor(ckpt, memory="none")
+
+
+def test_taxel_jacobian_comes_with_the_rollout_and_matches_finite_differences(ckpt):
+    from controller.safety import linearise_taxels
+
+    p = WorldModelPredictor(ckpt, mode="fast", seed=2)
+    p.reset(ENV, _obs(), {})
+    p.observe(_obs(0.004), {})
+    cand = torch.tensor([[[0.3, -0.2], [0.1, 0.0]], [[-0.5, 0.4], [0.0, 0.0]]])
+    out = p.rollout(cand)
+    assert out["tactile_jacobian"].shape == (2, 4, 4, 3, 2)
+    for k in range(2):
+        f0, jac = linearise_taxels(lambda c: p.rollout(c)["tactile"], cand[k], eps=1e-3)
+        np.testing.assert_allclose(out["tactile"][k, 0].reshape(16, 3).numpy(), f0, atol=1e-5)
+        got = out["tactile_jacobian"][k].reshape(16, 3, 2).numpy()
+        np.testing.assert_allclose(got, jac, atol=5e-3 * max(1.0, np.abs(jac).max()))
+    assert np.abs(out["tactile_jacobian"].numpy()).max() > 0
+    # at the workspace edge the clip holds the fingertip: no gradient along that axis
+    p.obs = {**p.obs, "ee_pose": np.array([DEFAULT_LIMITS.ee_workspace[0][1], 0.01, 0.022,
+                                           0.0, 0.7071, 0.7071, 0.0])}  # fmt: skip
+    edge = p.rollout(torch.tensor([[[0.5, 0.2]]]))["tactile_jacobian"]
+    assert float(edge[..., 0].abs().max()) == 0.0 and float(edge[..., 1].abs().max()) > 0
+
+
+def test_mpc_uses_the_predictors_jacobian_without_an_extra_call(ckpt, monkeypatch):
+    import controller.mpc as mpc
+
+    def no_fd(*a, **k):
+        raise AssertionError("finite differences called")
+
+    monkeypatch.setattr(mpc, "linearise_taxels", no_fd)
+    p = WorldModelPredictor(ckpt, mode="fast")
+    kw = dict(horizon=3, population=6, elites=2, iterations=2)
+    ctrl = mpc.MPCController(p, mpc.MPCConfig(planner_kwargs=kw))
+    obs = {**_obs(), "desired_goal": np.array([0.1, 0.0, 0.0])}
+    ctrl.reset(_CamEnv(), obs, {})
+    calls = _count_calls(p)
+    u, log = ctrl.act(obs, {})
+    assert calls == [6, 6]  # the planner's two iterations, nothing else
+    assert np.all(np.abs(u) <= 1) and log["filter_status"] != "off"
+
+
+def test_fast_mode_pose_change_is_added_to_the_last_observed_pose(tmp_path):
+    torch.manual_seed(0)
+    model = wm.make_model("spots", preset="small", delta_readout=True)
+    model.delta_readout_trained.fill_(True)
+    norm = Normalizer([1.0, 0.5, 0.5], [-0.2, -0.3, 0.0, 0, 0, 0, 0], [0.25, 0.3, 0.05, 1, 1, 1, 1])
+    save(tmp_path / "d", model, norm)
+    p = WorldModelPredictor(tmp_path / "d", mode="fast")
+    assert p.use_pose_change
+    p.reset(_CamEnv(), _obs(), {})
+    p.anchor = np.array([0.05, -0.02, 0.3])
+    cand = torch.rand(3, 4, 2) * 2 - 1
+    out = p.rollout(cand)
+    raw = p.model.imagine(p.future_poses(cand), seed=p.seed)["pose_change"]
+    np.testing.assert_allclose(out["object_pose"].numpy(), raw.numpy() + p.anchor, atol=1e-6)
+    with pytest.raises(ValueError, match="camera_calibration"):
+        WorldModelPredictor(tmp_path / "d", mode="fast").reset(ENV, _obs(), {})

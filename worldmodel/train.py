@@ -135,6 +135,20 @@ class RunConfig:
         help="instead of training: fit the pose readout of OUT/best on its frozen latents "
         "(needs --pose-targets) and write it back to OUT/best",
     )
+    objective: Literal["paper", "control"] = option(
+        "paper",
+        help="paper: the paper's losses on windows of context + horizon; control: whole "
+        "trials, filter to a random step, then an open-loop rollout of the model's overshoot "
+        "steps (--set overshoot=N), losses on scene, taxels and the object's pose change",
+    )
+    window: int = option(
+        0,
+        help="objective control: frames per trial used, from its start (0: context + "
+        "overshoot + 8)",
+    )
+    tactile_scaling: Literal["peak", "signed_log"] = option(
+        "peak", help="taxel scaling of the normaliser (signed_log: robust to hard contacts)"
+    )
     overrides: dict[str, Any] = option(
         default_factory=dict, help="ModelConfig field overrides (--set FIELD=VALUE)", cli=False
     )
@@ -148,7 +162,7 @@ class RunConfig:
             raise ValueError(f"preset={self.preset!r}; allowed: {PRESETS}")
         if not re.fullmatch(DEVICE_PATTERN, self.device):
             raise ValueError(f"device={self.device!r}; allowed: auto, cpu, cuda, cuda:N")
-        for name in ("save_every", "max_steps", "workers", "stride"):
+        for name in ("save_every", "max_steps", "workers", "stride", "window"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name}={getattr(self, name)!r}; must be >= 0")
         if not 0.0 < self.val_fraction < 1.0:
@@ -157,6 +171,13 @@ class RunConfig:
         if p not in ("none", "batch", "ground-truth") and ":" not in p:
             raise ValueError(
                 f"pose_targets={p!r}; allowed: none, batch, ground-truth or module:function"
+            )
+        if self.objective != "control" and self.window:
+            raise ValueError(f"window={self.window!r} is for --objective control only")
+        if "objective" in self.overrides and self.overrides["objective"] != self.objective:
+            raise ValueError(
+                f"--set objective={self.overrides['objective']!r} contradicts "
+                f"--objective {self.objective}; use --objective"
             )
         if self.resume and self.overwrite:
             raise ValueError(
@@ -465,7 +486,7 @@ def setup(cfg: RunConfig, train_ds: Dataset, val_ds: Dataset, normalizer: Any = 
              ("grad_clip", cfg.grad_clip))  # fmt: skip
     tcfg = train_config(cfg.model, cfg.preset, **{k: v for k, v in given if v is not None})
     torch.manual_seed(cfg.seed)  # same on every rank: same init and the same noise stream
-    model = make_model(cfg.model, cfg.preset, **cfg.overrides).to(device)
+    model = build_model(cfg).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=tcfg.lr, betas=tcfg.betas)
     probe = GlobalBatchSampler(len(train_ds), tcfg.batch_size, rank, world, cfg.seed, 0, 0)
     steps_per_epoch = probe.batches_per_epoch()
@@ -583,6 +604,7 @@ def train_epoch(run: Run) -> bool:
             st["ep_loss_sum"] += terms["loss"]
             st["ep_steps"] += 1
             run.history["steps"].append(terms["loss"])
+            run.history.setdefault("step_terms", []).append(terms)
             seen += batch["pose"].shape[0] * run.world
             if bar is not None:
                 rate = seen / max(time.time() - t0, 1e-9)
@@ -773,6 +795,25 @@ def _print_summary(summary: dict[str, Any]) -> None:
             )
 
 
+def build_model(cfg: RunConfig) -> WorldModel:
+    """The run's model: its preset, ``--objective`` and ``--set`` overrides."""
+    return make_model(cfg.model, cfg.preset, **{"objective": cfg.objective, **cfg.overrides})
+
+
+def dataset_horizon(cfg: RunConfig, model: WorldModel) -> int:
+    """Frames after the context per training window: the model's horizon (paper) or the
+    rest of ``--window`` (control; default context + overshoot + 8)."""
+    c = model.config
+    if cfg.objective == "paper":
+        return c.horizon
+    window = cfg.window or c.context + c.overshoot + 8
+    if window < c.context + c.overshoot:
+        raise ValueError(
+            f"--window {window} is shorter than context + overshoot = {c.context + c.overshoot}"
+        )
+    return window - c.context
+
+
 def build_datasets(cfg: RunConfig, context: int, horizon: int) -> tuple[Dataset, Dataset, Any]:
     """Train / validation ``PushDataset`` of the run's files (split by trial; normaliser fit
     on the training trials only)."""
@@ -788,8 +829,9 @@ def build_datasets(cfg: RunConfig, context: int, horizon: int) -> tuple[Dataset,
         val_fraction=cfg.val_fraction,
         seed=cfg.data_seed,
         ground_truth=gt,
+        whole_trials=cfg.objective == "control",
     )
-    train_ds = PushDataset(cfg.data, split="train", **kw)
+    train_ds = PushDataset(cfg.data, split="train", tactile_scaling=cfg.tactile_scaling, **kw)
     val_ds = PushDataset(cfg.data, split="val", normalizer=train_ds.normalizer, **kw)
     return train_ds, val_ds, train_ds.normalizer
 
@@ -883,8 +925,8 @@ def _main(argv: list[str] | None) -> int:
         # refusals before any data is read
         resolve_device(cfg.device, _dist_env()[2])
         check_out(cfg)
-    probe = make_model(cfg.model, cfg.preset, **cfg.overrides)
-    train_ds, val_ds, norm = build_datasets(cfg, probe.context, probe.horizon)
+    probe = build_model(cfg)
+    train_ds, val_ds, norm = build_datasets(cfg, probe.context, dataset_horizon(cfg, probe))
     del probe
     try:
         if cfg.fit_readout:

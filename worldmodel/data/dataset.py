@@ -91,6 +91,11 @@ class PushDataset(Dataset):
 
     Files are opened lazily in each process (keyed by pid), so the dataset works in
     DataLoader workers and never holds more than the requested frames in memory.
+    ``whole_trials=True`` (training for control): one window per trial, its first
+    ``context + horizon`` frames (the filter starts where the trial starts; ``stride`` is
+    unused; trials shorter than the window are left out).
+    ``tactile_scaling``: the taxel scaling of a normaliser fitted here ("peak" or
+    "signed_log", see :mod:`worldmodel.data.normalize`); a given normaliser keeps its own.
     With ``normalizer=None`` a normaliser is fitted on the *training* trials of the same
     files (same seed and val_fraction), whatever ``split`` is; ``split="all"`` (evaluation
     on a held-out set) requires an explicit normaliser so no test statistics leak in.
@@ -107,6 +112,8 @@ class PushDataset(Dataset):
         normalizer: Normalizer | None = None,
         seed: int = 0,
         ground_truth: bool = False,
+        whole_trials: bool = False,
+        tactile_scaling: str = "peak",
     ):
         for name, v, lo in (
             ("context", context, 1),
@@ -119,6 +126,7 @@ class PushDataset(Dataset):
         self.window = self.context + self.horizon
         self.split, self.val_fraction, self.seed = split, float(val_fraction), int(seed)
         self.ground_truth = bool(ground_truth)
+        self.whole_trials = bool(whole_trials)
         self._handles: dict[int, dict[int, h5py.File]] = {}
         self._small_cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self.files, all_trials = index_trials(paths)
@@ -134,10 +142,15 @@ class PushDataset(Dataset):
                     "statistics"
                 )
             train = split_trials(all_trials, "train", self.val_fraction, self.seed)
-            normalizer = Normalizer.fit(self._iter_arrays(train, ("tactile", "ee_pose")))
+            normalizer = Normalizer.fit(
+                self._iter_arrays(train, ("tactile", "ee_pose")), tactile_scaling=tactile_scaling
+            )
             self.close()  # workers open their own handles
         self.normalizer = normalizer
-        counts = [max(0, (t.length - self.window) // self.stride + 1) for t in self.trials]
+        if self.whole_trials:
+            counts = [int(t.length >= self.window) for t in self.trials]
+        else:
+            counts = [max(0, (t.length - self.window) // self.stride + 1) for t in self.trials]
         self._cum = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
 
     def _check_windows(self, all_trials: list[Trial]) -> None:

@@ -6,7 +6,12 @@ seen on that axis in the training trials. The result lies in [-1, 1] on the trai
 matches the Tanh output of the tactile predictors, and maps "no contact" to exactly 0.
 (The authors standardise and then min-max to [0, 1]; a per-axis scale without an offset is
 the same family of affine maps but keeps zero at "no contact", which the anaesthetised
-ablation relies on.) Poses (ee_pose, xyz + quaternion) are min-max scaled to [0, 1] per
+ablation relies on.) ``tactile_scaling="signed_log"`` (robust, for control training) keeps
+zero and the sign but compresses large forces: ``y = sign(d) log1p(|d| / k) / log1p(P / k)``
+per axis, with the knee k the median of the non-zero baseline-free magnitudes and P the peak,
+so typical contacts are not squeezed near 0 by a few hard ones; still in [-1, 1] on the
+training data. The scaling and its knee are stored with the normaliser (a dict without
+them is the "peak" scaling). Poses (ee_pose, xyz + quaternion) are min-max scaled to [0, 1] per
 dimension, as in SVG/SPOTS; a dimension that is constant on the training data maps to 0.
 
 Flattening: (4, 4, 3) -> 48 in row-major order, i.e. index (row * 4 + col) * 3 + axis,
@@ -27,6 +32,7 @@ from worldmodel.io import write_json
 
 Array = TypeVar("Array", np.ndarray, torch.Tensor)
 NORMALIZER_VERSION = 1
+TACTILE_SCALINGS = ("peak", "signed_log")
 
 
 def _like(stat: np.ndarray, x: Array) -> Array:
@@ -54,7 +60,23 @@ class Normalizer:
         pose_min: Iterable[float],
         pose_max: Iterable[float],
         n_trials: int = 0,
+        tactile_scaling: str = "peak",
+        tactile_knee: Iterable[float] | None = None,
     ):
+        if tactile_scaling not in TACTILE_SCALINGS:
+            raise ValueError(
+                f"tactile_scaling={tactile_scaling!r}; allowed: {', '.join(TACTILE_SCALINGS)}"
+            )
+        self.tactile_scaling = tactile_scaling
+        self.tactile_knee = None
+        if tactile_scaling == "signed_log":
+            if tactile_knee is None:
+                raise ValueError("tactile_scaling='signed_log' needs tactile_knee (3 numbers > 0)")
+            self.tactile_knee = np.asarray(list(tactile_knee), dtype=np.float64)
+            if self.tactile_knee.shape != (3,) or not np.all(self.tactile_knee > 0):
+                raise ValueError(
+                    f"tactile_knee must be 3 positive numbers, got {self.tactile_knee}"
+                )
         self.tactile_scale = np.asarray(list(tactile_scale), dtype=np.float64)
         self.pose_min = np.asarray(list(pose_min), dtype=np.float64)
         self.pose_max = np.asarray(list(pose_max), dtype=np.float64)
@@ -77,14 +99,25 @@ class Normalizer:
         span = self.pose_max - self.pose_min
         self.pose_span = np.where(span > 0, span, 1.0)
         self._tac_scale48 = np.tile(self.tactile_scale, 16)
+        if self.tactile_knee is not None:
+            self._knee48 = np.tile(self.tactile_knee, 16)
+            self._logpeak48 = np.log1p(self._tac_scale48 / self._knee48)
 
     # --- fitting --------------------------------------------------------------------
     @classmethod
-    def fit(cls, episodes: Iterable[Mapping[str, np.ndarray]]) -> Normalizer:
+    def fit(
+        cls, episodes: Iterable[Mapping[str, np.ndarray]], tactile_scaling: str = "peak"
+    ) -> Normalizer:
         """Fit on training trials: each item has ``tactile (T,4,4,3)`` and ``ee_pose (T,7)``.
 
-        Streams (one trial in memory at a time). The caller passes training trials only.
+        Streams (one trial in memory at a time; "signed_log" keeps each trial's non-zero
+        magnitudes, 4 bytes per value, for the median). The caller passes training trials only.
         """
+        if tactile_scaling not in TACTILE_SCALINGS:
+            raise ValueError(
+                f"tactile_scaling={tactile_scaling!r}; allowed: {', '.join(TACTILE_SCALINGS)}"
+            )
+        mags: list[list[np.ndarray]] = [[], [], []]
         peak = np.zeros(3)
         lo = np.full(7, np.inf)
         hi = np.full(7, -np.inf)
@@ -96,7 +129,11 @@ class Normalizer:
             pose = np.asarray(ep["ee_pose"], dtype=np.float64)
             if pose.ndim != 2 or pose.shape[1] != 7:
                 raise ValueError(f"ee_pose must be (T,7), got {pose.shape}")
-            peak = np.maximum(peak, np.abs(tac - tac[0]).reshape(-1, 3).max(axis=0))
+            a = np.abs(tac - tac[0]).reshape(-1, 3)
+            peak = np.maximum(peak, a.max(axis=0))
+            if tactile_scaling == "signed_log":
+                for ax in range(3):
+                    mags[ax].append(a[a[:, ax] > 0, ax].astype(np.float32))
             lo = np.minimum(lo, pose.min(axis=0))
             hi = np.maximum(hi, pose.max(axis=0))
             n += 1
@@ -104,7 +141,12 @@ class Normalizer:
             raise ValueError("Normalizer.fit needs at least one training trial")
         # an axis never excited in training keeps unit scale instead of dividing by zero
         scale = np.where(peak > 0, peak, 1.0)
-        return cls(scale, lo, hi, n_trials=n)
+        knee = None
+        if tactile_scaling == "signed_log":
+            med = [float(np.median(np.concatenate(m))) if sum(x.size for x in m) else 0.0
+                   for m in mags]  # fmt: skip
+            knee = np.where(np.asarray(med) > 0, med, scale)
+        return cls(scale, lo, hi, n_trials=n, tactile_scaling=tactile_scaling, tactile_knee=knee)
 
     # --- serialisation --------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -116,6 +158,12 @@ class Normalizer:
             "pose_min": self.pose_min.tolist(),
             "pose_max": self.pose_max.tolist(),
             "n_trials": self.n_trials,
+            "tactile_scaling": self.tactile_scaling,
+            **(
+                {"tactile_knee": self.tactile_knee.tolist()}
+                if self.tactile_knee is not None
+                else {}
+            ),
         }
 
     @classmethod
@@ -128,7 +176,14 @@ class Normalizer:
         missing = [k for k in ("tactile_scale", "pose_min", "pose_max") if k not in d]
         if missing:
             raise ValueError(f"normalizer dict lacks {missing}")
-        return cls(d["tactile_scale"], d["pose_min"], d["pose_max"], d.get("n_trials", 0))
+        return cls(
+            d["tactile_scale"],
+            d["pose_min"],
+            d["pose_max"],
+            d.get("n_trials", 0),
+            tactile_scaling=d.get("tactile_scaling", "peak"),
+            tactile_knee=d.get("tactile_knee"),
+        )
 
     def save(self, path: str | Path) -> None:
         write_json(path, self.to_dict())
@@ -157,15 +212,38 @@ class Normalizer:
             )
         d = raw - baseline[..., None, :, :, :]
         d = d.reshape(*d.shape[:-3], 48)
-        return d / _like(self._tac_scale48, d)
+        if self.tactile_knee is None:
+            return d / _like(self._tac_scale48, d)
+        k, lp = _like(self._knee48, d), _like(self._logpeak48, d)
+        if isinstance(d, torch.Tensor):
+            return torch.sign(d) * torch.log1p(d.abs() / k) / lp
+        return np.sign(d) * np.log1p(np.abs(d) / k) / lp
 
     def tactile_inverse(self, x: Array, baseline: Array) -> Array:
         """x (..., T, 48), baseline (..., 4, 4, 3) -> raw (..., T, 4, 4, 3)."""
         x, baseline = _float(x), _float(baseline)
         if x.shape[-1] != 48:
             raise ValueError(f"tactile_inverse needs (...,48), got {tuple(x.shape)}")
-        d = x * _like(self._tac_scale48, x)
+        if self.tactile_knee is None:
+            d = x * _like(self._tac_scale48, x)
+        else:
+            k, lp = _like(self._knee48, x), _like(self._logpeak48, x)
+            if isinstance(x, torch.Tensor):
+                d = torch.sign(x) * k * torch.expm1(x.abs() * lp)
+            else:
+                d = np.sign(x) * k * np.expm1(np.abs(x) * lp)
         return d.reshape(*d.shape[:-1], 4, 4, 3) + baseline[..., None, :, :, :]
+
+    def tactile_inverse_grad(self, x: Array) -> Array:
+        """d raw / d x of :meth:`tactile_inverse` per element: x (..., 48) -> (..., 48) (the
+        chain rule of a normalised-taxel Jacobian back to sensor units)."""
+        x = _float(x)
+        if self.tactile_knee is None:
+            return x * 0 + _like(self._tac_scale48, x)
+        k, lp = _like(self._knee48, x), _like(self._logpeak48, x)
+        if isinstance(x, torch.Tensor):
+            return k * lp * torch.exp(x.abs() * lp)
+        return k * lp * np.exp(np.abs(x) * lp)
 
     def pose(self, ee_pose: Array) -> Array:
         """ee_pose (..., 7) -> (..., 7), in [0, 1] on the training data."""

@@ -871,7 +871,8 @@ class WorldModel(nn.Module):
             "pose_change": None,
         }
         if res["g"] is not None and self.predicts_object_pose:
-            p = self._pose_units(self.pose_head(res["g"]))
+            with torch.no_grad():
+                p = self._pose_units(self.pose_head(res["g"]))
             res["object_pose"] = torch.stack(
                 [p[..., 0], p[..., 1], torch.atan2(p[..., 3], p[..., 2])], -1
             )
