@@ -258,10 +258,11 @@ class RLPolicy:
                 "deterministic=False: an exported policy has only its deterministic actor "
                 "(load the optional sb3_model.zip with SB3 to sample)"
             )
+        feats = self.features(observation)  # checks the keys and shapes
         single = all(
             tuple(np.shape(observation[k])) == tuple(s) for k, s in self.config["obs_keys"]
         )
-        a = self.actor(self.features(observation)).numpy()
+        a = self.actor(feats).numpy()
         return (a[0] if single else a), state
 
     def observer(self, env):

@@ -1,0 +1,379 @@
+"""Train an RL baseline on ``TactilePushGoal-v0``: SAC or TQC with HER, or PPO.
+
+    python benchmarks/train_rl.py --algo tqc --suite reach --steps 100000 --seed 0 --out runs/rl/tqc
+    spots-train-rl --algo ppo --steps 200000 --out runs/rl/ppo        # the console script
+
+Needs the ``rl`` extra (stable-baselines3, sb3-contrib). SAC/TQC learn off-policy from a HER
+replay buffer (``future`` goals, ``--n-sampled-goal`` of them per transition) on one env; PPO
+learns on-policy from ``--n-envs`` envs in spawned subprocesses (``SubprocVecEnv``). Training
+tasks come from ``--suite`` (task seeds 0..``--task-pool``-1); every ``--eval-every`` steps
+the deterministic policy runs ``--eval-episodes`` held-out tasks (task seeds from 1,000,000)
+and the success rate (Wilson 95% CI), final position and yaw error go to ``curve.csv`` and
+``curve.png``. The best evaluation's policy is exported to ``--out`` as ``policy.safetensors``
++ ``policy.json`` (no pickle; ``controller.rl.load_policy``) with its provenance;
+``--save-zip`` adds SB3's own ``sb3_model.zip`` of the final model.
+
+Defaults: rl-baselines3-zoo's FetchPush TQC entry (HER future, 4 sampled goals, gamma 0.95,
+lr 1e-3, tau 0.05) scaled to 2 CPU cores (docs/rl.md: net 256x3 instead of 512x3, batch 256
+instead of 2048, buffer 2e5 instead of 1e6, 1e5 steps instead of 1e6).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from worldmodel.cli import UsageError, option, parse_config, run_cli
+from worldmodel.io import atomic_path, check_writable_dir, write_csv
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+PROG = "train_rl"
+EVAL_TASK_OFFSET = 1_000_000
+CURVE_FIELDS = [
+    "steps", "wall_s", "episodes", "success_rate", "success_lo", "success_hi",
+    "pos_err_cm", "yaw_err_deg", "train_success_rate",
+]  # fmt: skip
+
+
+@dataclass
+class TrainRLConfig:
+    """One training run (the CLI is generated from these fields)."""
+
+    out: Path = option(help="output folder (policy, curve.csv, curve.png)")
+    algo: Literal["sac", "tqc", "ppo"] = option("tqc", help="algorithm")
+    suite: str = option("reach", help="task suite (envs.tasks.SUITES)")
+    scenario: Literal["visually_identical", "household"] = option(
+        "visually_identical", help="env scenario"
+    )
+    object_set: Literal["seen", "unseen"] = option("seen", help="training object set")
+    steps: int = option(100_000, help="environment steps")
+    seed: int = option(0, help="seed of the model and the envs")
+    reward_type: Literal["sparse", "dense"] | None = option(
+        None, help="reward (default: sparse for SAC/TQC + HER, dense for PPO)"
+    )
+    achieved_goal: Literal["marker", "true"] = option(
+        "marker", help="object pose source: marker estimate, or simulator (privileged)"
+    )
+    net: list[int] = option(
+        default_factory=lambda: [256, 256, 256], help="hidden layers of actor and critic", nargs="+"
+    )
+    learning_rate: float = option(1e-3, help="learning rate")
+    gamma: float = option(0.95, help="discount")
+    batch_size: int = option(256, help="minibatch size")
+    buffer_size: int = option(200_000, help="replay buffer size (SAC/TQC)")
+    tau: float = option(0.05, help="target network update rate (SAC/TQC)")
+    learning_starts: int = option(1000, help="random steps before learning (SAC/TQC)")
+    n_sampled_goal: int = option(4, help="HER relabelled goals per transition (SAC/TQC)")
+    n_envs: int = option(2, help="PPO envs (subprocesses)")
+    n_steps: int = option(512, help="PPO rollout steps per env per update")
+    eval_every: int = option(5000, help="steps between evaluations")
+    eval_episodes: int = option(20, help="held-out tasks per evaluation")
+    task_pool: int = option(2000, help="training task seeds 0..N-1 (sampled tasks are cached)")
+    threads: int = option(1, help="torch threads")
+    save_zip: bool = option(False, help="also save SB3's zip of the final model (pickle)")
+    smoke: bool = option(False, help="label the policy a smoke test in its provenance")
+
+    def __post_init__(self) -> None:
+        if self.reward_type is None:
+            self.reward_type = "dense" if self.algo == "ppo" else "sparse"
+        for name in (
+            "steps", "batch_size", "buffer_size", "n_sampled_goal", "n_envs", "n_steps",
+            "eval_every", "eval_episodes", "task_pool", "threads",
+        ):  # fmt: skip
+            v = getattr(self, name)
+            if v < 1:
+                raise ValueError(f"--{name.replace('_', '-')} {v}: allowed is an integer >= 1")
+        if self.learning_starts < 0:
+            raise ValueError(f"--learning-starts {self.learning_starts}: must be >= 0")
+        if not self.net or any(h < 1 for h in self.net):
+            raise ValueError(f"--net {self.net}: allowed are layer widths >= 1")
+        if not 0 < self.gamma <= 1:
+            raise ValueError(f"--gamma {self.gamma}: allowed (0, 1]")
+        if not 0 < self.tau <= 1:
+            raise ValueError(f"--tau {self.tau}: allowed (0, 1]")
+        if not self.learning_rate > 0:
+            raise ValueError(f"--learning-rate {self.learning_rate}: must be > 0")
+        from envs.tasks import get_suite
+
+        suite = get_suite(self.suite)  # unknown: lists the known suites
+        if suite.scenario not in (None, self.scenario):
+            raise ValueError(
+                f"--suite {self.suite}: a {suite.scenario} suite; --scenario is {self.scenario}"
+            )
+
+    def env_kwargs(self) -> dict:
+        return {
+            "scenario": self.scenario,
+            "object_set": self.object_set,
+            "suite": self.suite,
+            "reward_type": self.reward_type,
+            "achieved_goal": self.achieved_goal,
+            "image_obs": False,
+        }
+
+
+def make_env(cfg: TrainRLConfig, **extra):
+    import gymnasium as gym
+
+    import envs  # noqa: F401 - registers TactilePushGoal-v0
+
+    return gym.make("TactilePushGoal-v0", **cfg.env_kwargs(), **extra)
+
+
+def build_model(cfg: TrainRLConfig):
+    """The SB3 model and its training env."""
+    if cfg.algo == "ppo":
+        from stable_baselines3 import PPO
+        from stable_baselines3.common.env_util import make_vec_env
+        from stable_baselines3.common.vec_env import SubprocVecEnv
+
+        kw = cfg.env_kwargs() | {"task_pool": cfg.task_pool}
+        # "module:id" makes each spawned worker import envs (the registration) first.
+        venv = make_vec_env(
+            "envs:TactilePushGoal-v0",
+            n_envs=cfg.n_envs,
+            seed=cfg.seed,
+            env_kwargs=kw,
+            vec_env_cls=SubprocVecEnv if cfg.n_envs > 1 else None,
+            vec_env_kwargs={"start_method": "spawn"} if cfg.n_envs > 1 else None,
+        )
+        model = PPO(
+            "MultiInputPolicy",
+            venv,
+            learning_rate=cfg.learning_rate,
+            n_steps=cfg.n_steps,
+            batch_size=cfg.batch_size,
+            gamma=cfg.gamma,
+            policy_kwargs={"net_arch": list(cfg.net)},
+            seed=cfg.seed,
+            device="cpu",
+            verbose=0,
+        )
+        return model, venv
+    from stable_baselines3 import SAC, HerReplayBuffer
+
+    cls = SAC
+    policy_kwargs: dict = {"net_arch": list(cfg.net)}
+    if cfg.algo == "tqc":
+        from sb3_contrib import TQC
+
+        cls = TQC
+        policy_kwargs["n_critics"] = 2
+    env = make_env(cfg, task_pool=cfg.task_pool)
+    model = cls(
+        "MultiInputPolicy",
+        env,
+        replay_buffer_class=HerReplayBuffer,
+        replay_buffer_kwargs={
+            "n_sampled_goal": cfg.n_sampled_goal, "goal_selection_strategy": "future",
+        },
+        learning_rate=cfg.learning_rate,
+        buffer_size=min(cfg.buffer_size, max(cfg.steps, 1)),
+        batch_size=cfg.batch_size,
+        gamma=cfg.gamma,
+        tau=cfg.tau,
+        learning_starts=cfg.learning_starts,
+        policy_kwargs=policy_kwargs,
+        seed=cfg.seed,
+        device="cpu",
+        verbose=0,
+    )  # fmt: skip
+    return model, model.get_env()
+
+
+def evaluate(model, env, episodes: int) -> dict:
+    """Deterministic episodes on held-out tasks (task seeds EVAL_TASK_OFFSET + i); an episode
+    succeeds when the env reports success within the task's budget (then it ends, as in the
+    benchmark)."""
+    from benchmarks.common import wilson_interval
+
+    ok, pos, yaw = [], [], []
+    for i in range(episodes):
+        obs, info = env.reset(seed=i, options={"task_seed": EVAL_TASK_OFFSET + i})
+        success = bool(info["is_success"])
+        while not success:
+            a, _ = model.predict(obs, deterministic=True)
+            obs, _, term, trunc, info = env.step(a)
+            success = bool(info["is_success"])
+            if term or trunc:
+                break
+        ok.append(success)
+        pos.append(100 * info["pos_err"])
+        yaw.append(float(np.degrees(info["yaw_err"])))
+    k = int(sum(ok))
+    lo, hi = wilson_interval(k, episodes)
+    return {
+        "episodes": episodes,
+        "success_rate": k / episodes,
+        "success_lo": lo,
+        "success_hi": hi,
+        "pos_err_cm": float(np.mean(pos)),
+        "yaw_err_deg": float(np.mean(yaw)),
+    }
+
+
+def plot_curve(rows: list[dict], path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x = [r["steps"] for r in rows]
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    ax.plot(x, [r["success_rate"] for r in rows], "o-", label="held-out success")
+    ax.fill_between(
+        x, [r["success_lo"] for r in rows], [r["success_hi"] for r in rows], alpha=0.25,
+        label="95% Wilson CI",
+    )  # fmt: skip
+    ax.set_ylim(0, 1)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("success rate")
+    ax.set_title(title)
+    ax.legend(loc="upper left")
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+
+
+def versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for pkg in ("stable-baselines3", "sb3-contrib", "torch", "gymnasium", "mujoco"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def train(cfg: TrainRLConfig, argv: list[str] | None = None) -> dict:
+    """Train, evaluate and export; returns {"curve": rows, "best": row, "out": path}."""
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm import tqdm
+
+    from benchmarks.common import code_version
+    from controller.rl import export_policy
+
+    try:
+        check_writable_dir(cfg.out, "--out")
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    torch.set_num_threads(cfg.threads)
+    model, _ = build_model(cfg)
+    eval_env = make_env(cfg)
+    rows: list[dict] = []
+    best: dict = {}
+    t0 = time.perf_counter()
+    command = "python benchmarks/train_rl.py " + " ".join(
+        argv if argv is not None else sys.argv[1:]
+    )
+    bar = tqdm(total=cfg.steps, desc=f"train {cfg.algo}", unit="step")
+
+    def run_eval(steps: int, train_success: float | None) -> None:
+        res = evaluate(model, eval_env, cfg.eval_episodes)
+        row = {"steps": steps, "wall_s": time.perf_counter() - t0, **res}
+        row["train_success_rate"] = train_success
+        rows.append(row)
+        write_csv(cfg.out / "curve.csv", rows, fieldnames=CURVE_FIELDS)
+        plot_curve(rows, cfg.out / "curve.png", f"{cfg.algo} on {cfg.suite} (seed {cfg.seed})")
+        if not best or row["success_rate"] > best["success_rate"]:
+            best.clear()
+            best.update(row)
+            provenance = {
+                "smoke": cfg.smoke,
+                "algo": cfg.algo,
+                "steps": steps,
+                "total_steps": cfg.steps,
+                "eval_success": row["success_rate"],
+                "eval_success_ci": [row["success_lo"], row["success_hi"]],
+                "eval_episodes": cfg.eval_episodes,
+                "eval_task_seeds": [EVAL_TASK_OFFSET, EVAL_TASK_OFFSET + cfg.eval_episodes - 1],
+                "eval_pos_err_cm": row["pos_err_cm"],
+                "eval_yaw_err_deg": row["yaw_err_deg"],
+                "wall_s": row["wall_s"],
+                "config": json.loads(json.dumps(asdict(cfg), default=str)),
+                "command": command,
+                "code_version": code_version(),
+                "versions": versions(),
+                "learning_curve": "curve.csv",
+            }
+            export_policy(model, cfg.out, cfg.algo, cfg.env_kwargs(), provenance)
+        bar.set_postfix_str(f"eval success {row['success_rate']:.2f}")
+
+    class Progress(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.next_eval = cfg.eval_every
+            self.done: list[bool] = []
+
+        def _on_step(self) -> bool:
+            bar.update(self.model.n_envs)
+            for info, d in zip(self.locals["infos"], self.locals["dones"], strict=True):
+                if d:
+                    self.done.append(bool(info.get("is_success")))
+            if self.num_timesteps >= self.next_eval:
+                self.next_eval += cfg.eval_every
+                recent = self.done[-50:]
+                run_eval(self.num_timesteps, float(np.mean(recent)) if recent else None)
+            return True
+
+    cb = Progress()
+    try:
+        model.learn(total_timesteps=cfg.steps, callback=cb)
+    finally:
+        bar.close()
+    if not rows or rows[-1]["steps"] < model.num_timesteps:
+        recent = cb.done[-50:]
+        run_eval(model.num_timesteps, float(np.mean(recent)) if recent else None)
+    if cfg.save_zip:
+        with atomic_path(cfg.out / "sb3_model.zip") as tmp:
+            model.save(str(tmp))
+    model.get_env().close()
+    eval_env.close()
+    print(
+        f"best held-out success {best['success_rate']:.2f} "
+        f"[{best['success_lo']:.2f}, {best['success_hi']:.2f}] at {best['steps']} steps; "
+        f"{model.num_timesteps} steps in {time.perf_counter() - t0:.0f} s; wrote {cfg.out}"
+    )
+    return {"curve": rows, "best": dict(best), "out": cfg.out}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    try:
+        cfg = parse_config(TrainRLConfig, argv, prog=PROG, description=__doc__)
+    except SystemExit as e:
+        return int(e.code or 0)
+    try:
+        import stable_baselines3  # noqa: F401
+
+        if cfg.algo == "tqc":
+            import sb3_contrib  # noqa: F401
+    except ImportError as e:
+        print(
+            f"{PROG}: error: --algo {cfg.algo} needs the rl extra ({e.name} is missing): "
+            "pip install -c constraints.txt -e '.[rl]'",
+            file=sys.stderr,
+        )
+        return 2
+
+    def body() -> None:
+        train(cfg, argv)
+
+    return run_cli(body, PROG, resumable=False)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,134 @@
+"""TactilePushGoal-v0: SB3's env checker, batched goal rewards (wrapped yaw, equal to the step
+reward), suite-drawn tasks, budgets, the privileged achieved goal and refusals."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import envs
+from envs.goal_env import OBS_SIZE, TactilePushGoalEnv, goal_reward
+from envs.tasks import SUITES, SuiteConfig, register_suite, sample_task
+
+SHORT = "_test_goal_short"
+if SHORT not in SUITES:
+    register_suite(SuiteConfig(name=SHORT, budget=4, description="test: 4-step budget"))
+
+
+@pytest.fixture(scope="module")
+def goal_env():
+    env = gym.make(envs.GOAL_ENV_ID, suite=SHORT, task_pool=4)
+    yield env
+    env.close()
+
+
+def test_sb3_check_env_passes(goal_env):
+    check_env = pytest.importorskip("stable_baselines3.common.env_checker").check_env
+    check_env(goal_env.unwrapped, warn=True)
+    space = goal_env.observation_space
+    assert sorted(space.spaces) == ["achieved_goal", "desired_goal", "observation"]
+    assert space["observation"].shape == (OBS_SIZE,) == (67,)
+
+
+def test_compute_reward_is_batched_with_wrapped_yaw(goal_env):
+    env = goal_env.unwrapped
+    dg = np.array([[0.0, 0.0, math.pi - 0.01]] * 4)
+    ag = np.array(
+        [
+            [0.0, 0.0, -math.pi + 0.01],  # 0.02 rad apart across the wrap: success
+            [0.015, 0.0, 0.0],  # position fine, yaw off by ~180 deg
+            [0.03, 0.0, math.pi - 0.01],  # 3 cm off
+            [0.01, 0.01, math.pi - 0.01 - math.radians(9.0)],  # 1.4 cm, 9 deg: success
+        ]
+    )
+    r = env.compute_reward(ag, dg, [{}] * 4)
+    assert r.shape == (4,) and r.dtype == np.float32
+    assert r.tolist() == [0.0, -1.0, -1.0, 0.0]
+    r2 = env.compute_reward(ag.reshape(2, 2, 3), dg.reshape(2, 2, 3), None)
+    assert r2.shape == (2, 2) and r2.reshape(-1).tolist() == r.tolist()
+    dense = goal_reward(ag, dg, "dense", 0.02, 10.0)
+    ref = -10 * np.linalg.norm(ag[:, :2] - dg[:, :2], axis=1) - np.array(
+        [0.02, math.pi - 0.01, 0.0, math.radians(9.0)]
+    )
+    np.testing.assert_allclose(dense, ref, rtol=1e-5, atol=1e-6)
+    assert env.compute_terminated(ag, dg, None).shape == (4,)
+    assert env.compute_terminated(np.array([[0.5, 0.0, 0.0]]), dg[:1], None).tolist() == [True]
+    assert not env.compute_truncated(ag, dg, None).any()
+    with pytest.raises(ValueError, match=r"goals must be \(\.\.\., 3\)"):
+        env.compute_reward(ag[:, :2], dg, None)
+
+
+def test_step_reward_equals_compute_reward_and_budget_truncates(goal_env):
+    obs, info = goal_env.reset(seed=3)
+    assert info["budget"] == 4
+    rng = np.random.default_rng(0)
+    for t in range(4):
+        obs, r, term, trunc, info = goal_env.step(rng.uniform(-1, 1, 2).astype(np.float32))
+        ref = goal_env.unwrapped.compute_reward(obs["achieved_goal"], obs["desired_goal"], info)
+        assert r == float(ref) and r in (0.0, -1.0)
+        assert not term and trunc == (t == 3)
+    # Marker estimate vs the simulator pose (the markers are in view at the start).
+    assert np.linalg.norm(obs["achieved_goal"][:2] - info["object_pose"][:2]) < 0.01
+    assert obs["observation"][-1] == pytest.approx(info["pose_confidence"])
+
+
+def test_tasks_come_from_the_suite_and_repeat_by_seed(goal_env):
+    base = goal_env.unwrapped
+    obs_a, info_a = goal_env.reset(seed=11)
+    obs_b, info_b = goal_env.reset(seed=11)
+    assert info_a["task_seed"] == info_b["task_seed"] and 0 <= info_a["task_seed"] < 4
+    np.testing.assert_array_equal(obs_a["observation"], obs_b["observation"])
+    # The goal is the suite's task of that seed.
+    inner = envs.tactile_push.TactilePushEnv()
+    task = sample_task(inner, SHORT, info_a["task_seed"])
+    np.testing.assert_allclose(obs_a["desired_goal"], task.options["goal"], atol=1e-6)
+    # A given task_seed, and a direct start (the benchmark's Task.options) give the same goal.
+    _, info_c = goal_env.reset(options={"task_seed": 1_000_001})
+    task = sample_task(inner, SHORT, 1_000_001)
+    obs_d, _ = goal_env.reset(seed=task.seed, options=dict(task.options))
+    np.testing.assert_allclose(obs_d["desired_goal"], task.options["goal"], atol=1e-6)
+    np.testing.assert_allclose(base.raw_info["object_pose"], task.options["object_pose"], atol=1e-6)
+    assert info_c["task_seed"] == 1_000_001
+    inner.close()
+
+
+def test_true_achieved_goal_and_dense_reward_match_the_base_env():
+    env = TactilePushGoalEnv(suite=SHORT, achieved_goal="true", reward_type="dense")
+    obs, info = env.reset(seed=0)
+    for _ in range(3):
+        obs, r, _, _, info = env.step(np.array([0.5, 0.2], np.float32))
+        np.testing.assert_allclose(obs["achieved_goal"], info["object_pose"], atol=1e-6)
+        assert r == pytest.approx(info["reward_pos"] + info["reward_yaw"], abs=1e-5)
+        assert obs["observation"][-1] == 1.0
+    env.close()
+
+
+def test_image_obs_adds_top_level_keys():
+    env = TactilePushGoalEnv(suite=SHORT, image_obs=True)
+    obs, _ = env.reset(seed=0)
+    assert obs["image"].shape == (64, 64, 3) and obs["image"].dtype == np.uint8
+    assert obs["tactile"].shape == (4, 4, 3)
+    assert env.observation_space.contains(obs)
+    env.close()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"reward_type": "shaped"}, "reward_type='shaped'; allowed: sparse, dense"),
+        ({"achieved_goal": "gps"}, "achieved_goal='gps'; allowed: marker, true"),
+        ({"task_pool": 0}, "task_pool=0; allowed: None or an integer >= 1"),
+        ({"suite": "nope"}, "suite='nope'; allowed:"),
+    ],
+)
+def test_bad_arguments_are_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        TactilePushGoalEnv(**kwargs)
+
+
+def test_bad_reset_options_are_refused(goal_env):
+    with pytest.raises(ValueError, match="task_seed=-1; allowed: an integer >= 0"):
+        goal_env.reset(options={"task_seed": -1})
+    with pytest.raises(ValueError, match="task_seed samples a task, the other keys give one"):
+        goal_env.reset(options={"task_seed": 1, "goal": [0.0, 0.0, 0.0]})
