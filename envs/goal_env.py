@@ -63,6 +63,7 @@ OBS_SIZE = 7 + 7 + 48 + 5
 REWARD_TYPES = ("sparse", "dense")
 ACHIEVED_GOALS = ("marker", "true")
 TASK_OPTIONS = ("task_seed", "friction_patch")
+SEED_RETRIES = 5
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -288,10 +289,26 @@ class TactilePushGoalEnv(gym.Env):
         key = (task_seed, patch)
         task = self._tasks.get(key)
         if task is None:
-            task = sample_task(self.inner, self.suite, task_seed, friction_patch=patch)
+            task = self._sample_skipping(task_seed, patch)
             if self.task_pool is not None:
                 self._tasks[key] = task
         return task
+
+    def _sample_skipping(self, task_seed: int, patch: str | None) -> Task:
+        """The suite's task of ``task_seed``; a seed whose sampling fails (no scripted push met
+        the suite's bounds, or the sampled start is refused by the env, e.g. a fingertip start
+        a rounding error outside the workspace) is replaced by derived seeds, deterministically."""
+        errors = []
+        for k in range(SEED_RETRIES):
+            s = task_seed + k * 1_000_003
+            try:
+                return sample_task(self.inner, self.suite, s, friction_patch=patch)
+            except (ValueError, RuntimeError) as e:
+                errors.append(f"{s}: {e}")
+        raise RuntimeError(
+            f"suite {self.suite.name!r}: no task from seed {task_seed} or {SEED_RETRIES - 1} "
+            f"derived seeds ({'; '.join(errors[-2:])})"
+        )
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

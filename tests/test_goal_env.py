@@ -132,3 +132,25 @@ def test_bad_reset_options_are_refused(goal_env):
         goal_env.reset(options={"task_seed": -1})
     with pytest.raises(ValueError, match="task_seed samples a task, the other keys give one"):
         goal_env.reset(options={"task_seed": 1, "goal": [0.0, 0.0, 0.0]})
+
+
+def test_a_failing_task_seed_is_replaced_by_a_derived_one(monkeypatch):
+    import envs.goal_env as ge
+
+    real = ge.sample_task
+    calls = []
+
+    def flaky(env, suite, seed, friction_patch=None):
+        calls.append(seed)
+        if seed == 7:
+            raise ValueError("reset option 'ee_start' = (-0.17, 0.0) is off the allowed region")
+        return real(env, suite, seed, friction_patch=friction_patch)
+
+    monkeypatch.setattr(ge, "sample_task", flaky)
+    env = TactilePushGoalEnv(suite=SHORT)
+    _, info = env.reset(options={"task_seed": 7})
+    assert calls == [7, 7 + 1_000_003] and info["task_seed"] == 7 + 1_000_003
+    monkeypatch.setattr(ge, "sample_task", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("x")))
+    with pytest.raises(RuntimeError, match="no task from seed 3 or 4 derived seeds"):
+        env.reset(options={"task_seed": 3})
+    env.close()
