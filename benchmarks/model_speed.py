@@ -9,6 +9,17 @@ predicted frame, re-encode it) and the latent fast path (``decode=False``). Repo
 median wall time of a call (= one planning decision's model cost) and frames/s =
 K * h / time. Untrained weights (speed does not depend on them). Figures measured on a
 shared machine are pessimistic; the script prints the load average next to them.
+
+``--decision`` instead times one control decision's model work through
+``controller.predictors.WorldModelPredictor`` in fast mode (``--models spots svg``, K
+candidates x h steps): "before" = the old path (a fresh rollout from the last 2 observations,
+each candidate its own noise, plus the safety filter's separate 5-candidate finite-difference
+call for the taxel Jacobian of taxel models); "after" = one filtering step of the belief
+(``observe``) plus one ``imagine`` call whose taxel Jacobian comes from forward-mode AD in the
+same call. Cost evaluation and the QP solve are not included (they do not depend on the model).
+
+    nice -n 19 python benchmarks/model_speed.py --decision --models spots svg --k 256 \
+        --horizon 10 --threads 2
 """
 
 from __future__ import annotations
@@ -90,6 +101,66 @@ def bench(
     return rows
 
 
+def bench_decision(
+    name: str, preset: str, K: int, h: int, min_time: float, max_reps: int
+) -> list[dict]:
+    """Median ms of one fast-mode decision (filter step + planning rollout + taxel Jacobian),
+    before (context memory + finite differences) and after (belief + forward-mode AD)."""
+    import tempfile
+
+    import numpy as np
+
+    from controller.predictors import WorldModelPredictor
+    from controller.safety import linearise_taxels
+    from envs.limits import DEFAULT_LIMITS
+    from worldmodel.checkpoint import save
+    from worldmodel.data import Normalizer
+
+    torch.manual_seed(0)
+    m = wm.make_model(name, preset)
+    m.pose_readout_trained.fill_(True)  # fast mode needs a readout; untrained weights suffice
+    norm = Normalizer([1.0, 0.5, 0.5], [-0.2, -0.3, 0.0, 0, 0, 0, 0], [0.25, 0.3, 0.05, 1, 1, 1, 1])
+    env = type("Env", (), {"unwrapped": type("U", (), {"limits": DEFAULT_LIMITS})()})()
+    rng = np.random.default_rng(0)
+
+    def obs(x: float) -> dict:
+        return {
+            "image": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8),
+            "tactile": rng.normal(0, 0.05, (4, 4, 3)).astype(np.float32),
+            "ee_pose": np.array([x, 0.01, 0.022, 0.0, 0.7071, 0.7071, 0.0]),
+        }
+
+    cand = torch.rand(K, h, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        save(Path(tmp) / name, m, norm)
+        for label, memory in (("before", "context"), ("after", "episode")):
+            p = WorldModelPredictor(Path(tmp) / name, mode="fast", memory=memory)
+            p.reset(env, obs(0.0), {})
+            p.observe(obs(0.002), {})
+            o = obs(0.004)
+            calls: list[int] = []
+
+            def decision(p=p, o=o, calls=calls) -> None:
+                calls.clear()
+                p.observe(o, {})
+                out = p.rollout(cand)
+                calls.append(K)
+                if p.predicts_taxels and out.get("tactile_jacobian") is None:
+                    linearise_taxels(lambda c: p.rollout(c)["tactile"], cand[0], 0.1)
+                    calls.append(5)
+
+            s = time_call(decision, min_time, max_reps)
+            row = {"model": name, "preset": preset, "mode": "fast", "decision": label,
+                   "memory": memory, "K": K, "horizon": h, "model_calls": list(calls),
+                   "ms_per_decision": 1e3 * s, "threads": torch.get_num_threads(),
+                   "load_avg_1min": os.getloadavg()[0]}  # fmt: skip
+            rows.append(row)
+            print(f"  {name:12s} {label:6s} ({memory} memory, calls {calls}): {1e3 * s:8.1f} "
+                  f"ms/decision (load {os.getloadavg()[0]:.1f})", flush=True)  # fmt: skip
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--preset", default="small", choices=wm.PRESETS)
@@ -102,6 +173,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", nargs="+", default=["pixel", "latent"], choices=["pixel", "latent"])
     p.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
     p.add_argument("--json", type=Path)
+    p.add_argument(
+        "--decision",
+        action="store_true",
+        help="time one fast-mode decision (filter + plan + taxel Jacobian), before vs after",
+    )
     a = p.parse_args(argv)
     if a.threads:
         torch.set_num_threads(a.threads)
@@ -110,6 +186,17 @@ def main(argv: list[str] | None = None) -> int:
         f"{torch.get_num_threads()} threads, K={a.k}, h={a.horizon}, preset {a.preset}"
     )
     rows = []
+    if a.decision:
+        for name in a.models:
+            rows += bench_decision(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps)
+        print("\n| model | decision | model calls | ms / decision | load |")
+        print("|---|---|---|---:|---:|")
+        for r in rows:
+            print(f"| {r['model']} | {r['decision']} | {r['model_calls']} | "
+                  f"{r['ms_per_decision']:.1f} | {r['load_avg_1min']:.1f} |")  # fmt: skip
+        if a.json:
+            write_json(a.json, rows)
+        return 0
     for name in a.models:
         rows += bench(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps, a.modes, a.dtypes)
     print("\n| model | mode | dtype | ms / call | frames / s |")

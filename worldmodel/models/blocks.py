@@ -211,6 +211,43 @@ class ACTPCell(nn.Module):
         out = torch.tanh(self.fc1(torch.cat([h2, tactile], 1)))
         return torch.tanh(self.fc2(out)), [(h1, c1), (h2, c2)]
 
+    def step_jvp(
+        self,
+        x: Tensor,
+        state_action: Tensor,
+        tactile: Tensor,
+        state: LSTMState,
+        tangents: Tensor,
+    ) -> tuple[Tensor, LSTMState, Tensor]:
+        """:meth:`step` plus its forward-mode derivative along state-action directions.
+
+        tangents (T, sa_dim): directions of ``state_action`` shared by all rows (x, tactile
+        and the state held fixed). Returns (next taxels (B, 48), state, d taxels (T, B, 48)).
+        Written out by hand (one LSTM cell, two layers) so it costs two small matmuls per
+        tangent instead of a dual-number pass through the whole step.
+        """
+        H = self.hidden
+        l2 = self.lstm2
+        h1, c1 = self.lstm1(x, state[0])
+        h_prev, c_prev = state[1]
+        gates = F.linear(torch.cat([h1, state_action], 1), l2.weight_ih, l2.bias_ih)
+        gates = gates + F.linear(h_prev, l2.weight_hh, l2.bias_hh)
+        gi, gf, gg, go = gates.chunk(4, 1)
+        i, f, g, o = gi.sigmoid(), gf.sigmoid(), gg.tanh(), go.sigmoid()
+        c2 = f * c_prev + i * g
+        t2 = c2.tanh()
+        h2 = o * t2
+        out = torch.tanh(self.fc1(torch.cat([h2, tactile], 1)))
+        y = torch.tanh(self.fc2(out))
+        # the tangent of the gate pre-activations: sa enters lstm2 linearly
+        dgates = tangents @ l2.weight_ih[:, H:].T  # (T, 4H)
+        di, df, dg, do = (d[:, None] for d in dgates.chunk(4, 1))  # (T, 1, H)
+        dc2 = f * (1 - f) * df * c_prev + i * (1 - i) * di * g + i * (1 - g * g) * dg
+        dh2 = o * (1 - o) * do * t2 + o * (1 - t2 * t2) * dc2  # (T, B, H)
+        dout = (1 - out * out) * (dh2 @ self.fc1.weight[:, :H].T)
+        dy = (1 - y * y) * (dout @ self.fc2.weight.T)
+        return y, [(h1, c1), (h2, c2)], dy
+
 
 class PoseReadout(nn.Module):
     """Object-pose head on a scene embedding: (B, g) -> (B, 4) = x, y, cos yaw, sin yaw."""

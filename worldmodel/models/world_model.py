@@ -191,6 +191,7 @@ class WorldModel(nn.Module):
         post_in: Tensor | None,
         decode: bool,
         dec_skips: list[Tensor] | None,
+        sa_tangents: Tensor | None = None,
     ) -> tuple[dict[str, Tensor], dict[str, Any]]:
         """One step of every recurrent part, shared by the window rollout and the belief API.
 
@@ -201,7 +202,9 @@ class WorldModel(nn.Module):
         the prior). st: the recurrent states ``pred``, ``prior``, ``post``, ``actp``; a new
         dict is returned (the old one is not modified). Returns ``g``, ``full`` (decoded
         frame, all channels, when ``decode``), ``tactile``, ``dpose`` (delta readout),
-        ``mu_q``, ``lv_q``, ``mu_p``, ``lv_p`` (with a posterior).
+        ``mu_q``, ``lv_q``, ``mu_p``, ``lv_p`` (with a posterior) and, given ``sa_tangents
+        (T, 2 * pose_dim)`` (tactile-pipeline models), ``tactile_tangent (T, B, 48)``: the
+        derivative of the predicted taxels along those directions of ``sa``.
         """
         c = self.config
         st = dict(st)
@@ -230,15 +233,29 @@ class WorldModel(nn.Module):
             if full is not None:
                 o["full"] = full
             if c.tactile_pipeline:
-                step_tac, st["actp"] = self.actp.step(mt, sa, tac_in, st["actp"])
+                step_tac, st["actp"] = self._actp_step(mt, sa, tac_in, st["actp"], sa_tangents, o)
             elif c.tactile_image and full is not None:
                 step_tac = image_to_taxels(full[:, 3:])
         else:  # tactile-only ACTP
-            step_tac, st["actp"] = self.actp.step(tac_in, sa, tac_in, st["actp"])
+            step_tac, st["actp"] = self._actp_step(tac_in, sa, tac_in, st["actp"], sa_tangents, o)
         o["tactile"] = step_tac
         if c.delta_readout:
             o["dpose"] = self.delta_head(self._delta_features(st))
         return o, st
+
+    def _actp_step(
+        self,
+        x: Tensor,
+        sa: Tensor,
+        tac_in: Tensor,
+        state: Any,
+        tangents: Tensor | None,
+        o: dict[str, Tensor],
+    ) -> tuple[Tensor, Any]:
+        if tangents is None:
+            return self.actp.step(x, sa, tac_in, state)
+        y, state, o["tactile_tangent"] = self.actp.step_jvp(x, sa, tac_in, state, tangents)
+        return y, state
 
     def _delta_features(self, st: dict[str, Any]) -> Tensor:
         """The delta readout's input: top frame-predictor LSTM output and ACTP's second
@@ -748,7 +765,8 @@ class WorldModel(nn.Module):
         belief row r % B) with ``noise_rows`` latent draws per step shared as row r ->
         draw r % noise_rows. fut (N, H, 7). Returns per-step lists g, full, tactile, dpose
         and, with ``jac_rows``, ``tactile_jac`` (N, 48, 2): d taxels of step 1 / d the
-        first planned pose's x, y (forward-mode AD through the tactile pipeline)."""
+        first planned pose's x, y (forward mode through the tactile pipeline, in the same
+        step; the taxels of step 1 depend on the candidate only through that pose)."""
         c = self.config
         B, N, H = state["batch"], fut.shape[0], fut.shape[1]
         if N % B or N % noise_rows:
@@ -778,41 +796,24 @@ class WorldModel(nn.Module):
                 draw = self._randn(noise_rows, generator, fut.device, fut.dtype)
                 eps = draw.repeat(N // noise_rows, 1)
             dec_sk = skips if c.skips == "current" else last_sk
+            tangents = None
             if j == 0 and jac_rows:
-                out["tactile_jac"] = self._step_taxel_jacobian(rec, h_in, tac_in, te_code, sa, eps)
-            prev, rec = self._core_step(rec, h_in, tac_in, te_code, sa, eps, None, decode, dec_sk)
+                if not c.tactile_pipeline:
+                    raise ValueError(
+                        f"taxel_jacobian needs a tactile pipeline; model {c.name!r} has none"
+                    )
+                # d sa / d (x, y) of the planned pose: sa = cat(pose0, pose_i)
+                tangents = torch.zeros(2, sa.shape[1], dtype=sa.dtype, device=sa.device)
+                tangents[0, c.pose_dim], tangents[1, c.pose_dim + 1] = 1.0, 1.0
+            prev, rec = self._core_step(
+                rec, h_in, tac_in, te_code, sa, eps, None, decode, dec_sk, tangents
+            )
+            if tangents is not None:
+                out["tactile_jac"] = prev["tactile_tangent"].permute(1, 2, 0)  # (N, 48, 2)
             for k in ("g", "full", "tactile", "dpose"):
                 if prev.get(k) is not None:
                     out[k].append(prev[k])
         return out
-
-    def _step_taxel_jacobian(
-        self,
-        rec: dict[str, Any],
-        h_in: Tensor | None,
-        tac_in: Tensor | None,
-        te_code: Tensor | None,
-        sa: Tensor,
-        eps: Tensor | None,
-    ) -> Tensor:
-        """d (predicted taxels of this step) / d (x, y of the planned pose), (N, 48, 2), by
-        forward-mode AD: two tangents through the step, no extra rollout call."""
-        c = self.config
-        if not c.tactile_pipeline:
-            raise ValueError(f"taxel_jacobian needs a tactile pipeline; model {c.name!r} has none")
-        import torch.autograd.forward_ad as fwAD
-
-        cols = []
-        for a in range(2):
-            tangent = torch.zeros_like(sa)
-            tangent[:, c.pose_dim + a] = 1.0  # sa = cat(pose0, pose_i): pose_i's x or y
-            with fwAD.dual_level():
-                o, _ = self._core_step(
-                    rec, h_in, tac_in, te_code, fwAD.make_dual(sa, tangent), eps, None,
-                    False, None,
-                )  # fmt: skip
-                cols.append(fwAD.unpack_dual(o["tactile"]).tangent.clone())
-        return torch.stack(cols, -1)
 
     def imagine(
         self,
