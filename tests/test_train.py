@@ -300,3 +300,33 @@ def test_parse_args_keeps_the_old_flags(tmp_path, capsys):
         assert e.value.code == 2
         err = capsys.readouterr().err
         assert err.startswith("spots-train: error: ") and msg in err and err.count("\n") == 1
+
+
+def test_cli_trains_the_control_objective_on_whole_trials(tmp_path, capsys):
+    write_synthetic_h5(tmp_path / "data" / "syn.h5", n_trials=10, length=9)
+    out = tmp_path / "run"
+    args = ["--model", "spots", "--data", str(tmp_path / "data"), "--out", str(out),
+            "--epochs", "2", "--batch-size", "4", "--no-progress", "--threads", "1",
+            "--pose-targets", "ground-truth", "--objective", "control", "--window", "8",
+            "--tactile-scaling", "signed_log", "--set", "overshoot=4",
+            "--set", "delta_readout=true", "--set", "free_bits=0.5"]  # fmt: skip
+    for kv in ("nf=4", "g_dim=12", "rnn_size=12", "z_dim=3", "predictor_layers=1",
+               "posterior_layers=1", "prior_layers=1", "actp_hidden=10"):  # fmt: skip
+        args += ["--set", kv]
+    assert main(args) == 0
+    m, norm, meta = ckpt.load(out / "best")
+    assert m.config.objective == "control" and m.config.overshoot == 4
+    assert m.predicts_pose_change and norm.tactile_scaling == "signed_log"
+    assert meta["extra"]["n_train_windows"] == 9  # one window per trial (9 train, 1 val)
+    hist = json.loads((out / "history.json").read_text())
+    terms = hist["step_terms"]
+    assert len(terms) == 2 * 2 and {"pose_change", "tactile", "scene_l1", "kl"} <= set(terms[0])
+    assert all(2 <= t["t0"] <= 4 for t in terms)  # t0 in [context, window - overshoot]
+    capsys.readouterr()
+    bad = args[:8] + ["--out", str(tmp_path / "x"), "--window", "5"]
+    assert main(bad + ["--objective", "control", "--set", "overshoot=4"]) == 2
+    assert "--window 5 is shorter than context + overshoot = 6" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:
+        main(bad)
+    assert e.value.code == 2
+    assert "window=5 is for --objective control only" in capsys.readouterr().err
