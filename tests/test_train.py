@@ -323,8 +323,8 @@ def test_cli_trains_the_control_objective_on_whole_trials(tmp_path, capsys):
     assert len(terms) == 2 * 2 and {"pose_change", "tactile", "scene_l1", "kl"} <= set(terms[0])
     assert all(2 <= t["t0"] <= 4 for t in terms)  # t0 in [context, window - overshoot]
     capsys.readouterr()
-    bad = args[:8] + ["--out", str(tmp_path / "x"), "--window", "5"]
-    assert main(bad + ["--objective", "control", "--set", "overshoot=4"]) == 2
+    bad = [*args[:8], "--out", str(tmp_path / "x"), "--window", "5"]
+    assert main([*bad, "--objective", "control", "--set", "overshoot=4"]) == 2
     assert "--window 5 is shorter than context + overshoot = 6" in capsys.readouterr().err
     with pytest.raises(SystemExit) as e:
         main(bad)
