@@ -8,7 +8,11 @@ prior twice: in latent mode (``decode=False``, the planner's fast path) and in p
 (decoding each frame and encoding it again), and its pose readout is compared with the
 simulator's true pose of the target object (the files' ``object_pose`` ground truth, used here
 for evaluation only). The reference row "object stands still" repeats the last context pose.
-Prints position error (cm) and yaw error (deg) per horizon step.
+A checkpoint with a trained pose-change readout (``delta_readout``, training for control) adds
+the row "pose change (belief)": the context filtered by the belief API
+(``WorldModel.rollout_belief``), the predicted change added to the last observed true pose
+(the controller adds it to its marker estimate). ``--horizon`` evaluates more steps than the
+model's training horizon (e.g. 10). Prints position error (cm) and yaw error (deg) per step.
 """
 
 from __future__ import annotations
@@ -41,10 +45,15 @@ def main(argv=None) -> dict:
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--seed", type=int, default=0, help="seed of the prior's samples")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument(
+        "--horizon", type=int, default=None, help="steps after the context (default: model's)"
+    )
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
     if a.stride < 1 or a.batch_size < 1:
         ap.error(f"--stride and --batch-size must be >= 1, got {a.stride}, {a.batch_size}")
+    if a.horizon is not None and a.horizon < 1:
+        ap.error(f"--horizon must be >= 1, got {a.horizon}")
     if a.json is not None:
         try:
             check_writable(a.json, "--json")
@@ -52,27 +61,39 @@ def main(argv=None) -> dict:
             ap.error(str(e))
     torch.set_num_threads(a.threads)
     model, norm, _ = checkpoint.load(a.checkpoint)
-    if not model.predicts_object_pose:
+    change = bool(getattr(model, "predicts_pose_change", False))
+    if not model.predicts_object_pose and not change:
         ap.error(f"{a.checkpoint} has no trained object-pose readout (predicts_object_pose)")
-    c, h = model.context, model.horizon
+    c, h = model.context, a.horizon or model.horizon
     ds = PushDataset(
         [str(p) for p in a.data], context=c, horizon=h, stride=a.stride, split="all",
         normalizer=norm, ground_truth=True,
     )  # fmt: skip
-    rows = ("latent", "pixel", "still")
+    rows = (("latent", "pixel") if model.predicts_object_pose else ()) + (
+        ("change",) if change else ()
+    )
+    rows = (*rows, "still")
     pos = {k: torch.zeros(h, dtype=torch.float64) for k in rows}
     yaw = {k: torch.zeros(h, dtype=torch.float64) for k in rows}
     n = 0
     model.eval()
     for b in tqdm(DataLoader(ds, batch_size=a.batch_size), desc="windows", unit="batch"):
         true = b["target_pose"][:, c:].double()  # (B, h, 3) x, y, yaw
+        last = b["target_pose"][:, c - 1 : c].double()
+        if change:
+            g = torch.Generator().manual_seed(a.seed)
+            d = model.rollout_belief(b, generator=g)["pose_change"].double()
+            p = last + d
+            pos["change"] += (p[..., :2] - true[..., :2]).norm(dim=-1).sum(0)
+            yaw["change"] += _yaw_err(p[..., 2], true[..., 2]).sum(0)
         for mode, decode in (("latent", False), ("pixel", True)):
+            if mode not in rows:
+                continue
             g = torch.Generator().manual_seed(a.seed)
             with torch.inference_mode():
                 p = model.rollout(b, decode=decode, generator=g)["object_pose"].double()
             pos[mode] += (p[..., :2] - true[..., :2]).norm(dim=-1).sum(0)
             yaw[mode] += _yaw_err(torch.atan2(p[..., 3], p[..., 2]), true[..., 2]).sum(0)
-        last = b["target_pose"][:, c - 1 : c].double()
         pos["still"] += (last[..., :2] - true[..., :2]).norm(dim=-1).sum(0)
         yaw["still"] += _yaw_err(last[..., 2], true[..., 2]).sum(0)
         n += true.shape[0]
@@ -86,6 +107,7 @@ def main(argv=None) -> dict:
     names = {
         "latent": "latent (fast path)",
         "pixel": "pixel (exact)",
+        "change": "pose change (belief)",
         "still": "object stands still",
     }
     print(f"{a.checkpoint}: {n} windows, readout vs true pose, cm / deg per step")

@@ -235,3 +235,19 @@ def test_free_bits_and_kl_balancing():
     loss.backward()
     gq, gp = mq.grad.abs().sum(), mp.grad.abs().sum()
     assert float(gp / gq) == pytest.approx(0.8 / 0.2)
+
+
+def test_rollout_belief_is_observe_then_imagine_per_row():
+    m = tiny("spots")
+    eps = [episode(6, seed=s) for s in range(2)]
+    batch = {k: torch.stack([e[k] for e in eps]) for k in eps[0]}
+    r = m.rollout_belief(batch, observed=3, generator=torch.Generator().manual_seed(7))
+    assert r["tactile"].shape == (2, 3, 48) and r["image"] is None
+    one = {k: v[:1] for k, v in batch.items()}
+    r1 = m.rollout_belief(one, observed=3, generator=torch.Generator().manual_seed(7))
+    gen = torch.Generator().manual_seed(7)
+    st = observe_all(m, eps[0], range(3), generator=gen)
+    ref = m.imagine(st, eps[0]["pose"][None, 3:], generator=gen)
+    torch.testing.assert_close(r1["tactile"], ref["tactile"], atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match=r"observed=6; must be an int in \[1, 5\]"):
+        m.rollout_belief(batch, observed=6)

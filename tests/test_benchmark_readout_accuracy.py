@@ -44,3 +44,30 @@ def test_rows_and_reference(tmp_path):
         assert all(0 <= y <= 180 for y in out["rows"][k]["yaw_err_deg"])
         assert all(math.isfinite(p) for p in out["rows"][k]["pos_err_cm"])
     assert (tmp_path / "r.json").exists()
+
+
+def test_pose_change_row_adds_the_change_to_the_last_observed_pose(tmp_path):
+    data = tmp_path / "syn.h5"
+    write_synthetic_h5(data, n_trials=3, length=9)
+    torch.manual_seed(0)
+    model = wm.make_model("spots", preset="small", delta_readout=True, pose_readout=False)
+    model.delta_readout_trained.fill_(True)
+    norm = Normalizer([1.0, 0.5, 0.5], [-1, -1, -1, -1, -1, -1, -1], [1, 1, 1, 1, 1, 1, 1])
+    ck = tmp_path / "ck"
+    with torch.no_grad():  # a head that predicts "no change": the row equals "still"
+        model.delta_head.net[-1].weight.zero_()
+        model.delta_head.net[-1].bias.zero_()
+    save(ck, model, norm)
+    out = ra.main([str(ck), str(data), "--stride", "1", "--horizon", "6"])
+    assert set(out["rows"]) == {"change", "still"}
+    assert len(out["rows"]["change"]["pos_err_cm"]) == 6
+    np.testing.assert_allclose(
+        out["rows"]["change"]["pos_err_cm"], out["rows"]["still"]["pos_err_cm"], rtol=1e-9
+    )
+    with torch.no_grad():  # a constant 1 cm step in x per step: errors differ from "still"
+        model.delta_head.net[-1].bias.copy_(torch.tensor([0.1, 0.0, 0.0]))  # x / pose_scale
+    save(ck, model, norm)
+    moved = ra.main([str(ck), str(data), "--stride", "1", "--horizon", "6"])
+    assert moved["rows"]["change"]["pos_err_cm"] != out["rows"]["still"]["pos_err_cm"]
+    with pytest.raises(SystemExit):
+        ra.main([str(ck), str(data), "--horizon", "0"])

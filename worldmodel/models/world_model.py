@@ -1037,3 +1037,70 @@ class WorldModel(nn.Module):
         out["loss"] = float(total.detach())
         out["t0"] = float(t0)
         return total, out
+
+    @torch.no_grad()
+    def rollout_belief(
+        self,
+        batch: dict[str, Tensor],
+        observed: int | None = None,
+        decode: bool = False,
+        generator: torch.Generator | None = None,
+        latent: str = "posterior",
+    ) -> dict[str, Tensor | None]:
+        """Evaluation through the belief API on a batch of windows: filter the first
+        ``observed`` frames (default: the context) of each row, then imagine the rest with
+        the prior (one noise draw per row and step).
+
+        batch: ``image (B, T, 3, 64, 64)``, ``tactile (B, T, 48)``, ``pose (B, T, 7)``.
+        Returns ``tactile (B, T-o, 48) | None``, ``image (B, T-o, 3, 64, 64) | None``
+        (decode), ``g``, ``object_pose (B, T-o, 4) | None`` (absolute readout, x, y, cos,
+        sin) and ``pose_change (B, T-o, 3) | None`` (relative to frame o-1; trained delta
+        readouts only). Eval mode (restored afterwards).
+        """
+        c = self.config
+        image, tactile, pose = self._check_batch(batch)
+        B, T = pose.shape[:2]
+        o = c.context if observed is None else observed
+        if not isinstance(o, int) or not 1 <= o < T:
+            raise ValueError(f"observed={observed!r}; must be an int in [1, {T - 1}]")
+        was_training = self.training
+        self.eval()
+        try:
+            enc = None
+            if c.scene:
+                h_all, sk_all = self._encode(
+                    image[:, :o].flatten(0, 1),
+                    tactile[:, :o].flatten(0, 1) if c.tactile_image else None,
+                )
+                h_all = h_all.unflatten(0, (B, o))
+                sk_all = [s.unflatten(0, (B, o)) for s in sk_all]
+            state = self.initial_state(B)
+            tac = tactile if self.needs_tactile else None
+            for t in range(o):
+                if c.scene:
+                    enc = (h_all[:, t], [s[:, t] for s in sk_all])
+                state, _ = self._observe_step(
+                    state, enc, tac[:, t] if tac is not None else None, pose[:, t],
+                    latent if c.stochastic else "prior", generator, decode=False,
+                )  # fmt: skip
+            out = self._imagine(state, pose[:, o:], B, generator, decode)
+        finally:
+            self.train(was_training)
+
+        def stack(k: str) -> Tensor | None:
+            return torch.stack(out[k], 1).float() if out[k] else None
+
+        full = stack("full")
+        g = stack("g")
+        res: dict[str, Tensor | None] = {
+            "g": g,
+            "image": full[:, :, :3] if full is not None else None,
+            "tactile": stack("tactile"),
+            "object_pose": self._pose_units(self.pose_head(g))
+            if g is not None and self.predicts_object_pose
+            else None,
+            "pose_change": None,
+        }
+        if out["dpose"] and self.predicts_pose_change:
+            res["pose_change"] = self._delta_units(stack("dpose")).cumsum(1)
+        return res
