@@ -151,13 +151,21 @@ def bench_decision(
                     calls.append(5)
 
             s = time_call(decision, min_time, max_reps)
+            # CPU seconds of this process per decision: with 1 thread, what the wall time
+            # would be on an idle core (a loaded machine inflates the wall time).
+            c0 = time.process_time()
+            for _ in range(3):
+                decision()
+            cpu = (time.process_time() - c0) / 3
             row = {"model": name, "preset": preset, "mode": "fast", "decision": label,
                    "memory": memory, "K": K, "horizon": h, "model_calls": list(calls),
-                   "ms_per_decision": 1e3 * s, "threads": torch.get_num_threads(),
+                   "ms_per_decision": 1e3 * s, "cpu_ms_per_decision": 1e3 * cpu,
+                   "threads": torch.get_num_threads(),
                    "load_avg_1min": os.getloadavg()[0]}  # fmt: skip
             rows.append(row)
             print(f"  {name:12s} {label:6s} ({memory} memory, calls {calls}): {1e3 * s:8.1f} "
-                  f"ms/decision (load {os.getloadavg()[0]:.1f})", flush=True)  # fmt: skip
+                  f"ms/decision, {1e3 * cpu:8.1f} CPU ms (load {os.getloadavg()[0]:.1f})",
+                  flush=True)  # fmt: skip
     return rows
 
 
@@ -189,11 +197,12 @@ def main(argv: list[str] | None = None) -> int:
     if a.decision:
         for name in a.models:
             rows += bench_decision(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps)
-        print("\n| model | decision | model calls | ms / decision | load |")
-        print("|---|---|---|---:|---:|")
+        print("\n| model | decision | model calls | ms / decision | CPU ms | load |")
+        print("|---|---|---|---:|---:|---:|")
         for r in rows:
             print(f"| {r['model']} | {r['decision']} | {r['model_calls']} | "
-                  f"{r['ms_per_decision']:.1f} | {r['load_avg_1min']:.1f} |")  # fmt: skip
+                  f"{r['ms_per_decision']:.1f} | {r['cpu_ms_per_decision']:.1f} | "
+                  f"{r['load_avg_1min']:.1f} |")  # fmt: skip
         if a.json:
             write_json(a.json, rows)
         return 0
