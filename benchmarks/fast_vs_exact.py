@@ -1,7 +1,7 @@
 """How often the fast (latent) and the exact (pixel) planning modes pick the same action.
 
     python benchmarks/fast_vs_exact.py runs/spots/best [--episodes 4] [--steps 12]
-        [--population 256] [--iterations 1] [--seed 0] [--json out.json]
+        [--population 256] [--iterations 1] [--seed 0] [--suite reach] [--json out.json]
 
 Both modes plan with the same checkpoint, planner, cost, filter and seed from the same
 observations: on each of the benchmark's paired episodes (``benchmarks.common.make_tasks``, unseen
@@ -46,6 +46,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     ap.add_argument("--population", type=int, default=256)
     ap.add_argument("--iterations", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--suite", default="reach", help="task suite (envs.tasks.SUITES)")
     ap.add_argument("--tol", type=float, default=0.25, help="agreement radius (action units)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--json", type=Path)
@@ -59,6 +60,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         ap.error(f"checkpoint must be a world-model checkpoint directory, got {a.checkpoint!r}")
     try:
         a.checkpoint = check_predictor(a.checkpoint)
+        from envs.tasks import get_suite
+
+        get_suite(a.suite)  # an unknown name: ValueError listing the known ones
         if a.json is not None:
             check_writable(a.json, "--json")
     except ValueError as e:
@@ -79,7 +83,7 @@ def main(argv=None) -> dict:
         )
         for m in ("exact", "fast")
     }  # fmt: skip
-    tasks = make_tasks("visually_identical", modes["exact"])
+    tasks = make_tasks("visually_identical", a.suite, modes["exact"])
     env = get_env("visually_identical", modes["exact"].object_set)
     rows = []
     bar = tqdm(total=a.episodes * a.steps, desc="fast vs exact", unit="decision")

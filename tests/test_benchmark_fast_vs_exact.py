@@ -33,6 +33,7 @@ def ckpt(tmp_path_factory):
         (["oracle"], "world-model checkpoint directory"),
         (["{ck}", "--episodes", "0"], "--episodes must be >= 1, got 0"),
         (["{ck}", "--tol", "0"], "--tol must be > 0"),
+        (["{ck}", "--suite", "nope"], "suite='nope'; allowed: "),
     ],
 )
 def test_argument_errors(ckpt, capsys, argv, message):
