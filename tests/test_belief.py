@@ -251,3 +251,22 @@ def test_rollout_belief_is_observe_then_imagine_per_row():
     torch.testing.assert_close(r1["tactile"], ref["tactile"], atol=1e-6, rtol=0)
     with pytest.raises(ValueError, match=r"observed=6; must be an int in \[1, 5\]"):
         m.rollout_belief(batch, observed=6)
+
+
+def test_paper_objective_trains_the_delta_readout_on_the_horizon():
+    m = tiny("spots", delta_readout=True).train()
+    b = control_batch(T=m.context + m.horizon)
+    loss, terms = m.loss(b)
+    loss.backward()
+    assert "pose_change" in terms and m.predicts_pose_change
+    assert m.delta_head.net[0].weight.grad.abs().sum() > 0
+    r = m.rollout(b, mode="prior")
+    assert r["pose_change"].shape == (3, m.horizon, 3)
+    # zero head -> zero change -> the loss is the squared true change since frame c - 1
+    with torch.no_grad():
+        m.delta_head.net[-1].weight.zero_()
+        m.delta_head.net[-1].bias.zero_()
+    d = b["object_pose"][:, m.context :] - b["object_pose"][:, m.context - 1 : m.context]
+    want = torch.cat([d[..., :2] / m.config.pose_scale, d[..., 2:]], -1).pow(2).mean()
+    _, terms = m.loss(b)
+    assert terms["pose_change"] == pytest.approx(float(want), rel=1e-5)

@@ -505,8 +505,9 @@ def setup(cfg: RunConfig, train_ds: Dataset, val_ds: Dataset, normalizer: Any = 
         net = torch.nn.parallel.DistributedDataParallel(
             net,
             device_ids=[device.index] if device.type == "cuda" else None,
-            find_unused_parameters=model.config.scene
-            and model.config.pose_readout
+            find_unused_parameters=(
+                (model.config.scene and model.config.pose_readout) or model.config.delta_readout
+            )
             and not uses_pose,
         )
     extra_base = {

@@ -456,6 +456,10 @@ class WorldModel(nn.Module):
             for k in ("image", "tactile", "tactile_image", "g")
         }
         res["object_pose"] = self._pose_units(torch.stack(out["pose"], 1)) if out["pose"] else None
+        # pose change since the last context frame (x, y, yaw in m, rad; delta readout)
+        res["pose_change"] = (
+            self._delta_units(torch.stack(out["dpose"], 1)).cumsum(1) if out["dpose"] else None
+        )
         if out["mu_q"]:
             parts = tuple(torch.stack(out[k], 1) for k in ("mu_q", "lv_q", "mu_p", "lv_p"))
             res["kl"] = kl_gaussian(*(x.float() for x in parts))  # fp32 also under bf16
@@ -470,7 +474,8 @@ class WorldModel(nn.Module):
         Paper terms: L1 scene + beta * KL + tactile_weight * L1 tactile (SPOTS; MSE for
         ACTP; SVTG's taxels are channels of its L1 image). Our auxiliary terms: latent L1
         (``latent_weight``) and, when the batch has ``object_pose (B, T, 3|4)``, the pose
-        readout MSE (``pose_weight``). Per-step terms are averaged over the horizon.
+        readout MSE (``pose_weight``) and, with ``delta_readout``, the pose change since the
+        last context frame (``delta_weight``). Per-step terms are averaged over the horizon.
         Returns the scalar loss and a dict of float terms (for logging). A model with
         ``objective="control"`` trains with :meth:`loss_control` instead.
         """
@@ -510,6 +515,15 @@ class WorldModel(nn.Module):
                 total = total + c.pose_weight * terms["pose"]
                 if self.training:
                     self.pose_readout_trained.fill_(True)
+        if c.delta_readout and "object_pose" in batch:
+            op = batch["object_pose"].float()
+            if op.shape[-1] != 3:
+                raise ValueError("the delta readout needs object_pose (B, T, 3) x, y, yaw targets")
+            ref = op[:, nc - 1 : nc]
+            terms["pose_change"] = self.delta_loss(r["pose_change"], op[:, nc:] - ref)
+            total = total + c.delta_weight * terms["pose_change"]
+            if self.training:
+                self.delta_readout_trained.fill_(True)
         if c.tactile_pipeline:
             tt = batch["tactile"][:, nc:].float()
             d = r["tactile"].float() - tt
