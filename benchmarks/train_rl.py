@@ -14,8 +14,9 @@ and the success rate (Wilson 95% CI), final position and yaw error go to ``curve
 ``--save-zip`` adds SB3's own ``sb3_model.zip`` of the final model.
 
 Defaults: rl-baselines3-zoo's FetchPush TQC entry (HER future, 4 sampled goals, gamma 0.95,
-lr 1e-3, tau 0.05) scaled to 2 CPU cores (docs/rl.md: net 256x3 instead of 512x3, batch 256
-instead of 2048, buffer 2e5 instead of 1e6, 1e5 steps instead of 1e6).
+lr 1e-3, tau 0.05) scaled to 2 CPU cores: net 256x3 instead of 512x3, batch 256 instead of
+2048, buffer 2e5 instead of 1e6; docs/rl.md gives the step counts per algorithm that fit 2 hours
+(50k-60k for SAC/TQC, 200k for PPO, instead of the zoo's 1e6).
 """
 
 from __future__ import annotations
