@@ -1,7 +1,8 @@
 """RL baselines: SAC+HER, TQC+HER and PPO train briefly through train_rl; the exported actor
 (safetensors + JSON, no SB3 at load) reproduces SB3's deterministic predict; the shipped smoke
 policy loads and acts deterministically; refusals; MPCPolicy through SB3's evaluate_policy;
-policies in the push-to-goal benchmark on the paired episodes; the policy-seeded MPC prior."""
+policies in the push-to-goal benchmark on the paired episodes; the policy-seeded MPC prior.
+Tests that train or use SB3 skip without the rl extra; loading and running policies do not."""
 
 import json
 import shutil
@@ -11,11 +12,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import envs
-from envs.tasks import SUITES, SuiteConfig, register_suite
-
-pytest.importorskip("stable_baselines3")
 import benchmarks.push_to_goal as ptg
+import envs
 from benchmarks import train_rl
 from controller.mpc import HeuristicController, MPCConfig, MPCController, run_episode
 from controller.predictors import OraclePredictor
@@ -25,6 +23,7 @@ from controller.rl import (
     PolicyError,
     load_policy,
 )
+from envs.tasks import SUITES, SuiteConfig, register_suite
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "checkpoints" / "rl" / "smoke"
@@ -60,6 +59,7 @@ def goal_env():
 
 @pytest.mark.parametrize("algo", ["sac", "tqc"])
 def test_her_training_exports_an_actor_equal_to_sb3(algo, tmp_path, goal_env):
+    pytest.importorskip("stable_baselines3")  # the rl extra; loading needs no SB3
     if algo == "tqc":
         pytest.importorskip("sb3_contrib")
     cfg = _quick(algo, tmp_path / algo)
@@ -83,6 +83,7 @@ def test_her_training_exports_an_actor_equal_to_sb3(algo, tmp_path, goal_env):
 
 
 def test_train_rl_cli_writes_curve_and_policy(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
     out = tmp_path / "sac"
     argv = ["--algo", "sac", "--suite", SHORT, "--steps", "200", "--eval-every", "100",
             "--eval-episodes", "2", "--learning-starts", "50", "--net", "32", "32",
@@ -101,6 +102,7 @@ def test_train_rl_cli_writes_curve_and_policy(tmp_path, capsys):
 
 
 def test_ppo_learns_on_spawned_subprocess_envs(tmp_path, goal_env):
+    pytest.importorskip("stable_baselines3")
     # Spawned workers know only the registered suites (not this module's test suite).
     cfg = _quick(
         "ppo", tmp_path / "ppo", suite="reach", n_envs=2, steps=128, eval_every=128,
@@ -162,6 +164,7 @@ def test_load_refuses_tampered_or_missing_policies(tmp_path):
 
 
 def test_mpc_policy_runs_through_sb3_evaluate_policy():
+    pytest.importorskip("stable_baselines3")
     from stable_baselines3.common.evaluation import evaluate_policy
     from stable_baselines3.common.vec_env import DummyVecEnv
 
