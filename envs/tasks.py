@@ -183,6 +183,10 @@ def sample_task(
             fp = base.scene.footprint(info.get("objects", base.scene.object_ids)[0])
             ext = fp.radius if fp.half is None else _ray_extent(fp.half, float(start[2]), -u_dir)
             ee = start[:2] - (ext + FINGER_RADIUS + start_gap) * u_dir
+        # The measured fingertip can sit a rounding error outside the workspace box that reset
+        # options are checked against: clip it onto the box.
+        (x0, x1), (y0, y1) = base.limits.ee_workspace
+        ee = np.clip(ee, [x0, y0], [x1, y1])
         # Push from the state that reset(options=task.options) gives, not from the sampled
         # reset (its arm posture differs in the last digits, and a push with a hidden patch
         # amplifies that to degrees): the goal is then exactly reachable by this push.

@@ -79,3 +79,13 @@ def test_suite_for_another_scenario_is_refused(hh_env):
         sample_task(hh_env, box_only, 0)
     t = sample_task(hh_env, "reach", 0)
     assert t.options["objects"] and "friction_patch" not in t.options
+
+
+def test_fingertip_start_on_the_workspace_edge_is_kept_inside(vi_env):
+    # Seed 1_000_011 starts the fingertip on the workspace's x edge; the measured pose sat a
+    # rounding error outside it and reset refused the task's own ee_start.
+    t = sample_task(vi_env, "reach", 1_000_011)
+    (x0, x1), (y0, y1) = vi_env.unwrapped.limits.ee_workspace
+    ex, ey = t.options["ee_start"]
+    assert x0 <= ex <= x1 and y0 <= ey <= y1
+    assert ex == pytest.approx(x0, abs=1e-6)
