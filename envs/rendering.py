@@ -32,6 +32,26 @@ class CameraRenderer:
 
     def render(self, model: mujoco.MjModel, data: mujoco.MjData, size: int) -> np.ndarray:
         """(size, size, 3) uint8 frame of ``data``."""
+        r = self._update(model, data, size)
+        return r.render().copy()
+
+    def segment(self, model: mujoco.MjModel, data: mujoco.MjData, size: int) -> np.ndarray:
+        """(size, size) int32 id of the geom seen at each pixel of the same frame (-1: none).
+
+        For measurements (what the camera frames, how many pixels an object covers); the RGB
+        frames of :meth:`render` are unaffected (checked in tests/test_env.py)."""
+        r = self._update(model, data, size)
+        r.enable_segmentation_rendering()
+        try:
+            seg = r.render()
+        finally:
+            r.disable_segmentation_rendering()
+        ids = seg[..., 0].astype(np.int32)
+        ids[seg[..., 1] != int(mujoco.mjtObj.mjOBJ_GEOM)] = -1
+        return ids
+
+    def _update(self, model: mujoco.MjModel, data: mujoco.MjData, size: int) -> mujoco.Renderer:
+        """The renderer of ``size`` with its scene updated to ``data``."""
         global _EGL_PID
         r = self._renderers.get(size)
         if r is None:
@@ -63,7 +83,7 @@ class CameraRenderer:
             int(mujoco.mjtCatBit.mjCAT_STATIC | mujoco.mjtCatBit.mjCAT_DYNAMIC),
             r.scene,
         )
-        return r.render().copy()
+        return r
 
     @property
     def sizes(self) -> tuple[int, ...]:

@@ -37,9 +37,13 @@ DOME_SOLIMP = "0.8 0.95 0.004"
 
 # Collision bits: 1 = table surface, 2 = objects and fingertip.
 CAMERA_NAME = "scene_cam"
-CAMERA_POS = np.array([0.50, 0.0, 1.00])
-CAMERA_TARGET = np.array([0.03, 0.0, 0.0])
-CAMERA_FOVY = 40.0  # deg
+# The camera frames the pushing workspace, not the whole table: from +x at 67 deg elevation (as
+# the whole-table framing was) but zoomed about 1.9x, the most that keeps in view the whole box
+# at every start and the marker centres at every goal of 50 reach tasks, and the pad and flange
+# during their contact (a search over those; docs/envs.md "Camera" has the figures).
+CAMERA_POS = np.array([0.45, -0.008, 1.065])
+CAMERA_TARGET = np.array([0.003, 0.007, 0.0])
+CAMERA_FOVY = 21.4  # deg, vertical (= horizontal: square images)
 
 SUPPORT_RADIUS = 0.004  # m, the 3 x 3 support spheres under the box
 SUPPORT_INSET = 0.012  # m, support centres inside the box outline
@@ -57,6 +61,24 @@ def camera_axes() -> tuple[np.ndarray, np.ndarray]:
     right /= np.linalg.norm(right)
     up = np.cross(right, fwd)
     return right, up
+
+
+def project(points, size: int = 64) -> np.ndarray:
+    """Pixel coordinates of table-frame points in a ``size`` x ``size`` frame of the fixed camera.
+
+    points: (..., 3) m. Returns (..., 2) (u, v): u = column, v = row (growing downwards), pixel
+    centres at integers, the convention of ``TactilePushEnv.camera_calibration``. Points behind
+    the camera get NaN."""
+    pts = np.asarray(points, dtype=np.float64)
+    right, up = camera_axes()
+    fwd = CAMERA_TARGET - CAMERA_POS
+    fwd = fwd / np.linalg.norm(fwd)
+    d = pts - CAMERA_POS
+    depth = d @ fwd
+    depth = np.where(depth > 0, depth, np.nan)
+    f = 0.5 * size / math.tan(math.radians(CAMERA_FOVY) / 2)
+    c = 0.5 * size - 0.5
+    return np.stack([c + f * (d @ right) / depth, c - f * (d @ up) / depth], -1)
 
 
 def taxel_fov_deg() -> float:

@@ -310,7 +310,7 @@ def test_camera_calibration_against_rendered_markers(scenario, vi_env, hh_env):
             errors.append(np.linalg.norm(_project(calib["homography"], true_xy) - centroids[name]))
         # no pixel outside the two markers passes the thresholds (no colour clash)
         mask = cat.marker_mask(obs["image"], "a") | cat.marker_mask(obs["image"], "b")
-        assert mask.sum() <= 2 * 16
+        assert mask.sum() <= 2 * 36
     assert max(errors) < 0.8, errors
 
 
@@ -320,8 +320,8 @@ def test_marker_colours_never_clash_with_objects(hh_env):
         objs = [oid] if cat.HOUSEHOLD_CATALOG[oid].target_ok else ["sponge", oid]
         obs, _ = hh_env.reset(seed=0, options={"objects": objs, "object_pose": (0.1, 0.1, 0.0)})
         mask_total = cat.marker_mask(obs["image"], "a") | cat.marker_mask(obs["image"], "b")
-        # Only the target's two markers (at most ~16 pixels each at this distance).
-        assert mask_total.sum() <= 32, oid
+        # Only the target's two markers (at most ~36 pixels each under the workspace framing).
+        assert mask_total.sum() <= 72, oid
 
 
 def _render_in_child(queue):

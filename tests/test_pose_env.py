@@ -26,7 +26,10 @@ def test_pose_accuracy_on_env_frames():
         conf.append(float(out["confidence"]))
     env.close()
     pos, yaw = np.array(pos), np.array(yaw)
-    # Markers are ~2 x 2 px at 64 x 64: errors come from pixel quantisation.
-    assert pos.max() < 0.01 and np.median(pos) < 0.004
-    assert np.percentile(yaw, 90) < 5.0 and yaw.max() < 7.0
+    # Markers are ~5 px across under the workspace framing (issue 10); errors come from pixel
+    # quantisation. Measured on 60 such frames: position median 0.8 mm, p90 1.4, max 1.9; yaw
+    # median 0.6 deg, p90 1.2, max 1.7 (the whole-table framing: 2.1 / 3.3 / 4.3 mm and
+    # 1.5 / 3.7 / 5.1 deg, when this test allowed 4 mm median, 10 mm max, 5 deg p90, 7 deg max).
+    assert pos.max() < 0.003 and np.median(pos) < 0.0012
+    assert np.percentile(yaw, 90) < 2.0 and yaw.max() < 2.5
     assert min(conf) > 0.9
