@@ -8,6 +8,13 @@ the push passes through a random point of that side (``--offset-frac`` of its ha
 The fingertip starts ``--gap`` (a few cm) behind that side and moves at a constant random
 speed, so contact starts within a second and lasts most of the trial.
 
+Push protocols for control data (``--protocol``, issue 10): ``straight`` (the paper's, the
+default), ``varied`` (what an MPC produces: lateral components, speed changes within a push,
+contact breaks and re-approaches), ``mirrored`` (groups of two identical pushes, same start and
+action sequence, under mirrored hidden patches: only touch tells them apart; trial attribute
+``group``) and ``mixed`` (blocks of two trials, each block straight, varied or mirrored). Every
+trial records ``protocol`` and ``group`` (-1: none; edge_case: its repeat) attributes.
+
 Everything about episode i (scene, friction patch or cluster, push, env seed) is drawn from a
 seed derived from (seed, scenario, split, i), so data do not depend on ``--workers``, and a
 rerun after Ctrl-C or kill -9 resumes with the same result (see worldmodel.data.shards).
@@ -53,7 +60,17 @@ PRESETS: dict[str, dict[str, dict[str, int]]] = {
         "visually_identical": {"train": 200, "test_seen": 20, "test_unseen": 40, "edge_case": 2},
         "household": {"train": 200, "test_seen": 20, "test_unseen": 20},
     },
+    # data for control (issue 10): >= 1,000 visually identical trials, protocol "mixed"
+    "control": {
+        "visually_identical": {
+            "train": 1000,
+            "test_seen": 100,
+            "test_unseen": 200,
+            "edge_case": 10,
+        },
+    },
 }
+PRESET_KINDS = {"control": "mixed"}  # a preset's default --protocol (others: straight)
 
 
 @dataclass(frozen=True)
@@ -91,6 +108,81 @@ class PushProtocol:
             raise ValueError(f"max_attempts must be a positive integer, got {self.max_attempts}")
 
 
+PUSH_KINDS = ("straight", "varied", "mirrored", "mixed")
+# Mirrored pairs (l/r = +y/-y of the object frame, i.e. mirror images about the push axis), per
+# patch pool: seen splits pair seen patches, test_unseen the unseen corners (no leak into train).
+MIRROR_PAIRS: dict[str, tuple[tuple[str, str], ...]] = {
+    "seen": (("edge_l", "edge_r"), ("center", "none")),
+    "unseen": (("corner_fl", "corner_fr"), ("corner_bl", "corner_br")),
+}
+MIXED_WEIGHTS = {"straight": 0.3, "varied": 0.3, "mirrored": 0.4}  # blocks of two trials
+
+
+@dataclass(frozen=True)
+class VariedProtocol:
+    """Bounds of the ``varied`` action sequences (action units = fractions of max_speed).
+
+    A varied push starts like a straight one (``first_steps`` at the straight push's action), then
+    runs forward segments of ``segment_steps`` at a new speed and lateral component, each
+    preceded with probability ``break_prob`` by a retreat of ``retreat_steps`` (contact break,
+    then re-approach). ``jitter``: Gaussian noise per step and component."""
+
+    first_steps: tuple[int, int] = (8, 14)
+    segment_steps: tuple[int, int] = (4, 10)
+    speed: tuple[float, float] = (0.2, 1.0)
+    max_lateral: float = 0.5
+    break_prob: float = 0.5
+    retreat_steps: tuple[int, int] = (3, 6)
+    retreat_speed: tuple[float, float] = (0.5, 1.0)
+    jitter: float = 0.05
+
+    def __post_init__(self) -> None:
+        for name in ("first_steps", "segment_steps", "retreat_steps"):
+            lo, hi = getattr(self, name)
+            if not (isinstance(lo, int) and isinstance(hi, int) and 1 <= lo <= hi):
+                raise ValueError(f"{name} must be integers 1 <= low <= high, got {(lo, hi)}")
+        for name in ("speed", "retreat_speed"):
+            lo, hi = getattr(self, name)
+            if not 0 < lo <= hi <= 1:
+                raise ValueError(f"{name} must satisfy 0 < low <= high <= 1, got {(lo, hi)}")
+        if not 0 <= self.max_lateral <= 1:
+            raise ValueError(f"max_lateral must be in [0, 1], got {self.max_lateral}")
+        if not 0 <= self.break_prob <= 1:
+            raise ValueError(f"break_prob must be in [0, 1], got {self.break_prob}")
+        if not 0 <= self.jitter <= 0.5:
+            raise ValueError(f"jitter must be in [0, 0.5], got {self.jitter}")
+
+
+def varied_actions(
+    rng: np.random.Generator, push: dict, steps: int, cfg: VariedProtocol
+) -> tuple[np.ndarray, list]:
+    """(steps, 2) float32 actions of a varied push that starts as ``push`` (a ``plan_push``
+    result), and its segments ``[kind, steps, speed, lateral]`` (kind: push | retreat)."""
+    a0 = np.asarray(push["action"], dtype=np.float64)
+    d = a0 / np.linalg.norm(a0)
+    perp = np.array([-d[1], d[0]])
+    n = int(rng.integers(cfg.first_steps[0], cfg.first_steps[1] + 1))
+    rows = [a0] * n
+    segments = [["push", n, float(np.linalg.norm(a0)), 0.0]]
+    while len(rows) < steps:
+        if rng.random() < cfg.break_prob:
+            k = int(rng.integers(cfg.retreat_steps[0], cfg.retreat_steps[1] + 1))
+            sp, lat = (
+                rng.uniform(*cfg.retreat_speed),
+                rng.uniform(-cfg.max_lateral, cfg.max_lateral),
+            )
+            v = -d + lat * perp
+            rows += [sp * v / np.linalg.norm(v)] * k
+            segments.append(["retreat", k, float(sp), float(lat)])
+        k = int(rng.integers(cfg.segment_steps[0], cfg.segment_steps[1] + 1))
+        sp, lat = rng.uniform(*cfg.speed), rng.uniform(-cfg.max_lateral, cfg.max_lateral)
+        v = d + lat * perp
+        rows += [sp * v / np.linalg.norm(v)] * k
+        segments.append(["push", k, float(sp), float(lat)])
+    acts = np.array(rows[:steps]) + cfg.jitter * rng.standard_normal((steps, 2))
+    return np.clip(acts, -1.0, 1.0).astype(np.float32), segments
+
+
 @dataclass(frozen=True)
 class CollectSpec:
     """Everything a worker needs to produce episode i of one split (picklable)."""
@@ -99,9 +191,18 @@ class CollectSpec:
     split: str
     seed: int
     protocol: PushProtocol
+    kind: str = "straight"
+    varied: VariedProtocol = VariedProtocol()
 
     def __post_init__(self) -> None:
         check_scenario_split(self.scenario, self.split)
+        if self.kind not in PUSH_KINDS:
+            raise ValueError(f"protocol {self.kind!r} is unknown; allowed: {PUSH_KINDS}")
+        if self.kind in ("mirrored", "mixed") and self.scenario != "visually_identical":
+            raise ValueError(
+                f"protocol {self.kind!r} pairs hidden patches: scenario 'visually_identical' "
+                f"only, got {self.scenario!r}"
+            )
 
     @property
     def object_set(self) -> str:
@@ -173,17 +274,20 @@ def plan_push(
     target: str,
     side: int | None = None,
     offset: float | None = None,
-    incidence: float | None = None,
+    incidence: float | str | None = None,
 ) -> dict[str, Any]:
     """Object pose, fingertip start and the constant action of one straight push.
 
     Sides of a box in its frame: 0 = +x, 1 = +y, 2 = -x, 3 = -y (outward normals). The push
     direction is d = +x turned by a random angle; the box yaw makes the chosen side's inward
-    normal point along +x turned by the incidence angle; the push line passes through a point
-    of that side at ``offset`` (fraction of its half length).
+    normal point along +x turned by the incidence angle (``"direction"``: along the push
+    direction); the push line passes through a point of that side at ``offset`` (fraction of
+    its half length).
     """
     p = protocol
     theta = math.radians(rng.uniform(-p.dir_angle, p.dir_angle))
+    if incidence == "direction":  # the pushed side faces the push: symmetric up to the patch
+        incidence = math.degrees(theta)
     d = np.array([math.cos(theta), math.sin(theta)])
     xy = np.array([rng.uniform(*p.object_x), rng.uniform(*p.object_y)])
     gap = rng.uniform(*p.gap)
@@ -230,9 +334,48 @@ def plan_push(
     }
 
 
-def episode_plan(spec: CollectSpec, i: int, attempt: int) -> tuple[dict, dict, int]:
-    """(reset options, push parameters, env seed) of episode i, attempt ``attempt``."""
+def trial_kind(spec: CollectSpec, i: int) -> tuple[str, int]:
+    """(protocol, group) of episode i: group -1 for ungrouped trials; edge_case is always the
+    paper's corner repeats (group = repeat), whatever ``spec.kind``."""
     if spec.split == "edge_case":
+        return "straight", i // len(corner_patches())
+    if spec.kind == "mixed":
+        ss = seed_sequence(spec.seed, spec.scenario, spec.split + ":mixed", i // 2)
+        kinds = tuple(MIXED_WEIGHTS)
+        k = kinds[int(np.random.default_rng(ss).choice(len(kinds), p=list(MIXED_WEIGHTS.values())))]
+        return k, (i // 2 if k == "mirrored" else -1)
+    return spec.kind, (i // 2 if spec.kind == "mirrored" else -1)
+
+
+def episode_plan(spec: CollectSpec, i: int, attempt: int) -> tuple[dict, dict, int]:
+    """(reset options, push parameters, env seed) of episode i, attempt ``attempt``.
+
+    Non-straight pushes carry their (T - 1, 2) action sequence under ``push["_actions"]``."""
+    kind, group = trial_kind(spec, i)
+    if kind == "mirrored":
+        # One plan per group (never re-drawn: both members must share it), patch by member.
+        ss = seed_sequence(spec.seed, spec.scenario, spec.split + ":mirrored", group)
+        rng = np.random.default_rng(ss)
+        pairs = MIRROR_PAIRS[spec.object_set]
+        pair = pairs[int(rng.integers(len(pairs)))]
+        push = plan_push(
+            rng,
+            spec.protocol,
+            "box",
+            side=int(rng.choice([0, 2])),
+            offset=0.0,
+            incidence="direction",
+        )
+        if rng.random() < 0.5:
+            acts, push["segments"] = varied_actions(
+                rng, push, spec.protocol.frames - 1, spec.varied
+            )
+        else:
+            acts = np.tile(np.asarray(push["action"], np.float32), (spec.protocol.frames - 1, 1))
+        push["_actions"] = acts
+        push["pair"] = list(pair)
+        options = {"friction_patch": pair[i % 2]}
+    elif spec.split == "edge_case":
         # One push per repeat, shared by every corner patch: same start, same actions.
         corners = corner_patches()
         repeat, corner = divmod(i, len(corners))
@@ -255,12 +398,18 @@ def episode_plan(spec: CollectSpec, i: int, attempt: int) -> tuple[dict, dict, i
             options = {"objects": objects}
             target = objects[0]
         push = plan_push(rng, spec.protocol, target)
+        if kind == "varied":
+            acts, push["segments"] = varied_actions(
+                rng, push, spec.protocol.frames - 1, spec.varied
+            )
+            push["_actions"] = acts
     options["object_pose"] = push["object_pose"]
     options["ee_start"] = push["ee_start"]
     # a goal is required by the env's reward only; put it where the push heads
     ox, oy, oyaw = push["object_pose"]
     options["goal"] = [ox + 0.1 * push["action"][0], oy + 0.1 * push["action"][1], oyaw]
     env_seed = int(ss.generate_state(1)[0])
+    push["kind"] = kind
     return options, push, env_seed
 
 
@@ -304,12 +453,16 @@ class EpisodeRejected(Exception):
 def run_push(
     env: Any, options: dict, push: dict, env_seed: int, frames: int
 ) -> dict[str, np.ndarray]:
-    """Reset with ``options`` and apply the constant push action for frames - 1 steps."""
+    """Reset with ``options`` and apply the push for frames - 1 steps: its action sequence
+    ``push["_actions"]`` (T - 1, 2) when it has one, else the constant ``push["action"]``."""
     try:
         obs, info = env.reset(seed=env_seed, options=options)
     except (RuntimeError, ValueError) as e:  # e.g. a cluster that does not fit around the push
         raise EpisodeRejected(f"reset refused: {e}") from None
-    action = np.asarray(push["action"], dtype=np.float32)
+    if "_actions" in push:
+        actions = np.asarray(push["_actions"], dtype=np.float32)
+    else:
+        actions = np.tile(np.asarray(push["action"], dtype=np.float32), (frames - 1, 1))
     rec: dict[str, list] = {
         k: []
         for k in ("image", "tactile", "joint_pos", "ee_pose", "object_pose", "contact", "slip")
@@ -324,7 +477,7 @@ def run_push(
 
     record(obs, info)
     for t in range(frames - 1):
-        obs, _, terminated, truncated, info = env.step(action)
+        obs, _, terminated, truncated, info = env.step(actions[t])
         if "sim_error" in info or truncated:
             raise EpisodeRejected(f"simulator error at step {t}: {info.get('sim_error')}")
         if terminated:
@@ -332,7 +485,7 @@ def run_push(
         record(obs, info)
     arrays = {k: np.stack(v) for k, v in rec.items()}
     arrays["action"] = np.zeros((frames, 2), np.float32)
-    arrays["action"][:-1] = action
+    arrays["action"][:-1] = actions
     arrays["_info"] = info  # the last info: objects / patch / target names
     return arrays
 
@@ -343,11 +496,15 @@ def make_episode(spec: CollectSpec, i: int) -> tuple[dict[str, np.ndarray], dict
     reasons = []
     for attempt in range(spec.protocol.max_attempts):
         options, push, env_seed = episode_plan(spec, i, attempt)
+        kind, group = trial_kind(spec, i)
         try:
             arrays = run_push(env, options, push, env_seed, spec.protocol.frames)
         except EpisodeRejected as e:
-            if spec.split == "edge_case":  # all corners must share one push: never re-draw
-                raise RuntimeError(f"edge_case episode {i}: {e}; change --seed") from None
+            if group >= 0:  # all members of a group must share one push: never re-draw
+                what = "edge_case" if spec.split == "edge_case" else "mirrored"
+                raise RuntimeError(
+                    f"{what} episode {i} (group {group}): {e}; change --seed"
+                ) from None
             reasons.append(str(e))
             continue
         info = arrays.pop("_info")
@@ -357,8 +514,10 @@ def make_episode(spec: CollectSpec, i: int) -> tuple[dict[str, np.ndarray], dict
             "friction_patch": info.get("friction_patch", ""),
             "objects": list(info.get("objects", [])),
             "target": info.get("target", ""),
-            "push": push,
+            "push": {k: v for k, v in push.items() if k != "_actions"},
             "contact_frames": int(arrays["contact"].sum()),
+            "protocol": kind,
+            "group": group,
         }
         return arrays, attrs
     raise RuntimeError(
@@ -402,9 +561,14 @@ def collect_split(
     protocol: PushProtocol | None = None,
     shard_size: int = 25,
     progress: bool = True,
+    kind: str = "straight",
+    varied: VariedProtocol | None = None,
 ) -> ShardSummary:
-    """Collect (or resume) one split into ``out_root/<scenario>/<split>/``."""
-    spec = CollectSpec(scenario, split, int(seed), protocol or PushProtocol())
+    """Collect (or resume) one split into ``out_root/<scenario>/<split>/`` with push protocol
+    ``kind`` (one of ``PUSH_KINDS``; edge_case always collects its corner repeats)."""
+    spec = CollectSpec(
+        scenario, split, int(seed), protocol or PushProtocol(), kind, varied or VariedProtocol()
+    )
     if split == "edge_case" and episodes % len(corner_patches()):
         raise ValueError(
             f"edge_case episodes must be a multiple of {len(corner_patches())} "
@@ -417,6 +581,13 @@ def collect_split(
         if scenario == "visually_identical"
         else [],
     }
+    if kind != "straight" and split != "edge_case":  # straight collections keep their old attrs
+        collection["push_kind"] = kind
+        collection["varied"] = asdict(spec.varied)
+        if kind in ("mirrored", "mixed"):
+            collection["mirror_pairs"] = [list(p) for p in MIRROR_PAIRS[spec.object_set]]
+        if kind == "mixed":
+            collection["mixed_weights"] = MIXED_WEIGHTS
     job = ShardJob(
         Path(out_root) / scenario / split,
         episodes,
@@ -446,7 +617,18 @@ class CollectConfig:
         "all", help="train | test_seen | test_unseen | edge_case (visually_identical) | all"
     )
     preset: str = option(
-        "small", help="episode counts per split (paper = the paper's sizes)", choices=tuple(PRESETS)
+        "small",
+        help="episode counts per split (paper = the paper's sizes; control = >= 1,000 visually "
+        "identical trials for control, protocol mixed)",
+        choices=tuple(PRESETS),
+    )
+    push_protocol: str | None = option(
+        None,
+        flag="--protocol",
+        help="straight (the paper's) | varied (lateral, speed changes, contact breaks) | "
+        "mirrored (pairs under mirrored patches) | mixed (blocks of the three); default: "
+        "mixed for --preset control, else straight",
+        choices=PUSH_KINDS,
     )
     episodes: int | None = option(
         None, help="episodes of the split (overrides the preset; one split only)"
@@ -482,6 +664,16 @@ class CollectConfig:
                 flag = "--" + name.replace("_", "-")
                 raise ValueError(f"{flag}: must be a positive integer, got {v}")
         allowed = SCENARIO_SPLITS[self.scenario]
+        if self.scenario not in PRESETS[self.preset] and self.episodes is None:
+            raise ValueError(
+                f"--preset {self.preset} has no sizes for scenario {self.scenario!r}; allowed: "
+                f"{', '.join(PRESETS[self.preset])} (or give --episodes)"
+            )
+        if self.kind in ("mirrored", "mixed") and self.scenario != "visually_identical":
+            raise ValueError(
+                f"--protocol {self.kind} pairs hidden patches: scenario visually_identical "
+                f"only, got {self.scenario}"
+            )
         if self.split != "all" and self.split not in allowed:
             raise ValueError(
                 f"--split {self.split!r} is not a split of scenario {self.scenario!r}; "
@@ -497,6 +689,11 @@ class CollectConfig:
         check_writable_dir(self.out, "--out")
         if self.summary_json is not None:
             check_writable(self.summary_json, "--summary-json")
+
+    @property
+    def kind(self) -> str:
+        """The push protocol: --protocol, else the preset's default."""
+        return self.push_protocol or PRESET_KINDS.get(self.preset, "straight")
 
     @property
     def splits(self) -> tuple[str, ...]:
@@ -541,6 +738,7 @@ def collect(cfg: CollectConfig) -> int:
                 protocol=cfg.protocol,
                 shard_size=cfg.shard_size,
                 progress=cfg.progress,
+                kind=cfg.kind,
             )
             summaries.append((split, summary))
     except RuntimeError as e:  # folder locked by another run, no valid push in max attempts

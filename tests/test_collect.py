@@ -224,7 +224,7 @@ def test_sigkill_midway_then_resume_equals_uninterrupted(tmp_path):
             ["--scenario", "household", "--split", "edge_case"],
             "not a split of scenario 'household'; allowed: train, test_seen, test_unseen, all",
         ),
-        (["--preset", "huge"], "invalid choice: 'huge' (choose from 'paper', 'small')"),
+        (["--preset", "huge"], "invalid choice: 'huge' (choose from 'paper', 'small', 'control')"),
         (["--episodes", "0", "--split", "train"], "--episodes: must be a positive integer, got 0"),
         (["--workers", "-2"], "--workers: must be a positive integer, got -2"),
         (["--episodes", "5"], "--episodes needs a single --split"),
@@ -232,6 +232,18 @@ def test_sigkill_midway_then_resume_equals_uninterrupted(tmp_path):
         (["--gap", "0.01"], "--gap: expected 2 arguments"),
         (["--repeats", "2", "--split", "train"], "--repeats applies to --split edge_case only"),
         (["--frames", "x"], "--frames: invalid int value: 'x'"),
+        (
+            ["--protocol", "zigzag"],
+            "invalid choice: 'zigzag' (choose from 'straight', 'varied', 'mirrored', 'mixed')",
+        ),
+        (
+            ["--scenario", "household", "--protocol", "mirrored"],
+            "--protocol mirrored pairs hidden patches: scenario visually_identical only",
+        ),
+        (
+            ["--scenario", "household", "--preset", "control"],
+            "--preset control has no sizes for scenario 'household'",
+        ),
     ],
 )
 def test_argument_errors_list_allowed_values(argv, message, capsys):
@@ -254,7 +266,7 @@ def test_every_flag_has_help_and_default(capsys):
 
     for f in dataclasses.fields(CollectConfig):
         assert f.metadata["help"], f.name
-        assert "--" + f.name.replace("_", "-") in text
+        assert (f.metadata["flag"] or "--" + f.name.replace("_", "-")) in text
     assert "(default: 0.01 0.03)" in text and "--no-progress" in text
 
 
@@ -304,3 +316,105 @@ def test_household_cluster_trials(tmp_path, capsys):
         assert r.attrs["env_config"]["kwargs"]["object_set"] == "unseen"
     assert main(["inspect", str(split_dir), "--png", str(tmp_path / "s.png")]) == 0
     assert "household/test_unseen 2" in capsys.readouterr().out
+
+
+# --- push protocols for control (issue 10) -------------------------------------------
+
+
+def test_default_protocol_is_straight_and_mixed_blocks_pair_up():
+    from envs.collect import MIRROR_PAIRS, CollectConfig, trial_kind
+
+    straight = CollectSpec("visually_identical", "train", 0, FAST)
+    assert [trial_kind(straight, i) for i in range(4)] == [("straight", -1)] * 4
+    assert CollectConfig().kind == "straight" and CollectConfig(preset="control").kind == "mixed"
+    mixed = CollectSpec("visually_identical", "train", 0, FAST, "mixed")
+    kinds = [trial_kind(mixed, i) for i in range(200)]
+    assert kinds[0::2] == [(k, g) for k, g in kinds[1::2]]  # blocks of two share a protocol
+    counts = {k: sum(1 for kk, _ in kinds if kk == k) for k in ("straight", "varied", "mirrored")}
+    assert all(40 <= c <= 100 for c in counts.values()), counts
+    for i, (k, g) in enumerate(kinds):
+        assert g == (i // 2 if k == "mirrored" else -1)
+    # mirrored members: same start, same actions, same env seed, the two patches of one pair
+    for spec_split, pool in (("train", "seen"), ("test_unseen", "unseen")):
+        spec = CollectSpec("visually_identical", spec_split, 0, FAST, "mirrored")
+        for g in range(6):
+            (o0, p0, s0), (o1, p1, s1) = (episode_plan(spec, 2 * g + m, 0) for m in (0, 1))
+            assert o0["object_pose"] == o1["object_pose"] and o0["ee_start"] == o1["ee_start"]
+            np.testing.assert_array_equal(p0["_actions"], p1["_actions"])
+            assert s0 == s1
+            assert (o0["friction_patch"], o1["friction_patch"]) in MIRROR_PAIRS[pool]
+    with pytest.raises(ValueError, match=r"protocol 'mixed' pairs hidden patches.*'household'"):
+        CollectSpec("household", "train", 0, FAST, "mixed")
+    with pytest.raises(ValueError, match=r"protocol 'wiggle' is unknown; allowed: \('straight'"):
+        CollectSpec("visually_identical", "train", 0, FAST, "wiggle")
+
+
+def test_varied_actions_have_lateral_speed_changes_and_breaks():
+    from envs.collect import VariedProtocol, varied_actions
+
+    cfg = VariedProtocol()
+    rng = np.random.default_rng(0)
+    breaks = lateral = speed_changes = 0
+    for _ in range(100):
+        push = plan_push(rng, PushProtocol(), "box")
+        acts, segs = varied_actions(rng, push, 39, cfg)
+        assert acts.shape == (39, 2) and acts.dtype == np.float32 and np.abs(acts).max() <= 1
+        assert sum(k for _, k, _, _ in segs) >= 39
+        np.testing.assert_allclose(acts[0], push["action"], atol=4 * cfg.jitter)
+        d = np.asarray(push["action"]) / np.linalg.norm(push["action"])
+        along = acts @ d
+        breaks += bool((along < -0.2).any())  # moving back: the contact breaks
+        lateral += bool((np.abs(acts @ [-d[1], d[0]]) > 0.15).any())
+        speeds = [sp for kind, _, sp, _ in segs if kind == "push"]
+        speed_changes += bool(np.ptp(speeds) > 0.2)
+    assert breaks >= 60 and lateral >= 80 and speed_changes >= 80, (breaks, lateral, speed_changes)
+    with pytest.raises(ValueError, match=r"break_prob must be in \[0, 1\], got 2"):
+        VariedProtocol(break_prob=2)
+
+
+def test_mirrored_and_varied_trials_on_disk(tmp_path):
+    """Mirrored pairs: identical first frame and actions, different patch; only the taxels and
+    the outcome differ. Varied trials record their action sequence and break contact."""
+    proto = PushProtocol(frames=30)
+    collect_split(
+        "visually_identical",
+        "test_unseen",
+        4,
+        tmp_path,
+        protocol=proto,
+        progress=False,
+        kind="mirrored",
+        shard_size=2,
+    )
+    eps = episodes(tmp_path / "visually_identical" / "test_unseen")
+    for g in range(2):
+        a, b = eps[f"{2 * g:06d}"], eps[f"{2 * g + 1:06d}"]
+        assert a["attrs"]["group"] == b["attrs"]["group"] == g
+        assert a["attrs"]["protocol"] == "mirrored"
+        assert a["attrs"]["friction_patch"] != b["attrs"]["friction_patch"]
+        np.testing.assert_array_equal(a["image"][0], b["image"][0])
+        np.testing.assert_array_equal(a["action"], b["action"])
+    with EpisodeReader(
+        tmp_path / "visually_identical" / "test_unseen" / "test_unseen-00000.h5"
+    ) as r:
+        assert r.attrs["collection"]["push_kind"] == "mirrored"
+    collect_split(
+        "visually_identical", "train", 3, tmp_path, protocol=proto, progress=False, kind="varied"
+    )
+    eps = episodes(tmp_path / "visually_identical" / "train")
+    assert all(
+        e["attrs"]["protocol"] == "varied" and e["attrs"]["group"] == -1 for e in eps.values()
+    )
+    assert all(np.ptp(e["action"][:-1], axis=0).max() > 0.2 for e in eps.values())
+    assert all(e["attrs"]["push"]["segments"][0][0] == "push" for e in eps.values())
+
+
+def test_mixed_workers_identical_bytes(tmp_path):
+    kw = dict(protocol=FAST, progress=False, kind="mixed", shard_size=2)
+    collect_split("visually_identical", "train", 6, tmp_path / "w1", workers=1, **kw)
+    collect_split("visually_identical", "train", 6, tmp_path / "w2", workers=2, **kw)
+    d1 = tmp_path / "w1" / "visually_identical" / "train"
+    assert digests(d1) == digests(tmp_path / "w2" / "visually_identical" / "train")
+    # a rerun with another protocol is refused (the collection attributes differ)
+    with pytest.raises(ValueError, match="holds a different collection"):
+        collect_split("visually_identical", "train", 6, tmp_path / "w1", **{**kw, "kind": "varied"})
