@@ -98,15 +98,22 @@ class OraclePredictor(BasePredictor):
     uniform friction (patch ``none``: no information), ``"mirror"`` the left/right mirrored
     patch (a confidently wrong belief). Only the rollouts see the belief; the real episode
     keeps the true patch. Scenarios without a hidden patch (household) accept only ``"true"``.
+
+    repeat: each planned action is held this many control steps in the rollouts (macro
+    actions), so a horizon of H looks H x repeat steps ahead; predictions are returned at the
+    macro steps, (K, H, ...). One-step rollouts (the safety filter's) are never repeated.
     """
 
     predicts_taxels = True
 
-    def __init__(self, belief: str = "true") -> None:
+    def __init__(self, belief: str = "true", repeat: int = 1) -> None:
         super().__init__()
         if belief not in ORACLE_BELIEFS:
             raise ValueError(f"belief={belief!r}; allowed: {ORACLE_BELIEFS}")
+        if not (isinstance(repeat, int) and repeat >= 1):
+            raise ValueError(f"repeat={repeat!r}; must be an integer >= 1")
         self.belief = belief
+        self.repeat = repeat
         self.name = "oracle" if belief == "true" else f"oracle-{belief}"
         self._belief: dict | None = None
 
@@ -129,7 +136,12 @@ class OraclePredictor(BasePredictor):
         cand = np.asarray(
             torch.as_tensor(candidates, dtype=torch.float32).numpy(), dtype=np.float64
         )
+        r = self.repeat if cand.shape[1] > 1 else 1
+        if r > 1:
+            cand = np.repeat(cand, r, axis=1)
         out = self.env.unwrapped.oracle_rollout(cand, belief=self._belief)
+        if r > 1:
+            out = {k: np.asarray(v)[:, r - 1 :: r] for k, v in out.items()}
         res = {k: torch.as_tensor(np.asarray(v)) for k, v in out.items()}
         res["object_pose"] = res["object_pose"].float()
         res["tactile"] = res["tactile"].float()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from controller.predictors import OraclePredictor
 from envs.catalog import FRICTION_PATCHES, mirror_patch
@@ -89,3 +90,23 @@ def test_oracle_predictor_beliefs(vi_env, hh_env):
     obs, info = hh_env.reset(seed=0)
     with pytest.raises(ValueError, match="needs a scenario with a hidden friction patch"):
         OraclePredictor("blind").reset(hh_env, obs, info)
+
+
+def test_oracle_macro_actions_look_further_ahead(vi_env):
+    obs, info = vi_env.reset(seed=0, options={**START, "friction_patch": "corner_fl"})
+    pred = OraclePredictor("true", repeat=3)
+    pred.reset(vi_env, obs, info)
+    rng = np.random.default_rng(0)
+    cand = rng.uniform(-1, 1, (4, 2, 2)).astype(np.float32)
+    out = pred.rollout(torch.as_tensor(cand))
+    full = vi_env.oracle_rollout(np.repeat(cand.astype(np.float64), 3, axis=1))
+    assert out["object_pose"].shape == (4, 2, 3)
+    assert np.array_equal(
+        out["object_pose"].numpy(), full["object_pose"][:, 2::3].astype(np.float32)
+    )
+    one = pred.rollout(torch.as_tensor(cand[:, :1]))  # the filter's one-step call: not repeated
+    assert np.array_equal(
+        one["tactile"].numpy(), vi_env.oracle_rollout(cand[:, :1].astype(np.float64))["tactile"]
+    )
+    with pytest.raises(ValueError, match="repeat=0; must be an integer >= 1"):
+        OraclePredictor(repeat=0)
