@@ -32,6 +32,10 @@ PLANNERS = ("cem", "mppi", "random_shooting")
 # candidate 0 and need at least one sampled candidate besides it (their configs refuse
 # population < 2, and CEM's elites = max(2, population // 6) must fit); random shooting
 # scores population x iterations sequences, any number >= 1.
+# The default suite of each scenario: where the information brackets leave room (see
+# docs/bracket-study.md) for the box; short reachable pushes for household clusters.
+DEFAULT_SUITE = {"visually_identical": "turn", "household": "reach"}
+DEFAULT_PREDICTORS = ["oracle", "oracle-blind", "heuristic", "random", "idle"]
 MIN_POPULATION = {"cem": 2, "mppi": 2, "random_shooting": 1}
 # RL policies (controller.rl): --predictor rl:<name> is checkpoints/rl/<name>/, or any folder
 # with policy.json + policy.safetensors.
@@ -61,9 +65,11 @@ class BenchConfig:
     output paths and ``workers`` do not.
     """
 
-    predictor: list[str] = option(
-        default_factory=lambda: ["oracle", "heuristic", "random"],
-        help=f"any of {BUILTIN}, checkpoint directories, rl:<algo> or policy directories",
+    predictor: list[str] | None = option(
+        None,
+        help=f"any of {BUILTIN}, checkpoint directories, rl:<algo> or policy directories "
+        "(default: oracle oracle-blind heuristic random idle; without the oracle-blind bracket "
+        "when household is among the scenarios)",
         nargs="+",
     )
     scenario: list[Literal["visually_identical", "household"]] = option(
@@ -76,9 +82,10 @@ class BenchConfig:
         nargs="+",
         choices=_patch_names(),
     )
-    suite: list[str] = option(
-        default_factory=lambda: ["reach"],
-        help="task suites (envs.tasks.SUITES; each gives goals and a step budget)",
+    suite: list[str] | None = option(
+        None,
+        help="task suites (envs.tasks.SUITES; each gives goals and a step budget); default: "
+        "turn for visually_identical, reach for household",
         nargs="+",
     )
     object_set: Literal["seen", "unseen"] = option("unseen", help="object set")
@@ -116,6 +123,13 @@ class BenchConfig:
     )
 
     def __post_init__(self) -> None:
+        if self.predictor is None:  # resolved once; a rebuilt config keeps the same list
+            hidden = self.scenario == ["visually_identical"]
+            self.predictor = (
+                DEFAULT_PREDICTORS
+                if hidden
+                else [p for p in DEFAULT_PREDICTORS if p not in ("oracle-blind", "oracle-mirror")]
+            )
         self.predictor = [check_predictor(p) for p in self.predictor]
         if (self.prior == "policy") != (self.prior_policy is not None):
             raise ValueError(
@@ -145,9 +159,9 @@ class BenchConfig:
                 )
         from envs.tasks import get_suite
 
-        for name in self.suite:
-            suite = get_suite(name)  # unknown names: ValueError listing the known ones
-            for sc in self.scenario:
+        for sc in self.scenario:
+            for name in self.suites_for(sc):
+                suite = get_suite(name)  # unknown names: ValueError listing the known ones
                 if suite.scenario not in (None, sc):
                     raise ValueError(
                         f"--suite {name}: a {suite.scenario} suite; --scenario {sc} cannot run it"
@@ -165,6 +179,10 @@ class BenchConfig:
                 f"visually_identical scenario; --scenario is {' '.join(self.scenario)}"
             )
         check_device(self.device)
+
+    def suites_for(self, scenario: str) -> list[str]:
+        """The suites run on ``scenario`` (``--suite``, or the scenario's default suite)."""
+        return list(self.suite) if self.suite is not None else [DEFAULT_SUITE[scenario]]
 
     @property
     def patch_cycle(self) -> list[str]:

@@ -300,7 +300,7 @@ def run(cfg: BenchConfig) -> dict:
         print(f"resuming: {len(done)} episodes cached in {cache}")
     t0 = time.perf_counter()
     jobs = []
-    groups = [(sc, su) for sc in cfg.scenario for su in cfg.suite]
+    groups = [(sc, su) for sc in cfg.scenario for su in cfg.suites_for(sc)]
     for sc, su in groups:
         for t in make_tasks(sc, su, cfg):
             for p in cfg.predictor:

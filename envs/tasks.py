@@ -248,3 +248,19 @@ register_suite(
         description="short pushes (3-7 cm, little rotation) within the env's 80-step limit",
     )
 )
+# The design study (docs/bracket-study.md, tuning seeds 1000+) measured this suite's
+# information brackets: oracle 19/24, blind 13/24 (A-C +25 points, McNemar p = 0.031),
+# mirror 11/24; shorter pushes or smaller rotations left no gap.
+register_suite(
+    SuiteConfig(
+        name="turn",
+        scenario="visually_identical",
+        push_steps=(40, 55),
+        max_distance=0.10,
+        min_yaw_change=35.0,
+        budget=None,
+        budget_factor=1.3,
+        max_tries=300,
+        description="long pushes that turn the box >= 35 deg within 10 cm; budget 1.3x the push",
+    )
+)

@@ -20,7 +20,10 @@ from controller.planners import make_planner
 
 stats = pytest.importorskip("scipy.stats")
 ROOT = Path(__file__).resolve().parents[1]
-SHORT = ["--predictor", "heuristic", "random", "--episodes", "2", "--max-steps", "6"]
+SHORT = [
+    "--predictor", "heuristic", "random", "--episodes", "2", "--max-steps", "6",
+    "--suite", "reach",
+]  # fmt: skip
 
 
 def test_wilson_interval_reference_values():
@@ -317,6 +320,7 @@ def test_ctrl_c_ends_with_one_line_and_exit_130(tmp_path):
     argv = [
         sys.executable, "-m", "benchmarks.push_to_goal", "--predictor", "oracle",
         "--episodes", "4", "--workers", "2", "--population", "8", "--cache-dir", str(tmp_path),
+        "--suite", "reach",
     ]  # fmt: skip
     p = subprocess.Popen(argv, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True)
     seen = ""
@@ -352,7 +356,7 @@ def test_brackets_and_idle_run_on_the_same_paired_episodes(tmp_path):
     out = tmp_path / "r.json"
     argv = ["--predictor", "oracle-blind", "oracle-mirror", "idle", "--episodes", "1"]
     argv += ["--population", "4", "--iterations", "1", "--max-steps", "3", "--json", str(out)]
-    argv += ["--cache-dir", str(tmp_path / "cache")]
+    argv += ["--cache-dir", str(tmp_path / "cache"), "--suite", "reach"]
     assert main(argv) == 0
     res = json.loads(out.read_text())
     eps = res["episodes"]
@@ -417,3 +421,13 @@ def test_goal_ghost_outline_frames_the_object_and_is_drawn(vi_env, tmp_path):
     assert plain.shape == ghost.shape == (256, 256, 3)
     changed = np.any(plain != ghost, axis=-1)
     assert 100 < changed.sum() < 5000  # a thin outline, not a filled box
+
+
+def test_default_run_is_the_turn_suite_with_its_brackets():
+    cfg = common.BenchConfig()
+    assert cfg.suites_for("visually_identical") == ["turn"] and cfg.scenario == [
+        "visually_identical"
+    ]
+    assert cfg.suites_for("household") == ["reach"]
+    assert cfg.predictor == ["oracle", "oracle-blind", "heuristic", "random", "idle"]
+    assert cfg.max_steps is None  # each task's budget

@@ -221,7 +221,7 @@ def test_benchmark_runs_policies_on_the_paired_episodes(tmp_path, capsys):
     out = tmp_path / "b.json"
     argv = ["--predictor", "rl:smoke", str(SMOKE), "heuristic", "--episodes", "2",
             "--max-steps", "3", "--workers", "1", "--json", str(out),
-            "--cache-dir", str(tmp_path / "cache")]  # fmt: skip
+            "--cache-dir", str(tmp_path / "cache"), "--suite", "reach"]  # fmt: skip
     assert ptg.main(argv) == 0
     res = json.loads(out.read_text())
     eps = res["episodes"]
