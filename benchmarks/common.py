@@ -36,6 +36,7 @@ PLANNERS = ("cem", "mppi", "random_shooting")
 # docs/bracket-study.md) for the box; short reachable pushes for household clusters.
 DEFAULT_SUITE = {"visually_identical": "turn", "household": "reach"}
 DEFAULT_PREDICTORS = ["oracle", "oracle-blind", "heuristic", "random", "idle"]
+FULL_PREDICTORS = ["oracle", "oracle-blind", "oracle-mirror", "heuristic", "random", "idle"]
 MIN_POPULATION = {"cem": 2, "mppi": 2, "random_shooting": 1}
 # RL policies (controller.rl): --predictor rl:<name> is checkpoints/rl/<name>/, or any folder
 # with policy.json + policy.safetensors.
@@ -89,16 +90,23 @@ class BenchConfig:
         nargs="+",
     )
     object_set: Literal["seen", "unseen"] = option("unseen", help="object set")
-    episodes: int | None = option(None, help="per scenario (default 10, quick 2)")
+    episodes: int | None = option(
+        None, help="per scenario and suite (default 10, full 100, quick 2)"
+    )
     seed: int = option(0, help="seed of the paired episodes")
     quick: bool = option(False, help="2 episodes, 40 steps, population 16")
+    full: bool = option(
+        False,
+        help="the reporting run: 100 paired episodes, every bracket (oracle-mirror too), the "
+        "oracle at the world-model MPC's sample budget (population 64)",
+    )
     max_steps: int | None = option(
         None, help="control steps per episode (default: the suite's budget; quick 40)"
     )
     planner: Literal["cem", "mppi", "random_shooting"] = option("cem", help="MPC planner")
     horizon: int = option(5, help="planning horizon (steps)")
     population: int | None = option(
-        None, help="candidates per iteration (default 24 oracle, 64 models, quick 16)"
+        None, help="candidates per iteration (default 24 oracle, 64 models and full, quick 16)"
     )
     iterations: int = option(2, help="planner iterations per step")
     prior: Literal["heuristic", "policy", "none"] = option(
@@ -123,13 +131,13 @@ class BenchConfig:
     )
 
     def __post_init__(self) -> None:
+        if self.quick and self.full:
+            raise ValueError("--quick and --full exclude each other")
         if self.predictor is None:  # resolved once; a rebuilt config keeps the same list
             hidden = self.scenario == ["visually_identical"]
-            self.predictor = (
-                DEFAULT_PREDICTORS
-                if hidden
-                else [p for p in DEFAULT_PREDICTORS if p not in ("oracle-blind", "oracle-mirror")]
-            )
+            default = FULL_PREDICTORS if self.full else DEFAULT_PREDICTORS
+            brackets = ("oracle-blind", "oracle-mirror")
+            self.predictor = default if hidden else [p for p in default if p not in brackets]
         self.predictor = [check_predictor(p) for p in self.predictor]
         if (self.prior == "policy") != (self.prior_policy is not None):
             raise ValueError(
@@ -139,7 +147,7 @@ class BenchConfig:
         if self.prior_policy is not None:
             self.prior_policy = check_predictor(self.prior_policy, policy_only=True)
         if self.episodes is None:
-            self.episodes = 2 if self.quick else 10
+            self.episodes = 2 if self.quick else 100 if self.full else 10
         if self.max_steps is None and self.quick:
             self.max_steps = 40
         if self.quick and self.population is None:
@@ -349,7 +357,8 @@ def code_version() -> str:
 
 # ------------------------------------------------------------------------------ controllers
 def planner_kwargs(cfg: BenchConfig, planner: str, model: bool) -> dict:
-    population = cfg.population or (64 if model else 24)
+    # The default run's oracle is the cheaper K=24; --full gives it the models' budget.
+    population = cfg.population or (64 if model or cfg.full else 24)
     if planner == "random_shooting":
         return {"horizon": cfg.horizon, "population": population * cfg.iterations}
     kw = {"horizon": cfg.horizon, "population": population, "iterations": cfg.iterations}

@@ -431,3 +431,12 @@ def test_default_run_is_the_turn_suite_with_its_brackets():
     assert cfg.suites_for("household") == ["reach"]
     assert cfg.predictor == ["oracle", "oracle-blind", "heuristic", "random", "idle"]
     assert cfg.max_steps is None  # each task's budget
+
+
+def test_full_run_config():
+    cfg = common.BenchConfig(full=True)
+    assert cfg.episodes == 100 and "oracle-mirror" in cfg.predictor
+    assert common.planner_kwargs(cfg, "cem", model=False)["population"] == 64
+    assert common.planner_kwargs(common.BenchConfig(), "cem", model=False)["population"] == 24
+    with pytest.raises(ValueError, match="--quick and --full exclude each other"):
+        common.BenchConfig(full=True, quick=True)
