@@ -136,18 +136,9 @@ def design_key(design: dict) -> str:
     return sha256_bytes(json.dumps(design, sort_keys=True).encode())[:12]
 
 
-def mirror_patch(patch: str) -> str:
-    """The patch on the left/right mirrored cell (fl<->fr, bl<->br, edge_l<->edge_r)."""
-    from envs.catalog import PATCH_CELLS
-
-    cell = PATCH_CELLS[patch]
-    if cell is None:
-        return patch
-    want = (cell[0], -cell[1])
-    return next(p for p, c in PATCH_CELLS.items() if c == want)
-
-
 def belief_patch(bracket: str, true_patch: str) -> str:
+    from envs.catalog import mirror_patch
+
     return {"true": true_patch, "blind": "none", "mirror": mirror_patch(true_patch)}[bracket]
 
 
@@ -232,48 +223,15 @@ def sample_task(env, cfg: StudyConfig, index: int) -> dict:
 
 # ------------------------------------------------------------------------------ predictor
 def belief_predictor(belief: str, repeat: int = 1):
-    """An oracle predictor planning on a copy of the simulator whose support cells carry the
-    friction of patch ``belief`` (the real episode is untouched), macro actions held
-    ``repeat`` control steps."""
-    import torch
-
+    """The benchmark's information bracket: an oracle planning on a simulator copy whose
+    hidden patch is the true one, none (blind) or the mirror, macro actions held ``repeat``
+    control steps (``controller.predictors.OraclePredictor``)."""
     from controller.predictors import OraclePredictor
-    from envs import catalog
 
-    class BeliefOracle(OraclePredictor):
-        name = f"oracle[{belief}]x{repeat}"
-
-        def rollout(self, candidates: torch.Tensor) -> dict:
-            un = self.env.unwrapped
-            cand = np.asarray(torch.as_tensor(candidates, dtype=torch.float32), np.float64)
-            h = cand.shape[1]
-            r = repeat if h > 1 else 1  # one-step rollouts (the safety filter): the next step
-            if r > 1:
-                cand = np.repeat(cand, r, axis=1)
-            supports = un.scene._supports
-            ids = np.array(list(supports.values()))
-            saved = un.model.geom_friction[ids, 0].copy()
-            cell = catalog.PATCH_CELLS[belief]
-            for key, g in supports.items():
-                un.model.geom_friction[g, 0] = (
-                    catalog.PATCH_FRICTION if key == cell else catalog.BASE_FRICTION
-                )
-            try:
-                out = un.oracle_rollout(cand, nthread=1)
-            finally:
-                un.model.geom_friction[ids, 0] = saved
-            if r > 1:
-                out = {key: v[:, r - 1 :: r] for key, v in out.items()}
-            res = {key: torch.as_tensor(np.asarray(v)) for key, v in out.items()}
-            res["object_pose"] = res["object_pose"].float()
-            res["tactile"] = res["tactile"].float()
-            res["ee_xy"] = res["ee_pose"][..., :2].float()
-            return res
-
-    return BeliefOracle()
+    return OraclePredictor(belief=belief, repeat=repeat)
 
 
-def make_controller(cfg: StudyConfig, belief: str, seed: int):
+def make_controller(cfg: StudyConfig, bracket: str, seed: int):
     from controller.mpc import MPCConfig, MPCController
 
     kw = {
@@ -283,7 +241,7 @@ def make_controller(cfg: StudyConfig, belief: str, seed: int):
         "iterations": cfg.iterations,
     }
     return MPCController(
-        belief_predictor(belief, cfg.repeat), MPCConfig(planner="cem", planner_kwargs=kw), seed
+        belief_predictor(bracket, cfg.repeat), MPCConfig(planner="cem", planner_kwargs=kw), seed
     )
 
 
@@ -325,8 +283,8 @@ def run(cfg: StudyConfig) -> list[dict]:
         for b in cfg.brackets:
             if (i, b) in done:
                 continue
-            belief = belief_patch(b, task["patch"])
-            ctrl = make_controller(cfg, belief, task["seed"])
+            belief = belief_patch(b, task["patch"])  # logged; the predictor derives it too
+            ctrl = make_controller(cfg, b, task["seed"])
             t0 = time.perf_counter()
             log = run_episode(
                 env, ctrl, seed=task["seed"], options=task["options"], max_steps=budget
@@ -361,12 +319,10 @@ def run(cfg: StudyConfig) -> list[dict]:
 # -------------------------------------------------------------------------------- report
 def mcnemar(a: list[bool], b: list[bool]) -> tuple[int, int, float]:
     """Discordant pairs (a only, b only) and the exact two-sided McNemar p-value."""
-    from scipy.stats import binomtest
+    from benchmarks.common import mcnemar as paired
 
-    n10 = sum(x and not y for x, y in zip(a, b, strict=True))
-    n01 = sum(y and not x for x, y in zip(a, b, strict=True))
-    p = 1.0 if n10 + n01 == 0 else float(binomtest(n10, n10 + n01, 0.5).pvalue)
-    return n10, n01, p
+    t = paired(a, b)
+    return t["a_only"], t["b_only"], t["p_value"]
 
 
 def command_for(design: dict, tasks: int, brackets: list[str] | None = None) -> str:

@@ -39,6 +39,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 PROG = "train_rl"
 EVAL_TASK_OFFSET = 1_000_000
+# Training tasks: seeds TRAIN_TASK_OFFSET + [0, task_pool), apart from the held-out evaluation
+# seeds above and from the benchmark's reporting episodes (seeds 100000 * seed + i).
+TRAIN_TASK_OFFSET = 2_000_000
 CURVE_FIELDS = [
     "steps", "wall_s", "episodes", "success_rate", "success_lo", "success_hi",
     "pos_err_cm", "yaw_err_deg", "train_success_rate",
@@ -78,7 +81,9 @@ class TrainRLConfig:
     n_steps: int = option(512, help="PPO rollout steps per env per update")
     eval_every: int = option(5000, help="steps between evaluations")
     eval_episodes: int = option(20, help="held-out tasks per evaluation")
-    task_pool: int = option(2000, help="training task seeds 0..N-1 (sampled tasks are cached)")
+    task_pool: int = option(
+        2000, help="training tasks: seeds 2,000,000 + [0, N) (sampled tasks are cached)"
+    )
     threads: int = option(1, help="torch threads")
     save_zip: bool = option(False, help="also save SB3's zip of the final model (pickle)")
     smoke: bool = option(False, help="label the policy a smoke test in its provenance")
@@ -137,7 +142,7 @@ def build_model(cfg: TrainRLConfig):
         from stable_baselines3.common.env_util import make_vec_env
         from stable_baselines3.common.vec_env import SubprocVecEnv
 
-        kw = cfg.env_kwargs() | {"task_pool": cfg.task_pool}
+        kw = cfg.env_kwargs() | {"task_pool": cfg.task_pool, "task_offset": TRAIN_TASK_OFFSET}
         # "module:id" makes each spawned worker import envs (the registration) first.
         venv = make_vec_env(
             "envs:TactilePushGoal-v0",
@@ -169,7 +174,7 @@ def build_model(cfg: TrainRLConfig):
 
         cls = TQC
         policy_kwargs["n_critics"] = 2
-    env = make_env(cfg, task_pool=cfg.task_pool)
+    env = make_env(cfg, task_pool=cfg.task_pool, task_offset=TRAIN_TASK_OFFSET)
     model = cls(
         "MultiInputPolicy",
         env,
