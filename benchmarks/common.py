@@ -109,6 +109,11 @@ class BenchConfig:
         None, help="candidates per iteration (default 24 oracle, 64 models and full, quick 16)"
     )
     iterations: int = option(2, help="planner iterations per step")
+    oracle_repeat: int = option(
+        1,
+        help="oracle brackets: each planned action held this many steps in the rollouts (a "
+        "longer effective horizon, H x repeat)",
+    )
     prior: Literal["heuristic", "policy", "none"] = option(
         "none",
         help="MPC prior policy: seed the planner with the heuristic's action, with an RL "
@@ -152,7 +157,8 @@ class BenchConfig:
             self.max_steps = 40
         if self.quick and self.population is None:
             self.population = 16
-        for name in ("episodes", "workers", "max_steps", "horizon", "iterations", "samples"):
+        names = ("episodes", "workers", "max_steps", "horizon", "iterations", "samples")
+        for name in (*names, "oracle_repeat"):
             v = getattr(self, name)
             if v is not None and v < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
@@ -403,7 +409,9 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
             **({"prior": None} if spec == "oracle-rs" else prior_kw),
         )
         belief = {"oracle-blind": "blind", "oracle-mirror": "mirror"}.get(spec, "true")
-        ctrl = MPCController(OraclePredictor(belief=belief), mpc, seed=seed)
+        ctrl = MPCController(
+            OraclePredictor(belief=belief, repeat=cfg.oracle_repeat), mpc, seed=seed
+        )
         ctrl.name = spec
         return ctrl
     pred = WorldModelPredictor(

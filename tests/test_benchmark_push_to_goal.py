@@ -440,3 +440,11 @@ def test_full_run_config():
     assert common.planner_kwargs(common.BenchConfig(), "cem", model=False)["population"] == 24
     with pytest.raises(ValueError, match="--quick and --full exclude each other"):
         common.BenchConfig(full=True, quick=True)
+
+
+def test_oracle_repeat_reaches_the_brackets():
+    cfg = common.BenchConfig(predictor=["oracle-blind"], oracle_repeat=3)
+    ctrl = common.make_controller("oracle-blind", cfg, seed=0)
+    assert ctrl.predictor.repeat == 3 and ctrl.predictor.belief == "blind"
+    with pytest.raises(ValueError, match="--oracle-repeat must be >= 1, got 0"):
+        common.BenchConfig(oracle_repeat=0)
