@@ -264,3 +264,20 @@ register_suite(
         description="long pushes that turn the box >= 35 deg within 10 cm; budget 1.3x the push",
     )
 )
+# Turning at full speed with no slack in the budget: the controller must push as fast as the
+# scripted push did while the box turns, where the pad's shear/normal limit and contact binds.
+register_suite(
+    SuiteConfig(
+        name="slip",
+        scenario="visually_identical",
+        push_steps=(32, 44),
+        speed=1.0,
+        max_lateral=0.5,
+        max_distance=0.10,
+        min_yaw_change=35.0,
+        budget=None,
+        budget_factor=1.0,
+        max_tries=300,
+        description="turning pushes at full speed, budget 1.0x the push: slip limits bind",
+    )
+)
