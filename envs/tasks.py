@@ -195,7 +195,11 @@ def sample_task(
             start_opts["friction_patch"] = info["friction_patch"]
         if takes_objects:
             start_opts["objects"] = list(info["objects"])
-        obs, info = env.reset(seed=seed, options=start_opts)
+        try:
+            obs, info = env.reset(seed=seed, options=start_opts)
+        except ValueError:  # e.g. a household cluster that does not fit around this start
+            reasons["start refused"] = reasons.get("start refused", 0) + 1
+            continue
         perp = np.array([-u_dir[1], u_dir[0]])
         lat = rng.uniform(-cfg.max_lateral, cfg.max_lateral)
         u = u_dir + lat * perp

@@ -89,3 +89,12 @@ def test_fingertip_start_on_the_workspace_edge_is_kept_inside(vi_env):
     ex, ey = t.options["ee_start"]
     assert x0 <= ex <= x1 and y0 <= ey <= y1
     assert ex == pytest.approx(x0, abs=1e-6)
+
+
+def test_household_tasks_whose_cluster_does_not_fit_are_resampled(hh_env):
+    # The benchmark's first ten household seeds include starts whose sampled cluster cannot be
+    # placed again from the reset options (an attempt then counts as refused, not a crash).
+    for seed in range(10):
+        t = sample_task(hh_env, "reach", seed)
+        _, info = hh_env.reset(seed=t.seed, options=dict(t.options))
+        assert list(info["objects"]) == list(t.options["objects"])
