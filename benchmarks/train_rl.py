@@ -27,6 +27,7 @@ import platform
 import sys
 import time
 from dataclasses import asdict, dataclass
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Literal
 
@@ -309,6 +310,8 @@ def train(cfg: TrainRLConfig, argv: list[str] | None = None) -> dict:
                 "eval_pos_err_cm": row["pos_err_cm"],
                 "eval_yaw_err_deg": row["yaw_err_deg"],
                 "wall_s": row["wall_s"],
+                "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+                "train_task_seeds": [TRAIN_TASK_OFFSET, TRAIN_TASK_OFFSET + cfg.task_pool - 1],
                 "config": json.loads(json.dumps(asdict(cfg), default=str)),
                 "command": command,
                 "code_version": code_version(),

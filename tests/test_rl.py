@@ -265,3 +265,19 @@ def test_policy_seeded_mpc_uses_the_policy_rollout(vi_env):
     np.testing.assert_allclose(seq[0].numpy(), u0, atol=1e-6)
     with pytest.raises(ValueError, match="a policy directory goes with prior='policy'"):
         MPCConfig(prior="heuristic", prior_policy=str(SMOKE))
+
+
+def test_shipped_smoke_policy_reproduces_its_recorded_figures():
+    from benchmarks.train_rl import evaluate
+
+    meta = json.loads((SMOKE / "policy.json").read_text())
+    prov = meta["provenance"]
+    assert prov["created"] and prov["code_version"] and prov["command"].startswith("python ")
+    env = gym.make("TactilePushGoal-v0", **meta["env"])
+    try:
+        res = evaluate(load_policy(SMOKE), env, prov["eval_episodes"])
+    finally:
+        env.close()
+    assert res["success_rate"] == prov["eval_success"]
+    assert res["pos_err_cm"] == pytest.approx(prov["eval_pos_err_cm"], abs=1e-3)
+    assert res["yaw_err_deg"] == pytest.approx(prov["eval_yaw_err_deg"], abs=1e-2)
