@@ -22,6 +22,7 @@ __all__ = [
     "atomic_path",
     "atomic_write",
     "check_writable",
+    "check_writable_dir",
     "sha256_bytes",
     "sha256_file",
     "write_csv",
@@ -141,6 +142,3 @@ def check_writable_dir(path: str | Path, what: str = "output directory") -> Path
     except OSError as e:
         raise ValueError(f"{what} {path}: cannot write there ({e.strerror or e})") from None
     return path
-
-
-__all__ += ["check_writable_dir"]
