@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml constraints.txt | cksum | cut -d' ' -f1)
 export MUJOCO_GL ?= egl
 
-.PHONY: setup bench test lint format clean
+.PHONY: setup bench test lint format clean checkpoints checkpoint-runs
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -32,6 +32,25 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
 	$(VENV)/bin/ruff format .
+
+# The shipped world-model checkpoints (checkpoints/svg, spots, actp): collect the control data,
+# train the three (SVG and SPOTS side by side, one thread each), then package the best epochs
+# with their provenance and validation figures. Rerunning resumes: collection skips finished
+# shards, training continues from runs/ship/<name>/last.
+SHIP := runs/ship
+SHIP_TRAIN := --preset small --data $(SHIP)/data/visually_identical/train --objective control \
+	--pose-targets ground-truth --set delta_readout=true --batch-size 16 --epochs 20 --patience 1000 \
+	--seed 0 --resume
+checkpoint-runs: $(STAMP)
+	$(PY) -m envs.collect --scenario visually_identical --split train --preset control --workers 2 --seed 0 --out $(SHIP)/data
+	$(PY) -m envs.collect --scenario visually_identical --split test_unseen --preset control --workers 2 --seed 0 --out $(SHIP)/data
+	$(PY) -m worldmodel.train --model svg $(SHIP_TRAIN) --threads 1 --out $(SHIP)/svg > $(SHIP)/svg.log 2>&1 & pid=$$!; \
+	$(PY) -m worldmodel.train --model spots $(SHIP_TRAIN) --threads 1 --out $(SHIP)/spots > $(SHIP)/spots.log 2>&1; rc=$$?; \
+	wait $$pid && test $$rc -eq 0
+	$(PY) -m worldmodel.train --model actp $(SHIP_TRAIN) --threads 2 --out $(SHIP)/actp > $(SHIP)/actp.log 2>&1
+
+checkpoints: checkpoint-runs
+	$(PY) -m worldmodel.ship --runs $(SHIP) --out checkpoints
 
 clean:
 	rm -rf $(VENV) results .pytest_cache
