@@ -25,7 +25,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 # Information brackets: the oracle plans on a simulator copy whose hidden patch is the true one
 # ("oracle"), uniform friction ("oracle-blind") or the mirrored patch ("oracle-mirror").
 ORACLES = ("oracle", "oracle-blind", "oracle-mirror", "oracle-rs")
-BUILTIN = (*ORACLES, "heuristic", "random", "idle")
+# World-model MPC arms on the shipped checkpoints (checkpoints/<name>/, `make checkpoints`):
+# arm -> (checkpoint, WorldModelPredictor options, MPCConfig options). The two control arms of
+# the full run: SPOTS fed no-contact taxels (is it touch, or the belief's memory?) and SVG with
+# a reactive slip guard on the observed taxels (touch as feedback rather than prediction).
+MODEL_ARMS: dict[str, tuple[str, dict, dict]] = {
+    "svg": ("svg", {}, {}),
+    "spots": ("spots", {}, {}),
+    "spots-anaesthetised": ("spots", {"anaesthetised": True}, {}),
+    "svg-slip-guard": ("svg", {}, {"slip_guard": True}),
+}
+BUILTIN = (*ORACLES, "heuristic", "random", "idle", *MODEL_ARMS)
 SCENARIOS = ("visually_identical", "household")
 PLANNERS = ("cem", "mppi", "random_shooting")
 # The smallest --population each planner runs with: CEM and MPPI keep the shifted plan as
@@ -35,14 +45,18 @@ PLANNERS = ("cem", "mppi", "random_shooting")
 # The default suite of each scenario: where the information brackets leave room (see
 # docs/bracket-study.md) for the box; short reachable pushes for household clusters.
 DEFAULT_SUITE = {"visually_identical": "turn", "household": "reach"}
-DEFAULT_PREDICTORS = ["oracle", "oracle-blind", "heuristic", "random", "idle"]
-FULL_PREDICTORS = ["oracle", "oracle-blind", "oracle-mirror", "heuristic", "random", "idle"]
+DEFAULT_PREDICTORS = ["oracle", "oracle-blind", "heuristic", "random", "idle", "svg", "spots"]
+FULL_PREDICTORS = [
+    "oracle", "oracle-blind", "oracle-mirror", "heuristic", "random", "idle",
+    "svg", "spots", "spots-anaesthetised", "svg-slip-guard",
+]  # fmt: skip
 MIN_POPULATION = {"cem": 2, "mppi": 2, "random_shooting": 1}
 # RL policies (controller.rl): --predictor rl:<name> is checkpoints/rl/<name>/, or any folder
 # with policy.json + policy.safetensors.
 RL_PREFIX = "rl:"
-RL_DIR = Path(__file__).resolve().parents[1] / "checkpoints" / "rl"
 REPO = Path(__file__).resolve().parents[1]
+CHECKPOINTS = REPO / "checkpoints"
+RL_DIR = CHECKPOINTS / "rl"
 
 
 def _unseen_corners() -> list[str]:
@@ -122,7 +136,11 @@ class BenchConfig:
     prior_policy: str | None = option(
         None, help="the policy of --prior policy: rl:<algo> or a policy directory"
     )
-    mode: Literal["exact", "fast"] = option("exact", help="planning mode of checkpoints")
+    mode: Literal["exact", "fast"] = option(
+        "fast",
+        help="planning mode of checkpoints: fast (latent rollout, the pose-change readout on the "
+        "observed pose; real time) or exact (decoded images, pose from the markers)",
+    )
     samples: int = option(1, help="latent samples per candidate (checkpoints)")
     device: str = option("cpu", help="torch device of checkpoint predictors (cpu, cuda:0, ...)")
     workers: int = option(min(2, os.cpu_count() or 1), help="episode worker processes")
@@ -242,6 +260,14 @@ def check_predictor(spec: str, policy_only: bool = False) -> str:
             f"policy {spec!r}: no policy.json + policy.safetensors in {d} (shipped: "
             f"{', '.join(RL_PREFIX + n for n in shipped) or 'none'}; or a policy directory)"
         )
+    if spec in MODEL_ARMS:
+        ckpt = arm_checkpoint(spec)
+        if not (ckpt / "config.json").is_file():
+            raise ValueError(
+                f"--predictor {spec}: its shipped checkpoint {ckpt} is missing (rebuild it with "
+                "`make checkpoints`, or pass a checkpoint directory)"
+            )
+        return spec
     if spec in BUILTIN:
         return spec
     p = Path(spec)
@@ -251,6 +277,11 @@ def check_predictor(spec: str, policy_only: bool = False) -> str:
         f"--predictor {spec!r}: not one of {', '.join(BUILTIN)} and not a checkpoint directory "
         "(a folder with config.json + model.safetensors)"
     )
+
+
+def arm_checkpoint(spec: str) -> Path:
+    """The shipped checkpoint directory of a world-model arm (``MODEL_ARMS``)."""
+    return CHECKPOINTS / MODEL_ARMS[spec][0]
 
 
 def check_device(device: str) -> None:
@@ -414,19 +445,29 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         )
         ctrl.name = spec
         return ctrl
+    if spec in MODEL_ARMS:
+        ckpt, pred_kw, mpc_kw = arm_checkpoint(spec), MODEL_ARMS[spec][1], MODEL_ARMS[spec][2]
+    else:
+        ckpt, pred_kw, mpc_kw = Path(spec), {}, {}
     pred = WorldModelPredictor(
-        predictor if predictor is not None else spec,
+        predictor if predictor is not None else ckpt,
         mode=cfg.mode,
         n_samples=cfg.samples,
         seed=seed,
         device=cfg.device,
+        **pred_kw,
     )
-    if predictor is not None:
-        pred.name = f"{label(spec)}-{cfg.mode}"
+    if predictor is not None or spec in MODEL_ARMS:
+        pred.name = spec if spec in MODEL_ARMS else f"{label(spec)}-{cfg.mode}"
     mpc = MPCConfig(
-        planner=cfg.planner, planner_kwargs=planner_kwargs(cfg, cfg.planner, True), **prior_kw
+        planner=cfg.planner,
+        planner_kwargs=planner_kwargs(cfg, cfg.planner, True),
+        **prior_kw,
+        **mpc_kw,
     )
-    return MPCController(pred, mpc, seed=seed)
+    ctrl = MPCController(pred, mpc, seed=seed)
+    ctrl.name = pred.name
+    return ctrl
 
 
 # ------------------------------------------------------------------------------- episodes

@@ -1,7 +1,7 @@
 """Push-to-goal benchmark: closed-loop pushing with each predictor on paired episodes.
 
-    python benchmarks/push_to_goal.py                       # oracle, heuristic, random
-    python benchmarks/push_to_goal.py --predictor oracle runs/spots/best --mode fast
+    python benchmarks/push_to_goal.py                       # oracles, baselines, SVG, SPOTS
+    python benchmarks/push_to_goal.py --predictor oracle runs/spots/best --mode exact
     python -m benchmarks.push_to_goal --quick --json out.json --csv out.csv --plots p --gif g
 
 Every predictor faces the same episodes (initial state, friction patch, goal): goals are made
@@ -31,7 +31,9 @@ import numpy as np
 
 from benchmarks.common import (
     BUILTIN,
+    MODEL_ARMS,
     BenchConfig,
+    arm_checkpoint,
     code_version,
     get_env,
     group_name,
@@ -92,15 +94,16 @@ def preflight(cfg: BenchConfig) -> dict:
                 raise UsageError(str(e)) from None
             idents[spec] = policy_files(policy_dir(spec))
             continue
-        if spec in BUILTIN:
+        if spec in BUILTIN and spec not in MODEL_ARMS:
             continue
         from controller.predictors import WorldModelPredictor
         from worldmodel.checkpoint import CheckpointError, read_meta
 
+        ckpt = arm_checkpoint(spec) if spec in MODEL_ARMS else spec
         try:
             # Loads and verifies config and weights (sha256), and checks the mode fits.
-            WorldModelPredictor(spec, mode=cfg.mode, n_samples=cfg.samples, device=cfg.device)
-            idents[spec] = read_meta(spec)["files"]
+            WorldModelPredictor(ckpt, mode=cfg.mode, n_samples=cfg.samples, device=cfg.device)
+            idents[spec] = read_meta(ckpt)["files"]
         except CheckpointError as e:
             raise UsageError(str(e)) from None
         except (ValueError, RuntimeError) as e:

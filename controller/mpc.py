@@ -35,7 +35,13 @@ from controller.costs import CostConfig, GoalCost
 from controller.limits import env_limits
 from controller.planners import make_planner
 from controller.predictors import BasePredictor
-from controller.safety import FilterResult, SafetyConfig, SafetyFilter, linearise_taxels
+from controller.safety import (
+    FilterResult,
+    SafetyConfig,
+    SafetyFilter,
+    linearise_taxels,
+    observed_slip_ratio,
+)
 from worldmodel.pose import MarkerPoseEstimator, PoseConfig
 
 
@@ -50,7 +56,12 @@ class MPCConfig:
     cost's prior term), "policy" (seed it with a trained RL policy's plan rolled out through
     the predictor, ``controller.rl.PolicyPrior``; prior_policy: the exported policy directory)
     or None (plan from the shifted previous plan only); prior_config: the heuristic's
-    HeuristicConfig (None = defaults)."""
+    HeuristicConfig (None = defaults).
+    slip_guard: a reactive slip guard on the *observed* taxels (touch as feedback, not as
+    prediction): when the current reading's largest loaded-taxel shear / (mu_limit * normal)
+    (``safety.observed_slip_ratio``) exceeds ``slip_guard_margin``, the filtered action is
+    scaled by ``slip_guard_scale`` (slower pushes slip less). Off by default; the benchmark's
+    ``svg-slip-guard`` arm turns it on."""
 
     planner: str = "cem"
     planner_kwargs: dict = field(
@@ -65,8 +76,15 @@ class MPCConfig:
     prior: str | None = None
     prior_config: HeuristicConfig | None = None
     prior_policy: str | None = None
+    slip_guard: bool = False
+    slip_guard_margin: float = 0.8
+    slip_guard_scale: float = 0.5
 
     def __post_init__(self) -> None:
+        if not 0 < self.slip_guard_margin:
+            raise ValueError(f"slip_guard_margin must be > 0, got {self.slip_guard_margin}")
+        if not 0 <= self.slip_guard_scale <= 1:
+            raise ValueError(f"slip_guard_scale must be in [0, 1], got {self.slip_guard_scale}")
         if self.prior not in (None, "heuristic", "policy"):
             raise ValueError(f"prior must be 'heuristic', 'policy' or None, got {self.prior!r}")
         if (self.prior == "policy") != (self.prior_policy is not None):
@@ -186,10 +204,21 @@ class MPCController(Controller):
             res = self.safety.filter(u_plan, self.prev_action, obs["ee_pose"][:2], taxels, jac)
         else:
             res = FilterResult(u_plan, "off", False)
-        t_end = time.perf_counter()
         u = np.asarray(res.action, dtype=np.float64)
+        slip_ratio = guarded = None
+        if c.slip_guard:
+            lim = self.limits
+            slip_ratio = observed_slip_ratio(
+                obs["tactile"], lim.taxel_mu_limit, lim.taxel_contact_threshold
+            )
+            guarded = slip_ratio > c.slip_guard_margin
+            if guarded:  # slower, within the filter's rate limit of the last action
+                rate = float(self.safety.config.rate_limit) if self.safety else np.inf
+                du = np.clip(u * c.slip_guard_scale - self.prev_action, -rate, rate)
+                u = self.prev_action + du
+        t_end = time.perf_counter()
         self.prev_action = u
-        if res.intervened:  # the warm start continues from the executed action
+        if res.intervened or guarded:  # the warm start continues from the executed action
             self.planner.notify_executed(torch.as_tensor(u, dtype=torch.float32))
         self.planner.shift()
         terms = {}
@@ -212,7 +241,9 @@ class MPCController(Controller):
             "filter_slack": dict(res.slack),
             "filter_soft_active": list(res.soft_active),
             "filter_relaxed": bool(res.soft_relaxed),
-            "intervened": bool(res.intervened),
+            "intervened": bool(res.intervened or guarded),
+            "slip_guard": guarded,
+            "observed_slip_ratio": slip_ratio,
             "qp_ms": res.solve_ms,
             "plan_ms": 1e3 * (t_end - t0),
             "optimise_ms": 1e3 * (t_plan - t0),

@@ -164,6 +164,9 @@ class WorldModelPredictor(BasePredictor):
     "episode" memory and a tactile-pipeline model, every rollout also returns
     ``tactile_jacobian`` (K, 4, 4, 3, 2), d step-1 taxels (N) / d first action (action
     units), by forward-mode AD inside the same call (the safety filter needs no extra call).
+    anaesthetised: the model is fed the episode's first (no-contact) taxel reading at every step
+    instead of the observed one (the evaluation's "anaesthetised" ablation, in closed loop): a
+    tactile model keeps its memory and its vision but loses touch.
 
     Fast mode's ``object_pose``: with a trained pose-change readout, the last observed pose
     (marker estimate of the observed image, the last confident one kept) plus the predicted
@@ -179,6 +182,7 @@ class WorldModelPredictor(BasePredictor):
         device: str = "cpu",
         memory: str = "episode",
         taxel_jacobian: bool = True,
+        anaesthetised: bool = False,
     ):
         super().__init__()
         from worldmodel.inference import Predictor
@@ -203,7 +207,9 @@ class WorldModelPredictor(BasePredictor):
             if isinstance(checkpoint, Predictor)
             else "/".join(Path(str(checkpoint)).parts[-2:])
         )
-        self.name = f"{base}-{mode}"
+        self.name = f"{base}-{mode}" + ("-anaesthetised" if anaesthetised else "")
+        self.anaesthetised = bool(anaesthetised)
+        self._no_touch: np.ndarray | None = None
         self.predicts_taxels = bool(self.model.predicts_taxels)
         self.use_pose_change = (
             mode == "fast"
@@ -224,8 +230,16 @@ class WorldModelPredictor(BasePredictor):
         self._estimator = None
         self.anchor: np.ndarray | None = None  # last observed object pose (x, y, yaw)
 
+    def _fed(self, obs: dict) -> dict:
+        """The observation the model sees (the no-contact taxels when anaesthetised)."""
+        return obs if self._no_touch is None else {**obs, "tactile": self._no_touch}
+
     def reset(self, env, obs: dict, info: dict) -> None:
         super().reset(env, obs, info)
+        self._no_touch = (
+            np.array(obs["tactile"], dtype=np.float64, copy=True) if self.anaesthetised else None
+        )
+        obs = self._fed(obs)
         self.model.reset(obs)
         self.context.clear()
         # Before c observations exist, the first one stands in for the missing history
@@ -254,9 +268,10 @@ class WorldModelPredictor(BasePredictor):
 
     def observe(self, obs: dict, info: dict) -> None:
         super().observe(obs, info)
-        self.context.append(obs)
+        fed = self._fed(obs)
+        self.context.append(fed)
         if self.memory == "episode":
-            self.model.observe(obs)
+            self.model.observe(fed)
         if self.use_pose_change:
             self._update_anchor(obs)
 

@@ -276,6 +276,26 @@ class SoftRows:
     on: np.ndarray
 
 
+def observed_slip_ratio(
+    taxels, mu_limit: float, contact_threshold: float, load_fraction: float = 0.25
+) -> float:
+    """The largest ``||shear|| / (mu_limit * normal)`` over the loaded taxels of one observed
+    reading (the filter's "loaded" rule: normal above ``max(contact_threshold, load_fraction *
+    peak normal)``); 0 without contact. 1 means a loaded taxel sits on the calibrated friction
+    cone, where the object starts sliding along the pad.
+
+    taxels: (4, 4, 3) or (16, 3) N, [normal, shear_x, shear_y] per taxel.
+    """
+    f = np.asarray(taxels, dtype=np.float64).reshape(N_TAXELS, 3)
+    normal = f[:, 0]
+    if not normal.max() > contact_threshold:
+        return 0.0
+    load = max(contact_threshold, load_fraction * float(normal.max()))
+    on = normal > load
+    shear = np.linalg.norm(f[on, 1:3], axis=1)
+    return float((shear / (mu_limit * normal[on])).max())
+
+
 def linearise_taxels(
     taxel_fn: Callable[[torch.Tensor], torch.Tensor], plan: torch.Tensor, eps: float = 0.05
 ) -> tuple[np.ndarray, np.ndarray]:
