@@ -1,0 +1,228 @@
+"""What the belief knows: pose-change prediction against persistence, and the rotation's sign
+on mirrored-patch pairs, per trial with paired 95% confidence intervals, over training seeds.
+
+    python benchmarks/belief_accuracy.py runs/ship/data/visually_identical/test_unseen \\
+        --models svg=checkpoints/svg,runs/svg_s1/best spots=checkpoints/spots,runs/spots_s1/best \\
+        --json results/belief_accuracy.json
+
+Both measures filter each whole trial through the belief API (``WorldModel.rollout_belief``:
+one teacher-forced step per observed frame from the trial's first frame, then the prior
+imagines the rest with the trial's own future fingertip poses), and compare the pose-change
+readout with the simulator's true object pose (ground truth, evaluation only).
+
+- **Pose change vs persistence.** At observation points ``o = c, c + every, ...`` (while
+  ``o + horizon`` frames exist) the predicted change of the object pose k steps ahead
+  (relative to frame o - 1) against the true change; persistence ("the object stands still")
+  predicts no change, so its error is the true change. Per trial the errors are averaged over
+  its observation points; the table gives, per step k, the model's and persistence's mean
+  error and the paired difference model - persistence with its 95% t interval over trials
+  (with several seeds: each trial's error averaged over the seeds first), and the reduction in
+  percent (the interval divided by persistence's mean).
+- **Rotation sign.** Trials of mirrored pairs (collection attribute ``group`` >= 0: the same
+  start and pushes under mirrored hidden patches, only touch tells them apart) whose object
+  turns by at least ``--min-yaw-deg`` over the ``horizon`` steps after the observation point
+  ``o = contact onset + --onset-delay`` (0.5 s at dt = 0.1 s): is the sign of the predicted
+  yaw change right? Accuracy with a Wilson interval (chance is 0.5), per seed and pooled.
+- ``--ablation anaesthetised`` also runs every tactile model with the taxels held at the
+  trial's no-contact reading (``worldmodel.data.anaesthetise``), a check that touch is read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.common import mean_ci, wilson_interval
+from worldmodel.io import check_writable, write_json
+
+
+def parse_models(items: list[str]) -> dict[str, list[Path]]:
+    """``NAME=DIR[,DIR...]`` (one directory per training seed) -> {name: [dirs]}."""
+    out: dict[str, list[Path]] = {}
+    for item in items:
+        name, sep, dirs = item.partition("=")
+        if not sep or not name or not dirs:
+            raise ValueError(f"--models {item!r}: expected NAME=DIR[,DIR...]")
+        paths = [Path(d) for d in dirs.split(",") if d]
+        for p in paths:
+            if not (p / "config.json").is_file():
+                raise ValueError(f"--models {item!r}: {p} is not a checkpoint directory")
+        out[name] = paths
+    return out
+
+
+def evaluate_checkpoint(model, norm, batches, args, ablation: str) -> dict:
+    """Per-trial pose-change errors (n_trials, H) and rotation-sign records of one model."""
+    from worldmodel.data import anaesthetise
+    from worldmodel.evaluation.belief import pose_change_errors, rotation_signs
+
+    if ablation == "anaesthetised":
+        batches = [anaesthetise(b, norm) for b in batches]
+    r = pose_change_errors(model, batches, args.horizon, args.every, args.seed)
+    r["sign"] = rotation_signs(model, batches, args.horizon, args.onset_delay, args.seed)
+    return r
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("data", nargs="+", type=Path, help="HDF5 files or directories (test split)")
+    ap.add_argument("--models", nargs="+", required=True, help="NAME=DIR[,DIR...] per model")
+    ap.add_argument("--horizon", type=int, default=10, help="steps imagined (default 10)")
+    ap.add_argument("--steps", type=int, nargs="+", default=[1, 5, 10], help="steps reported")
+    ap.add_argument("--every", type=int, default=4, help="frames between observation points")
+    ap.add_argument("--onset-delay", type=int, default=5, help="steps after contact onset")
+    ap.add_argument("--min-yaw-deg", type=float, default=2.0, help="smallest turn counted")
+    ap.add_argument("--ablation", nargs="+", default=["none"], choices=["none", "anaesthetised"])
+    ap.add_argument("--batch-size", type=int, default=25)
+    ap.add_argument("--seed", type=int, default=0, help="seed of the prior's samples")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", type=Path)
+    a = ap.parse_args(argv)
+    for name in ("horizon", "every", "batch_size", "threads"):
+        if getattr(a, name) < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(a, name)}")
+    if a.onset_delay < 0:
+        ap.error(f"--onset-delay must be >= 0, got {a.onset_delay}")
+    bad = [s for s in a.steps if not 1 <= s <= a.horizon]
+    if bad:
+        ap.error(f"--steps {bad}: allowed are 1 .. --horizon ({a.horizon})")
+    try:
+        models = parse_models(a.models)
+        if a.json is not None:
+            check_writable(a.json, "--json")
+    except ValueError as e:
+        ap.error(str(e))
+
+    import torch
+    from tqdm import tqdm
+
+    from worldmodel import checkpoint
+    from worldmodel.evaluation.belief import load_whole_trials
+
+    torch.set_num_threads(a.threads)
+    results: dict = {}
+    runs = [(n, p, ab) for n, ps in models.items() for ab in a.ablation for p in ps]
+    for name, path, ablation in tqdm(runs, desc="checkpoints", unit="ckpt"):
+        model, norm, _ = checkpoint.load(path)
+        if not getattr(model, "predicts_pose_change", False):
+            raise SystemExit(f"{path}: no trained pose-change readout (delta_readout)")
+        if ablation == "anaesthetised" and not model.needs_tactile:
+            continue
+        model.eval()
+        # in this checkpoint's normalisation
+        batches, groups = load_whole_trials(a.data, model.context, norm, a.batch_size)
+        r = evaluate_checkpoint(model, norm, batches, a, ablation)
+        r["groups"] = groups
+        results.setdefault((name, ablation), []).append((str(path), r))
+    report = summarise(results, a)
+    print_report(report, a)
+    if a.json:
+        write_json(a.json, report)
+    return report
+
+
+def summarise(results: dict, a) -> dict:
+    rows = []
+    for (name, ablation), runs in results.items():
+        seeds = [r for _, r in runs]
+        still_p, still_y = seeds[0]["pos_still"], seeds[0]["yaw_still"]
+        pos = np.mean([r["pos"] for r in seeds], 0)  # (trials, H): seeds averaged per trial
+        yaw = np.mean([r["yaw"] for r in seeds], 0)
+        steps = {}
+        for k in a.steps:
+            i = k - 1
+            cell = {}
+            for what, m, s, unit in (("pos", pos, still_p, 100.0), ("yaw", yaw, still_y, 1.0)):
+                diff = (m[:, i] - s[:, i]) * unit
+                mean, lo, hi = mean_ci(diff)
+                base = float(s[:, i].mean()) * unit
+                per_seed = [
+                    100 * (1 - float(r[what][:, i].mean()) / float(s[:, i].mean())) for r in seeds
+                ]
+                cell[what] = {
+                    "model": float(m[:, i].mean()) * unit,
+                    "still": base,
+                    "diff": mean,
+                    "diff_ci": [lo, hi],
+                    "reduction_pct": -100 * mean / base,
+                    "reduction_ci": [-100 * hi / base, -100 * lo / base],
+                    "reduction_per_seed_pct": per_seed,
+                }
+            steps[k] = cell
+        sign_rows = []
+        for r in seeds:
+            g = r["groups"]
+            recs = [
+                (p, t)
+                for row, p, t in r["sign"]
+                if g[row] >= 0 and abs(math.degrees(t)) >= a.min_yaw_deg
+            ]
+            sign_rows.append([(p > 0) == (t > 0) for p, t in recs])
+        pooled = [x for s in sign_rows for x in s]
+        k = int(sum(pooled))
+        rows.append(
+            {
+                "model": name,
+                "ablation": ablation,
+                "checkpoints": [p for p, _ in runs],
+                "trials": int(pos.shape[0]),
+                "steps": steps,
+                "rotation_sign": {
+                    "n": len(pooled),
+                    "accuracy": k / len(pooled) if pooled else None,
+                    "ci": list(wilson_interval(k, len(pooled))) if pooled else None,
+                    "per_seed": [float(np.mean(s)) if s else None for s in sign_rows],
+                    "n_per_seed": [len(s) for s in sign_rows],
+                },
+            }
+        )
+    return {
+        "config": json.loads(json.dumps(vars(a), default=str)),
+        "rows": rows,
+    }
+
+
+def print_report(report: dict, a) -> None:
+    print("\n## Pose change vs persistence (per trial, paired; cm / deg)")
+    head = "| model | ablation | seeds | " + " | ".join(
+        f"step {k}: model / still / reduction [95% CI]" for k in a.steps
+    )
+    print(head + " |")
+    print("|---" * (3 + len(a.steps)) + "|")
+    for r in report["rows"]:
+        cells = []
+        for k in a.steps:
+            p, y = r["steps"][k]["pos"], r["steps"][k]["yaw"]
+            cells.append(
+                f"{p['model']:.2f} / {p['still']:.2f} cm, {p['reduction_pct']:+.0f}% "
+                f"[{p['reduction_ci'][0]:+.0f}, {p['reduction_ci'][1]:+.0f}]; "
+                f"{y['model']:.1f} / {y['still']:.1f} deg, {y['reduction_pct']:+.0f}% "
+                f"[{y['reduction_ci'][0]:+.0f}, {y['reduction_ci'][1]:+.0f}]"
+            )
+        print(f"| {r['model']} | {r['ablation']} | {len(r['checkpoints'])} | " + " | ".join(cells))
+    print(
+        f"\n## Rotation sign on mirrored pairs ({a.onset_delay} steps after contact onset, "
+        f"turns >= {a.min_yaw_deg} deg over {a.horizon} steps)"
+    )
+    print("| model | ablation | n | accuracy [95% CI] | per seed |")
+    print("|---|---|---|---|---|")
+    for r in report["rows"]:
+        s = r["rotation_sign"]
+        if not s["n"]:
+            print(f"| {r['model']} | {r['ablation']} | 0 | - | - |")
+            continue
+        per = ", ".join("-" if v is None else f"{v:.2f}" for v in s["per_seed"])
+        print(
+            f"| {r['model']} | {r['ablation']} | {s['n']} | {s['accuracy']:.2f} "
+            f"[{s['ci'][0]:.2f}, {s['ci'][1]:.2f}] | {per} |"
+        )
+
+
+if __name__ == "__main__":
+    main()
