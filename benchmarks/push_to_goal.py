@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import signal
 import sys
 import time
@@ -141,8 +142,9 @@ def run_job(job: dict, cfg_dict: dict) -> dict:
 
     from controller.mpc import run_episode
 
-    torch.set_num_threads(1)
     cfg = BenchConfig(**cfg_dict)
+    # The cores are shared out among the workers (one worker: every core, as a robot would).
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // cfg.workers))
     env = get_env(job["scenario"], cfg.object_set)
     ctrl = make_controller(job["predictor"], cfg, seed=job["seed"])
     t0 = time.perf_counter()
