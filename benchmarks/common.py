@@ -34,6 +34,9 @@ MODEL_ARMS: dict[str, tuple[str, dict, dict]] = {
     "spots": ("spots", {}, {}),
     "spots-anaesthetised": ("spots", {"anaesthetised": True}, {}),
     "svg-slip-guard": ("svg", {}, {"slip_guard": True}),
+    # diagnostic: SPOTS' belief and pose readout with the taxel terms left out of the cost and
+    # the filter (is touch helping through the dynamics, or through the slip costs?)
+    "spots-no-touch-cost": ("spots", {}, {"taxel_terms": False}),
 }
 BUILTIN = (*ORACLES, "heuristic", "random", "idle", *MODEL_ARMS)
 SCENARIOS = ("visually_identical", "household")
@@ -459,6 +462,13 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     )
     if predictor is not None or spec in MODEL_ARMS:
         pred.name = spec if spec in MODEL_ARMS else f"{label(spec)}-{cfg.mode}"
+    mpc_kw = dict(mpc_kw)
+    if not mpc_kw.pop("taxel_terms", True):
+        from controller.costs import CostConfig
+        from controller.safety import SafetyConfig
+
+        mpc_kw["cost"] = CostConfig(slip_weight=0.0, contact_weight=0.0, force_weight=0.0)
+        mpc_kw["safety"] = SafetyConfig(slip_constraints=False)
     mpc = MPCConfig(
         planner=cfg.planner,
         planner_kwargs=planner_kwargs(cfg, cfg.planner, True),

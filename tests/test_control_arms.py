@@ -158,3 +158,9 @@ def test_push_to_goal_default_runs_svg_and_spots_arms(tmp_path, monkeypatch, spo
     assert not numb.config.slip_guard
     assert guard.name == "svg-slip-guard" and guard.config.slip_guard
     assert not guard.predictor.anaesthetised and guard.predictor.mode == "fast"
+    plain = bc.make_controller("spots", cfg, seed=0)
+    no_touch = bc.make_controller("spots-no-touch-cost", cfg, seed=0)
+    assert plain.config.cost.slip_weight > 0 and plain.config.safety.slip_constraints
+    c = no_touch.config
+    assert (c.cost.slip_weight, c.cost.contact_weight, c.cost.force_weight) == (0, 0, 0)
+    assert not c.safety.slip_constraints and not no_touch.predictor.anaesthetised
