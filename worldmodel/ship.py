@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import os
 import platform
 import shutil
 import sys
@@ -122,7 +123,8 @@ def provenance(name: str, run_dir: Path, repro: dict[str, float]) -> dict[str, A
             (run_dir / "best" / "model.safetensors").stat().st_mtime, dt.UTC
         ).isoformat(timespec="seconds"),
         "packaged": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-        "machine": f"{platform.processor() or platform.machine()}, {run['threads']} thread(s)",
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, torch threads "
+        f"{run['threads']} (SVG and SPOTS trained side by side)",
         "torch": meta.get("torch_version"),
         "data": {
             "collect": [
