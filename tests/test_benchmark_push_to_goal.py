@@ -429,7 +429,10 @@ def test_default_run_is_the_turn_suite_with_its_brackets():
         "visually_identical"
     ]
     assert cfg.suites_for("household") == ["reach"]
-    assert cfg.predictor == ["oracle", "oracle-blind", "heuristic", "random", "idle"]
+    assert cfg.predictor == [
+        "oracle", "oracle-blind", "heuristic", "random", "idle", "svg", "spots",
+    ]  # fmt: skip
+    assert cfg.mode == "fast"  # the shipped checkpoints plan in the real-time mode
     assert cfg.max_steps is None  # each task's budget
 
 
