@@ -210,6 +210,7 @@ class WorldModelPredictor(BasePredictor):
         self.name = f"{base}-{mode}" + ("-anaesthetised" if anaesthetised else "")
         self.anaesthetised = bool(anaesthetised)
         self._no_touch: np.ndarray | None = None
+        self._belief_gen: torch.Generator | None = None
         self.predicts_taxels = bool(self.model.predicts_taxels)
         self.use_pose_change = (
             mode == "fast"
@@ -241,13 +242,16 @@ class WorldModelPredictor(BasePredictor):
         )
         obs = self._fed(obs)
         self.model.reset(obs)
+        # The belief's posterior samples come from this episode's own generator, so an episode
+        # does not depend on what ran before it in the process (benchmark workers).
+        self._belief_gen = torch.Generator(device=self.model.device).manual_seed(self.seed)
         self.context.clear()
         # Before c observations exist, the first one stands in for the missing history
         # (the robot was at rest before the episode).
         for _ in range(self.model.context):
             self.context.append(obs)
         if self.memory == "episode":
-            self.model.observe(obs)
+            self.model.observe(obs, generator=self._belief_gen)
         if self.use_pose_change:
             from worldmodel.pose import MarkerPoseEstimator, PoseConfig
 
@@ -271,7 +275,7 @@ class WorldModelPredictor(BasePredictor):
         fed = self._fed(obs)
         self.context.append(fed)
         if self.memory == "episode":
-            self.model.observe(fed)
+            self.model.observe(fed, generator=self._belief_gen)
         if self.use_pose_change:
             self._update_anchor(obs)
 

@@ -164,3 +164,24 @@ def test_push_to_goal_default_runs_svg_and_spots_arms(tmp_path, monkeypatch, spo
     c = no_touch.config
     assert (c.cost.slip_weight, c.cost.contact_weight, c.cost.force_weight) == (0, 0, 0)
     assert not c.safety.slip_constraints and not no_touch.predictor.anaesthetised
+
+
+def test_an_episode_does_not_depend_on_the_global_torch_generator(spots_ckpt):
+    # The belief samples its posterior from the predictor's own seeded generator: a benchmark
+    # worker's episodes are the same whatever ran before them in the process.
+    touch = _obs(_taxels(2.0, 1.0))
+    cand = torch.rand(4, 3, 2) * 2 - 1
+    out = []
+    for global_seed in (0, 123):
+        torch.manual_seed(global_seed)
+        p = WorldModelPredictor(spots_ckpt, mode="fast", seed=7)
+        p.reset(_Env(), _obs(_taxels()), {})
+        for _ in range(3):
+            p.observe(touch, {})
+        out.append(p.rollout(cand)["object_pose"])
+    torch.testing.assert_close(out[0], out[1], rtol=0, atol=0)
+    p = WorldModelPredictor(spots_ckpt, mode="fast", seed=8)  # another seed: other samples
+    p.reset(_Env(), _obs(_taxels()), {})
+    for _ in range(3):
+        p.observe(touch, {})
+    assert not torch.equal(p.rollout(cand)["object_pose"], out[0])
