@@ -25,6 +25,7 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -336,20 +337,39 @@ def run(cfg: BenchConfig) -> dict:
         bar.set_postfix_str(f"{label(rec['predictor'])} ep{rec['episode']} ok={rec['success']}")
         bar.update(1)
 
+    # Ctrl-C is remembered as well as raised: a KeyboardInterrupt that lands in a finaliser is
+    # swallowed by Python ("Exception ignored in ..."), and the run must stop all the same.
+    interrupted: list[bool] = []
+
+    def on_sigint(signum, frame):
+        interrupted.append(True)
+        raise KeyboardInterrupt
+
+    def check_interrupt() -> None:
+        if interrupted:
+            raise KeyboardInterrupt
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
     try:
         if cfg.workers == 1 or len(jobs) <= 1:
             for job in jobs:
                 finish(run_job(job, cfg_dict))
+                check_interrupt()
         else:
             pool = mp.get_context("spawn").Pool(min(cfg.workers, len(jobs)), _ignore_sigint)
             try:
                 for rec in pool.imap_unordered(_run_job_star, [(j, cfg_dict) for j in jobs]):
+                    check_interrupt()
                     finish(rec)
                 pool.close()
             finally:
                 pool.terminate()
                 pool.join()
+        check_interrupt()
     finally:
+        if main_thread:
+            signal.signal(signal.SIGINT, previous)
         bar.close()
     recs = sorted(
         records.values(),

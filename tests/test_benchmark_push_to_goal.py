@@ -330,7 +330,7 @@ def test_ctrl_c_ends_with_one_line_and_exit_130(tmp_path):
         seen += ch
     p.send_signal(signal.SIGINT)
     rest = p.stderr.read()
-    assert p.wait(timeout=60) == 130
+    assert p.wait(timeout=60) == 130, rest
     assert "push_to_goal: interrupted, rerun the same command to resume" in rest
     assert "Traceback" not in seen + rest and "KeyboardInterrupt" not in seen + rest
 
