@@ -4,25 +4,14 @@ world-model predictor, and the shipped-checkpoint arms of push_to_goal."""
 import numpy as np
 import pytest
 import torch
+from toys import CamEnv
 
 from controller.mpc import MPCConfig, MPCController
 from controller.predictors import BasePredictor, WorldModelPredictor
 from controller.safety import observed_slip_ratio
 from envs.limits import DEFAULT_LIMITS
 
-CALIB = {
-    "width": 64,
-    "height": 64,
-    "homography": [[-12.5, 82.0, 31.5], [61.75, 0.0, 27.5], [-0.4, 0.0, 1.0]],
-    "marker_rgb": {"a": [255, 0, 255], "b": [0, 255, 255]},
-    "marker_offset": 0.04,
-}
-
-
-class _Env:
-    unwrapped = type(
-        "Unwrapped", (), {"limits": DEFAULT_LIMITS, "camera_calibration": lambda self: CALIB}
-    )()
+_Env = CamEnv
 
 
 def _taxels(normal=0.0, shear=0.0, fringe_shear=0.0):

@@ -23,13 +23,7 @@ class _Env:
 
 ENV = _Env()
 
-CALIB = {
-    "width": 64,
-    "height": 64,
-    "homography": [[-12.5, 82.0, 31.5], [61.75, 0.0, 27.5], [-0.4, 0.0, 1.0]],
-    "marker_rgb": {"a": [255, 0, 255], "b": [0, 255, 255]},
-    "marker_offset": 0.04,
-}
+from toys import CALIB, CamEnv  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -96,10 +90,7 @@ def test_bad_mode_and_missing_checkpoint(ckpt, tmp_path):
         WorldModelPredictor(tmp_path / "nothing")
 
 
-class _CamEnv:
-    unwrapped = type(
-        "Unwrapped", (), {"limits": DEFAULT_LIMITS, "camera_calibration": lambda self: CALIB}
-    )()
+_CamEnv = CamEnv
 
 
 def _count_calls(p):
