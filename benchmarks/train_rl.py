@@ -13,6 +13,16 @@ and the success rate (Wilson 95% CI), final position and yaw error go to ``curve
 + ``policy.json`` (no pickle; ``controller.rl.load_policy``) with its provenance;
 ``--save-zip`` adds SB3's own ``sb3_model.zip`` of the final model.
 
+Resume: after every evaluation the run's state goes to ``--out``/resume/ (network and optimiser
+weights and RNG states as a torch file loaded with ``weights_only=True``, the replay buffer as
+an ``.npz`` loaded without pickle, and ``state.json`` with the curve so far and the files'
+sha256). Rerunning the same command after an interruption continues from the last evaluation
+(the steps since are redone; the training env is reseeded by the step reached, so the
+continuation is deterministic but not the uninterrupted run's); ``--steps`` may be raised when
+resuming an interrupted run, any other changed setting is refused by name. The finished run
+writes ``run.json`` (its summary) and removes resume/; rerunning it then only prints the
+summary.
+
 Defaults: rl-baselines3-zoo's FetchPush TQC entry (HER future, 4 sampled goals, gamma 0.95,
 lr 1e-3, tau 0.05) scaled to 2 CPU cores: net 256x3 instead of 512x3, batch 256 instead of
 2048, buffer 2e5 instead of 1e6; docs/rl.md gives the step counts per algorithm that fit 2 hours
@@ -264,6 +274,173 @@ def versions() -> dict:
     return out
 
 
+RESUME_DIR = "resume"
+RESUME_FORMAT = 1
+# Settings a resumed or extended run may change: they do not alter the steps already taken.
+RESUME_MAY_CHANGE = ("steps", "smoke", "save_zip")
+
+
+class ResumeError(ValueError):
+    """A resume state that does not belong to this run, or is damaged."""
+
+
+def _config_json(cfg: TrainRLConfig) -> dict:
+    return json.loads(json.dumps(asdict(cfg), default=str))
+
+
+def _check_same_run(saved: dict, cfg: TrainRLConfig, where: Path) -> None:
+    now = _config_json(cfg)
+    diff = [
+        f"--{k.replace('_', '-')} {saved.get(k)!r} there, {now[k]!r} now"
+        for k in now
+        if k not in RESUME_MAY_CHANGE and saved.get(k) != now[k]
+    ]
+    if diff:
+        raise ResumeError(
+            f"{where} belongs to another run ({'; '.join(diff)}); use the same settings "
+            "(only --steps may change) or another --out"
+        )
+
+
+def _torch_parts(model, algo: str) -> tuple[dict, dict]:
+    """The modules/tensors and optimisers whose state a resume must restore."""
+    if algo == "ppo":
+        return {"policy": model.policy}, {"policy": model.policy.optimizer}
+    nets = {"policy": model.policy}
+    optims = {"actor": model.actor.optimizer, "critic": model.critic.optimizer}
+    if getattr(model, "ent_coef_optimizer", None) is not None:
+        optims["ent_coef"] = model.ent_coef_optimizer
+    return nets, optims
+
+
+def _buffer_arrays(buffer) -> dict[str, np.ndarray]:
+    """Every numeric array of an SB3 replay buffer (dict observations flattened to
+    ``name/key``); the per-step info dicts are not kept (HER does not copy them here)."""
+    out = {}
+    for name, v in vars(buffer).items():
+        if isinstance(v, np.ndarray) and v.dtype != object:
+            out[name] = v
+        elif isinstance(v, dict) and v and all(isinstance(a, np.ndarray) for a in v.values()):
+            out.update({f"{name}/{k}": a for k, a in v.items()})
+    return out
+
+
+def save_resume(model, cfg: TrainRLConfig, rows: list[dict], best: dict, done: list[bool]) -> Path:
+    """Write the run's state to ``cfg.out/resume`` (each file atomically, state.json last)."""
+    import torch
+
+    from worldmodel.io import atomic_write, sha256_file
+
+    d = cfg.out / RESUME_DIR
+    d.mkdir(parents=True, exist_ok=True)
+    nets, optims = _torch_parts(model, cfg.algo)
+    blob = {
+        "nets": {k: m.state_dict() for k, m in nets.items()},
+        "optims": {k: o.state_dict() for k, o in optims.items()},
+        "torch_rng": torch.get_rng_state(),
+    }
+    if getattr(model, "log_ent_coef", None) is not None:
+        blob["log_ent_coef"] = model.log_ent_coef.detach().clone()
+    files = {"torch": "torch_state.pt"}
+    with atomic_path(d / files["torch"]) as tmp:
+        torch.save(blob, tmp)
+    rng = np.random.get_state()  # noqa: NPY002 - SB3 samples its replay batches from it
+    arrays = {"numpy_rng/keys": rng[1]}
+    if cfg.algo != "ppo":  # PPO's rollout buffer is refilled after a resume
+        arrays |= {f"buffer/{k}": a for k, a in _buffer_arrays(model.replay_buffer).items()}
+        files["buffer"] = "buffer.npz"
+    else:
+        files["buffer"] = "rng.npz"
+    with atomic_path(d / files["buffer"]) as tmp:
+        np.savez(tmp, **arrays)
+    buf = getattr(model, "replay_buffer", None)
+    state = {
+        "format": RESUME_FORMAT,
+        "config": _config_json(cfg),
+        "num_timesteps": int(model.num_timesteps),
+        "n_updates": int(model._n_updates),
+        "episode_num": int(getattr(model, "_episode_num", 0)),
+        "buffer_pos": None if buf is None else int(buf.pos),
+        "buffer_full": None if buf is None else bool(buf.full),
+        "numpy_rng": [rng[0], int(rng[2]), int(rng[3]), float(rng[4])],
+        "rows": rows,
+        "best": best,
+        "done": done[-50:],
+        "files": {k: {"name": n, "sha256": sha256_file(d / n)} for k, n in files.items()},
+    }
+    with atomic_write(d / "state.json") as f:
+        json.dump(state, f, indent=1)
+    return d
+
+
+def load_resume(model, cfg: TrainRLConfig) -> dict | None:
+    """Restore ``model`` from ``cfg.out/resume`` if there is a state; returns the saved
+    state.json (rows, best, done, ...) or None. Refuses (``ResumeError``) a state of another
+    run or a damaged one."""
+    import torch
+
+    from worldmodel.io import sha256_file
+
+    d = cfg.out / RESUME_DIR
+    if not (d / "state.json").is_file():
+        return None
+    try:
+        state = json.loads((d / "state.json").read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ResumeError(
+            f"{d / 'state.json'}: unreadable ({e}); delete {d} to start over"
+        ) from None
+    if state.get("format") != RESUME_FORMAT:
+        raise ResumeError(f"{d}: resume format {state.get('format')!r}, expected {RESUME_FORMAT}")
+    _check_same_run(state["config"], cfg, d)
+    for f in state["files"].values():
+        path = d / f["name"]
+        if not path.is_file() or sha256_file(path) != f["sha256"]:
+            raise ResumeError(
+                f"{path}: missing or damaged (sha256 mismatch); delete {d} to start over"
+            )
+    blob = torch.load(d / state["files"]["torch"]["name"], weights_only=True)
+    nets, optims = _torch_parts(model, cfg.algo)
+    for k, m in nets.items():
+        m.load_state_dict(blob["nets"][k])
+    for k, o in optims.items():
+        o.load_state_dict(blob["optims"][k])
+    if "log_ent_coef" in blob:
+        with torch.no_grad():
+            model.log_ent_coef.copy_(blob["log_ent_coef"])
+    torch.set_rng_state(blob["torch_rng"])
+    with np.load(d / state["files"]["buffer"]["name"], allow_pickle=False) as z:
+        kind, pos, has_gauss, cached = state["numpy_rng"]
+        np.random.set_state((kind, z["numpy_rng/keys"], pos, has_gauss, cached))  # noqa: NPY002
+        if cfg.algo != "ppo":
+            buf = model.replay_buffer
+            for key in (k for k in z.files if k.startswith("buffer/")):
+                name, _, sub = key[len("buffer/") :].partition("/")
+                target = getattr(buf, name)
+                dst = target[sub] if sub else target
+                if dst.shape != z[key].shape or dst.dtype != z[key].dtype:
+                    raise ResumeError(
+                        f"{d}: replay buffer {key[7:]} is {z[key].dtype}{list(z[key].shape)}, "
+                        f"this run's is {dst.dtype}{list(dst.shape)}"
+                    )
+                dst[...] = z[key]
+            buf.pos, buf.full = state["buffer_pos"], state["buffer_full"]
+            if hasattr(buf, "truncate_last_trajectory"):
+                import warnings
+
+                # The saved episode was cut at the evaluation; HER must treat it as finished.
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    buf.truncate_last_trajectory()
+    model.num_timesteps = state["num_timesteps"]
+    model._n_updates = state["n_updates"]
+    if hasattr(model, "_episode_num"):
+        model._episode_num = state["episode_num"]
+    # A fresh training env would replay the run's first tasks: seed it by the step reached.
+    model.get_env().seed(cfg.seed + state["num_timesteps"])
+    return state
+
+
 def train(cfg: TrainRLConfig, argv: list[str] | None = None) -> dict:
     """Train, evaluate and export; returns {"curve": rows, "best": row, "out": path}."""
     import torch
@@ -277,16 +454,36 @@ def train(cfg: TrainRLConfig, argv: list[str] | None = None) -> dict:
         check_writable_dir(cfg.out, "--out")
     except ValueError as e:
         raise UsageError(str(e)) from None
+    summary_path = cfg.out / "run.json"
+    if summary_path.is_file() and not (cfg.out / RESUME_DIR).exists():
+        done_run = json.loads(summary_path.read_text())
+        _check_same_run(done_run["config"], cfg, summary_path)
+        if done_run["num_timesteps"] >= cfg.steps:
+            n = done_run["num_timesteps"]
+            print(f"{cfg.out}: already trained ({n} steps); {done_run['line']}")
+            return {"curve": done_run["rows"], "best": done_run["best"], "out": cfg.out}
     torch.set_num_threads(cfg.threads)
     model, _ = build_model(cfg)
     eval_env = make_env(cfg)
     rows: list[dict] = []
     best: dict = {}
-    t0 = time.perf_counter()
+    done: list[bool] = []
+    wall_before = 0.0
+    state = load_resume(model, cfg)
+    if state is None and summary_path.is_file():  # extending a finished run
+        raise UsageError(
+            f"{cfg.out} holds a finished run without its resume state; to train longer, "
+            "start a new --out"
+        )
+    if state is not None:
+        rows, best, done = state["rows"], state["best"], state["done"]
+        wall_before = rows[-1]["wall_s"] if rows else 0.0
+        print(f"resuming {cfg.out} at {model.num_timesteps} steps")
+    t0 = time.perf_counter() - wall_before
     command = "python benchmarks/train_rl.py " + " ".join(
         argv if argv is not None else sys.argv[1:]
     )
-    bar = tqdm(total=cfg.steps, desc=f"train {cfg.algo}", unit="step")
+    bar = tqdm(total=cfg.steps, initial=model.num_timesteps, desc=f"train {cfg.algo}", unit="step")
 
     def run_eval(steps: int, train_success: float | None) -> None:
         res = evaluate(model, eval_env, cfg.eval_episodes)
@@ -319,13 +516,15 @@ def train(cfg: TrainRLConfig, argv: list[str] | None = None) -> dict:
                 "learning_curve": "curve.csv",
             }
             export_policy(model, cfg.out, cfg.algo, cfg.env_kwargs(), provenance)
+        save_resume(model, cfg, rows, best, cb.done)
         bar.set_postfix_str(f"eval success {row['success_rate']:.2f}")
 
     class Progress(BaseCallback):
         def __init__(self) -> None:
             super().__init__()
-            self.next_eval = cfg.eval_every
-            self.done: list[bool] = []
+            last = rows[-1]["steps"] if rows else 0
+            self.next_eval = last + cfg.eval_every
+            self.done: list[bool] = list(done)
 
         def _on_step(self) -> bool:
             bar.update(self.model.n_envs)
@@ -340,7 +539,9 @@ def train(cfg: TrainRLConfig, argv: list[str] | None = None) -> dict:
 
     cb = Progress()
     try:
-        model.learn(total_timesteps=cfg.steps, callback=cb)
+        remaining = cfg.steps - model.num_timesteps
+        if remaining > 0:
+            model.learn(total_timesteps=remaining, callback=cb, reset_num_timesteps=state is None)
     finally:
         bar.close()
     if not rows or rows[-1]["steps"] < model.num_timesteps:
@@ -351,12 +552,36 @@ def train(cfg: TrainRLConfig, argv: list[str] | None = None) -> dict:
             model.save(str(tmp))
     model.get_env().close()
     eval_env.close()
-    print(
+    line = (
         f"best held-out success {best['success_rate']:.2f} "
         f"[{best['success_lo']:.2f}, {best['success_hi']:.2f}] at {best['steps']} steps; "
-        f"{model.num_timesteps} steps in {time.perf_counter() - t0:.0f} s; wrote {cfg.out}"
+        f"{model.num_timesteps} steps in {time.perf_counter() - t0:.0f} s"
     )
+    from worldmodel.io import atomic_write
+
+    with atomic_write(summary_path) as f:
+        json.dump(
+            {"config": _config_json(cfg), "num_timesteps": int(model.num_timesteps),
+             "wall_s": time.perf_counter() - t0, "best": dict(best), "rows": rows,
+             "line": line, "command": command},
+            f, indent=1,
+        )  # fmt: skip
+    import shutil
+
+    shutil.rmtree(cfg.out / RESUME_DIR, ignore_errors=True)
+    _print_table(rows)
+    print(f"{line}; wrote {cfg.out}")
     return {"curve": rows, "best": dict(best), "out": cfg.out}
+
+
+def _print_table(rows: list[dict]) -> None:
+    print(f"{'steps':>8} {'wall s':>8} {'success':>8} {'95% CI':>14} {'pos cm':>7} {'yaw deg':>8}")
+    for r in rows:
+        ci = f"[{r['success_lo']:.2f}, {r['success_hi']:.2f}]"
+        print(
+            f"{r['steps']:>8} {r['wall_s']:>8.0f} {r['success_rate']:>8.2f} {ci:>14} "
+            f"{r['pos_err_cm']:>7.2f} {r['yaw_err_deg']:>8.1f}"
+        )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -381,7 +606,7 @@ def main(argv: list[str] | None = None) -> int:
     def body() -> None:
         train(cfg, argv)
 
-    return run_cli(body, PROG, resumable=False)
+    return run_cli(body, PROG, user_errors=(ResumeError,), resumable=True)
 
 
 if __name__ == "__main__":

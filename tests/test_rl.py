@@ -101,6 +101,70 @@ def test_train_rl_cli_writes_curve_and_policy(tmp_path, capsys):
     assert "best held-out success" in capsys.readouterr().out
 
 
+def test_train_rl_resumes_after_an_interruption(tmp_path, capsys, monkeypatch):
+    pytest.importorskip("stable_baselines3")
+    import torch
+
+    out = tmp_path / "sac"
+    argv = ["--algo", "sac", "--suite", SHORT, "--steps", "150", "--eval-every", "50",
+            "--eval-episodes", "1", "--learning-starts", "20", "--net", "16", "16",
+            "--batch-size", "16", "--task-pool", "4", "--out", str(out)]  # fmt: skip
+    real_evaluate = train_rl.evaluate
+    calls = []
+
+    def interrupt_second(model, env, episodes):
+        calls.append(model.num_timesteps)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real_evaluate(model, env, episodes)
+
+    monkeypatch.setattr(train_rl, "evaluate", interrupt_second)
+    assert train_rl.main(argv) == 130
+    assert "rerun the same command to resume" in capsys.readouterr().err
+    state = json.loads((out / "resume" / "state.json").read_text())
+    assert state["num_timesteps"] == 50 and [r["steps"] for r in state["rows"]] == [50]
+    assert not (out / "run.json").exists()
+
+    # The saved state restores weights, optimiser, buffer and counters exactly.
+    cfg = train_rl.parse_config(train_rl.TrainRLConfig, argv, prog="t")
+    model, _ = train_rl.build_model(cfg)
+    train_rl.load_resume(model, cfg)
+    blob = torch.load(out / "resume" / "torch_state.pt", weights_only=True)
+    for k, v in model.policy.state_dict().items():
+        assert torch.equal(v, blob["nets"]["policy"][k]), k
+    # SB3 calls the callback (the evaluation) before it stores the step's transition.
+    assert model.num_timesteps == 50 and model.replay_buffer.pos == state["buffer_pos"] == 49
+    with np.load(out / "resume" / "buffer.npz") as z:
+        np.testing.assert_array_equal(model.replay_buffer.actions, z["buffer/actions"])
+    model.get_env().close()
+
+    # A changed setting is refused by name; damage is refused; the same command resumes.
+    assert train_rl.main([*argv, "--learning-rate", "0.01"]) == 2
+    assert "--learning-rate 0.001 there, 0.01 now" in capsys.readouterr().err
+    monkeypatch.setattr(train_rl, "evaluate", real_evaluate)
+    assert train_rl.main(argv) == 0
+    text = capsys.readouterr().out
+    assert "resuming" in text and "at 50 steps" in text and "best held-out success" in text
+    rows = (out / "curve.csv").read_text().splitlines()[1:]
+    assert [int(r.split(",")[0]) for r in rows] == [50, 100, 150]
+    assert not (out / "resume").exists()
+    summary = json.loads((out / "run.json").read_text())
+    assert summary["num_timesteps"] == 150 and len(summary["rows"]) == 3
+    assert train_rl.main(argv) == 0  # finished: prints the summary, trains nothing
+    assert "already trained (150 steps)" in capsys.readouterr().out
+
+
+def test_train_rl_refuses_a_damaged_resume_state(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    cfg = _quick("sac", tmp_path / "sac", steps=100, net=[8], batch_size=8, eval_episodes=1)
+    model, _ = train_rl.build_model(cfg)
+    train_rl.save_resume(model, cfg, [], {}, [])
+    (cfg.out / "resume" / "buffer.npz").write_bytes(b"not an npz")
+    with pytest.raises(train_rl.ResumeError, match=r"buffer.npz: missing or damaged"):
+        train_rl.load_resume(model, cfg)
+    model.get_env().close()
+
+
 def test_ppo_learns_on_spawned_subprocess_envs(tmp_path, goal_env):
     pytest.importorskip("stable_baselines3")
     # Spawned workers know only the registered suites (not this module's test suite).
