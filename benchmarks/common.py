@@ -49,9 +49,11 @@ PLANNERS = ("cem", "mppi", "random_shooting")
 # docs/bracket-study.md) for the box; short reachable pushes for household clusters.
 DEFAULT_SUITE = {"visually_identical": "turn", "household": "reach"}
 DEFAULT_PREDICTORS = ["oracle", "oracle-blind", "heuristic", "random", "idle", "svg", "spots"]
+# The full run adds the shipped RL baselines (issue 11) on the same paired episodes.
+RL_BASELINES = ["rl:tqc", "rl:sac", "rl:ppo"]
 FULL_PREDICTORS = [
     "oracle", "oracle-blind", "oracle-mirror", "heuristic", "random", "idle",
-    "svg", "spots", "spots-anaesthetised", "svg-slip-guard",
+    "svg", "spots", "spots-anaesthetised", "svg-slip-guard", *RL_BASELINES,
 ]  # fmt: skip
 MIN_POPULATION = {"cem": 2, "mppi": 2, "random_shooting": 1}
 # RL policies (controller.rl): --predictor rl:<name> is checkpoints/rl/<name>/, or any folder

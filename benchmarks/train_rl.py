@@ -418,12 +418,26 @@ def load_resume(model, cfg: TrainRLConfig) -> dict | None:
                 name, _, sub = key[len("buffer/") :].partition("/")
                 target = getattr(buf, name)
                 dst = target[sub] if sub else target
-                if dst.shape != z[key].shape or dst.dtype != z[key].dtype:
+                src = z[key]
+                # The capacity follows --steps (buffer_size = min(--buffer-size, --steps)): a
+                # changed --steps keeps the rows filled so far if they fit.
+                n = int(state["buffer_pos"])
+                fits = not state["buffer_full"] and n <= dst.shape[0] and n <= src.shape[0]
+                if (
+                    src.dtype != dst.dtype
+                    or src.shape[1:] != dst.shape[1:]
+                    or (src.shape[0] != dst.shape[0] and not fits)
+                ):
                     raise ResumeError(
-                        f"{d}: replay buffer {key[7:]} is {z[key].dtype}{list(z[key].shape)}, "
+                        f"{d}: replay buffer {key[7:]} is {src.dtype}{list(src.shape)}, "
                         f"this run's is {dst.dtype}{list(dst.shape)}"
                     )
-                dst[...] = z[key]
+                if src.shape == dst.shape:
+                    dst[...] = src
+                elif src.ndim == 1:  # per-env bookkeeping (e.g. HER's current episode starts)
+                    dst[...] = src
+                else:
+                    dst[:n] = src[:n]
             buf.pos, buf.full = state["buffer_pos"], state["buffer_full"]
             if hasattr(buf, "truncate_last_trajectory"):
                 import warnings

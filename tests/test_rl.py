@@ -141,17 +141,19 @@ def test_train_rl_resumes_after_an_interruption(tmp_path, capsys, monkeypatch):
     # A changed setting is refused by name; damage is refused; the same command resumes.
     assert train_rl.main([*argv, "--learning-rate", "0.01"]) == 2
     assert "--learning-rate 0.001 there, 0.01 now" in capsys.readouterr().err
+    # Resuming with more --steps (a larger replay buffer: its capacity follows --steps).
     monkeypatch.setattr(train_rl, "evaluate", real_evaluate)
-    assert train_rl.main(argv) == 0
+    longer = [a if a != "150" else "200" for a in argv]
+    assert train_rl.main(longer) == 0
     text = capsys.readouterr().out
     assert "resuming" in text and "at 50 steps" in text and "best held-out success" in text
     rows = (out / "curve.csv").read_text().splitlines()[1:]
-    assert [int(r.split(",")[0]) for r in rows] == [50, 100, 150]
+    assert [int(r.split(",")[0]) for r in rows] == [50, 100, 150, 200]
     assert not (out / "resume").exists()
     summary = json.loads((out / "run.json").read_text())
-    assert summary["num_timesteps"] == 150 and len(summary["rows"]) == 3
-    assert train_rl.main(argv) == 0  # finished: prints the summary, trains nothing
-    assert "already trained (150 steps)" in capsys.readouterr().out
+    assert summary["num_timesteps"] == 200 and len(summary["rows"]) == 4
+    assert train_rl.main(longer) == 0  # finished: prints the summary, trains nothing
+    assert "already trained (200 steps)" in capsys.readouterr().out
 
 
 def test_train_rl_refuses_a_damaged_resume_state(tmp_path, capsys):
@@ -331,15 +333,29 @@ def test_policy_seeded_mpc_uses_the_policy_rollout(vi_env):
         MPCConfig(prior="heuristic", prior_policy=str(SMOKE))
 
 
-def test_shipped_smoke_policy_reproduces_its_recorded_figures():
+SHIPPED = sorted(p.parent.name for p in (ROOT / "checkpoints" / "rl").glob("*/policy.json"))
+
+
+def test_the_baselines_are_shipped():
+    assert {"smoke", "tqc", "sac", "ppo"} <= set(SHIPPED)
+    for name in SHIPPED:
+        files = sum(f.stat().st_size for f in (ROOT / "checkpoints" / "rl" / name).iterdir())
+        assert files < 3_000_000, f"checkpoints/rl/{name} is {files} bytes"
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_policy_reproduces_its_recorded_figures(name):
     from benchmarks.train_rl import evaluate
 
-    meta = json.loads((SMOKE / "policy.json").read_text())
+    d = ROOT / "checkpoints" / "rl" / name
+    meta = json.loads((d / "policy.json").read_text())
     prov = meta["provenance"]
     assert prov["created"] and prov["code_version"] and prov["command"].startswith("python ")
+    assert prov["smoke"] is (name == "smoke") and prov["algo"] == meta["algo"]
+    assert (d / "curve.csv").is_file() and (d / "curve.png").stat().st_size > 1000
     env = gym.make("TactilePushGoal-v0", **meta["env"])
     try:
-        res = evaluate(load_policy(SMOKE), env, prov["eval_episodes"])
+        res = evaluate(load_policy(d), env, prov["eval_episodes"])
     finally:
         env.close()
     assert res["success_rate"] == prov["eval_success"]

@@ -600,7 +600,8 @@ class WorldModel(nn.Module):
         image = ctx_tensor("image", (c.context, 3, 64, 64), c.scene)
         tactile = ctx_tensor("tactile", (c.context, c.tactile_dim), self.needs_tactile)
         was_training = self.training
-        self.eval()
+        if was_training:  # skip the module walk (ms per call) when already in eval
+            self.eval()
         try:
             with torch.inference_mode():
                 out = self._unroll(
@@ -614,7 +615,8 @@ class WorldModel(nn.Module):
                     generator=generator,
                 )
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
         res: dict[str, Tensor | None] = {
             "image": torch.stack(out["image"], 1).float() if out["image"] else None,
             "tactile": torch.stack(out["tactile"], 1).float() if out["tactile"] else None,
@@ -754,7 +756,8 @@ class WorldModel(nn.Module):
         image = get("image", (3, 64, 64), c.scene)
         tactile = get("tactile", (c.tactile_dim,), self.needs_tactile)
         was_training = self.training
-        self.eval()
+        if was_training:
+            self.eval()
         try:
             with torch.no_grad():
                 enc = self._encode(image, tactile) if c.scene else None
@@ -763,7 +766,8 @@ class WorldModel(nn.Module):
                     generator, decode=False,
                 )  # fmt: skip
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
         return new
 
     def _imagine(
@@ -864,7 +868,8 @@ class WorldModel(nn.Module):
         if fut.dim() != 3 or fut.shape[2] != c.pose_dim or fut.shape[1] < 1:
             raise ValueError(f"future_poses must be (K, H, {c.pose_dim}); got {tuple(fut.shape)}")
         was_training = self.training
-        self.eval()
+        if was_training:
+            self.eval()
         try:
             with torch.no_grad():
                 o = self._imagine(
@@ -872,7 +877,8 @@ class WorldModel(nn.Module):
                     jac_rows=taxel_jacobian,
                 )  # fmt: skip
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
 
         def stack(k: str) -> Tensor | None:
             return torch.stack(o[k], 1).float() if o[k] else None
@@ -907,13 +913,15 @@ class WorldModel(nn.Module):
             raise ValueError(f"g must be (N, H, {self.config.g_dim}); got {tuple(g.shape)}")
         N, H = g.shape[:2]
         was_training = self.training
-        self.eval()
+        if was_training:
+            self.eval()
         try:
             with torch.no_grad():
                 sk = _tile(state["skips"], N * H // state["batch"])
                 img = self.decoder(g.flatten(0, 1), sk)[:, :3]
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
         return img.unflatten(0, (N, H)).float()
 
     def _delta_units(self, d: Tensor) -> Tensor:
@@ -1078,7 +1086,8 @@ class WorldModel(nn.Module):
         if not isinstance(o, int) or not 1 <= o < T:
             raise ValueError(f"observed={observed!r}; must be an int in [1, {T - 1}]")
         was_training = self.training
-        self.eval()
+        if was_training:
+            self.eval()
         try:
             enc = None
             if c.scene:
@@ -1099,7 +1108,8 @@ class WorldModel(nn.Module):
                 )  # fmt: skip
             out = self._imagine(state, pose[:, o:], B, generator, decode)
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
 
         def stack(k: str) -> Tensor | None:
             return torch.stack(out[k], 1).float() if out[k] else None
