@@ -98,6 +98,9 @@ class TrainRLConfig:
     threads: int = option(1, help="torch threads")
     save_zip: bool = option(False, help="also save SB3's zip of the final model (pickle)")
     smoke: bool = option(False, help="label the policy a smoke test in its provenance")
+    ship: Path | None = option(
+        None, help="when the run is finished, copy its policy, curve and summary here"
+    )
 
     def __post_init__(self) -> None:
         if self.reward_type is None:
@@ -277,7 +280,9 @@ def versions() -> dict:
 RESUME_DIR = "resume"
 RESUME_FORMAT = 1
 # Settings a resumed or extended run may change: they do not alter the steps already taken.
-RESUME_MAY_CHANGE = ("steps", "smoke", "save_zip")
+RESUME_MAY_CHANGE = ("steps", "smoke", "save_zip", "ship")
+# What --ship copies from a finished run (plus a generated README.md).
+SHIPPED_FILES = ("policy.json", "policy.safetensors", "curve.csv", "curve.png", "run.json")
 
 
 class ResumeError(ValueError):
@@ -475,6 +480,8 @@ def train(cfg: TrainRLConfig, argv: list[str] | None = None) -> dict:
         if done_run["num_timesteps"] >= cfg.steps:
             n = done_run["num_timesteps"]
             print(f"{cfg.out}: already trained ({n} steps); {done_run['line']}")
+            if cfg.ship is not None:
+                ship_policy(cfg.out, cfg.ship)
             return {"curve": done_run["rows"], "best": done_run["best"], "out": cfg.out}
     torch.set_num_threads(cfg.threads)
     model, _ = build_model(cfg)
@@ -585,7 +592,56 @@ def train(cfg: TrainRLConfig, argv: list[str] | None = None) -> dict:
     shutil.rmtree(cfg.out / RESUME_DIR, ignore_errors=True)
     _print_table(rows)
     print(f"{line}; wrote {cfg.out}")
+    if cfg.ship is not None:
+        ship_policy(cfg.out, cfg.ship)
     return {"curve": rows, "best": dict(best), "out": cfg.out}
+
+
+def ship_policy(run_dir: Path, dest: Path) -> Path:
+    """Copy a finished run's best policy, learning curve and summary to ``dest`` (each file
+    atomically) with a README generated from the provenance; the policy is loaded first, so
+    a damaged export is refused rather than shipped."""
+    import shutil
+
+    from controller.rl import load_policy
+
+    run_dir, dest = Path(run_dir), Path(dest)
+    missing = [f for f in SHIPPED_FILES if not (run_dir / f).is_file()]
+    if missing:
+        raise UsageError(f"--ship: {run_dir} is not a finished run (missing {', '.join(missing)})")
+    load_policy(run_dir)  # checks format and the weights' sha256
+    dest.mkdir(parents=True, exist_ok=True)
+    for f in SHIPPED_FILES:
+        with atomic_path(dest / f) as tmp:
+            shutil.copyfile(run_dir / f, tmp)
+    meta = json.loads((run_dir / "policy.json").read_text())
+    prov, run = meta["provenance"], json.loads((run_dir / "run.json").read_text())
+    lo, hi = prov["eval_success_ci"]
+    algo, suite, n = prov["algo"].upper(), meta["env"]["suite"], prov["eval_episodes"]
+    seeds = "{}..{}".format(*prov["eval_task_seeds"])
+    err = f"{prov['eval_pos_err_cm']:.2f} cm / {prov['eval_yaw_err_deg']:.1f} deg"
+    text = f"""# rl:{dest.name} - {algo} on TactilePushGoal-v0 ({suite} tasks)
+
+The best held-out evaluation of a {run["num_timesteps"]}-step run (training wall time
+{run["wall_s"] / 60:.0f} min): success {prov["eval_success"]:.2f} [{lo:.2f}, {hi:.2f}] on {n}
+held-out tasks (task seeds {seeds}), reached at {prov["steps"]} steps; final error {err}.
+
+- `policy.safetensors` + `policy.json`: the deterministic actor, loaded without pickle by
+  `controller.rl.load_policy` (sha256 checked); `policy.json` holds the env settings and the
+  provenance (command, code version, time, task seeds, package versions).
+- `curve.csv` / `curve.png`: the learning curve (held-out success every
+  {prov["config"]["eval_every"]} steps, Wilson 95% CIs); `run.json`: the run's summary.
+
+Command: `{prov["command"]}` (then `--ship {dest}`).
+`tests/test_rl.py::test_shipped_policy_reproduces_its_recorded_figures` re-evaluates it on
+the same held-out tasks and matches the recorded figures.
+"""
+    from worldmodel.io import atomic_write
+
+    with atomic_write(dest / "README.md") as f:
+        f.write(text)
+    print(f"shipped {run_dir} -> {dest}")
+    return dest
 
 
 def _print_table(rows: list[dict]) -> None:

@@ -154,6 +154,16 @@ def test_train_rl_resumes_after_an_interruption(tmp_path, capsys, monkeypatch):
     assert summary["num_timesteps"] == 200 and len(summary["rows"]) == 4
     assert train_rl.main(longer) == 0  # finished: prints the summary, trains nothing
     assert "already trained (200 steps)" in capsys.readouterr().out
+    shipped = tmp_path / "shipped" / "sac"
+    assert train_rl.main([*longer, "--ship", str(shipped)]) == 0
+    assert sorted(f.name for f in shipped.iterdir()) == sorted(
+        [*train_rl.SHIPPED_FILES, "README.md"]
+    )
+    assert load_policy(shipped).algo == "sac"
+    assert "held-out tasks (task seeds 1000000..1000000)" in (shipped / "README.md").read_text()
+    (out / "curve.csv").unlink()
+    assert train_rl.main([*longer, "--ship", str(tmp_path / "x")]) == 2
+    assert "is not a finished run (missing curve.csv)" in capsys.readouterr().err
 
 
 def test_train_rl_refuses_a_damaged_resume_state(tmp_path, capsys):
