@@ -1,0 +1,174 @@
+"""Paired comparison of two push-to-goal runs on the same episodes.
+
+    python benchmarks/compare_runs.py results/push_to_goal.json results/exact_turn10.json \
+        --names fast exact
+    python benchmarks/compare_runs.py results/rl_bench.json results/rl_prior.json \
+        --names "no prior" "policy prior" --predictor oracle svg --json results/prior_vs_none.json
+
+``push_to_goal.py`` pairs the predictors of one run; runs that differ in a setting shared by
+all predictors (``--mode``, ``--prior``, ``--planner``, ...) are two runs. This script pairs a
+predictor's episodes across the two: for every (scenario/suite, predictor) in both it checks
+the episodes are the same tasks (seed, patch, start and goal), then reports each run's success
+rate (Wilson 95% CI), the exact McNemar test on the discordant episodes, and the mean final
+position and yaw errors with a paired t-test. Episodes that are not the same task are refused
+with a message naming the first difference.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from worldmodel.cli import UsageError, option, parse_config, run_cli
+from worldmodel.io import atomic_write, check_writable
+
+PROG = "compare_runs"
+TASK_KEYS = ("seed", "patch", "start", "goal")
+
+
+@dataclass
+class CompareConfig:
+    """Two runs' JSON files (``push_to_goal.py --json``) and what to compare."""
+
+    a: Path = option(help="first run's JSON", positional=True)
+    b: Path = option(help="second run's JSON", positional=True)
+    names: list[str] = option(
+        default_factory=lambda: ["A", "B"], help="labels of the two runs", nargs=2
+    )
+    predictor: list[str] | None = option(
+        None, help="predictors to compare (default: every one in both runs)", nargs="+"
+    )
+    json: Path | None = option(None, help="write the comparison here")
+
+
+def _load(path: Path) -> dict:
+    try:
+        data = json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise UsageError(f"{path}: no such file") from None
+    except json.JSONDecodeError as e:
+        raise UsageError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(data, dict) or "episodes" not in data:
+        raise UsageError(f"{path}: not a push_to_goal.py --json file (no 'episodes')")
+    return data
+
+
+def _by_key(data: dict) -> dict[tuple[str, str], dict[int, dict]]:
+    out: dict[tuple[str, str], dict[int, dict]] = {}
+    for r in data["episodes"]:
+        group = f"{r['scenario']}/{r['suite']}"
+        out.setdefault((group, r["predictor"]), {})[r["episode"]] = r
+    return out
+
+
+def _same_task(ra: dict, rb: dict) -> str | None:
+    for k in TASK_KEYS:
+        va, vb = ra.get(k), rb.get(k)
+        if isinstance(va, list) and isinstance(vb, list):
+            if len(va) != len(vb) or not np.allclose(va, vb, atol=1e-9):
+                return k
+        elif va != vb:
+            return k
+    return None
+
+
+def compare(a: dict, b: dict, predictors: list[str] | None = None) -> list[dict]:
+    """One row per (group, predictor) in both runs; raises UsageError when the episodes of a
+    pair are not the same tasks."""
+    from scipy.stats import ttest_rel
+
+    from benchmarks.common import mcnemar, wilson_interval
+
+    ea, eb = _by_key(a), _by_key(b)
+    keys = [k for k in ea if k in eb and (predictors is None or k[1] in predictors)]
+    if predictors is not None:
+        found = {k[1] for k in keys}
+        missing = [p for p in predictors if p not in found]
+        if missing:
+            both = sorted({k[1] for k in ea if k in eb})
+            raise UsageError(
+                f"--predictor {' '.join(missing)}: not in both runs (in both: {', '.join(both)})"
+            )
+    if not keys:
+        raise UsageError("the two runs share no (scenario/suite, predictor)")
+    rows = []
+    for group, pred in keys:
+        eps = sorted(set(ea[(group, pred)]) & set(eb[(group, pred)]))
+        ra, rb = [ea[(group, pred)][e] for e in eps], [eb[(group, pred)][e] for e in eps]
+        for x, y in zip(ra, rb, strict=True):
+            diff = _same_task(x, y)
+            if diff is not None:
+                raise UsageError(
+                    f"{group} {pred} episode {x['episode']}: the runs' {diff} differ "
+                    f"({x.get(diff)!r} vs {y.get(diff)!r}); not the same task"
+                )
+        sa, sb = [bool(x["success"]) for x in ra], [bool(y["success"]) for y in rb]
+        row = {"group": group, "predictor": pred, "n": len(eps)}
+        for tag, s in (("a", sa), ("b", sb)):
+            lo, hi = wilson_interval(sum(s), len(s))
+            row[f"success_{tag}"], row[f"ci_{tag}"] = sum(s) / len(s), [lo, hi]
+        row["mcnemar"] = mcnemar(sa, sb)
+        errors = (("pos_err_cm", "pos_err_m", 100.0), ("yaw_err_deg", "yaw_err_deg", 1.0))
+        for name, key, scale in errors:
+            va = np.array([x[key] for x in ra]) * scale
+            vb = np.array([y[key] for y in rb]) * scale
+            p = float(ttest_rel(va, vb).pvalue) if len(eps) > 1 and np.any(va != vb) else 1.0
+            row[name] = {"a": float(va.mean()), "b": float(vb.mean()), "p_value": p}
+        rows.append(row)
+    return rows
+
+
+def print_table(rows: list[dict], names: list[str]) -> None:
+    na, nb = names
+    print(
+        f"{'group':<26} {'predictor':<20} {'n':>3} {na + ' success':>20} {nb + ' success':>20} "
+        f"{'A/B only':>9} {'p':>6} {'pos cm A/B (p)':>20} {'yaw deg A/B (p)':>20}"
+    )
+    for r in rows:
+        m = r["mcnemar"]
+        sa = f"{r['success_a']:.2f} [{r['ci_a'][0]:.2f}, {r['ci_a'][1]:.2f}]"
+        sb = f"{r['success_b']:.2f} [{r['ci_b'][0]:.2f}, {r['ci_b'][1]:.2f}]"
+        pe, ye = r["pos_err_cm"], r["yaw_err_deg"]
+        pos = f"{pe['a']:.2f}/{pe['b']:.2f} ({pe['p_value']:.2f})"
+        yaw = f"{ye['a']:.1f}/{ye['b']:.1f} ({ye['p_value']:.2f})"
+        ab = f"{m['a_only']}/{m['b_only']}"
+        print(
+            f"{r['group']:<26} {r['predictor']:<20} {r['n']:>3} {sa:>20} {sb:>20} "
+            f"{ab:>9} {m['p_value']:>6.3f} {pos:>20} {yaw:>20}"
+        )
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        cfg = parse_config(CompareConfig, argv, prog=PROG, description=__doc__)
+    except SystemExit as e:
+        return int(e.code or 0)
+
+    def body() -> None:
+        if cfg.json is not None:
+            try:
+                check_writable(cfg.json, "--json")
+            except ValueError as e:
+                raise UsageError(str(e)) from None
+        a, b = _load(cfg.a), _load(cfg.b)
+        rows = compare(a, b, cfg.predictor)
+        print_table(rows, cfg.names)
+        if cfg.json is not None:
+            out = {
+                "a": {"path": str(cfg.a), "name": cfg.names[0], "config": a.get("config")},
+                "b": {"path": str(cfg.b), "name": cfg.names[1], "config": b.get("config")},
+                "rows": rows,
+            }
+            with atomic_write(cfg.json) as f:
+                json.dump(out, f, indent=1)
+            print(f"wrote {cfg.json}")
+
+    return run_cli(body, PROG, resumable=False)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
