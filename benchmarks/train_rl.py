@@ -617,25 +617,39 @@ def ship_policy(run_dir: Path, dest: Path) -> Path:
     meta = json.loads((run_dir / "policy.json").read_text())
     prov, run = meta["provenance"], json.loads((run_dir / "run.json").read_text())
     lo, hi = prov["eval_success_ci"]
-    algo, suite, n = prov["algo"].upper(), meta["env"]["suite"], prov["eval_episodes"]
-    seeds = "{}..{}".format(*prov["eval_task_seeds"])
-    err = f"{prov['eval_pos_err_cm']:.2f} cm / {prov['eval_yaw_err_deg']:.1f} deg"
-    text = f"""# rl:{dest.name} - {algo} on TactilePushGoal-v0 ({suite} tasks)
-
-The best held-out evaluation of a {run["num_timesteps"]}-step run (training wall time
-{run["wall_s"] / 60:.0f} min): success {prov["eval_success"]:.2f} [{lo:.2f}, {hi:.2f}] on {n}
-held-out tasks (task seeds {seeds}), reached at {prov["steps"]} steps; final error {err}.
-
-- `policy.safetensors` + `policy.json`: the deterministic actor, loaded without pickle by
-  `controller.rl.load_policy` (sha256 checked); `policy.json` holds the env settings and the
-  provenance (command, code version, time, task seeds, package versions).
-- `curve.csv` / `curve.png`: the learning curve (held-out success every
-  {prov["config"]["eval_every"]} steps, Wilson 95% CIs); `run.json`: the run's summary.
-
-Command: `{prov["command"]}` (then `--ship {dest}`).
-`tests/test_rl.py::test_shipped_policy_reproduces_its_recorded_figures` re-evaluates it on
-the same held-out tasks and matches the recorded figures.
-"""
+    lines = [
+        f"# rl:{dest.name} - {prov['algo'].upper()} on TactilePushGoal-v0 "
+        f"({meta['env']['suite']} tasks)",
+        "",
+        "| | |",
+        "|---|---|",
+        f"| held-out success (best evaluation) | {prov['eval_success']:.2f} [{lo:.2f}, {hi:.2f}] "
+        f"on {prov['eval_episodes']} tasks (task seeds "
+        f"{prov['eval_task_seeds'][0]}..{prov['eval_task_seeds'][1]}) |",
+        f"| reached at | {prov['steps']} of {run['num_timesteps']} steps |",
+        f"| final error | {prov['eval_pos_err_cm']:.2f} cm / {prov['eval_yaw_err_deg']:.1f} deg |",
+        f"| training wall time | {run['wall_s'] / 60:.0f} min |",
+        f"| exported by | `{prov['command']}` |",
+    ]
+    if run["command"] != prov["command"]:
+        lines.append(f"| run ended by | `{run['command']}` |")
+    lines += [
+        f"| shipped by | the same command with `--ship {dest}` |",
+        "",
+        "The best of the run's evaluations on the same held-out tasks is an optimistic estimate;",
+        "the benchmark's rows (docs/rl.md) are measured on other tasks.",
+        "",
+        "- `policy.safetensors` + `policy.json`: the deterministic actor, loaded without pickle by",
+        "  `controller.rl.load_policy` (sha256 checked); `policy.json` holds the env settings and",
+        "  the provenance (command, code version, time, task seeds, package versions).",
+        f"- `curve.csv` / `curve.png`: the learning curve (held-out success every "
+        f"{prov['config']['eval_every']} steps,",
+        "  Wilson 95% CIs); `run.json`: the run's summary.",
+        "",
+        "`tests/test_rl.py::test_shipped_policy_reproduces_its_recorded_figures` re-evaluates it",
+        "on the same held-out tasks and matches the recorded figures.",
+    ]
+    text = "\n".join(lines) + "\n"
     from worldmodel.io import atomic_write
 
     with atomic_write(dest / "README.md") as f:
