@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml constraints.txt | cksum | cut -d' ' -f1)
 export MUJOCO_GL ?= egl
 
-.PHONY: setup bench test lint format clean checkpoints checkpoint-runs
+.PHONY: setup bench test lint format clean checkpoints checkpoint-runs rl-baselines
 
 $(STAMP): pyproject.toml constraints.txt
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -51,6 +51,17 @@ checkpoint-runs: $(STAMP)
 
 checkpoints: checkpoint-runs
 	$(PY) -m worldmodel.ship --runs $(SHIP) --out checkpoints
+
+# The shipped RL baselines (checkpoints/rl/tqc, sac, ppo): the three runs of docs/rl.md, TQC and
+# SAC side by side (one thread each), then PPO; each ships its best evaluation's policy. A rerun
+# resumes each run from its last evaluation and only ships finished ones.
+RL := runs/rl
+rl-baselines: $(STAMP)
+	mkdir -p $(RL)
+	$(PY) benchmarks/train_rl.py --algo tqc --steps 70000 --seed 0 --out $(RL)/tqc --ship checkpoints/rl/tqc > $(RL)/tqc.log 2>&1 & pid=$$!; \
+	$(PY) benchmarks/train_rl.py --algo sac --steps 55000 --seed 0 --out $(RL)/sac --ship checkpoints/rl/sac > $(RL)/sac.log 2>&1; rc=$$?; \
+	wait $$pid && test $$rc -eq 0
+	$(PY) benchmarks/train_rl.py --algo ppo --steps 200000 --learning-rate 3e-4 --seed 0 --out $(RL)/ppo --ship checkpoints/rl/ppo > $(RL)/ppo.log 2>&1
 
 clean:
 	rm -rf $(VENV) results .pytest_cache
