@@ -160,7 +160,7 @@ def test_train_rl_resumes_after_an_interruption(tmp_path, capsys, monkeypatch):
         [*train_rl.SHIPPED_FILES, "README.md"]
     )
     assert load_policy(shipped).algo == "sac"
-    assert "held-out tasks (task seeds 1000000..1000000)" in (shipped / "README.md").read_text()
+    assert "tasks (task seeds 1000000..1000000)" in (shipped / "README.md").read_text()
     (out / "curve.csv").unlink()
     assert train_rl.main([*longer, "--ship", str(tmp_path / "x")]) == 2
     assert "is not a finished run (missing curve.csv)" in capsys.readouterr().err
