@@ -18,7 +18,7 @@ $(STAMP): pyproject.toml constraints.txt
 setup: $(STAMP)
 
 # The main job: the push-to-goal benchmark with its default settings. Finished episodes are
-# cached in results/.cache/push_to_goal/ (keyed by config + code version): after an
+# cached in results/.cache/push_to_goal/ (keyed by config, checkpoints and code): after an
 # interruption, `make bench` again resumes.
 bench: $(STAMP)
 	$(PY) benchmarks/push_to_goal.py --json results/push_to_goal.json --csv results/push_to_goal.csv --plots results/plots --gif results/gifs

@@ -363,38 +363,62 @@ def summarise(episodes: list[dict]) -> dict:
 
 
 # --------------------------------------------------------------------------- code version
-def code_version() -> str:
-    """The code the episodes ran with: ``git:<commit>`` plus ``+dirty:<sha of the changes>``
-    when tracked or untracked files of the packages differ from it; ``package:<version>``
-    when git (or the repository) is unavailable."""
-    paths = ["envs", "controller", "worldmodel", "benchmarks", "pyproject.toml"]
+# What decides the episodes besides the config and the checkpoints (hashed separately).
+CODE_PATHS = ["envs", "controller", "worldmodel", "benchmarks", "pyproject.toml", "constraints.txt"]
 
-    def git(*args: str) -> bytes:
-        return subprocess.run(
-            ["git", *args], cwd=REPO, capture_output=True, check=True, timeout=30
-        ).stdout
 
-    try:
-        commit = git("rev-parse", "HEAD").decode().strip()
-        diff = git("diff", "HEAD", "--", *paths)
-        untracked = git("ls-files", "--others", "--exclude-standard", "-z", "--", *paths)
-    except (OSError, subprocess.SubprocessError):
-        from importlib.metadata import PackageNotFoundError, version
+def _git(repo: Path, *args: str) -> bytes:
+    return subprocess.run(
+        ["git", *args], cwd=repo, capture_output=True, check=True, timeout=30
+    ).stdout
 
-        try:
-            return f"package:{version('spots-mpc')}"
-        except PackageNotFoundError:
-            return "package:unknown"
-    if not diff and not untracked:
-        return f"git:{commit}"
-    blob = bytearray(diff)
+
+def _uncommitted(repo: Path) -> bytes:
+    """The diff of the code paths against HEAD plus their untracked files (names + bytes)."""
+    blob = bytearray(_git(repo, "diff", "HEAD", "--", *CODE_PATHS))
+    untracked = _git(repo, "ls-files", "--others", "--exclude-standard", "-z", "--", *CODE_PATHS)
     for name in sorted(n for n in untracked.split(b"\0") if n):
         blob += name + b"\0"
         try:
-            blob += (REPO / name.decode()).read_bytes()
+            blob += (repo / name.decode()).read_bytes()
         except OSError:
             continue  # removed meanwhile
-    return f"git:{commit}+dirty:{sha256_bytes(bytes(blob))[:16]}"
+    return bytes(blob)
+
+
+def _package_version() -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return f"package:{version('spots-mpc')}"
+    except PackageNotFoundError:
+        return "package:unknown"
+
+
+def code_version(repo: Path = REPO) -> str:
+    """The code the episodes ran with (provenance): ``git:<commit>`` plus ``+dirty:<sha of the
+    changes>`` when tracked or untracked files of the code paths differ from it;
+    ``package:<version>`` when git (or the repository) is unavailable."""
+    try:
+        commit = _git(repo, "rev-parse", "HEAD").decode().strip()
+        dirty = _uncommitted(repo)
+    except (OSError, subprocess.SubprocessError):
+        return _package_version()
+    return f"git:{commit}" + (f"+dirty:{sha256_bytes(dirty)[:16]}" if dirty else "")
+
+
+def code_key(repo: Path = REPO) -> str:
+    """What the episode cache keys on: the git object ids of the code paths at HEAD plus the
+    uncommitted changes to them. A commit that changes only docs, tests or the README keeps a
+    long run's cached episodes (``code_version`` would not); checkpoints and policies are keyed
+    by their own hashes. Falls back to the package version without git."""
+    try:
+        tree = _git(repo, "ls-tree", "HEAD", "--", *CODE_PATHS)
+        dirty = _uncommitted(repo)
+    except (OSError, subprocess.SubprocessError):
+        return _package_version()
+    digest = sha256_bytes(tree + b"\0" + dirty)[:16]
+    return f"code:{digest}"
 
 
 # ------------------------------------------------------------------------------ controllers

@@ -12,10 +12,11 @@ within the time limit; it then ends.
 Before the first episode every output path is checked writable and every checkpoint is loaded
 (integrity checked); a problem is one line naming the path, exit status 2. Every finished
 episode is appended to the cache ``<cache-dir>/<key>.jsonl`` (default
-``results/.cache/push_to_goal/``), the key being a hash of the run config and the code version
-(git commit, plus a hash of uncommitted changes), so an interrupted run (Ctrl-C: exit 130) or a
-failed final write loses no episode: rerunning the same command resumes, and edited code never
-reuses old episodes.
+``results/.cache/push_to_goal/``), the key being a hash of the run config, the checkpoints and
+the code (the git objects of the code paths plus uncommitted changes to them: a docs-only
+commit keeps the cache), so an interrupted run (Ctrl-C: exit 130) or a failed final write
+loses no episode: rerunning the same command resumes, and edited code never reuses old
+episodes.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from benchmarks.common import (
     MODEL_ARMS,
     BenchConfig,
     arm_checkpoint,
+    code_key,
     code_version,
     get_env,
     group_name,
@@ -114,7 +116,7 @@ def preflight(cfg: BenchConfig) -> dict:
 
 
 def cache_key(cfg: BenchConfig, checkpoints: dict, version: str) -> str:
-    """Hash of everything that decides the episodes: run config, checkpoints, code version."""
+    """Hash of everything that decides the episodes: run config, checkpoints, code key."""
     blob = {"config": cfg.run_config(), "checkpoints": checkpoints, "code": version}
     return sha256_bytes(json.dumps(blob, sort_keys=True, default=str).encode())[:16]
 
@@ -299,7 +301,7 @@ def run(cfg: BenchConfig) -> dict:
 
     checkpoints = preflight(cfg)
     version = code_version()
-    key = cache_key(cfg, checkpoints, version)
+    key = cache_key(cfg, checkpoints, code_key())
     cache = cfg.cache_dir / f"{key}.jsonl"
     done = read_cache(cache)
     if done:

@@ -206,6 +206,37 @@ def test_code_version_git_and_fallback(monkeypatch):
     assert common.code_version() == f"package:{version('spots-mpc')}"
 
 
+def test_code_key_ignores_docs_commits_but_not_code_changes(tmp_path):
+    import subprocess
+
+    def git(*args):
+        subprocess.run(
+            ["git", "-c", "user.name=t", "-c", "user.email=t@t", *args],
+            cwd=tmp_path, check=True, capture_output=True,
+        )  # fmt: skip
+
+    (tmp_path / "envs").mkdir()
+    (tmp_path / "envs" / "a.py").write_text("x = 1\n")
+    (tmp_path / "README.md").write_text("docs\n")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-qm", "one")
+    key, version = common.code_key(tmp_path), common.code_version(tmp_path)
+    assert key.startswith("code:") and version.startswith("git:")
+    (tmp_path / "README.md").write_text("more docs\n")
+    git("commit", "-qam", "docs only")
+    assert common.code_key(tmp_path) == key  # the cache survives a docs commit
+    assert common.code_version(tmp_path) != version  # the provenance names the new commit
+    (tmp_path / "envs" / "a.py").write_text("x = 2\n")
+    dirty = common.code_key(tmp_path)
+    assert dirty != key and "+dirty:" in common.code_version(tmp_path)
+    git("commit", "-qam", "code")
+    committed = common.code_key(tmp_path)
+    assert committed not in (key, dirty)
+    (tmp_path / "envs" / "new.py").write_text("y = 0\n")  # untracked code counts too
+    assert common.code_key(tmp_path) != committed
+
+
 def test_run_writes_json_csv_plot_gif_and_resumes(tmp_path, capsys, monkeypatch):
     out = tmp_path / "r.json"
     cache = tmp_path / "cache"
