@@ -270,3 +270,37 @@ def test_paper_objective_trains_the_delta_readout_on_the_horizon():
     want = torch.cat([d[..., :2] / m.config.pose_scale, d[..., 2:]], -1).pow(2).mean()
     _, terms = m.loss(b)
     assert terms["pose_change"] == pytest.approx(float(want), rel=1e-5)
+
+
+@pytest.mark.parametrize(
+    ("source", "reads_scene", "reads_touch"),
+    [("all", True, True), ("scene", True, False), ("tactile", False, True)],
+)
+def test_delta_source_picks_the_states_the_readout_reads(source, reads_scene, reads_touch):
+    m = tiny("spots", delta_readout=True, delta_source=source)
+    c = m.config
+    assert m.delta_head.net[0].in_features == c.rnn_size * reads_scene + c.actp_hidden * reads_touch
+    st = observe_all(m, episode(4), range(3))
+
+    def readout(s):
+        with torch.no_grad():
+            return m.delta_head(m._delta_features(s))
+
+    def shifted(key, layer):  # the state with one LSTM layer's output moved
+        layers = list(st[key])
+        h, cell = layers[layer]
+        layers[layer] = (h + 0.5, cell)
+        return {**st, key: layers}
+
+    base = readout(st)
+    assert (not torch.equal(readout(shifted("pred", -1)), base)) == reads_scene
+    assert (not torch.equal(readout(shifted("actp", 1)), base)) == reads_touch
+
+
+def test_delta_source_is_validated():
+    with pytest.raises(ValueError, match=r"delta_source='pixels'; allowed: 'all', 'scene'"):
+        ModelConfig(delta_source="pixels")
+    with pytest.raises(ValueError, match=r"delta_source='tactile' needs tactile_pipeline=True"):
+        wm.make_model("svg", "small", delta_readout=True, delta_source="tactile")
+    with pytest.raises(ValueError, match=r"delta_source='scene' needs scene=True"):
+        wm.make_model("actp", "small", delta_readout=True, delta_source="scene")

@@ -102,6 +102,10 @@ class ModelConfig:
     # sum is the pose change relative to the last observed pose.
     delta_readout: bool = False
     delta_weight: float = 1.0
+    # Which recurrent states the delta readout reads: "all" (frame predictor + tactile
+    # pipeline, whichever exist), "scene" (frame predictor only) or "tactile" (the tactile
+    # pipeline only, so the object's motion must be read from touch and the fingertip path).
+    delta_source: str = "all"
 
     def __post_init__(self) -> None:
         _check(self.name in MODEL_NAMES, f"name={self.name!r}; allowed: {MODEL_NAMES}")
@@ -151,6 +155,18 @@ class ModelConfig:
         _check(
             isinstance(self.kl_balance, (int, float)) and 0 <= self.kl_balance < 1,
             f"kl_balance={self.kl_balance!r}; must be 0 (off) or in (0, 1)",
+        )
+        _check(
+            self.delta_source in ("all", "scene", "tactile"),
+            f"delta_source={self.delta_source!r}; allowed: 'all', 'scene', 'tactile'",
+        )
+        _check(
+            self.delta_source != "scene" or self.scene,
+            "delta_source='scene' needs scene=True",
+        )
+        _check(
+            self.delta_source != "tactile" or self.tactile_pipeline,
+            "delta_source='tactile' needs tactile_pipeline=True (SPOTS, ACTP)",
         )
         _check(self.norm in ("batch", "none"), f"norm={self.norm!r}; allowed: 'batch', 'none'")
         _check(

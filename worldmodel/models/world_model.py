@@ -109,7 +109,9 @@ class WorldModel(nn.Module):
             actp_in = c.g_dim + td if c.scene else td
             self.actp = ACTPCell(actp_in, self.sa_dim, td, c.actp_hidden)
         if c.delta_readout:
-            d_in = (c.rnn_size if c.scene else 0) + (c.actp_hidden if c.tactile_pipeline else 0)
+            d_in = (c.rnn_size if self._delta_reads("scene") else 0) + (
+                c.actp_hidden if self._delta_reads("tactile") else 0
+            )
             self.delta_head = DeltaReadout(d_in)
             self.register_buffer("delta_readout_trained", torch.zeros((), dtype=torch.bool))
         # Set once the pose head has seen targets in training; saved with the weights, so a
@@ -257,13 +259,19 @@ class WorldModel(nn.Module):
         y, state, o["tactile_tangent"] = self.actp.step_jvp(x, sa, tac_in, state, tangents)
         return y, state
 
+    def _delta_reads(self, pipeline: str) -> bool:
+        """Whether the delta readout reads ``pipeline`` ("scene" or "tactile")."""
+        c = self.config
+        exists = c.scene if pipeline == "scene" else c.tactile_pipeline
+        return exists and c.delta_source in ("all", pipeline)
+
     def _delta_features(self, st: dict[str, Any]) -> Tensor:
-        """The delta readout's input: top frame-predictor LSTM output and ACTP's second
-        LSTM output (whichever exist), (B, rnn_size + actp_hidden)."""
+        """The delta readout's input, per ``delta_source``: the top frame-predictor LSTM
+        output and / or ACTP's second LSTM output, (B, rnn_size [+ actp_hidden])."""
         feats = []
-        if self.config.scene:
+        if self._delta_reads("scene"):
             feats.append(st["pred"][-1][0])
-        if self.config.tactile_pipeline:
+        if self._delta_reads("tactile"):
             feats.append(st["actp"][1][0])
         return torch.cat(feats, 1)
 
