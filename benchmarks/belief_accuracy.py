@@ -62,8 +62,10 @@ def evaluate_checkpoint(model, norm, batches, args, ablation: str) -> dict:
 
     if ablation == "anaesthetised":
         batches = [anaesthetise(b, norm) for b in batches]
-    r = pose_change_errors(model, batches, args.horizon, args.every, args.seed)
-    r["sign"] = rotation_signs(model, batches, args.horizon, args.onset_delay, args.seed)
+    r = pose_change_errors(model, batches, args.horizon, args.every, args.seed, args.samples)
+    r["sign"] = rotation_signs(
+        model, batches, args.horizon, args.onset_delay, args.seed, args.samples
+    )
     return r
 
 
@@ -81,10 +83,16 @@ def main(argv=None) -> dict:
     ap.add_argument("--ablation", nargs="+", default=["none"], choices=["none", "anaesthetised"])
     ap.add_argument("--batch-size", type=int, default=25)
     ap.add_argument("--seed", type=int, default=0, help="seed of the prior's samples")
+    ap.add_argument(
+        "--samples",
+        type=int,
+        default=1,
+        help="noise draws averaged per prediction (the belief's expected change; default 1)",
+    )
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path)
     a = ap.parse_args(argv)
-    for name in ("horizon", "every", "batch_size", "threads"):
+    for name in ("horizon", "every", "batch_size", "threads", "samples"):
         if getattr(a, name) < 1:
             ap.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(a, name)}")
     if a.onset_delay < 0:

@@ -15,6 +15,7 @@ from worldmodel.data import EpisodeReader, Normalizer
 from worldmodel.evaluation.belief import (
     load_whole_trials,
     pose_change_errors,
+    predict_change,
     rotation_signs,
     wrap,
 )
@@ -62,6 +63,24 @@ def test_persistence_rows_equal_an_independent_computation(setup):
     np.testing.assert_array_equal(again["pos"], e["pos"])  # seeded: repeatable
 
 
+def test_samples_average_successive_draws_of_one_seeded_generator(setup):
+    d, model = setup
+    batch = load_whole_trials([d / "syn.h5"], model.context, NORM, batch_size=4)[0][0]
+    sub = {k: batch[k][:, :8] for k in ("image", "tactile", "pose")}
+    g = torch.Generator().manual_seed(3)
+    with torch.no_grad():
+        draws = [
+            model.rollout_belief(sub, observed=4, generator=g)["pose_change"] for _ in range(3)
+        ]
+    assert not torch.equal(draws[0], draws[1])  # a stochastic model: the draws differ
+    mean = predict_change(model, batch, slice(None), 4, 4, seed=3, samples=3)
+    torch.testing.assert_close(mean, torch.stack(draws).double().mean(0), atol=1e-9, rtol=0)
+    one = predict_change(model, batch, slice(None), 4, 4, seed=3)
+    torch.testing.assert_close(one, draws[0].double(), atol=0, rtol=0)
+    with pytest.raises(ValueError, match=r"samples=0; must be an int >= 1"):
+        predict_change(model, batch, slice(None), 4, 4, seed=3, samples=0)
+
+
 def test_rotation_signs_use_the_contact_onset(setup):
     d, model = setup
     batches, _ = load_whole_trials([d / "syn.h5"], model.context, NORM, batch_size=2)
@@ -103,3 +122,6 @@ def test_cli_table_and_errors(setup, tmp_path, capsys):
     with pytest.raises(SystemExit):
         ba.main([str(d / "syn.h5"), "--models", f"spots={d / 'ck'}", "--steps", "11"])
     assert "allowed are 1 .. --horizon" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        ba.main([str(d / "syn.h5"), "--models", f"spots={d / 'ck'}", "--samples", "0"])
+    assert "--samples must be >= 1, got 0" in capsys.readouterr().err

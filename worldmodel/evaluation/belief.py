@@ -62,23 +62,39 @@ def load_whole_trials(
     return [{k: b[k] for k in KEYS} for b in loader], np.asarray(groups)
 
 
-def predict_change(model, batch: dict, rows, observed: int, horizon: int, seed: int):
+def predict_change(
+    model, batch: dict, rows, observed: int, horizon: int, seed: int, samples: int = 1
+):
     """Pose change (n, horizon, 3) (dx m, dy m, dyaw rad) of ``batch[rows]`` after filtering
-    their first ``observed`` frames; the prior's noise seeded by ``seed``."""
+    their first ``observed`` frames; the noise seeded by ``seed``. ``samples`` > 1 averages
+    that many filter + prior draws: the belief's expected change rather than one sample's."""
+    if not isinstance(samples, int) or samples < 1:
+        raise ValueError(f"samples={samples!r}; must be an int >= 1")
     sub = {k: batch[k][rows, : observed + horizon] for k in ("image", "tactile", "pose")}
     g = torch.Generator().manual_seed(seed)
+    total = None
     with torch.no_grad():
-        return model.rollout_belief(sub, observed=observed, generator=g)["pose_change"].double()
+        for _ in range(samples):
+            d = model.rollout_belief(sub, observed=observed, generator=g)["pose_change"].double()
+            total = d if total is None else total + d
+            if not model.config.stochastic:  # every draw is the same
+                return total
+    return total / samples
 
 
 def pose_change_errors(
-    model, batches: list[dict], horizon: int = 10, every: int = 4, seed: int = 0
+    model,
+    batches: list[dict],
+    horizon: int = 10,
+    every: int = 4,
+    seed: int = 0,
+    samples: int = 1,
 ) -> dict[str, np.ndarray]:
     """Per-trial errors of the pose-change readout and of persistence, (n_trials, horizon).
 
     Observation points o = c, c + every, ... while o + horizon frames exist; per trial the
-    errors are averaged over its points. Returns ``pos`` and ``pos_still`` (m), ``yaw`` and
-    ``yaw_still`` (deg)."""
+    errors are averaged over its points; ``samples``: see :func:`predict_change`. Returns
+    ``pos`` and ``pos_still`` (m), ``yaw`` and ``yaw_still`` (deg)."""
     c = model.context
     out: dict[str, list] = {"pos": [], "yaw": [], "pos_still": [], "yaw_still": []}
     for b in batches:
@@ -89,7 +105,7 @@ def pose_change_errors(
             raise ValueError(f"trials of {T} frames are too short for {horizon} steps after {c}")
         acc = {k: torch.zeros(B, horizon, dtype=torch.float64) for k in out}
         for o in points:
-            d = predict_change(model, b, slice(None), o, horizon, seed)
+            d = predict_change(model, b, slice(None), o, horizon, seed, samples)
             true = tp[:, o : o + horizon] - tp[:, o - 1 : o]
             true[..., 2] = wrap(true[..., 2])
             acc["pos"] += (d[..., :2] - true[..., :2]).norm(dim=-1)
@@ -105,7 +121,12 @@ def pose_change_errors(
 
 
 def rotation_signs(
-    model, batches: list[dict], horizon: int = 10, onset_delay: int = 5, seed: int = 0
+    model,
+    batches: list[dict],
+    horizon: int = 10,
+    onset_delay: int = 5,
+    seed: int = 0,
+    samples: int = 1,
 ) -> list[tuple[int, float, float]]:
     """Per trial with a contact onset t_c (first frame in contact) and o = t_c + onset_delay
     inside [c, T - horizon]: (trial index, predicted yaw change, true yaw change) over the
@@ -122,7 +143,7 @@ def rotation_signs(
         ok = (onset >= 0) & (obs_at >= c) & (obs_at <= T - horizon)
         for o in sorted({int(x) for x in obs_at[ok]}):
             rows = torch.nonzero(ok & (obs_at == o)).flatten()
-            d = predict_change(model, b, rows, o, horizon, seed)
+            d = predict_change(model, b, rows, o, horizon, seed, samples)
             true = wrap(tp[rows, o - 1 + horizon, 2] - tp[rows, o - 1, 2])
             for r, p, t in zip(rows.tolist(), d[:, -1, 2].tolist(), true.tolist(), strict=True):
                 recs.append((base + r, p, t))
