@@ -437,9 +437,7 @@ def load_resume(model, cfg: TrainRLConfig) -> dict | None:
                         f"{d}: replay buffer {key[7:]} is {src.dtype}{list(src.shape)}, "
                         f"this run's is {dst.dtype}{list(dst.shape)}"
                     )
-                if src.shape == dst.shape:
-                    dst[...] = src
-                elif src.ndim == 1:  # per-env bookkeeping (e.g. HER's current episode starts)
+                if src.shape == dst.shape:  # per-env arrays (n_envs,) always match
                     dst[...] = src
                 else:
                     dst[:n] = src[:n]
