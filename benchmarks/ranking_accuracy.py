@@ -99,7 +99,17 @@ def decision_stats(cost, cand, truth: dict, pred: dict, start_pose, min_yaw: flo
         "yaw_err_deg": float(np.degrees(np.abs(_wrap(pp[:, 2] - tp[:, 2]))).mean()),
         "pos_still_cm": 100 * float(np.linalg.norm(tp[:, :2] - s[:2], axis=1).mean()),
         "yaw_still_deg": float(np.degrees(np.abs(t_turn)).mean()),
+        # how far apart the candidates' outcomes are: the simulator's and the model's
+        "spread_true_cm": 100 * _spread(tp[:, :2]),
+        "spread_pred_cm": 100 * _spread(pp[:, :2]),
+        "spread_true_deg": float(np.degrees(np.std(t_turn))),
+        "spread_pred_deg": float(np.degrees(np.std(p_turn))),
     }
+
+
+def _spread(xy: np.ndarray) -> float:
+    """RMS distance of the candidates' final positions (K, 2) from their mean (m)."""
+    return float(np.sqrt(((xy - xy.mean(0)) ** 2).sum(1).mean()))
 
 
 class RankingProbe:
@@ -157,7 +167,8 @@ class RankingProbe:
         return u, log
 
 
-STAT_KEYS = (*METRICS, "pos_still_cm", "yaw_still_deg")
+SPREADS = ("spread_true_cm", "spread_pred_cm", "spread_true_deg", "spread_pred_deg")
+STAT_KEYS = (*METRICS, "pos_still_cm", "yaw_still_deg", *SPREADS)
 SUBSETS = ("all", "contact")  # every decision point / those with the fingertip in contact
 
 
@@ -234,17 +245,21 @@ def print_report(summary: dict, subset: str) -> None:
     print(f"\n## Candidate ranking against the simulator, {subset} decision points "
           "(per episode, 95% CI)")  # fmt: skip
     print("| model | decisions | rho cost | rho goal | regret cost | regret goal | yaw sign | "
-          "pose err cm / deg (still) |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|")
+          "pose err cm / deg (still) | candidates' spread cm / deg, true vs model |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|")
     for m, r in summary["rows"].items():
         pose = (
             f"{r['pos_err_cm']['mean']:.2f} / {r['yaw_err_deg']['mean']:.1f} "
             f"({r['pos_still_cm']['mean']:.2f} / {r['yaw_still_deg']['mean']:.1f})"
         )
+        spread = (
+            f"{r['spread_true_cm']['mean']:.2f} / {r['spread_true_deg']['mean']:.2f} vs "
+            f"{r['spread_pred_cm']['mean']:.2f} / {r['spread_pred_deg']['mean']:.2f}"
+        )
         print(
             f"| {m} | {r['decisions']} | {cell(r['rho_cost'])} | {cell(r['rho_goal'])} "
             f"| {cell(r['regret_cost'])} "
-            f"| {cell(r['regret_goal'])} | {cell(r['yaw_sign'])} | {pose} |"
+            f"| {cell(r['regret_goal'])} | {cell(r['yaw_sign'])} | {pose} | {spread} |"
         )
     if summary["paired"]:
         print(f"\n## Paired per-episode differences, {subset} decision points (95% CI)")

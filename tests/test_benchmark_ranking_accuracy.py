@@ -46,7 +46,12 @@ def test_decision_stats_of_a_perfect_and_a_mirrored_prediction():
     assert s["yaw_sign"] == 1.0 and s["pos_err_cm"] == 0.0 and s["yaw_err_deg"] == 0.0
     assert s["pos_still_cm"] == pytest.approx(100 * x.mean(), rel=1e-6)
     assert s["yaw_still_deg"] == pytest.approx(np.degrees(np.abs(yaw)).mean(), rel=1e-5)
+    # the candidates' spread: RMS distance from the mean final position, std of the turns
+    assert s["spread_true_cm"] == pytest.approx(100 * np.std(x), rel=1e-5)
+    assert s["spread_true_deg"] == pytest.approx(np.std([10.0, -10.0, 20.0, 1.0]), rel=1e-5)
+    assert s["spread_pred_cm"] == s["spread_true_cm"]
     mirrored = ra.decision_stats(cost, cand, truth, _preds(-yaw, x), np.zeros(3), min_yaw=2.0)
+    assert mirrored["spread_pred_deg"] == pytest.approx(s["spread_true_deg"], rel=1e-6)
     assert mirrored["yaw_sign"] == 0.0  # the 1 deg turn is not counted
     assert mirrored["yaw_err_deg"] == pytest.approx(2 * np.degrees(np.abs(yaw)).mean(), rel=1e-5)
 
@@ -63,6 +68,7 @@ def test_probe_on_real_episodes(tmp_path, capsys):
     assert rows["oracle"]["rho_cost"]["mean"] == pytest.approx(1.0)
     assert rows["oracle"]["regret_cost"]["mean"] == 0.0
     assert rows["oracle"]["pos_err_cm"]["mean"] == 0.0
+    assert rows["oracle"]["spread_pred_cm"]["mean"] == rows["oracle"]["spread_true_cm"]["mean"]
     assert -1.0 <= rows["svg"]["rho_cost"]["mean"] <= 1.0
     assert rows["svg"]["pos_err_cm"]["mean"] > 0
     paired = out["summary"]["all"]["paired"]["svg - oracle"]
