@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import BenchConfig, get_env, make_controller, make_tasks, mean_ci
+from worldmodel.evaluation.belief import wrap
 from worldmodel.io import check_writable, write_json
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -46,10 +47,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 GOAL_TERMS = ("goal_final", "goal_progress")
 METRICS = ("rho_cost", "rho_goal", "regret_cost", "regret_goal", "yaw_sign", "pos_err_cm",
            "yaw_err_deg")  # fmt: skip
-
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
+PAIRED_COLUMNS = METRICS[:5]  # the paired table's columns (the pose errors are in the rows)
 
 
 def spearman(pred: np.ndarray, true: np.ndarray) -> float:
@@ -71,21 +69,35 @@ def regret(pred: np.ndarray, true: np.ndarray) -> float:
     return (float(true[int(np.argmin(pred))]) - lo) / (med - lo)
 
 
-def decision_stats(cost, cand, truth: dict, pred: dict, start_pose, min_yaw: float) -> dict:
+def cost_terms(cost, preds: dict, cand) -> dict[str, np.ndarray]:
+    """The cost's weighted terms of K candidates as float64 arrays (K,)."""
+    return {k: v.double().numpy() for k, v in cost.terms(preds, cand).items()}
+
+
+def decision_stats(
+    cost,
+    cand,
+    truth: dict,
+    pred: dict,
+    start_pose,
+    min_yaw: float,
+    truth_terms: dict | None = None,
+) -> dict:
     """One decision point, one model: the module docstring's metrics.
 
     cost: the driver's ``GoalCost`` (its state set for this step); cand (K, H, 2); truth,
     pred: rollout dicts with ``object_pose (K, H, 3)``; start_pose (3,) the true object pose
-    now (persistence's prediction)."""
-    t_terms = {k: v.double().numpy() for k, v in cost.terms(truth, cand).items()}
-    p_terms = {k: v.double().numpy() for k, v in cost.terms(pred, cand).items()}
+    now (persistence's prediction); truth_terms: ``cost_terms(cost, truth, cand)`` when the
+    caller scores several models against one truth (computed here otherwise)."""
+    t_terms = cost_terms(cost, truth, cand) if truth_terms is None else truth_terms
+    p_terms = cost_terms(cost, pred, cand)
     t_cost, p_cost = sum(t_terms.values()), sum(p_terms.values())
     t_goal = sum(t_terms[k] for k in GOAL_TERMS)
     p_goal = sum(p_terms[k] for k in GOAL_TERMS)
     tp = np.asarray(truth["object_pose"], dtype=np.float64)[:, -1]
     pp = np.asarray(pred["object_pose"], dtype=np.float64)[:, -1]
     s = np.asarray(start_pose, dtype=np.float64)
-    t_turn, p_turn = _wrap(tp[:, 2] - s[2]), _wrap(pp[:, 2] - s[2])
+    t_turn, p_turn = wrap(tp[:, 2] - s[2]), wrap(pp[:, 2] - s[2])
     turned = np.abs(np.degrees(t_turn)) >= min_yaw
     return {
         "rho_cost": spearman(p_cost, t_cost),
@@ -96,7 +108,7 @@ def decision_stats(cost, cand, truth: dict, pred: dict, start_pose, min_yaw: flo
         if turned.any()
         else float("nan"),
         "pos_err_cm": 100 * float(np.linalg.norm(pp[:, :2] - tp[:, :2], axis=1).mean()),
-        "yaw_err_deg": float(np.degrees(np.abs(_wrap(pp[:, 2] - tp[:, 2]))).mean()),
+        "yaw_err_deg": float(np.degrees(np.abs(wrap(pp[:, 2] - tp[:, 2]))).mean()),
         "pos_still_cm": 100 * float(np.linalg.norm(tp[:, :2] - s[:2], axis=1).mean()),
         "yaw_still_deg": float(np.degrees(np.abs(t_turn)).mean()),
         # how far apart the candidates' outcomes are: the simulator's and the model's
@@ -159,9 +171,11 @@ class RankingProbe:
             cand = self._cand
             truth = self.truth.rollout(cand)  # the env is still at the state the plan was for
             now = np.asarray(info["object_pose"], dtype=np.float64)
+            cost = self.driver.cost
+            t_terms = cost_terms(cost, truth, cand)  # one truth for every model
             for name, m in self.models.items():
                 pred = m.rollout(cand)
-                rec = decision_stats(self.driver.cost, cand, truth, pred, now, self.min_yaw)
+                rec = decision_stats(cost, cand, truth, pred, now, self.min_yaw, t_terms)
                 rec["contact"] = bool(self.driver.cost.in_contact)
                 self.records[name].append(rec)
         return u, log
@@ -266,7 +280,7 @@ def print_report(summary: dict, subset: str) -> None:
         print("| pair | rho cost | rho goal | regret cost | regret goal | yaw sign |")
         print("|---|---|---|---|---|---|")
         for pair, d in summary["paired"].items():
-            cells = " | ".join(cell(d[k]) for k in METRICS[:5])
+            cells = " | ".join(cell(d[k]) for k in PAIRED_COLUMNS)
             print(f"| {pair} | {cells} |")
 
 
