@@ -39,8 +39,9 @@ def observe_all(m: WorldModel, ep, frames, latent="posterior", generator=None):
 
 @pytest.mark.parametrize("name", ["svg", "svg_te", "svtg", "spots", "actp"])
 @pytest.mark.parametrize("decode", [True, False])
-def test_observe_then_imagine_equals_predict_from_the_same_context(name, decode):
-    m = tiny(name)
+@pytest.mark.parametrize("step_input", [0.0, 50.0])
+def test_observe_then_imagine_equals_predict_from_the_same_context(name, decode, step_input):
+    m = tiny(name, step_input=step_input)
     if decode is False and not m.config.scene:
         pytest.skip("ACTP has no latent mode")
     c = m.context
@@ -93,8 +94,9 @@ def test_the_belief_is_carried_beyond_the_context():
     assert torch.equal(a["tactile"], c["tactile"])
 
 
-def test_filtering_agrees_with_the_teacher_forced_rollout_on_the_first_predicted_frame():
-    m = tiny("spots")
+@pytest.mark.parametrize("step_input", [0.0, 50.0])
+def test_filtering_agrees_with_the_teacher_forced_rollout_on_the_first_predicted_frame(step_input):
+    m = tiny("spots", step_input=step_input)
     c = m.context
     ep = episode(c + 1)
     batch = {k: v[None] for k, v in ep.items()}
@@ -112,8 +114,9 @@ def test_filtering_agrees_with_the_teacher_forced_rollout_on_the_first_predicted
     torch.testing.assert_close(kl, r["kl"][:, 0], atol=1e-6, rtol=0)
 
 
-def test_taxel_jacobian_matches_finite_differences():
-    m = tiny("spots")
+@pytest.mark.parametrize("step_input", [0.0, 50.0])
+def test_taxel_jacobian_matches_finite_differences(step_input):
+    m = tiny("spots", step_input=step_input)
     st = observe_all(m, episode(3), range(3))
     fut = torch.rand(4, 2, 7, generator=torch.Generator().manual_seed(1))
     out = m.imagine(st, fut, generator=torch.Generator().manual_seed(0), taxel_jacobian=True)
@@ -304,3 +307,22 @@ def test_delta_source_is_validated():
         wm.make_model("svg", "small", delta_readout=True, delta_source="tactile")
     with pytest.raises(ValueError, match=r"delta_source='scene' needs scene=True"):
         wm.make_model("actp", "small", delta_readout=True, delta_source="scene")
+
+
+def test_step_input_feeds_the_fingertip_step_from_the_last_observed_pose():
+    off, on = tiny("spots"), tiny("spots", step_input=50.0)
+    assert on.sa_dim == off.sa_dim + 2 == 2 * 7 + 2
+    assert on.predictor.embed.in_features == off.predictor.embed.in_features + 2
+    p0, prev, cur = (torch.rand(2, 7, generator=torch.Generator().manual_seed(s)) for s in (1, 2, 3))
+    sa = on._action(p0, prev, cur)
+    torch.testing.assert_close(sa, torch.cat([p0, cur, 50.0 * (cur[:, :2] - prev[:, :2])], 1))
+    torch.testing.assert_close(off._action(p0, prev, cur), torch.cat([p0, cur], 1))
+    fut = torch.rand(2, 3, 7, generator=torch.Generator().manual_seed(4))
+    for m, reads_step in ((on, True), (off, False)):
+        st = observe_all(m, episode(3), range(3))
+        moved = {**st, "pose": st["pose"] + torch.tensor([0.01, -0.01, 0, 0, 0, 0, 0])}
+        a = m.imagine(st, fut, generator=torch.Generator().manual_seed(0))["tactile"]
+        b = m.imagine(moved, fut, generator=torch.Generator().manual_seed(0))["tactile"]
+        assert (not torch.equal(a[:, 0], b[:, 0])) == reads_step
+    with pytest.raises(ValueError, match=r"step_input=-1.0; must be >= 0"):
+        ModelConfig(step_input=-1.0)

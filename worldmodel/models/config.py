@@ -106,6 +106,12 @@ class ModelConfig:
     # pipeline, whichever exist), "scene" (frame predictor only) or "tactile" (the tactile
     # pipeline only, so the object's motion must be read from touch and the fingertip path).
     delta_source: str = "all"
+    # Action input: every step's state-action is cat(pose_0, pose_i) (the paper's). With
+    # ``step_input`` = gain > 0 it also carries gain * (x, y of pose_i - pose_{i-1}), the
+    # fingertip's step in normalised pose units: a full-speed step (5 mm) is about 0.015 of
+    # the min-max span, too small beside the absolute poses for the LSTMs to read, so the
+    # predictions ignored the planned actions (ranking_accuracy's spread). 0 = off.
+    step_input: float = 0.0
 
     def __post_init__(self) -> None:
         _check(self.name in MODEL_NAMES, f"name={self.name!r}; allowed: {MODEL_NAMES}")
@@ -136,6 +142,7 @@ class ModelConfig:
             "init_std",
             "free_bits",
             "delta_weight",
+            "step_input",
         ):
             v = getattr(self, f)
             _check(isinstance(v, (int, float)) and v >= 0, f"{f}={v!r}; must be >= 0")

@@ -82,7 +82,8 @@ class WorldModel(nn.Module):
         if not isinstance(config, ModelConfig):
             raise TypeError(f"config must be a ModelConfig, got {type(config).__name__}")
         self.config = c = config
-        self.sa_dim = 2 * c.pose_dim
+        # cat(pose_0, pose_i) [+ step_input * (xy_i - xy_{i-1})], see ModelConfig.step_input
+        self.sa_dim = 2 * c.pose_dim + (2 if c.step_input else 0)
         td = c.tactile_dim
         if c.scene:
             ch = 6 if c.tactile_image else 3
@@ -259,6 +260,14 @@ class WorldModel(nn.Module):
         y, state, o["tactile_tangent"] = self.actp.step_jvp(x, sa, tac_in, state, tangents)
         return y, state
 
+    def _action(self, pose0: Tensor, prev: Tensor, pose_i: Tensor) -> Tensor:
+        """The state-action input (B, sa_dim) of the step that predicts the frame at pose_i
+        (B, 7), from the reference pose0 and the previous frame's pose prev (B, 7)."""
+        parts = [pose0, pose_i]
+        if self.config.step_input:
+            parts.append(self.config.step_input * (pose_i[:, :2] - prev[:, :2]))
+        return torch.cat(parts, 1)
+
     def _delta_reads(self, pipeline: str) -> bool:
         """Whether the delta readout reads ``pipeline`` ("scene" or "tactile")."""
         c = self.config
@@ -334,7 +343,8 @@ class WorldModel(nn.Module):
                 pose0 = _tile(pose0, expand)
             B = B0 if i < nc else B0 * expand
             pose_i = ctx_pose[:, i] if i < nc else fut_pose[:, i - nc]
-            sa = torch.cat([pose0, pose_i], 1)
+            prev = ctx_pose[:, i - 1] if i - 1 < nc else fut_pose[:, i - 1 - nc]
+            sa = self._action(pose0, _tile(prev, pose_i.shape[0] // prev.shape[0]), pose_i)
             if i - 1 < nc:  # input is a true context frame
                 if c.scene:
                     h_in = _tile(h_ctx[:, i - 1], B // B0)
@@ -695,7 +705,7 @@ class WorldModel(nn.Module):
             if c.tactile_pipeline:
                 new["actp"] = self.actp.init_state(B, pose)
             return new, {}
-        sa = torch.cat([state["pose0"], pose], 1)
+        sa = self._action(state["pose0"], state["pose"], pose)
         tac_hist = te_code = None
         if self.needs_tactile:
             tac_hist = torch.cat([state["tac_hist"][:, 1:], tactile[:, None]], 1)
@@ -800,6 +810,7 @@ class WorldModel(nn.Module):
         reps = N // B
         rec = _tile({k: state[k] for k in ("pred", "prior", "post", "actp") if k in state}, reps)
         pose0 = _tile(state["pose0"], reps)
+        last_pose = _tile(state["pose"], reps)
         te_code = None
         if c.tactile_encoder:
             te_code = _tile(self.tactile_encoder(state["tac_hist"]), reps)
@@ -816,7 +827,7 @@ class WorldModel(nn.Module):
                     h_in, skips = self.encoder(prev["full"])
                 elif c.scene:
                     h_in, skips = prev["g"], None
-            sa = torch.cat([pose0, fut[:, j]], 1)
+            sa = self._action(pose0, last_pose if j == 0 else fut[:, j - 1], fut[:, j])
             eps = None
             if c.scene and c.stochastic:
                 draw = self._randn(noise_rows, generator, fut.device, fut.dtype)
@@ -828,9 +839,12 @@ class WorldModel(nn.Module):
                     raise ValueError(
                         f"taxel_jacobian needs a tactile pipeline; model {c.name!r} has none"
                     )
-                # d sa / d (x, y) of the planned pose: sa = cat(pose0, pose_i)
+                # d sa / d (x, y) of the planned pose: sa = cat(pose0, pose_i [, gain * step])
                 tangents = torch.zeros(2, sa.shape[1], dtype=sa.dtype, device=sa.device)
                 tangents[0, c.pose_dim], tangents[1, c.pose_dim + 1] = 1.0, 1.0
+                if c.step_input:
+                    k = 2 * c.pose_dim
+                    tangents[0, k], tangents[1, k + 1] = c.step_input, c.step_input
             prev, rec = self._core_step(
                 rec, h_in, tac_in, te_code, sa, eps, None, decode, dec_sk, tangents
             )
