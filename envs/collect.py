@@ -10,7 +10,9 @@ speed, so contact starts within a second and lasts most of the trial.
 
 Push protocols for control data (``--protocol``, issue 10): ``straight`` (the paper's, the
 default), ``varied`` (what an MPC produces: lateral components, speed changes within a push,
-contact breaks and re-approaches), ``mirrored`` (groups of two identical pushes, same start and
+contact breaks and re-approaches), ``exploratory`` (a varied push plus white noise on every
+step's action, std drawn per trial: the step-to-step variety of a sampling planner's
+candidates, so a world model sees actions change while the object's history does not), ``mirrored`` (groups of two identical pushes, same start and
 action sequence, under mirrored hidden patches: only touch tells them apart; trial attribute
 ``group``) and ``mixed`` (blocks of two trials, each block straight, varied or mirrored). Every
 trial records ``protocol`` and ``group`` (-1: none; edge_case: its repeat) attributes.
@@ -108,7 +110,7 @@ class PushProtocol:
             raise ValueError(f"max_attempts must be a positive integer, got {self.max_attempts}")
 
 
-PUSH_KINDS = ("straight", "varied", "mirrored", "mixed")
+PUSH_KINDS = ("straight", "varied", "exploratory", "mirrored", "mixed")
 # Mirrored pairs (l/r = +y/-y of the object frame, i.e. mirror images about the push axis), per
 # patch pool: seen splits pair seen patches, test_unseen the unseen corners (no leak into train).
 MIRROR_PAIRS: dict[str, tuple[tuple[str, str], ...]] = {
@@ -125,7 +127,8 @@ class VariedProtocol:
     A varied push starts like a straight one (``first_steps`` at the straight push's action), then
     runs forward segments of ``segment_steps`` at a new speed and lateral component, each
     preceded with probability ``break_prob`` by a retreat of ``retreat_steps`` (contact break,
-    then re-approach). ``jitter``: Gaussian noise per step and component."""
+    then re-approach). ``jitter``: Gaussian noise per step and component. ``explore_noise``:
+    (low, high) of the per-trial std of the extra white noise of ``exploratory`` pushes."""
 
     first_steps: tuple[int, int] = (8, 14)
     segment_steps: tuple[int, int] = (4, 10)
@@ -135,6 +138,7 @@ class VariedProtocol:
     retreat_steps: tuple[int, int] = (3, 6)
     retreat_speed: tuple[float, float] = (0.5, 1.0)
     jitter: float = 0.05
+    explore_noise: tuple[float, float] = (0.2, 0.5)
 
     def __post_init__(self) -> None:
         for name in ("first_steps", "segment_steps", "retreat_steps"):
@@ -151,6 +155,9 @@ class VariedProtocol:
             raise ValueError(f"break_prob must be in [0, 1], got {self.break_prob}")
         if not 0 <= self.jitter <= 0.5:
             raise ValueError(f"jitter must be in [0, 0.5], got {self.jitter}")
+        lo, hi = self.explore_noise
+        if not 0 <= lo <= hi <= 1:
+            raise ValueError(f"explore_noise must satisfy 0 <= low <= high <= 1, got {(lo, hi)}")
 
 
 def varied_actions(
@@ -181,6 +188,23 @@ def varied_actions(
         segments.append(["push", k, float(sp), float(lat)])
     acts = np.array(rows[:steps]) + cfg.jitter * rng.standard_normal((steps, 2))
     return np.clip(acts, -1.0, 1.0).astype(np.float32), segments
+
+
+def uses_exploratory(kind: str) -> bool:
+    """Whether protocol ``kind`` collects exploratory pushes."""
+    return kind == "exploratory" or (kind == "mixed" and MIXED_WEIGHTS.get("exploratory", 0) > 0)
+
+
+def exploratory_actions(
+    rng: np.random.Generator, push: dict, steps: int, cfg: VariedProtocol
+) -> tuple[np.ndarray, list, float]:
+    """A varied push (:func:`varied_actions`) plus white noise of a per-trial std drawn from
+    ``cfg.explore_noise`` on every step and component, clipped to [-1, 1]: (steps, 2)
+    float32 actions, the segments and the std."""
+    acts, segments = varied_actions(rng, push, steps, cfg)
+    std = float(rng.uniform(*cfg.explore_noise))
+    acts = np.clip(acts + std * rng.standard_normal(acts.shape), -1.0, 1.0)
+    return acts.astype(np.float32), segments, std
 
 
 @dataclass(frozen=True)
@@ -403,6 +427,11 @@ def episode_plan(spec: CollectSpec, i: int, attempt: int) -> tuple[dict, dict, i
                 rng, push, spec.protocol.frames - 1, spec.varied
             )
             push["_actions"] = acts
+        elif kind == "exploratory":
+            acts, push["segments"], push["noise"] = exploratory_actions(
+                rng, push, spec.protocol.frames - 1, spec.varied
+            )
+            push["_actions"] = acts
     options["object_pose"] = push["object_pose"]
     options["ee_start"] = push["ee_start"]
     # a goal is required by the env's reward only; put it where the push heads
@@ -584,6 +613,8 @@ def collect_split(
     if kind != "straight" and split != "edge_case":  # straight collections keep their old attrs
         collection["push_kind"] = kind
         collection["varied"] = asdict(spec.varied)
+        if not uses_exploratory(kind):  # collections made before the field keep their attrs
+            collection["varied"].pop("explore_noise")
         if kind in ("mirrored", "mixed"):
             collection["mirror_pairs"] = [list(p) for p in MIRROR_PAIRS[spec.object_set]]
         if kind == "mixed":
@@ -626,7 +657,8 @@ class CollectConfig:
         None,
         flag="--protocol",
         help="straight (the paper's) | varied (lateral, speed changes, contact breaks) | "
-        "mirrored (pairs under mirrored patches) | mixed (blocks of the three); default: "
+        "exploratory (varied plus per-step action noise) | mirrored (pairs under mirrored "
+        "patches) | mixed (blocks of two, kinds drawn by MIXED_WEIGHTS); default: "
         "mixed for --preset control, else straight",
         choices=PUSH_KINDS,
     )

@@ -234,7 +234,7 @@ def test_sigkill_midway_then_resume_equals_uninterrupted(tmp_path):
         (["--frames", "x"], "--frames: invalid int value: 'x'"),
         (
             ["--protocol", "zigzag"],
-            "invalid choice: 'zigzag' (choose from 'straight', 'varied', 'mirrored', 'mixed')",
+            "invalid choice: 'zigzag' (choose from 'straight', 'varied', 'exploratory', 'mirrored', 'mixed')",
         ),
         (
             ["--scenario", "household", "--protocol", "mirrored"],
@@ -372,6 +372,29 @@ def test_varied_actions_have_lateral_speed_changes_and_breaks():
         VariedProtocol(break_prob=2)
 
 
+def test_exploratory_actions_change_every_step_around_a_varied_push():
+    from envs.collect import VariedProtocol, exploratory_actions, varied_actions
+
+    cfg = VariedProtocol()
+    stds, jumps, varied_jumps = [], [], []
+    for seed in range(50):
+        push = plan_push(np.random.default_rng(seed), PushProtocol(), "box")
+        acts, segs, std = exploratory_actions(np.random.default_rng(seed), push, 39, cfg)
+        assert acts.shape == (39, 2) and acts.dtype == np.float32 and np.abs(acts).max() <= 1
+        assert cfg.explore_noise[0] <= std <= cfg.explore_noise[1]
+        # the same draws as the varied push, then the noise: same segments
+        base, base_segs = varied_actions(np.random.default_rng(seed), push, 39, cfg)
+        assert segs == base_segs
+        stds.append(std)
+        jumps.append(np.linalg.norm(np.diff(acts, axis=0), axis=1).mean())
+        varied_jumps.append(np.linalg.norm(np.diff(base, axis=0), axis=1).mean())
+    # white noise of std s: E|a_t+1 - a_t| ~ s * sqrt(2) * sqrt(pi / 2) per 2-d step (less clipped)
+    assert np.mean(jumps) > 3 * np.mean(varied_jumps)
+    assert np.mean(jumps) == pytest.approx(np.mean(stds) * np.sqrt(np.pi), rel=0.3)
+    with pytest.raises(ValueError, match=r"explore_noise must satisfy 0 <= low <= high <= 1"):
+        VariedProtocol(explore_noise=(0.5, 0.2))
+
+
 def test_mirrored_and_varied_trials_on_disk(tmp_path):
     """Mirrored pairs: identical first frame and actions, different patch; only the taxels and
     the outcome differ. Varied trials record their action sequence and break contact."""
@@ -407,6 +430,17 @@ def test_mirrored_and_varied_trials_on_disk(tmp_path):
     )
     assert all(np.ptp(e["action"][:-1], axis=0).max() > 0.2 for e in eps.values())
     assert all(e["attrs"]["push"]["segments"][0][0] == "push" for e in eps.values())
+    with EpisodeReader(tmp_path / "visually_identical" / "train" / "train-00000.h5") as r:
+        assert "explore_noise" not in r.attrs["collection"]["varied"]  # varied keeps old attrs
+    collect_split(
+        "visually_identical", "test_seen", 2, tmp_path, protocol=proto, progress=False,
+        kind="exploratory",
+    )  # fmt: skip
+    eps = episodes(tmp_path / "visually_identical" / "test_seen")
+    assert all(e["attrs"]["protocol"] == "exploratory" for e in eps.values())
+    assert all(0.2 <= e["attrs"]["push"]["noise"] <= 0.5 for e in eps.values())
+    # noisy actions, executed as recorded
+    assert all(np.abs(np.diff(e["action"][:-1], axis=0)).mean() > 0.1 for e in eps.values())
 
 
 def test_mixed_workers_identical_bytes(tmp_path):
