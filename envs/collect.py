@@ -12,7 +12,8 @@ Push protocols for control data (``--protocol``, issue 10): ``straight`` (the pa
 default), ``varied`` (what an MPC produces: lateral components, speed changes within a push,
 contact breaks and re-approaches), ``exploratory`` (a varied push plus white noise on every
 step's action, std drawn per trial: the step-to-step variety of a sampling planner's
-candidates, so a world model sees actions change while the object's history does not), ``mirrored`` (groups of two identical pushes, same start and
+candidates, so a world model sees actions change while the object's history does not),
+``mirrored`` (groups of two identical pushes, same start and
 action sequence, under mirrored hidden patches: only touch tells them apart; trial attribute
 ``group``) and ``mixed`` (blocks of two trials, each block straight, varied or mirrored). Every
 trial records ``protocol`` and ``group`` (-1: none; edge_case: its repeat) attributes.

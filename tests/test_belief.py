@@ -313,7 +313,9 @@ def test_step_input_feeds_the_fingertip_step_from_the_last_observed_pose():
     off, on = tiny("spots"), tiny("spots", step_input=50.0)
     assert on.sa_dim == off.sa_dim + 2 == 2 * 7 + 2
     assert on.predictor.embed.in_features == off.predictor.embed.in_features + 2
-    p0, prev, cur = (torch.rand(2, 7, generator=torch.Generator().manual_seed(s)) for s in (1, 2, 3))
+    p0, prev, cur = (
+        torch.rand(2, 7, generator=torch.Generator().manual_seed(s)) for s in (1, 2, 3)
+    )
     sa = on._action(p0, prev, cur)
     torch.testing.assert_close(sa, torch.cat([p0, cur, 50.0 * (cur[:, :2] - prev[:, :2])], 1))
     torch.testing.assert_close(off._action(p0, prev, cur), torch.cat([p0, cur], 1))

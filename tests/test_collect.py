@@ -234,7 +234,8 @@ def test_sigkill_midway_then_resume_equals_uninterrupted(tmp_path):
         (["--frames", "x"], "--frames: invalid int value: 'x'"),
         (
             ["--protocol", "zigzag"],
-            "invalid choice: 'zigzag' (choose from 'straight', 'varied', 'exploratory', 'mirrored', 'mixed')",
+            "invalid choice: 'zigzag' (choose from 'straight', 'varied', 'exploratory', "
+            "'mirrored', 'mixed')",
         ),
         (
             ["--scenario", "household", "--protocol", "mirrored"],
