@@ -15,7 +15,8 @@ step's action, std drawn per trial: the step-to-step variety of a sampling plann
 candidates, so a world model sees actions change while the object's history does not),
 ``mirrored`` (groups of two identical pushes, same start and
 action sequence, under mirrored hidden patches: only touch tells them apart; trial attribute
-``group``) and ``mixed`` (blocks of two trials, each block straight, varied or mirrored). Every
+``group``) and ``mixed`` (blocks of two trials, each block straight, varied,
+exploratory or mirrored, drawn by ``MIXED_WEIGHTS``). Every
 trial records ``protocol`` and ``group`` (-1: none; edge_case: its repeat) attributes.
 
 Everything about episode i (scene, friction patch or cluster, push, env seed) is drawn from a
@@ -118,7 +119,13 @@ MIRROR_PAIRS: dict[str, tuple[tuple[str, str], ...]] = {
     "seen": (("edge_l", "edge_r"), ("center", "none")),
     "unseen": (("corner_fl", "corner_fr"), ("corner_bl", "corner_br")),
 }
-MIXED_WEIGHTS = {"straight": 0.3, "varied": 0.3, "mirrored": 0.4}  # blocks of two trials
+# kinds of the blocks of two trials of "mixed" (the control preset); exploratory since issue 10
+MIXED_WEIGHTS = {
+    "straight": 0.2,
+    "varied": 0.2,
+    "exploratory": 0.2,
+    "mirrored": 0.4,
+}  # blocks of two
 
 
 @dataclass(frozen=True)

@@ -287,7 +287,7 @@ def test_delta_source_picks_the_states_the_readout_reads(source, reads_scene, re
 
     def readout(s):
         with torch.no_grad():
-            return m.delta_head(m._delta_features(s))
+            return m.delta_head(m._delta_features(s, torch.zeros(1, m.sa_dim)))
 
     def shifted(key, layer):  # the state with one LSTM layer's output moved
         layers = list(st[key])
@@ -328,3 +328,23 @@ def test_step_input_feeds_the_fingertip_step_from_the_last_observed_pose():
         assert (not torch.equal(a[:, 0], b[:, 0])) == reads_step
     with pytest.raises(ValueError, match=r"step_input=-1.0; must be >= 0"):
         ModelConfig(step_input=-1.0)
+
+
+def test_delta_reads_step_feeds_the_fingertip_step_to_the_pose_change_head():
+    m = tiny("spots", delta_readout=True, step_input=50.0, delta_reads_step=True)
+    c = m.config
+    assert m.delta_head.net[0].in_features == c.rnn_size + c.actp_hidden + 2
+    st = observe_all(m, episode(3), range(3))
+    sa = torch.rand(1, m.sa_dim, generator=torch.Generator().manual_seed(0))
+    feats = m._delta_features(st, sa)
+    torch.testing.assert_close(feats[:, -2:], sa[:, -2:])
+    # candidates that differ only in the step taken get different increments at step 1
+    m.delta_readout_trained.fill_(True)
+    fut = torch.rand(1, 2, 7, generator=torch.Generator().manual_seed(1)).repeat(2, 1, 1)
+    moved = {**st, "pose": torch.cat([st["pose"][:, :2] + 0.01, st["pose"][:, 2:]], 1)}
+    a = m.imagine(st, fut, generator=torch.Generator().manual_seed(0))["pose_change"]
+    b = m.imagine(moved, fut, generator=torch.Generator().manual_seed(0))["pose_change"]
+    assert not torch.equal(a[:, 0], b[:, 0])
+    with pytest.raises(ValueError, match=r"delta_reads_step=True needs delta_readout=True and "
+                       r"step_input > 0; got delta_readout=True, step_input=0.0"):  # fmt: skip
+        ModelConfig(delta_readout=True, delta_reads_step=True)

@@ -331,8 +331,11 @@ def test_default_protocol_is_straight_and_mixed_blocks_pair_up():
     mixed = CollectSpec("visually_identical", "train", 0, FAST, "mixed")
     kinds = [trial_kind(mixed, i) for i in range(200)]
     assert kinds[0::2] == [(k, g) for k, g in kinds[1::2]]  # blocks of two share a protocol
-    counts = {k: sum(1 for kk, _ in kinds if kk == k) for k in ("straight", "varied", "mirrored")}
-    assert all(40 <= c <= 100 for c in counts.values()), counts
+    from envs.collect import MIXED_WEIGHTS
+
+    counts = {k: sum(1 for kk, _ in kinds if kk == k) for k in MIXED_WEIGHTS}
+    assert sum(counts.values()) == 200
+    assert all(abs(counts[k] - 200 * w) <= 30 for k, w in MIXED_WEIGHTS.items()), counts
     for i, (k, g) in enumerate(kinds):
         assert g == (i // 2 if k == "mirrored" else -1)
     # mirrored members: same start, same actions, same env seed, the two patches of one pair

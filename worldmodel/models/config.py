@@ -112,6 +112,10 @@ class ModelConfig:
     # the min-max span, too small beside the absolute poses for the LSTMs to read, so the
     # predictions ignored the planned actions (ranking_accuracy's spread). 0 = off.
     step_input: float = 0.0
+    # The delta readout also reads that step (needs step_input > 0): in quasi-static pushing
+    # the object moves with the fingertip while in contact, so the head can map the planned
+    # step to the object's step directly instead of through the LSTMs' memory.
+    delta_reads_step: bool = False
 
     def __post_init__(self) -> None:
         _check(self.name in MODEL_NAMES, f"name={self.name!r}; allowed: {MODEL_NAMES}")
@@ -174,6 +178,11 @@ class ModelConfig:
         _check(
             self.delta_source != "tactile" or self.tactile_pipeline,
             "delta_source='tactile' needs tactile_pipeline=True (SPOTS, ACTP)",
+        )
+        _check(
+            not self.delta_reads_step or (self.delta_readout and self.step_input > 0),
+            f"delta_reads_step=True needs delta_readout=True and step_input > 0; got "
+            f"delta_readout={self.delta_readout!r}, step_input={self.step_input!r}",
         )
         _check(self.norm in ("batch", "none"), f"norm={self.norm!r}; allowed: 'batch', 'none'")
         _check(

@@ -110,8 +110,10 @@ class WorldModel(nn.Module):
             actp_in = c.g_dim + td if c.scene else td
             self.actp = ACTPCell(actp_in, self.sa_dim, td, c.actp_hidden)
         if c.delta_readout:
-            d_in = (c.rnn_size if self._delta_reads("scene") else 0) + (
-                c.actp_hidden if self._delta_reads("tactile") else 0
+            d_in = (
+                (c.rnn_size if self._delta_reads("scene") else 0)
+                + (c.actp_hidden if self._delta_reads("tactile") else 0)
+                + (2 if c.delta_reads_step else 0)
             )
             self.delta_head = DeltaReadout(d_in)
             self.register_buffer("delta_readout_trained", torch.zeros((), dtype=torch.bool))
@@ -243,7 +245,7 @@ class WorldModel(nn.Module):
             step_tac, st["actp"] = self._actp_step(tac_in, sa, tac_in, st["actp"], sa_tangents, o)
         o["tactile"] = step_tac
         if c.delta_readout:
-            o["dpose"] = self.delta_head(self._delta_features(st))
+            o["dpose"] = self.delta_head(self._delta_features(st, sa))
         return o, st
 
     def _actp_step(
@@ -274,14 +276,17 @@ class WorldModel(nn.Module):
         exists = c.scene if pipeline == "scene" else c.tactile_pipeline
         return exists and c.delta_source in ("all", pipeline)
 
-    def _delta_features(self, st: dict[str, Any]) -> Tensor:
+    def _delta_features(self, st: dict[str, Any], sa: Tensor) -> Tensor:
         """The delta readout's input, per ``delta_source``: the top frame-predictor LSTM
-        output and / or ACTP's second LSTM output, (B, rnn_size [+ actp_hidden])."""
+        output and / or ACTP's second LSTM output, (B, rnn_size [+ actp_hidden]), plus the
+        step's scaled fingertip step (the last 2 of ``sa``) with ``delta_reads_step``."""
         feats = []
         if self._delta_reads("scene"):
             feats.append(st["pred"][-1][0])
         if self._delta_reads("tactile"):
             feats.append(st["actp"][1][0])
+        if self.config.delta_reads_step:
+            feats.append(sa[:, -2:])
         return torch.cat(feats, 1)
 
     def _unroll(
