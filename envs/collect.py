@@ -15,8 +15,8 @@ step's action, std drawn per trial: the step-to-step variety of a sampling plann
 candidates, so a world model sees actions change while the object's history does not),
 ``mirrored`` (groups of two identical pushes, same start and
 action sequence, under mirrored hidden patches: only touch tells them apart; trial attribute
-``group``) and ``mixed`` (blocks of two trials, each block straight, varied,
-exploratory or mirrored, drawn by ``MIXED_WEIGHTS``). Every
+``group``), ``mixed`` (blocks of two trials, each block straight, varied or mirrored) and
+``mixed_exploratory`` (exploratory blocks too; weights in ``MIXES``). Every
 trial records ``protocol`` and ``group`` (-1: none; edge_case: its repeat) attributes.
 
 Everything about episode i (scene, friction patch or cluster, push, env seed) is drawn from a
@@ -112,20 +112,22 @@ class PushProtocol:
             raise ValueError(f"max_attempts must be a positive integer, got {self.max_attempts}")
 
 
-PUSH_KINDS = ("straight", "varied", "exploratory", "mirrored", "mixed")
+PUSH_KINDS = ("straight", "varied", "exploratory", "mirrored", "mixed", "mixed_exploratory")
 # Mirrored pairs (l/r = +y/-y of the object frame, i.e. mirror images about the push axis), per
 # patch pool: seen splits pair seen patches, test_unseen the unseen corners (no leak into train).
 MIRROR_PAIRS: dict[str, tuple[tuple[str, str], ...]] = {
     "seen": (("edge_l", "edge_r"), ("center", "none")),
     "unseen": (("corner_fl", "corner_fr"), ("corner_bl", "corner_br")),
 }
-# kinds of the blocks of two trials of "mixed" (the control preset); exploratory since issue 10
-MIXED_WEIGHTS = {
-    "straight": 0.2,
-    "varied": 0.2,
-    "exploratory": 0.2,
-    "mirrored": 0.4,
-}  # blocks of two
+# The kinds of the blocks of two trials of each mixed protocol and their weights. "mixed" is the
+# control preset's (the data of the shipped checkpoints); "mixed_exploratory" adds exploratory
+# blocks (issue 10's action-sensitivity experiment). Both draw a block's kind from one seed
+# stream (split + ":mixed"), so the two differ only in the kinds drawn.
+MIXES: dict[str, dict[str, float]] = {
+    "mixed": {"straight": 0.3, "varied": 0.3, "mirrored": 0.4},
+    "mixed_exploratory": {"straight": 0.2, "varied": 0.2, "exploratory": 0.2, "mirrored": 0.4},
+}
+MIXED_WEIGHTS = MIXES["mixed"]
 
 
 @dataclass(frozen=True)
@@ -200,7 +202,7 @@ def varied_actions(
 
 def uses_exploratory(kind: str) -> bool:
     """Whether protocol ``kind`` collects exploratory pushes."""
-    return kind == "exploratory" or (kind == "mixed" and MIXED_WEIGHTS.get("exploratory", 0) > 0)
+    return kind == "exploratory" or MIXES.get(kind, {}).get("exploratory", 0) > 0
 
 
 def exploratory_actions(
@@ -230,7 +232,9 @@ class CollectSpec:
         check_scenario_split(self.scenario, self.split)
         if self.kind not in PUSH_KINDS:
             raise ValueError(f"protocol {self.kind!r} is unknown; allowed: {PUSH_KINDS}")
-        if self.kind in ("mirrored", "mixed") and self.scenario != "visually_identical":
+        if (
+            self.kind == "mirrored" or self.kind in MIXES
+        ) and self.scenario != "visually_identical":
             raise ValueError(
                 f"protocol {self.kind!r} pairs hidden patches: scenario 'visually_identical' "
                 f"only, got {self.scenario!r}"
@@ -371,10 +375,11 @@ def trial_kind(spec: CollectSpec, i: int) -> tuple[str, int]:
     paper's corner repeats (group = repeat), whatever ``spec.kind``."""
     if spec.split == "edge_case":
         return "straight", i // len(corner_patches())
-    if spec.kind == "mixed":
+    if spec.kind in MIXES:
+        weights = MIXES[spec.kind]
         ss = seed_sequence(spec.seed, spec.scenario, spec.split + ":mixed", i // 2)
-        kinds = tuple(MIXED_WEIGHTS)
-        k = kinds[int(np.random.default_rng(ss).choice(len(kinds), p=list(MIXED_WEIGHTS.values())))]
+        kinds = tuple(weights)
+        k = kinds[int(np.random.default_rng(ss).choice(len(kinds), p=list(weights.values())))]
         return k, (i // 2 if k == "mirrored" else -1)
     return spec.kind, (i // 2 if spec.kind == "mirrored" else -1)
 
@@ -623,10 +628,10 @@ def collect_split(
         collection["varied"] = asdict(spec.varied)
         if not uses_exploratory(kind):  # collections made before the field keep their attrs
             collection["varied"].pop("explore_noise")
-        if kind in ("mirrored", "mixed"):
+        if kind == "mirrored" or kind in MIXES:
             collection["mirror_pairs"] = [list(p) for p in MIRROR_PAIRS[spec.object_set]]
-        if kind == "mixed":
-            collection["mixed_weights"] = MIXED_WEIGHTS
+        if kind in MIXES:
+            collection["mixed_weights"] = MIXES[kind]
     job = ShardJob(
         Path(out_root) / scenario / split,
         episodes,
@@ -666,7 +671,8 @@ class CollectConfig:
         flag="--protocol",
         help="straight (the paper's) | varied (lateral, speed changes, contact breaks) | "
         "exploratory (varied plus per-step action noise) | mirrored (pairs under mirrored "
-        "patches) | mixed (blocks of two, kinds drawn by MIXED_WEIGHTS); default: "
+        "patches) | mixed (blocks of two: straight, varied or mirrored) | mixed_exploratory "
+        "(blocks of two: straight, varied, exploratory or mirrored); default: "
         "mixed for --preset control, else straight",
         choices=PUSH_KINDS,
     )
@@ -709,7 +715,9 @@ class CollectConfig:
                 f"--preset {self.preset} has no sizes for scenario {self.scenario!r}; allowed: "
                 f"{', '.join(PRESETS[self.preset])} (or give --episodes)"
             )
-        if self.kind in ("mirrored", "mixed") and self.scenario != "visually_identical":
+        if (
+            self.kind == "mirrored" or self.kind in MIXES
+        ) and self.scenario != "visually_identical":
             raise ValueError(
                 f"--protocol {self.kind} pairs hidden patches: scenario visually_identical "
                 f"only, got {self.scenario}"

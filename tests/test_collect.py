@@ -235,7 +235,7 @@ def test_sigkill_midway_then_resume_equals_uninterrupted(tmp_path):
         (
             ["--protocol", "zigzag"],
             "invalid choice: 'zigzag' (choose from 'straight', 'varied', 'exploratory', "
-            "'mirrored', 'mixed')",
+            "'mirrored', 'mixed', 'mixed_exploratory')",
         ),
         (
             ["--scenario", "household", "--protocol", "mirrored"],
@@ -331,11 +331,16 @@ def test_default_protocol_is_straight_and_mixed_blocks_pair_up():
     mixed = CollectSpec("visually_identical", "train", 0, FAST, "mixed")
     kinds = [trial_kind(mixed, i) for i in range(200)]
     assert kinds[0::2] == [(k, g) for k, g in kinds[1::2]]  # blocks of two share a protocol
-    from envs.collect import MIXED_WEIGHTS
+    from envs.collect import MIXES
 
-    counts = {k: sum(1 for kk, _ in kinds if kk == k) for k in MIXED_WEIGHTS}
-    assert sum(counts.values()) == 200
-    assert all(abs(counts[k] - 200 * w) <= 30 for k, w in MIXED_WEIGHTS.items()), counts
+    # the control preset's mix is the one of the shipped checkpoints' data
+    assert MIXES["mixed"] == {"straight": 0.3, "varied": 0.3, "mirrored": 0.4}
+    for name, weights in MIXES.items():
+        spec = CollectSpec("visually_identical", "train", 0, FAST, name)
+        drawn = [trial_kind(spec, i) for i in range(200)]
+        counts = {k: sum(1 for kk, _ in drawn if kk == k) for k in weights}
+        assert sum(counts.values()) == 200
+        assert all(abs(counts[k] - 200 * w) <= 30 for k, w in weights.items()), (name, counts)
     for i, (k, g) in enumerate(kinds):
         assert g == (i // 2 if k == "mirrored" else -1)
     # mirrored members: same start, same actions, same env seed, the two patches of one pair
