@@ -193,6 +193,26 @@ def test_inspect_reports_counts_and_writes_sheet(tmp_path, capsys):
     assert (tmp_path / "d" / "inspect.png").stat().st_size > 10_000
 
 
+def test_inspect_counts_the_fingertip_step_changes(tmp_path, capsys):
+    ep = synthetic_episode(0, 12)
+    # 3 mm steps along x, then along y from step 6 on: one change of |(-3, 3)| mm
+    xy = np.array([[0.003 * min(t, 6), 0.003 * max(t - 6, 0)] for t in range(12)])
+    ep["ee_pose"] = ep["ee_pose"].copy()
+    ep["ee_pose"][:, :2] = xy
+    path = tmp_path / "d" / "a.h5"
+    path.parent.mkdir()
+    with EpisodeWriter(path, scenario="synthetic", split="train", seed=0, env_config={}) as w:
+        w.write(ep, index=0, protocol="varied")
+    out = tmp_path / "r.json"
+    assert inspect_main([str(path.parent), "--json", str(out)]) == 0
+    f = json.loads(out.read_text())["fingertip_step_change"]
+    assert f["threshold_m"] == 1e-3
+    assert f["fraction_above"] == pytest.approx(1 / 10)  # 11 steps, 10 changes, one of them
+    assert f["p90_m"] == pytest.approx(np.percentile([0] * 9 + [0.003 * 2**0.5], 90))
+    assert json.loads(out.read_text())["protocols"] == {"varied": 1}
+    assert "fingertip step changes by > 1 mm in 10.0% of steps" in capsys.readouterr().out
+
+
 # --- loader ----------------------------------------------------------------------------
 
 

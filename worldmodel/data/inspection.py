@@ -25,6 +25,10 @@ from worldmodel.data.storage import EpisodeReader, find_files
 from worldmodel.io import atomic_path, write_json
 
 AXES = ("normal", "shear_x", "shear_y")
+# A fingertip step that differs from the previous one by more than this (m) counts as a change
+# of the action: how often the data show the fingertip's motion change, which a world model
+# needs in order to learn how the object answers the actions (issue 10).
+STEP_CHANGE_M = 1e-3
 
 
 class _Range:
@@ -60,6 +64,8 @@ def inspect_dataset(
     tac_peak = np.zeros(3)
     tac_n = 0
     contact = slip = gt_frames = 0
+    step_changes: list[np.ndarray] = []
+    protocols: Counter[str] = Counter()
     samples: list[tuple[str, dict[str, np.ndarray]]] = []
     units = set()
     for path in files:
@@ -84,6 +90,10 @@ def inspect_dataset(
                     contact += int(arrays["contact"].sum())
                     slip += int(arrays["slip"].sum()) if "slip" in arrays else 0
                     gt_frames += len(arrays["contact"])
+                steps = np.diff(arrays["ee_pose"][:, :2].astype(np.float64), axis=0)
+                step_changes.append(np.linalg.norm(np.diff(steps, axis=0), axis=1))
+                if attrs.get("protocol"):
+                    protocols[str(attrs["protocol"])] += 1
                 if attrs.get("friction_patch"):
                     patches[str(attrs["friction_patch"])] += 1
                 for o in attrs.get("objects") or []:
@@ -109,6 +119,16 @@ def inspect_dataset(
             for i, ax in enumerate(AXES)
         },
     }
+    dv = np.concatenate(step_changes) if step_changes else np.zeros(0)
+    if dv.size:
+        report["fingertip_step_change"] = {
+            "threshold_m": STEP_CHANGE_M,
+            "fraction_above": float((dv > STEP_CHANGE_M).mean()),
+            "median_m": float(np.median(dv)),
+            "p90_m": float(np.percentile(dv, 90)),
+        }
+    if protocols:
+        report["protocols"] = dict(sorted(protocols.items()))
     if gt_frames:
         report["contact_fraction"] = contact / gt_frames
         report["slip_fraction"] = slip / gt_frames
@@ -189,6 +209,15 @@ def format_report(report: dict[str, Any]) -> str:
             f"contact in {100 * report['contact_fraction']:.1f}% of frames, slip in "
             f"{100 * report['slip_fraction']:.1f}%"
         )
+    if "fingertip_step_change" in report:
+        f = report["fingertip_step_change"]
+        lines.append(
+            f"fingertip step changes by > {1e3 * f['threshold_m']:.0f} mm in "
+            f"{100 * f['fraction_above']:.1f}% of steps (median {1e3 * f['median_m']:.2f} mm, "
+            f"p90 {1e3 * f['p90_m']:.2f} mm)"
+        )
+    if "protocols" in report:
+        lines.append("protocols: " + ", ".join(f"{k} {v}" for k, v in report["protocols"].items()))
     if "friction_patches" in report:
         lines.append(
             "friction patches: "
