@@ -25,6 +25,9 @@ readout with the simulator's true object pose (ground truth, evaluation only).
   yaw change right? Accuracy with a Wilson interval (chance is 0.5), per seed and pooled.
 - ``--ablation anaesthetised`` also runs every tactile model with the taxels held at the
   trial's no-contact reading (``worldmodel.data.anaesthetise``), a check that touch is read.
+- **Paired against the first model** (with two or more models): per trial, each model's error
+  minus the first model's (same ablation; 95% t interval over trials), and an exact McNemar
+  test on the rotation-sign trials both score.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.common import mean_ci, wilson_interval
+from benchmarks.common import mcnemar, mean_ci, wilson_interval
 from worldmodel.io import check_writable, write_json
 
 
@@ -137,6 +140,7 @@ def main(argv=None) -> dict:
 
 def summarise(results: dict, a) -> dict:
     rows = []
+    per_row: dict = {}  # (name, ablation) -> (pos, yaw, {trial: sign right})
     for (name, ablation), runs in results.items():
         seeds = [r for _, r in runs]
         still_p, still_y = seeds[0]["pos_still"], seeds[0]["yaw_still"]
@@ -174,6 +178,13 @@ def summarise(results: dict, a) -> dict:
             sign_rows.append([(p > 0) == (t > 0) for p, t in recs])
         pooled = [x for s in sign_rows for x in s]
         k = int(sum(pooled))
+        first = seeds[0]
+        kept = [
+            (row, (p > 0) == (t > 0))
+            for row, p, t in first["sign"]
+            if first["groups"][row] >= 0 and abs(math.degrees(t)) >= a.min_yaw_deg
+        ]
+        per_row[name, ablation] = (pos, yaw, dict(kept))
         rows.append(
             {
                 "model": name,
@@ -193,7 +204,40 @@ def summarise(results: dict, a) -> dict:
     return {
         "config": json.loads(json.dumps(vars(a), default=str)),
         "rows": rows,
+        "paired": paired_against_first(per_row, a.steps),
     }
+
+
+def paired_against_first(per_row: dict, steps: list[int]) -> list[dict]:
+    """Each model minus the first model of the same ablation, per trial: position (cm) and
+    yaw (deg) error differences at ``steps`` with 95% t intervals, and McNemar on the
+    rotation-sign trials both score (the first seed's records)."""
+    out = []
+    names = list(dict.fromkeys(n for n, _ in per_row))
+    for ablation in dict.fromkeys(ab for _, ab in per_row):
+        here = [n for n in names if (n, ablation) in per_row]
+        for name in here[1:]:
+            (pa, ya, sa), (pb, yb, sb) = per_row[here[0], ablation], per_row[name, ablation]
+            cell = {}
+            for k in steps:
+                i = k - 1
+                dp = mean_ci((pb[:, i] - pa[:, i]) * 100.0)
+                dy = mean_ci(yb[:, i] - ya[:, i])
+                cell[k] = {
+                    "pos_cm": {"diff": dp[0], "ci": [dp[1], dp[2]]},
+                    "yaw_deg": {"diff": dy[0], "ci": [dy[1], dy[2]]},
+                }
+            trials = sorted(set(sa) & set(sb))
+            out.append(
+                {
+                    "model": name,
+                    "baseline": here[0],
+                    "ablation": ablation,
+                    "steps": cell,
+                    "rotation_sign": mcnemar([sb[t] for t in trials], [sa[t] for t in trials]),
+                }
+            )
+    return out
 
 
 def print_report(report: dict, a) -> None:
@@ -230,6 +274,29 @@ def print_report(report: dict, a) -> None:
             f"| {r['model']} | {r['ablation']} | {s['n']} | {s['accuracy']:.2f} "
             f"[{s['ci'][0]:.2f}, {s['ci'][1]:.2f}] | {per} |"
         )
+
+    if report["paired"]:
+        print("\n## Paired per trial against the first model (model - first; 95% CI)")
+        print(
+            "| model - first | ablation | "
+            + " | ".join(f"step {k}: position cm; yaw deg" for k in a.steps)
+            + " | rotation sign: model-only / first-only, McNemar p |"
+        )
+        print("|---" * (3 + len(a.steps)) + "|")
+        for r in report["paired"]:
+            cells = []
+            for k in a.steps:
+                p, y = r["steps"][k]["pos_cm"], r["steps"][k]["yaw_deg"]
+                cells.append(
+                    f"{p['diff']:+.2f} [{p['ci'][0]:+.2f}, {p['ci'][1]:+.2f}]; "
+                    f"{y['diff']:+.2f} [{y['ci'][0]:+.2f}, {y['ci'][1]:+.2f}]"
+                )
+            m = r["rotation_sign"]
+            print(
+                f"| {r['model']} - {r['baseline']} | {r['ablation']} | "
+                + " | ".join(cells)
+                + f" | {m['a_only']} / {m['b_only']}, p = {m['p_value']:.3g} |"
+            )
 
 
 if __name__ == "__main__":

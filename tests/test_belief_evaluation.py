@@ -117,6 +117,7 @@ def test_cli_table_and_errors(setup, tmp_path, capsys):
     assert p["reduction_pct"] == pytest.approx(-100 * p["diff"] / p["still"])
     assert (tmp_path / "r.json").is_file()
     assert "Rotation sign on mirrored pairs" in capsys.readouterr().out
+    assert out["paired"] == []  # one model: nothing to pair
     with pytest.raises(SystemExit):
         ba.main([str(d / "syn.h5"), "--models", "spots"])  # not NAME=DIR
     with pytest.raises(SystemExit):
@@ -125,3 +126,31 @@ def test_cli_table_and_errors(setup, tmp_path, capsys):
     with pytest.raises(SystemExit):
         ba.main([str(d / "syn.h5"), "--models", f"spots={d / 'ck'}", "--samples", "0"])
     assert "--samples must be >= 1, got 0" in capsys.readouterr().err
+
+
+def test_paired_rows_are_per_trial_differences_against_the_first_model(setup, tmp_path, capsys):
+    d, _ = setup
+    torch.manual_seed(1)
+    other = wm.make_model("spots", preset="small", delta_readout=True)
+    other.delta_readout_trained.fill_(True)
+    save(d / "ck2", other, NORM)
+    out = ba.main(
+        [str(d / "syn.h5"), "--models", f"a={d / 'ck'}", f"same={d / 'ck'}", f"b={d / 'ck2'}",
+         "--horizon", "4", "--steps", "1", "4", "--every", "3", "--onset-delay", "2",
+         "--threads", "1"]
+    )  # fmt: skip
+    rows = {r["model"]: r for r in out["rows"]}
+    paired = {r["model"]: r for r in out["paired"]}
+    assert set(paired) == {"same", "b"} and all(r["baseline"] == "a" for r in out["paired"])
+    same = paired["same"]["steps"][4]
+    assert same["pos_cm"]["diff"] == 0 and same["yaw_deg"]["diff"] == 0
+    assert paired["same"]["rotation_sign"]["p_value"] == 1.0
+    for k in (1, 4):  # the mean of per-trial differences is the difference of the means
+        got = paired["b"]["steps"][k]
+        want = rows["b"]["steps"][k]["pos"]["model"] - rows["a"]["steps"][k]["pos"]["model"]
+        assert got["pos_cm"]["diff"] == pytest.approx(want, abs=1e-9)
+        want = rows["b"]["steps"][k]["yaw"]["model"] - rows["a"]["steps"][k]["yaw"]["model"]
+        assert got["yaw_deg"]["diff"] == pytest.approx(want, abs=1e-9)
+        lo, hi = got["pos_cm"]["ci"]
+        assert lo <= got["pos_cm"]["diff"] <= hi and hi > lo
+    assert "Paired per trial against the first model" in capsys.readouterr().out
