@@ -167,24 +167,19 @@ def summarise(results: dict, a) -> dict:
                     "reduction_per_seed_pct": per_seed,
                 }
             steps[k] = cell
-        sign_rows = []
+        sign_rows = []  # per seed: {trial: sign right} of the counted mirrored-pair trials
         for r in seeds:
             g = r["groups"]
-            recs = [
-                (p, t)
-                for row, p, t in r["sign"]
-                if g[row] >= 0 and abs(math.degrees(t)) >= a.min_yaw_deg
-            ]
-            sign_rows.append([(p > 0) == (t > 0) for p, t in recs])
-        pooled = [x for s in sign_rows for x in s]
+            sign_rows.append(
+                {
+                    row: (p > 0) == (t > 0)
+                    for row, p, t in r["sign"]
+                    if g[row] >= 0 and abs(math.degrees(t)) >= a.min_yaw_deg
+                }
+            )
+        pooled = [x for s in sign_rows for x in s.values()]
         k = int(sum(pooled))
-        first = seeds[0]
-        kept = [
-            (row, (p > 0) == (t > 0))
-            for row, p, t in first["sign"]
-            if first["groups"][row] >= 0 and abs(math.degrees(t)) >= a.min_yaw_deg
-        ]
-        per_row[name, ablation] = (pos, yaw, dict(kept))
+        per_row[name, ablation] = (pos, yaw, sign_rows[0])
         rows.append(
             {
                 "model": name,
@@ -196,7 +191,9 @@ def summarise(results: dict, a) -> dict:
                     "n": len(pooled),
                     "accuracy": k / len(pooled) if pooled else None,
                     "ci": list(wilson_interval(k, len(pooled))) if pooled else None,
-                    "per_seed": [float(np.mean(s)) if s else None for s in sign_rows],
+                    "per_seed": [
+                        float(np.mean(list(s.values()))) if s else None for s in sign_rows
+                    ],
                     "n_per_seed": [len(s) for s in sign_rows],
                 },
             }

@@ -127,7 +127,6 @@ MIXES: dict[str, dict[str, float]] = {
     "mixed": {"straight": 0.3, "varied": 0.3, "mirrored": 0.4},
     "mixed_exploratory": {"straight": 0.2, "varied": 0.2, "exploratory": 0.2, "mirrored": 0.4},
 }
-MIXED_WEIGHTS = MIXES["mixed"]
 
 
 @dataclass(frozen=True)
