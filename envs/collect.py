@@ -217,6 +217,77 @@ def exploratory_actions(
 
 
 @dataclass(frozen=True)
+class BranchProtocol:
+    """Counterfactual branches (issue 10): at each frame of ``starts`` of a trial, ``n`` other
+    action sequences of ``horizon`` steps are rolled out from the simulator's state there
+    (``TactilePushEnv.oracle_rollout``, bit-identical to stepping; the trial itself is
+    unchanged). A branch is the trial's own next actions plus noise like a sampling planner's
+    candidates: a std per branch drawn from ``noise`` (action units), each draw held for
+    ``hold`` steps (drawn per branch), clipped to [-1, 1]. ``n = 0``: no branches."""
+
+    n: int = 0
+    horizon: int = 10
+    starts: tuple[int, ...] = (1, 3, 5, 7, 9)
+    noise: tuple[float, float] = (0.1, 0.8)
+    hold: tuple[int, int] = (1, 3)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n, int) or self.n < 0:
+            raise ValueError(f"branches must be an integer >= 0, got {self.n!r}")
+        if not isinstance(self.horizon, int) or self.horizon < 1:
+            raise ValueError(f"branch horizon must be an integer >= 1, got {self.horizon!r}")
+        st = self.starts
+        if (
+            not st
+            or any(not isinstance(b, int) or b < 0 for b in st)
+            or list(st) != sorted(set(st))
+        ):
+            raise ValueError(
+                f"branch starts must be distinct increasing integers >= 0, got {list(st)}"
+            )
+        lo, hi = self.noise
+        if not 0 <= lo <= hi <= 2:
+            raise ValueError(f"branch noise must satisfy 0 <= low <= high <= 2, got {(lo, hi)}")
+        lo, hi = self.hold
+        if not (isinstance(lo, int) and isinstance(hi, int) and 1 <= lo <= hi):
+            raise ValueError(f"branch hold must be integers 1 <= low <= high, got {(lo, hi)}")
+
+    def check_frames(self, frames: int) -> None:
+        if self.n and self.starts[-1] + self.horizon >= frames:
+            raise ValueError(
+                f"branch starts {list(self.starts)} with horizon {self.horizon} need trials of "
+                f"more than {self.starts[-1] + self.horizon} frames, got {frames}"
+            )
+
+
+def branch_actions(rng: np.random.Generator, base: np.ndarray, cfg: BranchProtocol) -> np.ndarray:
+    """(n, H, 2) float32 branch actions around ``base (H, 2)``, the trial's own next actions."""
+    h = base.shape[0]
+    out = np.empty((cfg.n, h, 2))
+    for k in range(cfg.n):
+        std = rng.uniform(*cfg.noise)
+        hold = int(rng.integers(cfg.hold[0], cfg.hold[1] + 1))
+        knots = rng.standard_normal((-(-h // hold), 2)).repeat(hold, axis=0)[:h]
+        out[k] = base + std * knots
+    return np.clip(out, -1.0, 1.0).astype(np.float32)
+
+
+def branch_rollouts(env: Any, base: np.ndarray, rng: np.random.Generator, cfg: BranchProtocol):
+    """Branch arrays of one branch point from the env's current state (left unchanged)."""
+    acts = branch_actions(rng, base, cfg)
+    r = env.oracle_rollout(acts, nthread=1)
+    if not np.all(np.isfinite(r["object_pose"])):
+        raise EpisodeRejected("simulator instability in a branch rollout")
+    return {
+        "branch_action": acts,
+        "branch_ee_pose": r["ee_pose"],
+        "branch_object_pose": r["object_pose"],
+        "branch_tactile": r["tactile"],
+        "branch_contact": r["contact"],
+    }
+
+
+@dataclass(frozen=True)
 class CollectSpec:
     """Everything a worker needs to produce episode i of one split (picklable)."""
 
@@ -226,9 +297,11 @@ class CollectSpec:
     protocol: PushProtocol
     kind: str = "straight"
     varied: VariedProtocol = VariedProtocol()
+    branches: BranchProtocol = BranchProtocol()
 
     def __post_init__(self) -> None:
         check_scenario_split(self.scenario, self.split)
+        self.branches.check_frames(self.protocol.frames)
         if self.kind not in PUSH_KINDS:
             raise ValueError(f"protocol {self.kind!r} is unknown; allowed: {PUSH_KINDS}")
         if (
@@ -492,10 +565,18 @@ class EpisodeRejected(Exception):
 
 
 def run_push(
-    env: Any, options: dict, push: dict, env_seed: int, frames: int
+    env: Any,
+    options: dict,
+    push: dict,
+    env_seed: int,
+    frames: int,
+    branches: BranchProtocol | None = None,
+    branch_rng: np.random.Generator | None = None,
 ) -> dict[str, np.ndarray]:
     """Reset with ``options`` and apply the push for frames - 1 steps: its action sequence
-    ``push["_actions"]`` (T - 1, 2) when it has one, else the constant ``push["action"]``."""
+    ``push["_actions"]`` (T - 1, 2) when it has one, else the constant ``push["action"]``.
+    With ``branches.n > 0`` also the ``branch_*`` arrays (see :class:`BranchProtocol`),
+    their noise drawn from ``branch_rng``."""
     try:
         obs, info = env.reset(seed=env_seed, options=options)
     except (RuntimeError, ValueError) as e:  # e.g. a cluster that does not fit around the push
@@ -517,7 +598,13 @@ def run_push(
         rec["slip"].append(bool(info["slip"]))
 
     record(obs, info)
+    starts = branches.starts if branches is not None and branches.n else ()
+    branch: list[dict] = []
     for t in range(frames - 1):
+        if t in starts:
+            branch.append(
+                branch_rollouts(env, actions[t : t + branches.horizon], branch_rng, branches)
+            )
         obs, _, terminated, truncated, info = env.step(actions[t])
         if "sim_error" in info or truncated:
             raise EpisodeRejected(f"simulator error at step {t}: {info.get('sim_error')}")
@@ -527,6 +614,10 @@ def run_push(
     arrays = {k: np.stack(v) for k, v in rec.items()}
     arrays["action"] = np.zeros((frames, 2), np.float32)
     arrays["action"][:-1] = actions
+    if branch:
+        arrays["branch_start"] = np.asarray(starts, np.int64)
+        for k in branch[0]:
+            arrays[k] = np.stack([b[k] for b in branch])
     arrays["_info"] = info  # the last info: objects / patch / target names
     return arrays
 
@@ -538,8 +629,16 @@ def make_episode(spec: CollectSpec, i: int) -> tuple[dict[str, np.ndarray], dict
     for attempt in range(spec.protocol.max_attempts):
         options, push, env_seed = episode_plan(spec, i, attempt)
         kind, group = trial_kind(spec, i)
+        # Its own stream, so the trial's draws are the same with or without branches; the
+        # members of a group (same push, mirrored patches) share their branches' actions.
+        key = (
+            (spec.split + ":branch-groups", group) if group >= 0 else (spec.split + ":branches", i)
+        )
+        branch_rng = np.random.default_rng(seed_sequence(spec.seed, spec.scenario, *key, attempt))
         try:
-            arrays = run_push(env, options, push, env_seed, spec.protocol.frames)
+            arrays = run_push(
+                env, options, push, env_seed, spec.protocol.frames, spec.branches, branch_rng
+            )
         except EpisodeRejected as e:
             if group >= 0:  # all members of a group must share one push: never re-draw
                 what = "edge_case" if spec.split == "edge_case" else "mirrored"
@@ -604,11 +703,18 @@ def collect_split(
     progress: bool = True,
     kind: str = "straight",
     varied: VariedProtocol | None = None,
+    branches: BranchProtocol | None = None,
 ) -> ShardSummary:
     """Collect (or resume) one split into ``out_root/<scenario>/<split>/`` with push protocol
     ``kind`` (one of ``PUSH_KINDS``; edge_case always collects its corner repeats)."""
     spec = CollectSpec(
-        scenario, split, int(seed), protocol or PushProtocol(), kind, varied or VariedProtocol()
+        scenario,
+        split,
+        int(seed),
+        protocol or PushProtocol(),
+        kind,
+        varied or VariedProtocol(),
+        branches or BranchProtocol(),
     )
     if split == "edge_case" and episodes % len(corner_patches()):
         raise ValueError(
@@ -631,6 +737,8 @@ def collect_split(
             collection["mirror_pairs"] = [list(p) for p in MIRROR_PAIRS[spec.object_set]]
         if kind in MIXES:
             collection["mixed_weights"] = MIXES[kind]
+    if spec.branches.n:  # collections without branches keep their old attrs
+        collection["branches"] = asdict(spec.branches)
     job = ShardJob(
         Path(out_root) / scenario / split,
         episodes,
@@ -647,6 +755,7 @@ def collect_split(
 # --- command line --------------------------------------------------------------------
 
 _D = PushProtocol()
+_B = BranchProtocol()
 
 
 @dataclass
@@ -699,10 +808,28 @@ class CollectConfig:
     speed: tuple[float, ...] = option(
         _D.speed, nargs=2, metavar="FRAC", help="push speed as a fraction of max_speed: LOW HIGH"
     )
+    branches: int = option(
+        _B.n,
+        help="counterfactual branches per branch point: other action sequences rolled out "
+        "from the simulator's state there (0 = none; see BranchProtocol)",
+    )
+    branch_horizon: int = option(_B.horizon, help="steps of each branch")
+    branch_starts: tuple[int, ...] = option(
+        _B.starts, nargs="+", metavar="FRAME", help="frames the branches start from"
+    )
+    branch_noise: tuple[float, ...] = option(
+        _B.noise,
+        nargs=2,
+        metavar="STD",
+        help="branch noise std around the trial's actions: LOW HIGH",
+    )
     progress: bool = option(True, help="progress bar")
     summary_json: Path | None = option(None, help="also write the summary table here (JSON)")
 
     def __post_init__(self) -> None:
+        if self.branches < 0:
+            raise ValueError(f"--branches: must be an integer >= 0, got {self.branches}")
+        self.branch_protocol.check_frames(self.frames)
         for name in ("episodes", "repeats", "workers", "shard_size", "frames"):
             v = getattr(self, name)
             if v is not None and v < 1:
@@ -758,6 +885,15 @@ class CollectConfig:
             speed=(float(self.speed[0]), float(self.speed[1])),
         )
 
+    @property
+    def branch_protocol(self) -> BranchProtocol:
+        return BranchProtocol(
+            n=self.branches,
+            horizon=self.branch_horizon,
+            starts=tuple(int(b) for b in self.branch_starts),
+            noise=(float(self.branch_noise[0]), float(self.branch_noise[1])),
+        )
+
     def episodes_of(self, split: str) -> int:
         if self.episodes is not None:
             return self.episodes
@@ -786,6 +922,7 @@ def collect(cfg: CollectConfig) -> int:
                 shard_size=cfg.shard_size,
                 progress=cfg.progress,
                 kind=cfg.kind,
+                branches=cfg.branch_protocol,
             )
             summaries.append((split, summary))
     except RuntimeError as e:  # folder locked by another run, no valid push in max attempts

@@ -815,9 +815,12 @@ def dataset_horizon(cfg: RunConfig, model: WorldModel) -> int:
     return window - c.context
 
 
-def build_datasets(cfg: RunConfig, context: int, horizon: int) -> tuple[Dataset, Dataset, Any]:
+def build_datasets(
+    cfg: RunConfig, context: int, horizon: int, branches: bool = False
+) -> tuple[Dataset, Dataset, Any]:
     """Train / validation ``PushDataset`` of the run's files (split by trial; normaliser fit
-    on the training trials only)."""
+    on the training trials only); ``branches``: items carry the counterfactual branches
+    (models with ``branch_weight`` / ``branch_contrast``)."""
     from worldmodel.data import PushDataset
 
     if not cfg.data:
@@ -831,7 +834,12 @@ def build_datasets(cfg: RunConfig, context: int, horizon: int) -> tuple[Dataset,
         seed=cfg.data_seed,
         ground_truth=gt,
         whole_trials=cfg.objective == "control",
+        branches=branches,
     )
+    if branches and not gt:
+        raise ValueError(
+            "branch losses (branch_weight / branch_contrast) need --pose-targets ground-truth"
+        )
     train_ds = PushDataset(cfg.data, split="train", tactile_scaling=cfg.tactile_scaling, **kw)
     val_ds = PushDataset(cfg.data, split="val", normalizer=train_ds.normalizer, **kw)
     return train_ds, val_ds, train_ds.normalizer
@@ -927,7 +935,9 @@ def _main(argv: list[str] | None) -> int:
         resolve_device(cfg.device, _dist_env()[2])
         check_out(cfg)
     probe = build_model(cfg)
-    train_ds, val_ds, norm = build_datasets(cfg, probe.context, dataset_horizon(cfg, probe))
+    train_ds, val_ds, norm = build_datasets(
+        cfg, probe.context, dataset_horizon(cfg, probe), probe.config.uses_branches
+    )
     del probe
     try:
         if cfg.fit_readout:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 from collections import OrderedDict
 from collections.abc import Iterable, Iterator
@@ -20,6 +21,7 @@ from worldmodel.data.storage import EpisodeReader, find_files, read_arrays
 SPLITS = ("train", "val", "all")
 SMALL_CACHE_TRIALS = 2048
 GROUND_TRUTH = ("object_pose", "contact", "slip")
+BRANCH_KEYS = ("branch_start", "branch_ee_pose", "branch_object_pose", "branch_tactile")
 
 
 @dataclass(frozen=True)
@@ -94,6 +96,13 @@ class PushDataset(Dataset):
     ``whole_trials=True`` (training for control): one window per trial, its first
     ``context + horizon`` frames (the filter starts where the trial starts; ``stride`` is
     unused; trials shorter than the window are left out).
+    ``branches=True`` (whole trials of collections made with ``--branches``): items also hold
+    the counterfactual branches (M points, N branches, H steps; ``envs.collect.BranchProtocol``)::
+
+        branch_start       (M,) int64, the frame each branch point starts from
+        branch_pose        (M, N, H, 7) float32, normalised fingertip poses
+        branch_tactile     (M, N, H, 48) float32, normalised taxels (the trial's baseline)
+        branch_object_pose (M, N, H, 3) float32, the target's x, y, yaw
     ``tactile_scaling``: the taxel scaling of a normaliser fitted here ("peak" or
     "signed_log", see :mod:`worldmodel.data.normalize`); a given normaliser keeps its own.
     With ``normalizer=None`` a normaliser is fitted on the *training* trials of the same
@@ -114,6 +123,7 @@ class PushDataset(Dataset):
         ground_truth: bool = False,
         whole_trials: bool = False,
         tactile_scaling: str = "peak",
+        branches: bool = False,
     ):
         for name, v, lo in (
             ("context", context, 1),
@@ -127,6 +137,13 @@ class PushDataset(Dataset):
         self.split, self.val_fraction, self.seed = split, float(val_fraction), int(seed)
         self.ground_truth = bool(ground_truth)
         self.whole_trials = bool(whole_trials)
+        self.branches = bool(branches)
+        if self.branches and not (self.whole_trials and self.ground_truth):
+            raise ValueError(
+                "branches=True needs whole_trials=True and ground_truth=True (branch targets "
+                f"are simulator poses of whole trials); got whole_trials={whole_trials}, "
+                f"ground_truth={ground_truth}"
+            )
         self._handles: dict[int, dict[int, h5py.File]] = {}
         self._small_cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
         self.files, all_trials = index_trials(paths)
@@ -134,6 +151,7 @@ class PushDataset(Dataset):
         if self.ground_truth:
             self._check_ground_truth()
         self._check_windows(all_trials)
+        self.branch_config = self._check_branches() if self.branches else None
         if normalizer is None:
             if split == "all":
                 raise ValueError(
@@ -186,6 +204,29 @@ class PushDataset(Dataset):
                             "truth)",
                             t.name,
                         )
+
+    def _check_branches(self) -> dict:
+        """Every file must hold branches of one configuration (one batch shape)."""
+        configs = {}
+        for path in self.files:
+            with h5py.File(path, "r") as f:
+                raw = f.attrs.get("collection", "{}")
+                conf = json.loads(raw if isinstance(raw, str) else raw.decode()).get("branches")
+            if not conf or not conf.get("n"):
+                raise DataFormatError(
+                    path,
+                    "branches=True but the file holds no branches (collect with --branches N)",
+                )
+            configs[str(path)] = conf
+        first = next(iter(configs.values()))
+        for path, conf in configs.items():
+            if conf != first:
+                raise DataFormatError(
+                    path,
+                    f"branch configuration {conf} differs from {first} of {self.files[0]}; "
+                    "train on collections with one branch configuration",
+                )
+        return first
 
     # --- bookkeeping ----------------------------------------------------------------
     def __len__(self) -> int:
@@ -253,6 +294,8 @@ class PushDataset(Dataset):
         keys = ["tactile", "ee_pose", "action"]
         if self.ground_truth:
             keys += list(GROUND_TRUTH)
+        if self.branches:
+            keys += list(BRANCH_KEYS)
         arrays = self._read(self.trials[ti], keys)
         cache[ti] = arrays
         if len(cache) > SMALL_CACHE_TRIALS:
@@ -264,7 +307,7 @@ class PushDataset(Dataset):
         t = self.trials[ti]
         frames = slice(start, start + self.window)
         small = self._small_arrays(ti)
-        a = {k: v[frames] for k, v in small.items()}
+        a = {k: v[frames] for k, v in small.items() if not k.startswith("branch_")}
         a["image"] = self._read(t, ["image"], frames)["image"]
         baseline = small["tactile"][0]
         nz = self.normalizer
@@ -286,6 +329,17 @@ class PushDataset(Dataset):
             item["target_pose"] = torch.from_numpy(a["object_pose"][:, 0].astype(np.float32))
             item["contact"] = torch.from_numpy(a["contact"])
             item["slip"] = torch.from_numpy(a["slip"])
+        if self.branches:
+            ee, tac = small["branch_ee_pose"], small["branch_tactile"]
+            lead = ee.shape[:3]
+            pose = nz.pose(ee.reshape(-1, 7)).reshape(*lead, 7)
+            taxels = nz.tactile(tac.reshape(-1, 4, 4, 3), baseline).reshape(*lead, 48)
+            item["branch_start"] = torch.from_numpy(small["branch_start"].astype(np.int64))
+            item["branch_pose"] = torch.from_numpy(pose.astype(np.float32))
+            item["branch_tactile"] = torch.from_numpy(taxels.astype(np.float32))
+            item["branch_object_pose"] = torch.from_numpy(
+                small["branch_object_pose"].astype(np.float32)
+            )
         return item
 
     def episode(self, trial: int) -> dict[str, np.ndarray]:

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel.data.schema import FIELDS, DataFormatError
+from worldmodel.data.schema import BRANCH_FIELDS, FIELDS, DataFormatError
 from worldmodel.data.storage import EpisodeReader, find_files
 from worldmodel.io import atomic_path, write_json
 
@@ -54,7 +54,7 @@ def inspect_dataset(
 ) -> dict[str, Any]:
     """Read and check everything under ``paths``; return a JSON-able report, write a sheet."""
     files = find_files(paths)
-    ranges = {k: _Range() for k in FIELDS}
+    ranges = {k: _Range() for k in (*FIELDS, *BRANCH_FIELDS)}
     groups: Counter[str] = Counter()
     patches: Counter[str] = Counter()
     objects: Counter[str] = Counter()
@@ -109,7 +109,12 @@ def inspect_dataset(
         "episode_length": {"min": min(lengths), "max": max(lengths)},
         "by_split": dict(sorted(groups.items())),
         "arrays": {
-            k: {"shape": ["T", *_shape_union(v.shapes)], "dtype": v.dtype, "min": v.lo, "max": v.hi}
+            k: {
+                "shape": ["M" if k in BRANCH_FIELDS else "T", *_shape_union(v.shapes)],
+                "dtype": v.dtype,
+                "min": v.lo,
+                "max": v.hi,
+            }
             for k, v in ranges.items()
             if v.dtype is not None
         },

@@ -17,6 +17,18 @@ One HDF5 file holds one or more episodes (trials). Layout (schema version 1)::
         slip           (T,)           bool     ground truth, optional
         depth          (T, 64, 64)    uint16   optional (real-robot imports)
 
+Optional counterfactual branches (simulated collections with ``--branches N``): from the
+simulator state of frame ``branch_start[m]`` (before that frame's action), N other action
+sequences of H steps rolled out; step h of a branch is the would-be frame
+``branch_start[m] + 1 + h``. The episode's own frames are unchanged by them::
+
+        branch_start       (M,)                 int64    frame each branch point starts from
+        branch_action      (M, N, H, 2)         float32  the branch's actions
+        branch_ee_pose     (M, N, H, 7)         float64  fingertip pose after each step
+        branch_object_pose (M, N, H, 3)         float64  the target's x, y, yaw after each step
+        branch_tactile     (M, N, H, 4, 4, 3)   float32  taxels after each step
+        branch_contact     (M, N, H)            bool
+
 Every dataset is chunked so that one episode (and, for images, one frame) reads without
 touching the others, compressed with gzip and guarded by Fletcher-32 checksums, so a
 corrupted chunk is an error, not garbage. This module never imports MuJoCo.
@@ -73,6 +85,14 @@ FIELDS: dict[str, Field] = {
         Field("depth", (64, 64), np.dtype(np.uint16), False, chunk_per_frame=True),
     )
 }
+BRANCH_FIELDS: dict[str, tuple[tuple[int, ...], np.dtype]] = {
+    "branch_start": ((), np.dtype(np.int64)),
+    "branch_action": ((2,), np.dtype(np.float32)),
+    "branch_ee_pose": ((7,), np.dtype(np.float64)),
+    "branch_object_pose": ((3,), np.dtype(np.float64)),
+    "branch_tactile": ((4, 4, 3), np.dtype(np.float32)),
+    "branch_contact": ((), np.dtype(np.bool_)),
+}
 REQUIRED_FILE_ATTRS = ("format", "schema_version", "scenario", "split", "n_episodes")
 REQUIRED_EPISODE_ATTRS = ("trial", "index", "length")
 
@@ -100,11 +120,15 @@ def check_arrays(arrays: dict[str, Any], path: str | Path, episode: str | None) 
             f"missing keys {missing} (required: {[f.name for f in FIELDS.values() if f.required]})",
             episode,
         )
-    unknown = sorted(set(arrays) - set(FIELDS))
+    unknown = sorted(set(arrays) - set(FIELDS) - set(BRANCH_FIELDS))
     if unknown:
-        raise DataFormatError(path, f"unknown keys {unknown} (allowed: {list(FIELDS)})", episode)
+        raise DataFormatError(
+            path, f"unknown keys {unknown} (allowed: {[*FIELDS, *BRANCH_FIELDS]})", episode
+        )
     length = None
     for name, arr in arrays.items():
+        if name in BRANCH_FIELDS:
+            continue
         field = FIELDS[name]
         shape = tuple(arr.shape)
         if not _shape_ok(shape, field):
@@ -123,7 +147,54 @@ def check_arrays(arrays: dict[str, Any], path: str | Path, episode: str | None) 
             )
     if not length:
         raise DataFormatError(path, "episode has no frames", episode)
+    check_branches(arrays, int(length), path, episode)
     return int(length)
+
+
+def check_branches(arrays: dict[str, Any], length: int, path: str | Path, episode: str | None):
+    """The ``branch_*`` arrays of an episode: all or none, one (M, N, H) shape, starts that
+    leave room for H steps inside the trial's ``length`` frames. Returns (M, N, H) or None."""
+    present = [k for k in BRANCH_FIELDS if k in arrays]
+    if not present:
+        return None
+    if len(present) != len(BRANCH_FIELDS):
+        missing = [k for k in BRANCH_FIELDS if k not in arrays]
+        raise DataFormatError(path, f"branch arrays incomplete: missing {missing}", episode)
+    start = arrays["branch_start"]
+    if len(start.shape) != 1 or start.shape[0] < 1:
+        raise DataFormatError(
+            path, f"'branch_start' has shape {tuple(start.shape)}, expected (M,), M >= 1", episode
+        )
+    m_n = start.shape[0]
+    lead = tuple(arrays["branch_action"].shape[:3])
+    if len(lead) != 3 or lead[0] != m_n or min(lead) < 1:
+        raise DataFormatError(
+            path,
+            f"'branch_action' has shape {tuple(arrays['branch_action'].shape)}, "
+            f"expected (M={m_n}, N, H, 2)",
+            episode,
+        )
+    for name, (trail, dtype) in BRANCH_FIELDS.items():
+        arr = arrays[name]
+        want = (m_n,) if name == "branch_start" else (*lead, *trail)
+        if tuple(arr.shape) != want:
+            raise DataFormatError(
+                path, f"{name!r} has shape {tuple(arr.shape)}, expected {want}", episode
+            )
+        if np.dtype(arr.dtype) != dtype:
+            raise DataFormatError(
+                path, f"{name!r} has dtype {arr.dtype}, expected {dtype}", episode
+            )
+    starts = np.asarray(start[()])
+    horizon = lead[2]
+    if starts.min() < 0 or starts.max() + horizon >= length:
+        raise DataFormatError(
+            path,
+            f"branch_start {starts.tolist()} with H={horizon} steps must lie in "
+            f"[0, {length - 1 - horizon}] for a {length}-frame trial",
+            episode,
+        )
+    return lead
 
 
 def check_file_attrs(attrs: dict[str, Any], path: str | Path) -> None:

@@ -14,6 +14,7 @@ import h5py
 import numpy as np
 
 from worldmodel.data.schema import (
+    BRANCH_FIELDS,
     EPISODES_GROUP,
     FIELDS,
     FORMAT_NAME,
@@ -128,6 +129,10 @@ class EpisodeWriter:
         arrays = {k: np.asarray(v) for k, v in arrays.items()}
         for k, v in arrays.items():
             field = FIELDS.get(k)
+            if k in BRANCH_FIELDS and v.dtype != BRANCH_FIELDS[k][1]:
+                want = BRANCH_FIELDS[k][1]
+                if np.issubdtype(v.dtype, np.floating) == np.issubdtype(want, np.floating):
+                    arrays[k] = v.astype(want)
             if field is not None and v.dtype != field.dtype:
                 same_kind = np.issubdtype(v.dtype, np.floating) == np.issubdtype(
                     field.dtype, np.floating
@@ -139,11 +144,12 @@ class EpisodeWriter:
         if name in self._episodes:
             raise ValueError(f"{self.path}: episode {name!r} written twice")
         g = self._episodes.create_group(name)
-        for k in FIELDS:  # fixed order -> reproducible file layout
+        for k in (*FIELDS, *BRANCH_FIELDS):  # fixed order -> reproducible file layout
             if k not in arrays:
                 continue
             v = arrays[k]
-            chunks = (1, *v.shape[1:]) if FIELDS[k].chunk_per_frame else v.shape
+            per_frame = k in FIELDS and FIELDS[k].chunk_per_frame
+            chunks = (1, *v.shape[1:]) if per_frame else v.shape
             g.create_dataset(
                 k,
                 data=v,

@@ -116,6 +116,18 @@ class ModelConfig:
     # the object moves with the fingertip while in contact, so the head can map the planned
     # step to the object's step directly instead of through the LSTMs' memory.
     delta_reads_step: bool = False
+    # Counterfactual branches (data collected with ``--branches``; objective "control"): from
+    # the belief at a branch point, the prior is rolled out in the planner's latent mode along
+    # each branch's fingertip poses. ``branch_weight`` weights the MSE of each branch's pose
+    # change (plus ``tactile_weight`` times its taxel loss); ``branch_contrast`` the MSE of each
+    # branch's pose change minus the mean over the point's branches: the part that depends on
+    # the action, which is all a planner's ranking of candidates reads. 0 = off.
+    branch_weight: float = 0.0
+    branch_contrast: float = 0.0
+
+    @property
+    def uses_branches(self) -> bool:
+        return self.branch_weight > 0 or self.branch_contrast > 0
 
     def __post_init__(self) -> None:
         _check(self.name in MODEL_NAMES, f"name={self.name!r}; allowed: {MODEL_NAMES}")
@@ -147,6 +159,8 @@ class ModelConfig:
             "free_bits",
             "delta_weight",
             "step_input",
+            "branch_weight",
+            "branch_contrast",
         ):
             v = getattr(self, f)
             _check(isinstance(v, (int, float)) and v >= 0, f"{f}={v!r}; must be >= 0")
@@ -183,6 +197,11 @@ class ModelConfig:
             not self.delta_reads_step or (self.delta_readout and self.step_input > 0),
             f"delta_reads_step=True needs delta_readout=True and step_input > 0; got "
             f"delta_readout={self.delta_readout!r}, step_input={self.step_input!r}",
+        )
+        _check(
+            not self.uses_branches or (self.delta_readout and self.objective == "control"),
+            f"branch_weight / branch_contrast > 0 need delta_readout=True and objective="
+            f"'control'; got delta_readout={self.delta_readout!r}, objective={self.objective!r}",
         )
         _check(self.norm in ("batch", "none"), f"norm={self.norm!r}; allowed: 'batch', 'none'")
         _check(

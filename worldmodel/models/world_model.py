@@ -1009,7 +1009,25 @@ class WorldModel(nn.Module):
                 f"objective 'control' needs trials of T >= context + overshoot = "
                 f"{c.context + L} frames; got T={T}"
             )
-        t0 = int(torch.randint(c.context, T - L + 1, (1,)))
+        branch_m = None
+        if c.uses_branches:
+            if "branch_pose" not in batch:
+                raise ValueError(
+                    "branch_weight / branch_contrast > 0 need branch_pose, branch_tactile, "
+                    "branch_object_pose and branch_start in the batch (data collected with "
+                    "--branches, PushDataset(branches=True))"
+                )
+            starts = [int(b) for b in batch["branch_start"][0]]
+            usable = [m for m, b in enumerate(starts) if c.context <= b + 1 <= T - L]
+            if not usable:
+                raise ValueError(
+                    f"no branch start {starts} leaves the context ({c.context} frames) and "
+                    f"the overshoot ({L}) inside T={T} frames"
+                )
+            branch_m = usable[int(torch.randint(len(usable), (1,)))]
+            t0 = starts[branch_m] + 1  # the filter has seen frames 0 .. branch start
+        else:
+            t0 = int(torch.randint(c.context, T - L + 1, (1,)))
         n = t0 + L  # frames used
         enc_all = None
         if c.scene:
@@ -1082,10 +1100,49 @@ class WorldModel(nn.Module):
             total = total + c.delta_weight * terms["pose_change"]
             if self.training:
                 self.delta_readout_trained.fill_(True)
+        if branch_m is not None:
+            total = total + self._branch_terms(batch, branch_m, state, t0, terms)
         out = {k: float(v.detach()) for k, v in terms.items()}
         out["loss"] = float(total.detach())
         out["t0"] = float(t0)
         return total, out
+
+    def _branch_terms(
+        self, batch: dict[str, Tensor], m: int, state: dict[str, Any], t0: int, terms: dict
+    ) -> Tensor:
+        """Losses of branch point m from the belief ``state`` that has filtered frames
+        0 .. t0-1 (t0 - 1 = the branch start): the prior rolled out in latent mode (the
+        planner's fast path) along every branch's poses, one latent draw per trial shared by
+        its branches (common random numbers, as in planning). Adds ``branch_pose``,
+        ``branch_contrast`` and ``branch_tactile`` to ``terms``; returns their weighted sum."""
+        c = self.config
+        fut = batch["branch_pose"][:, m].float()  # (B, N, H, 7)
+        B, N = fut.shape[:2]
+        # rows branch-major (row n * B + b continues belief row b, draw b)
+        o = self._imagine(state, fut.transpose(0, 1).flatten(0, 1), B, None, decode=False)
+
+        def per_branch(xs: list[Tensor]) -> Tensor:  # H x (N*B, d) -> (B, N, H, d)
+            return torch.stack(xs, 1).float().unflatten(0, (N, B)).transpose(0, 1)
+
+        pred = self._delta_units(per_branch(o["dpose"])).cumsum(2)
+        last = batch["object_pose"][:, t0 - 1].float()  # (B, 3)
+        target = batch["branch_object_pose"][:, m].float() - last[:, None, None]
+        target = torch.cat(
+            [target[..., :2], torch.atan2(torch.sin(target[..., 2:]), torch.cos(target[..., 2:]))],
+            -1,
+        )
+        total = torch.zeros((), device=fut.device)
+        terms["branch_pose"] = self.delta_loss(pred, target)
+        terms["branch_contrast"] = self.delta_loss(
+            pred - pred.mean(1, keepdim=True), target - target.mean(1, keepdim=True)
+        )
+        total = total + c.branch_weight * terms["branch_pose"]
+        total = total + c.branch_contrast * terms["branch_contrast"]
+        if c.tactile_pipeline and o["tactile"]:
+            d = per_branch(o["tactile"]) - batch["branch_tactile"][:, m].float()
+            terms["branch_tactile"] = d.abs().mean() if c.tactile_loss == "l1" else (d**2).mean()
+            total = total + c.branch_weight * c.tactile_weight * terms["branch_tactile"]
+        return total
 
     @torch.no_grad()
     def rollout_belief(
