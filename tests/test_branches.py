@@ -9,6 +9,7 @@ import h5py
 import numpy as np
 import pytest
 import torch
+from test_belief import TINY, control_batch
 
 import worldmodel as wm
 from envs.collect import (
@@ -226,22 +227,18 @@ def test_dataset_refuses_missing_or_mixed_branches(branched, tmp_path):
 
 # --- model -------------------------------------------------------------------------------
 
-TINY = dict(nf=4, g_dim=12, rnn_size=12, z_dim=3, predictor_layers=1, posterior_layers=1,
-            prior_layers=1, actp_hidden=10, te_hidden=8, te_out=5, horizon=3)  # fmt: skip
-
 
 def branch_batch(B=2, T=8, M=2, N=4, H=3, seed=0):
-    g = torch.Generator().manual_seed(seed)
+    """test_belief's control batch plus branches at frames 0 and 2 (only 2 leaves the context
+    of 2 frames in)."""
+    g = torch.Generator().manual_seed(seed + 1)
     return {
-        "image": torch.rand(B, T, 3, 64, 64, generator=g),
-        "tactile": torch.rand(B, T, 48, generator=g) * 2 - 1,
-        "pose": torch.rand(B, T, 7, generator=g),
-        "object_pose": torch.rand(B, T, 3, generator=g) * 0.1,
-        "branch_start": torch.tensor([[0, 2]] * B),  # only start 2 leaves the context in
+        **control_batch(B, T, seed),
+        "branch_start": torch.tensor([[0, 2]] * B),
         "branch_pose": torch.rand(B, M, N, H, 7, generator=g),
         "branch_tactile": torch.rand(B, M, N, H, 48, generator=g) * 2 - 1,
         "branch_object_pose": torch.rand(B, M, N, H, 3, generator=g) * 0.1
-        + torch.tensor([0.0, 0.0, 3.1]),
+        + torch.tensor([0.0, 0.0, 3.1]),  # yaws near pi: the wrap is exercised
     }
 
 
