@@ -39,6 +39,9 @@ MODEL_ARMS: dict[str, tuple[str, dict, dict]] = {
     "spots-no-touch-cost": ("spots", {}, {"taxel_terms": False}),
 }
 BUILTIN = (*ORACLES, "heuristic", "random", "idle", *MODEL_ARMS)
+# A checkpoint directory with this suffix is that model anaesthetised (the control arm of any
+# checkpoint, e.g. a tuning run's: runs/x/best+anaesthetised).
+ANAESTHETISED = "+anaesthetised"
 SCENARIOS = ("visually_identical", "household")
 PLANNERS = ("cem", "mppi", "random_shooting")
 # The smallest --population each planner runs with: CEM and MPPI keep the shifted plan as
@@ -275,18 +278,33 @@ def check_predictor(spec: str, policy_only: bool = False) -> str:
         return spec
     if spec in BUILTIN:
         return spec
-    p = Path(spec)
+    base, suffix = (
+        (spec[: -len(ANAESTHETISED)], ANAESTHETISED) if spec.endswith(ANAESTHETISED) else (spec, "")
+    )
+    p = Path(base)
     if p.is_dir() and (p / "config.json").exists():
-        return str(p)
+        return str(p) + suffix
     raise ValueError(
         f"--predictor {spec!r}: not one of {', '.join(BUILTIN)} and not a checkpoint directory "
-        "(a folder with config.json + model.safetensors)"
+        f"(a folder with config.json + model.safetensors, optionally followed by {ANAESTHETISED})"
     )
 
 
 def arm_checkpoint(spec: str) -> Path:
-    """The shipped checkpoint directory of a world-model arm (``MODEL_ARMS``)."""
-    return CHECKPOINTS / MODEL_ARMS[spec][0]
+    """The checkpoint directory of a world-model spec: a shipped arm's (``MODEL_ARMS``) or the
+    directory itself (without an ``+anaesthetised`` suffix)."""
+    return model_arm(spec)[0]
+
+
+def model_arm(spec: str) -> tuple[Path, dict, dict]:
+    """A world-model spec -> (checkpoint directory, WorldModelPredictor options, MPCConfig
+    options): a shipped arm (``MODEL_ARMS``), ``DIR+anaesthetised`` or a checkpoint DIR."""
+    if spec in MODEL_ARMS:
+        name, pred_kw, mpc_kw = MODEL_ARMS[spec]
+        return CHECKPOINTS / name, dict(pred_kw), dict(mpc_kw)
+    if spec.endswith(ANAESTHETISED):
+        return Path(spec[: -len(ANAESTHETISED)]), {"anaesthetised": True}, {}
+    return Path(spec), {}, {}
 
 
 def check_device(device: str) -> None:
@@ -474,10 +492,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         )
         ctrl.name = spec
         return ctrl
-    if spec in MODEL_ARMS:
-        ckpt, pred_kw, mpc_kw = arm_checkpoint(spec), MODEL_ARMS[spec][1], MODEL_ARMS[spec][2]
-    else:
-        ckpt, pred_kw, mpc_kw = Path(spec), {}, {}
+    ckpt, pred_kw, mpc_kw = model_arm(spec)
     pred = WorldModelPredictor(
         predictor if predictor is not None else ckpt,
         mode=cfg.mode,

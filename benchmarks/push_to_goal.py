@@ -103,7 +103,7 @@ def preflight(cfg: BenchConfig) -> dict:
         from controller.predictors import WorldModelPredictor
         from worldmodel.checkpoint import CheckpointError, read_meta
 
-        ckpt = arm_checkpoint(spec) if spec in MODEL_ARMS else spec
+        ckpt = arm_checkpoint(spec)
         try:
             # Loads and verifies config and weights (sha256), and checks the mode fits.
             WorldModelPredictor(ckpt, mode=cfg.mode, n_samples=cfg.samples, device=cfg.device)

@@ -1,6 +1,8 @@
 """The benchmark's control arms: the reactive slip guard on observed taxels, the anaesthetised
 world-model predictor, and the shipped-checkpoint arms of push_to_goal."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -153,6 +155,22 @@ def test_push_to_goal_default_runs_svg_and_spots_arms(tmp_path, monkeypatch, spo
     c = no_touch.config
     assert (c.cost.slip_weight, c.cost.contact_weight, c.cost.force_weight) == (0, 0, 0)
     assert not c.safety.slip_constraints and not no_touch.predictor.anaesthetised
+
+
+def test_any_checkpoint_directory_gets_an_anaesthetised_arm(spots_ckpt, tmp_path):
+    import benchmarks.common as bc
+
+    spec = f"{spots_ckpt}+anaesthetised"
+    assert bc.check_predictor(spec) == spec
+    assert bc.arm_checkpoint(spec) == Path(spots_ckpt)
+    cfg = bc.BenchConfig(predictor=[spec, str(spots_ckpt)])
+    numb = bc.make_controller(spec, cfg, seed=0)
+    plain = bc.make_controller(str(spots_ckpt), cfg, seed=0)
+    assert numb.predictor.anaesthetised and not plain.predictor.anaesthetised
+    assert bc.label(spec) == "/".join(Path(spec).parts[-2:])
+    with pytest.raises(ValueError, match=r"not a checkpoint directory .* optionally followed by "
+                       r"\+anaesthetised"):  # fmt: skip
+        bc.check_predictor(f"{tmp_path}/nothing+anaesthetised")
 
 
 def test_an_episode_does_not_depend_on_the_global_torch_generator(spots_ckpt):
