@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from collections import OrderedDict
 from collections.abc import Iterable, Iterator
@@ -15,7 +14,7 @@ import torch
 from torch.utils.data import Dataset
 
 from worldmodel.data.normalize import Normalizer
-from worldmodel.data.schema import EPISODES_GROUP, DataFormatError
+from worldmodel.data.schema import EPISODES_GROUP, DataFormatError, json_attr
 from worldmodel.data.storage import EpisodeReader, find_files, read_arrays
 
 SPLITS = ("train", "val", "all")
@@ -210,8 +209,7 @@ class PushDataset(Dataset):
         configs = {}
         for path in self.files:
             with h5py.File(path, "r") as f:
-                raw = f.attrs.get("collection", "{}")
-                conf = json.loads(raw if isinstance(raw, str) else raw.decode()).get("branches")
+                conf = (json_attr(f.attrs.get("collection", "{}")) or {}).get("branches")
             if not conf or not conf.get("n"):
                 raise DataFormatError(
                     path,
