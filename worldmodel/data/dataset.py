@@ -25,12 +25,15 @@ BRANCH_KEYS = ("branch_start", "branch_ee_pose", "branch_object_pose", "branch_t
 
 @dataclass(frozen=True)
 class Trial:
-    """One episode of one file: ``key`` is unique across files (scenario/split/name)."""
+    """One episode of one file: ``key`` is unique across files (scenario/split/name);
+    ``group`` names its mirrored-pair group across files (scenario/split/number), "" for
+    none (trials of one group are the same push under mirrored patches)."""
 
     file: int
     name: str
     length: int
     key: str
+    group: str = ""
 
 
 def index_trials(paths: str | Path | Iterable[str | Path]) -> tuple[list[Path], list[Trial]]:
@@ -47,7 +50,9 @@ def index_trials(paths: str | Path | Iterable[str | Path]) -> tuple[list[Path], 
                         path, f"trial {key!r} also in {seen[key]}; a trial must appear once", name
                     )
                 seen[key] = path
-                trials.append(Trial(fi, name, length, key))
+                g = int(r.episode_attr(name, "group", -1))
+                group = f"{r.attrs['scenario']}/{r.attrs['split']}/{g}" if g >= 0 else ""
+                trials.append(Trial(fi, name, length, key, group))
     return files, trials
 
 
@@ -87,6 +92,7 @@ class PushDataset(Dataset):
         tactile_baseline (4, 4, 3) float32, the trial's first (no-contact) reading
         raw_pose       (T, 7) float32
         episode, start int64 (trial number in this dataset, first frame of the window)
+        group          int64, the trial's mirrored-pair group (``trial_groups``), -1: none
         + target_pose (T, 3) (x, y, yaw of the target, object 0), contact (T,) bool,
           slip (T,) bool when ground_truth=True (simulated data)
 
@@ -169,6 +175,7 @@ class PushDataset(Dataset):
         else:
             counts = [max(0, (t.length - self.window) // self.stride + 1) for t in self.trials]
         self._cum = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        self._groups = self.trial_groups()
 
     def _check_windows(self, all_trials: list[Trial]) -> None:
         """Refuse a split that would give no window at all (instead of an empty dataset)."""
@@ -241,6 +248,22 @@ class PushDataset(Dataset):
     @property
     def trial_keys(self) -> list[str]:
         return [t.key for t in self.trials]
+
+    def trial_groups(self) -> np.ndarray:
+        """(n_trials,) int64: each trial's mirrored-pair group as a number of this dataset
+        (numbered in order of first appearance), -1 for a trial in no group. A group whose
+        other members fell into the other split is still a group (of one)."""
+        ids: dict[str, int] = {}
+        return np.asarray(
+            [ids.setdefault(t.group, len(ids)) if t.group else -1 for t in self.trials],
+            dtype=np.int64,
+        )
+
+    def item_groups(self) -> np.ndarray:
+        """(len(self),) int64: the ``trial_groups`` entry of each item's trial."""
+        per_trial = self.trial_groups()
+        counts = np.diff(self._cum)
+        return np.repeat(per_trial, counts)
 
     def _file(self, fi: int) -> h5py.File:
         # one handle set per process: h5py handles must not cross a fork
@@ -322,6 +345,7 @@ class PushDataset(Dataset):
             "raw_pose": torch.from_numpy(a["ee_pose"].astype(np.float32)),
             "episode": torch.tensor(ti, dtype=torch.int64),
             "start": torch.tensor(start, dtype=torch.int64),
+            "group": torch.tensor(self._groups[ti], dtype=torch.int64),
         }
         if self.ground_truth:
             item["target_pose"] = torch.from_numpy(a["object_pose"][:, 0].astype(np.float32))

@@ -230,6 +230,11 @@ class EpisodeReader:
                 attrs[k] = json.loads(attrs[k])
         return attrs
 
+    def episode_attr(self, name: str, key: str, default: Any = None) -> Any:
+        """One raw attribute of an episode (no JSON decoding), ``default`` when absent."""
+        attrs = self._group(name).attrs
+        return decode_attr(attrs[key]) if key in attrs else default
+
     def keys(self, name: str) -> list[str]:
         return list(self._group(name).keys())
 

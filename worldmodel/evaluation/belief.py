@@ -43,7 +43,6 @@ def load_whole_trials(
     """Every trial of ``paths`` whole, in batches (the ``KEYS`` of ``PushDataset`` items, in
     the checkpoint's ``normalizer``), and each trial's mirrored-pair ``group`` (-1: none).
     The trials must all have one length (as one collected split has)."""
-    import h5py
     from torch.utils.data import DataLoader
 
     from worldmodel.data import PushDataset
@@ -54,12 +53,8 @@ def load_whole_trials(
     if len(lengths) != 1:
         raise ValueError(f"trials of several lengths {sorted(lengths)}; pass one length's files")
     ds = PushDataset(files, context=context, horizon=lengths.pop() - context, **kw)
-    groups = []
-    for t in ds.trials:
-        with h5py.File(ds.files[t.file], "r") as f:
-            groups.append(int(f["episodes"][t.name].attrs.get("group", -1)))
     loader = DataLoader(ds, batch_size=batch_size, shuffle=False)
-    return [{k: b[k] for k in KEYS} for b in loader], np.asarray(groups)
+    return [{k: b[k] for k in KEYS} for b in loader], ds.trial_groups()
 
 
 def predict_change(

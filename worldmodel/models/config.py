@@ -124,6 +124,13 @@ class ModelConfig:
     # the action, which is all a planner's ranking of candidates reads. 0 = off.
     branch_weight: float = 0.0
     branch_contrast: float = 0.0
+    # Mirrored pairs (collections with groups: the same push, a mirrored hidden patch): the
+    # MSE of the difference between the two members' pose changes, predicted against true,
+    # in the open-loop overshoot and (with branches, whose actions the members share) along
+    # every branch. The actions and the object's look are the same in both, so only what
+    # the filter has read of this trial (the taxels, the object's motion so far) can explain
+    # the difference. Needs both members in one batch (the trainer pairs them). 0 = off.
+    mirror_weight: float = 0.0
 
     @property
     def uses_branches(self) -> bool:
@@ -161,6 +168,7 @@ class ModelConfig:
             "step_input",
             "branch_weight",
             "branch_contrast",
+            "mirror_weight",
         ):
             v = getattr(self, f)
             _check(isinstance(v, (int, float)) and v >= 0, f"{f}={v!r}; must be >= 0")
@@ -202,6 +210,11 @@ class ModelConfig:
             not self.uses_branches or (self.delta_readout and self.objective == "control"),
             f"branch_weight / branch_contrast > 0 need delta_readout=True and objective="
             f"'control'; got delta_readout={self.delta_readout!r}, objective={self.objective!r}",
+        )
+        _check(
+            self.mirror_weight == 0 or (self.delta_readout and self.objective == "control"),
+            f"mirror_weight > 0 needs delta_readout=True and objective='control'; got "
+            f"delta_readout={self.delta_readout!r}, objective={self.objective!r}",
         )
         _check(self.norm in ("batch", "none"), f"norm={self.norm!r}; allowed: 'batch', 'none'")
         _check(

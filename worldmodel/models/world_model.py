@@ -998,7 +998,9 @@ class WorldModel(nn.Module):
         beta * KL of the filter steps (free bits / KL balancing), and with ``object_pose
         (B, T, 3)`` in the batch the absolute readout MSE and the delta readout's MSE on the
         object's pose change: per step while filtering, relative to the last observed pose
-        (frame t0-1) in the open loop.
+        (frame t0-1) in the open loop. With ``mirror_weight`` and ``group (B,)`` in the batch:
+        the delta loss on the difference between the two rows of each mirrored pair (same
+        actions, mirrored patch), open loop and branches (``mirror``).
         """
         c = self.config
         image, tactile, pose = self._check_batch(batch)
@@ -1029,6 +1031,8 @@ class WorldModel(nn.Module):
         else:
             t0 = int(torch.randint(c.context, T - L + 1, (1,)))
         n = t0 + L  # frames used
+        pairs = self._mirror_pairs(batch) if c.mirror_weight > 0 else None
+        mirror: list[Tensor] = []
         enc_all = None
         if c.scene:
             h_all, sk_all = self._encode(
@@ -1096,25 +1100,62 @@ class WorldModel(nn.Module):
             inc = self._delta_units(cat("dpose").float())  # (B, n-1, 3)
             pred = torch.cat([inc[:, : t0 - 1], inc[:, t0 - 1 :].cumsum(1)], 1)
             ref = torch.cat([op[:, : t0 - 1], op[:, t0 - 1 : t0].expand(B, L, 3)], 1)
-            terms["pose_change"] = self.delta_loss(pred, op[:, 1:n] - ref)
+            change = op[:, 1:n] - ref
+            terms["pose_change"] = self.delta_loss(pred, change)
             total = total + c.delta_weight * terms["pose_change"]
             if self.training:
                 self.delta_readout_trained.fill_(True)
+            if pairs is not None:  # the open loop's part (relative to frame t0-1)
+                a, b = pairs
+                ol_p, ol_t = pred[:, t0 - 1 :], change[:, t0 - 1 :]
+                mirror.append(self.delta_loss(ol_p[a] - ol_p[b], ol_t[a] - ol_t[b]))
         if branch_m is not None:
-            total = total + self._branch_terms(batch, branch_m, state, t0, terms)
+            total = total + self._branch_terms(batch, branch_m, state, t0, terms, pairs, mirror)
+        if mirror:
+            terms["mirror"] = torch.stack(mirror).mean()
+            total = total + c.mirror_weight * terms["mirror"]
         out = {k: float(v.detach()) for k, v in terms.items()}
         out["loss"] = float(total.detach())
         out["t0"] = float(t0)
         return total, out
 
+    @staticmethod
+    def _mirror_pairs(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor] | None:
+        """Rows (a, b) of the batch that are the two members of a mirrored-pair group
+        (``group (B,)``, -1 none; a group with other than two rows is left out), or None."""
+        if "group" not in batch:
+            raise ValueError(
+                "mirror_weight > 0 needs each trial's group (B,) in the batch "
+                "(PushDataset items carry it)"
+            )
+        g = batch["group"].reshape(-1).tolist()
+        rows: dict[int, list[int]] = {}
+        for i, k in enumerate(g):
+            if k >= 0:
+                rows.setdefault(k, []).append(i)
+        ab = [r for r in rows.values() if len(r) == 2]
+        if not ab:
+            return None
+        idx = torch.tensor(ab, device=batch["group"].device)
+        return idx[:, 0], idx[:, 1]
+
     def _branch_terms(
-        self, batch: dict[str, Tensor], m: int, state: dict[str, Any], t0: int, terms: dict
+        self,
+        batch: dict[str, Tensor],
+        m: int,
+        state: dict[str, Any],
+        t0: int,
+        terms: dict,
+        pairs: tuple[Tensor, Tensor] | None = None,
+        mirror: list[Tensor] | None = None,
     ) -> Tensor:
         """Losses of branch point m from the belief ``state`` that has filtered frames
         0 .. t0-1 (t0 - 1 = the branch start): the prior rolled out in latent mode (the
         planner's fast path) along every branch's poses, one latent draw per trial shared by
         its branches (common random numbers, as in planning). Adds ``branch_pose``,
-        ``branch_contrast`` and ``branch_tactile`` to ``terms``; returns their weighted sum."""
+        ``branch_contrast`` and ``branch_tactile`` to ``terms``; returns their weighted sum.
+        With mirrored ``pairs`` (rows a, b sharing their branches' actions) appends the
+        branches' mirror term to ``mirror``."""
         c = self.config
         fut = batch["branch_pose"][:, m].float()  # (B, N, H, 7)
         B, N = fut.shape[:2]
@@ -1138,6 +1179,9 @@ class WorldModel(nn.Module):
         )
         total = total + c.branch_weight * terms["branch_pose"]
         total = total + c.branch_contrast * terms["branch_contrast"]
+        if pairs is not None and mirror is not None:
+            a, b = pairs
+            mirror.append(self.delta_loss(pred[a] - pred[b], target[a] - target[b]))
         if c.tactile_pipeline and o["tactile"]:
             d = per_branch(o["tactile"]) - batch["branch_tactile"][:, m].float()
             terms["branch_tactile"] = d.abs().mean() if c.tactile_loss == "l1" else (d**2).mean()

@@ -1,0 +1,167 @@
+"""The mirrored-pair loss (issue 10): both members of a mirrored group (the same push under
+mirrored hidden patches) in one batch, and the loss on the difference of their predicted
+pose changes, which only what the filter has read of each trial can explain."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from test_belief import TINY
+from test_branches import BR, FRAMES, _wrap, branch_batch
+
+import worldmodel as wm
+from envs.collect import PushProtocol, collect_split
+from worldmodel.data import PushDataset
+from worldmodel.train import GlobalBatchSampler, pair_units
+
+
+def test_pair_units_keep_pairs_and_pack_the_rest_two_by_two():
+    groups = np.array([-1, 0, 3, 0, -1, -1, 3, 5, -1])
+    # group 5 has one member here (its partner is in the other split): a single
+    assert pair_units(groups) == [[1, 3], [2, 6], [0, 4], [5, 7], [8]]
+    assert pair_units(np.array([0, 0, 0])) == [[0, 1], [2]]  # a group of three: singles
+
+
+def test_sampler_puts_both_members_in_one_rank_batch_and_repeats_under_its_seed():
+    rng = np.random.default_rng(0)
+    groups = np.full(40, -1)
+    members = rng.permutation(40)[:24].reshape(12, 2)
+    for g, (i, j) in enumerate(members):
+        groups[i] = groups[j] = g
+    for rank in (0, 1):
+        s = GlobalBatchSampler(40, 8, rank, 2, seed=3, epoch=1, start=0, groups=groups)
+        batches = list(s)
+        assert len(batches) == 5 and all(len(b) == 4 for b in batches)
+        assert batches == list(GlobalBatchSampler(40, 8, rank, 2, 3, 1, 0, groups=groups))
+        for b in batches:
+            for i in b:
+                if groups[i] >= 0:
+                    partner = set(np.flatnonzero(groups == groups[i]).tolist()) - {i}
+                    assert partner <= set(b), (b, i)
+    a = [i for b in GlobalBatchSampler(40, 8, 0, 1, 3, 1, 0, groups=groups) for i in b]
+    assert sorted(a) == list(range(40))  # every item once per epoch
+    other = [i for b in GlobalBatchSampler(40, 8, 0, 1, 3, 2, 0, groups=groups) for i in b]
+    assert other != a  # another epoch, another order
+    # resuming at batch 2 gives the same remaining batches
+    full = list(GlobalBatchSampler(40, 8, 0, 1, 3, 1, 0, groups=groups))
+    assert list(GlobalBatchSampler(40, 8, 0, 1, 3, 1, 2, groups=groups)) == full[2:]
+    # without groups: the plain permutation, as before
+    plain = list(GlobalBatchSampler(40, 8, 0, 1, 3, 1, 0))
+    perm = torch.randperm(40, generator=torch.Generator().manual_seed(3 * 1_000_003 + 1))
+    assert plain == [perm[k * 8 : (k + 1) * 8].tolist() for k in range(5)]
+
+
+def test_sampler_refuses_odd_rank_batches_and_mismatched_groups():
+    with pytest.raises(ValueError, match=r"even batch per process; got 3 \(batch size 6 over 2"):
+        GlobalBatchSampler(40, 6, 0, 2, 0, 0, 0, groups=np.full(40, -1))
+    with pytest.raises(ValueError, match=r"groups has 39 entries for 40 items"):
+        GlobalBatchSampler(40, 8, 0, 1, 0, 0, 0, groups=np.full(39, -1))
+
+
+@pytest.fixture(scope="module")
+def mirrored(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mirrored")
+    # shards of one trial: the members of a group lie in different files
+    collect_split("visually_identical", "train", 6, root, protocol=PushProtocol(frames=FRAMES),
+                  progress=False, kind="mirrored", branches=BR, shard_size=1)  # fmt: skip
+    return root / "visually_identical" / "train"
+
+
+def test_dataset_numbers_groups_across_files_and_items_carry_them(mirrored):
+    ds = PushDataset(mirrored, context=2, horizon=10, split="all", ground_truth=True,
+                     whole_trials=True, normalizer=_norm(mirrored))  # fmt: skip
+    assert len(ds.files) == 6
+    assert ds.trial_groups().tolist() == [0, 0, 1, 1, 2, 2]
+    assert [int(ds[i]["group"]) for i in range(6)] == [0, 0, 1, 1, 2, 2]
+    assert ds.item_groups().tolist() == [0, 0, 1, 1, 2, 2]
+    train = PushDataset(mirrored, context=2, horizon=10, ground_truth=True, whole_trials=True,
+                        val_fraction=0.2)  # fmt: skip
+    # one trial went to val: its partner is a group of one in train
+    counts = np.bincount(train.trial_groups())
+    assert sorted(counts.tolist()) == [1, 2, 2]
+    windows = PushDataset(mirrored, context=2, horizon=3, stride=4, ground_truth=True,
+                          split="all", normalizer=ds.normalizer)  # fmt: skip
+    per_trial = len(windows) // 6
+    assert windows.item_groups().tolist() == np.repeat([0, 0, 1, 1, 2, 2], per_trial).tolist()
+
+
+def _norm(path):
+    return PushDataset(path, context=2, horizon=10, ground_truth=True, whole_trials=True,
+                       val_fraction=0.2).normalizer  # fmt: skip
+
+
+def test_mirror_term_equals_an_independent_computation():
+    """ACTP (deterministic): the mirror term of the pair (rows 0, 2) is the mean of the open
+    loop's and the branches' MSE of (change_a - change_b), predicted against true."""
+    torch.manual_seed(0)
+    m = wm.make_model("actp", "small", **TINY, objective="control", overshoot=3,
+                      delta_readout=True, branch_weight=1.0, mirror_weight=2.0)  # fmt: skip
+    m.eval()
+    m.delta_readout_trained.fill_(True)
+    batch = {**branch_batch(B=4), "group": torch.tensor([0, -1, 0, 1])}  # group 1: one row
+    batch["branch_pose"][2] = batch["branch_pose"][0]  # members share their branches' actions
+    batch["pose"][2] = batch["pose"][0]
+    loss, terms = m.loss_control(batch)
+    assert terms["t0"] == 3.0
+    s = m.config.pose_scale
+    ol, br = {}, {}
+    op = batch["object_pose"].double().numpy()
+    for b in (0, 2):
+        st = m.initial_state(1)
+        for t in range(3):
+            st = m.observe(st, {"tactile": batch["tactile"][b, t], "pose": batch["pose"][b, t]})
+        p = m.imagine(st, batch["pose"][b, 3:6][None])["pose_change"][0].double().numpy()
+        ol[b] = (p, op[b, 3:6] - op[b, 2])
+        p = m.imagine(st, batch["branch_pose"][b, 1])["pose_change"].double().numpy()
+        br[b] = (p, batch["branch_object_pose"][b, 1].double().numpy() - op[b, 2])
+
+    def sq(d):
+        (pa, ta), (pb, tb) = d[0], d[2]
+        e = (pa - pb) - (ta - tb)
+        return np.concatenate([e[..., :2] / s, _wrap(e[..., 2:])], -1) ** 2
+
+    want = 0.5 * (sq(ol).mean() + sq(br).mean())
+    assert terms["mirror"] == pytest.approx(want, rel=1e-4)
+    # the term enters the loss with its weight
+    m2 = wm.make_model("actp", "small", **TINY, objective="control", overshoot=3,
+                       delta_readout=True, branch_weight=1.0)  # fmt: skip
+    m2.load_state_dict(m.state_dict())
+    m2.eval()
+    loss2, _ = m2.loss_control(batch)
+    assert float((loss - loss2).detach()) == pytest.approx(2.0 * want, rel=1e-4)
+
+
+def test_no_pair_in_the_batch_gives_no_term_and_the_switch_is_validated():
+    m = wm.make_model("spots", "small", **TINY, objective="control", overshoot=3,
+                      delta_readout=True, mirror_weight=1.0).train()  # fmt: skip
+    batch = branch_batch(B=3)
+    for groups in ([-1, -1, -1], [0, 1, 2], [4, 4, 4]):
+        _, terms = m.loss_control({**batch, "group": torch.tensor(groups)})
+        assert "mirror" not in terms, groups
+    _, terms = m.loss_control({**batch, "group": torch.tensor([-1, 7, 7])})
+    assert terms["mirror"] > 0  # open loop only: this model has no branch losses
+    with pytest.raises(ValueError, match=r"mirror_weight > 0 needs each trial's group"):
+        m.loss_control(batch)
+    with pytest.raises(ValueError, match=r"mirror_weight > 0 needs delta_readout=True and "
+                       r"objective='control'; got delta_readout=False"):  # fmt: skip
+        wm.model_config("svg", objective="control", mirror_weight=1.0)
+    with pytest.raises(ValueError, match=r"mirror_weight=-0.5; must be >= 0"):
+        wm.model_config("svg", mirror_weight=-0.5)
+
+
+def test_training_cli_pairs_the_members(mirrored, tmp_path):
+    from worldmodel.train import main as train_main
+
+    out = tmp_path / "run"
+    argv = ["--model", "actp", "--preset", "small", "--data", str(mirrored), "--out", str(out),
+            "--objective", "control", "--pose-targets", "ground-truth", "--set",
+            "delta_readout=true", "--set", "overshoot=4", "--set", "branch_contrast=100",
+            "--set", "mirror_weight=10", "--window", "12", "--batch-size", "4", "--epochs", "1",
+            "--val-fraction", "0.2", "--threads", "1", "--no-progress"]  # fmt: skip
+    assert train_main(argv) == 0
+    hist = json.loads((out / "history.json").read_text())
+    # 5 training trials = two pairs and a single: the one batch of 4 holds a pair
+    assert "mirror" in hist["step_terms"][-1] and hist["step_terms"][-1]["mirror"] > 0
