@@ -1,6 +1,7 @@
-"""The mirrored-pair loss (issue 10): both members of a mirrored group (the same push under
-mirrored hidden patches) in one batch, and the loss on the difference of their predicted
-pose changes, which only what the filter has read of each trial can explain."""
+"""Losses that ask the belief for what only the trial itself reveals (issue 10): the
+mirrored-pair loss (both members of a mirrored group, the same push under mirrored hidden
+patches, in one batch; the loss on the difference of their predicted pose changes) and the
+patch head (the hidden patch's grid cell regressed from the belief)."""
 
 from __future__ import annotations
 
@@ -9,12 +10,13 @@ import json
 import numpy as np
 import pytest
 import torch
-from test_belief import TINY
+from test_belief import TINY, control_batch
 from test_branches import BR, FRAMES, _wrap, branch_batch
 
 import worldmodel as wm
 from envs.collect import PushProtocol, collect_split
 from worldmodel.data import PushDataset
+from worldmodel.data.dataset import patch_cell
 from worldmodel.train import GlobalBatchSampler, pair_units
 
 
@@ -165,3 +167,86 @@ def test_training_cli_pairs_the_members(mirrored, tmp_path):
     hist = json.loads((out / "history.json").read_text())
     # 5 training trials = two pairs and a single: the one batch of 4 holds a pair
     assert "mirror" in hist["step_terms"][-1] and hist["step_terms"][-1]["mirror"] > 0
+
+
+# --- patch head ---------------------------------------------------------------------------
+
+
+def test_patch_cells_follow_the_catalog():
+    from envs.catalog import PATCH_CELLS
+
+    assert patch_cell("edge_l").tolist() == [0.0, 1.0]
+    assert patch_cell("corner_br").tolist() == [-1.0, -1.0]
+    assert patch_cell("none").tolist() == [0.0, 0.0]
+    for name, cell in PATCH_CELLS.items():
+        assert patch_cell(name).tolist() == list(cell or (0, 0)), name
+    assert np.isnan(patch_cell("")).all() and np.isnan(patch_cell("felt")).all()
+
+
+def test_dataset_items_carry_the_trials_patch_cell(mirrored):
+    from worldmodel.data import EpisodeReader
+
+    ds = PushDataset(mirrored, context=2, horizon=10, split="all", ground_truth=True,
+                     whole_trials=True, normalizer=_norm(mirrored))  # fmt: skip
+    for i, t in enumerate(ds.trials):
+        with EpisodeReader(ds.files[t.file]) as r:
+            patch = r.episode_attrs(t.name)["friction_patch"]
+        assert t.patch == patch
+        np.testing.assert_array_equal(ds[i]["patch_cell"].numpy(), patch_cell(patch))
+    # the members of a group have different patches
+    assert ds.trials[0].patch != ds.trials[1].patch
+    assert "patch_cell" not in PushDataset(mirrored, context=2, horizon=10, split="all",
+                                           normalizer=ds.normalizer)[0]  # fmt: skip
+
+
+def test_patch_term_equals_an_independent_computation_and_trains_the_belief():
+    torch.manual_seed(0)
+    m = wm.make_model("actp", "small", **TINY, objective="control", overshoot=3,
+                      delta_readout=True, branch_weight=1.0, patch_weight=0.5)  # fmt: skip
+    m.eval()
+    cells = torch.tensor([[1.0, -1.0], [float("nan"), float("nan")], [0.0, 1.0]])
+    batch = {**branch_batch(B=3), "patch_cell": cells}
+    loss, terms = m.loss_control(batch)
+    t0 = int(terms["t0"])
+    sq = []
+    for b in (0, 2):  # row 1 has no known patch
+        st = m.initial_state(1)
+        for t in range(t0):
+            st = m.observe(st, {"tactile": batch["tactile"][b, t], "pose": batch["pose"][b, t]})
+            if t > 0:  # the filter's steps that predict frames 1 .. t0-1
+                p = m.patch_head(m._belief_features(st)).detach().double().numpy()[0]
+                sq.append((p - cells[b].double().numpy()) ** 2)
+    assert terms["patch"] == pytest.approx(np.mean(sq), rel=1e-4)
+    m2 = wm.make_model("actp", "small", **TINY, objective="control", overshoot=3,
+                       delta_readout=True, branch_weight=1.0)  # fmt: skip
+    assert not hasattr(m2, "patch_head")  # off: the state dict of older checkpoints
+    m2.load_state_dict({k: v for k, v in m.state_dict().items() if "patch_head" not in k})
+    m2.eval()
+    loss2, _ = m2.loss_control(batch)
+    assert float((loss - loss2).detach()) == pytest.approx(0.5 * terms["patch"], rel=1e-4)
+    # SPOTS: the patch loss alone reaches the tactile pipeline and the frame predictor
+    s = wm.make_model("spots", "small", **TINY, objective="control", overshoot=3,
+                      delta_readout=True, delta_weight=0.0, tactile_weight=0.0,
+                      patch_weight=1.0).train()  # fmt: skip
+    terms_only = {**control_batch(B=3, T=8), "patch_cell": torch.tensor([[0.0, 1.0]] * 3)}
+    torch.manual_seed(2)
+    _, t = s.loss_control(terms_only)
+    s.zero_grad()
+    torch.manual_seed(2)
+    s.loss_control(terms_only)[0].backward()
+    assert t["patch"] > 0
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in s.actp.parameters())
+
+
+def test_patch_switch_is_validated_and_needs_the_label():
+    m = wm.make_model("spots", "small", **TINY, objective="control", overshoot=3,
+                      delta_readout=True, patch_weight=1.0)  # fmt: skip
+    with pytest.raises(ValueError, match=r"patch_weight > 0 needs each trial's patch_cell"):
+        m.loss_control(branch_batch(B=2))
+    nan = {**branch_batch(B=2), "patch_cell": torch.full((2, 2), float("nan"))}
+    assert "patch" not in m.loss_control(nan)[1]  # no known patch: no term
+    with pytest.raises(ValueError, match=r"patch_weight > 0 needs delta_readout=True and "
+                       r"objective='control'; got delta_readout=False"):  # fmt: skip
+        wm.model_config("spots", objective="control", patch_weight=1.0)
+    with pytest.raises(ValueError, match=r"patch_weight=-1; must be >= 0"):
+        wm.model_config("spots", patch_weight=-1)

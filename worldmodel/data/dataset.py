@@ -27,13 +27,15 @@ BRANCH_KEYS = ("branch_start", "branch_ee_pose", "branch_object_pose", "branch_t
 class Trial:
     """One episode of one file: ``key`` is unique across files (scenario/split/name);
     ``group`` names its mirrored-pair group across files (scenario/split/number), "" for
-    none (trials of one group are the same push under mirrored patches)."""
+    none (trials of one group are the same push under mirrored patches); ``patch`` is the
+    trial's hidden friction patch, "" when the file does not record one."""
 
     file: int
     name: str
     length: int
     key: str
     group: str = ""
+    patch: str = ""  # the hidden friction patch (simulated data), "" when not recorded
 
 
 def index_trials(paths: str | Path | Iterable[str | Path]) -> tuple[list[Path], list[Trial]]:
@@ -52,7 +54,8 @@ def index_trials(paths: str | Path | Iterable[str | Path]) -> tuple[list[Path], 
                 seen[key] = path
                 g = int(r.episode_attr(name, "group", -1))
                 group = f"{r.attrs['scenario']}/{r.attrs['split']}/{g}" if g >= 0 else ""
-                trials.append(Trial(fi, name, length, key, group))
+                patch = str(r.episode_attr(name, "friction_patch", ""))
+                trials.append(Trial(fi, name, length, key, group, patch))
     return files, trials
 
 
@@ -79,6 +82,20 @@ def split_trials(trials: list[Trial], split: str, val_fraction: float, seed: int
     return sorted(chosen, key=lambda t: (t.file, t.name))
 
 
+def patch_cell(patch: str) -> np.ndarray:
+    """(2,) float32: the friction patch's grid cell (object x, y in {-1, 0, 1},
+    ``envs.catalog.PATCH_CELLS``), (0, 0) for "none"; NaN for a patch not recorded ("") or
+    not in the catalog (imported data), which the patch loss leaves out."""
+    if not patch:
+        return np.full(2, np.nan, np.float32)
+    from envs.catalog import PATCH_CELLS
+
+    if patch not in PATCH_CELLS:
+        return np.full(2, np.nan, np.float32)
+    cell = PATCH_CELLS[patch]
+    return np.asarray(cell if cell is not None else (0, 0), np.float32)
+
+
 class PushDataset(Dataset):
     """Windows of ``context + horizon`` consecutive frames from pushing trials.
 
@@ -94,7 +111,8 @@ class PushDataset(Dataset):
         episode, start int64 (trial number in this dataset, first frame of the window)
         group          int64, the trial's mirrored-pair group (``trial_groups``), -1: none
         + target_pose (T, 3) (x, y, yaw of the target, object 0), contact (T,) bool,
-          slip (T,) bool when ground_truth=True (simulated data)
+          slip (T,) bool, patch_cell (2,) float32 (the hidden patch's grid cell,
+          ``patch_cell``) when ground_truth=True (simulated data)
 
     Files are opened lazily in each process (keyed by pid), so the dataset works in
     DataLoader workers and never holds more than the requested frames in memory.
@@ -176,6 +194,7 @@ class PushDataset(Dataset):
             counts = [max(0, (t.length - self.window) // self.stride + 1) for t in self.trials]
         self._cum = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         self._groups = self.trial_groups()
+        self._patch_cells = [patch_cell(t.patch) for t in self.trials] if ground_truth else []
 
     def _check_windows(self, all_trials: list[Trial]) -> None:
         """Refuse a split that would give no window at all (instead of an empty dataset)."""
@@ -351,6 +370,7 @@ class PushDataset(Dataset):
             item["target_pose"] = torch.from_numpy(a["object_pose"][:, 0].astype(np.float32))
             item["contact"] = torch.from_numpy(a["contact"])
             item["slip"] = torch.from_numpy(a["slip"])
+            item["patch_cell"] = torch.from_numpy(self._patch_cells[ti])
         if self.branches:
             ee, tac = small["branch_ee_pose"], small["branch_tactile"]
             lead = ee.shape[:3]

@@ -261,12 +261,14 @@ class PoseReadout(nn.Module):
 
 
 class DeltaReadout(nn.Module):
-    """Object-centric pose increment from recurrent states: (B, d) -> (B, 3) = dx / s,
-    dy / s, dyaw of the target object over one step (s = the model's ``pose_scale``)."""
+    """A small MLP readout of recurrent states, (B, d) -> (B, out_dim). The delta readout's
+    (out_dim 3): the object-centric pose increment dx / s, dy / s, dyaw of the target object
+    over one step (s = the model's ``pose_scale``); the patch head's (out_dim 2): the hidden
+    friction patch's grid cell."""
 
-    def __init__(self, in_dim: int, hidden: int = 64) -> None:
+    def __init__(self, in_dim: int, hidden: int = 64, out_dim: int = 3) -> None:
         super().__init__()
-        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, 3))
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, out_dim))
 
     def forward(self, h: Tensor) -> Tensor:
         return self.net(h)

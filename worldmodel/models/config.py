@@ -131,6 +131,12 @@ class ModelConfig:
     # the filter has read of this trial (the taxels, the object's motion so far) can explain
     # the difference. Needs both members in one batch (the trainer pairs them). 0 = off.
     mirror_weight: float = 0.0
+    # Patch head (simulated data with a hidden friction patch): an MLP on the delta readout's
+    # recurrent features (without the step) regresses the patch's grid cell (object x, y in
+    # {-1, 0, 1}; no patch = (0, 0)) after every filtered frame, MSE with this weight. A
+    # privileged training signal, like the simulator's poses: it asks the belief to carry
+    # what the trial has revealed about the patch, where the delta head can read it. 0 = off.
+    patch_weight: float = 0.0
 
     @property
     def uses_branches(self) -> bool:
@@ -169,6 +175,7 @@ class ModelConfig:
             "branch_weight",
             "branch_contrast",
             "mirror_weight",
+            "patch_weight",
         ):
             v = getattr(self, f)
             _check(isinstance(v, (int, float)) and v >= 0, f"{f}={v!r}; must be >= 0")
@@ -211,11 +218,12 @@ class ModelConfig:
             f"branch_weight / branch_contrast > 0 need delta_readout=True and objective="
             f"'control'; got delta_readout={self.delta_readout!r}, objective={self.objective!r}",
         )
-        _check(
-            self.mirror_weight == 0 or (self.delta_readout and self.objective == "control"),
-            f"mirror_weight > 0 needs delta_readout=True and objective='control'; got "
-            f"delta_readout={self.delta_readout!r}, objective={self.objective!r}",
-        )
+        for f in ("mirror_weight", "patch_weight"):
+            _check(
+                getattr(self, f) == 0 or (self.delta_readout and self.objective == "control"),
+                f"{f} > 0 needs delta_readout=True and objective='control'; got "
+                f"delta_readout={self.delta_readout!r}, objective={self.objective!r}",
+            )
         _check(self.norm in ("batch", "none"), f"norm={self.norm!r}; allowed: 'batch', 'none'")
         _check(
             self.tactile_loss in ("l1", "mse"),

@@ -116,6 +116,8 @@ class WorldModel(nn.Module):
                 + (2 if c.delta_reads_step else 0)
             )
             self.delta_head = DeltaReadout(d_in)
+            if c.patch_weight > 0:
+                self.patch_head = DeltaReadout(d_in - (2 if c.delta_reads_step else 0), out_dim=2)
             self.register_buffer("delta_readout_trained", torch.zeros((), dtype=torch.bool))
         # Set once the pose head has seen targets in training; saved with the weights, so a
         # checkpoint says whether its readout means anything.
@@ -246,6 +248,8 @@ class WorldModel(nn.Module):
         o["tactile"] = step_tac
         if c.delta_readout:
             o["dpose"] = self.delta_head(self._delta_features(st, sa))
+            if c.patch_weight > 0:
+                o["patch"] = self.patch_head(self._belief_features(st))
         return o, st
 
     def _actp_step(
@@ -276,18 +280,25 @@ class WorldModel(nn.Module):
         exists = c.scene if pipeline == "scene" else c.tactile_pipeline
         return exists and c.delta_source in ("all", pipeline)
 
-    def _delta_features(self, st: dict[str, Any], sa: Tensor) -> Tensor:
-        """The delta readout's input, per ``delta_source``: the top frame-predictor LSTM
-        output and / or ACTP's second LSTM output, (B, rnn_size [+ actp_hidden]), plus the
-        step's scaled fingertip step (the last 2 of ``sa``) with ``delta_reads_step``."""
+    def _belief_features(self, st: dict[str, Any]) -> Tensor:
+        """The recurrent features the delta readout (and the patch head) read, per
+        ``delta_source``: the top frame-predictor LSTM output and / or ACTP's second LSTM
+        output, (B, rnn_size [+ actp_hidden]). The delta head also reads the step's scaled
+        fingertip step (the last 2 of ``sa``) with ``delta_reads_step``."""
         feats = []
         if self._delta_reads("scene"):
             feats.append(st["pred"][-1][0])
         if self._delta_reads("tactile"):
             feats.append(st["actp"][1][0])
-        if self.config.delta_reads_step:
-            feats.append(sa[:, -2:])
         return torch.cat(feats, 1)
+
+    def _delta_features(self, st: dict[str, Any], sa: Tensor) -> Tensor:
+        """The delta readout's input: ``_belief_features`` plus, with ``delta_reads_step``,
+        the step's scaled fingertip step (the last 2 of ``sa``)."""
+        feats = self._belief_features(st)
+        if self.config.delta_reads_step:
+            feats = torch.cat([feats, sa[:, -2:]], 1)
+        return feats
 
     def _unroll(
         self,
@@ -1109,6 +1120,8 @@ class WorldModel(nn.Module):
                 a, b = pairs
                 ol_p, ol_t = pred[:, t0 - 1 :], change[:, t0 - 1 :]
                 mirror.append(self.delta_loss(ol_p[a] - ol_p[b], ol_t[a] - ol_t[b]))
+        if c.patch_weight > 0:
+            total = total + c.patch_weight * self._patch_term(batch, steps, terms)
         if branch_m is not None:
             total = total + self._branch_terms(batch, branch_m, state, t0, terms, pairs, mirror)
         if mirror:
@@ -1118,6 +1131,23 @@ class WorldModel(nn.Module):
         out["loss"] = float(total.detach())
         out["t0"] = float(t0)
         return total, out
+
+    def _patch_term(self, batch: dict[str, Tensor], steps: list[dict], terms: dict) -> Tensor:
+        """MSE of the patch head after every filtered frame 1 .. t0-1 against the trial's
+        ``patch_cell (B, 2)`` (NaN rows, trials without a known patch, are left out); adds
+        ``patch`` to ``terms``."""
+        if "patch_cell" not in batch:
+            raise ValueError(
+                "patch_weight > 0 needs each trial's patch_cell (B, 2) in the batch "
+                "(PushDataset(ground_truth=True) items of simulated data carry it)"
+            )
+        known = ~torch.isnan(batch["patch_cell"]).any(-1)  # (B,)
+        if not steps or not bool(known.any()):
+            return torch.zeros((), device=batch["pose"].device)
+        pred = torch.stack([o["patch"] for o in steps], 1).float()  # (B, t0-1, 2)
+        tgt = batch["patch_cell"].float()[:, None]
+        terms["patch"] = (pred[known] - tgt[known]).pow(2).mean()
+        return terms["patch"]
 
     @staticmethod
     def _mirror_pairs(batch: dict[str, Tensor]) -> tuple[Tensor, Tensor] | None:
