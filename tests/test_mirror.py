@@ -154,7 +154,7 @@ def test_no_pair_in_the_batch_gives_no_term_and_the_switch_is_validated():
         wm.model_config("svg", mirror_weight=-0.5)
 
 
-def test_training_cli_pairs_the_members(mirrored, tmp_path):
+def test_training_cli_pairs_the_members(mirrored, tmp_path, capsys):
     from worldmodel.train import main as train_main
 
     out = tmp_path / "run"
@@ -167,6 +167,21 @@ def test_training_cli_pairs_the_members(mirrored, tmp_path):
     hist = json.loads((out / "history.json").read_text())
     # 5 training trials = two pairs and a single: the one batch of 4 holds a pair
     assert "mirror" in hist["step_terms"][-1] and hist["step_terms"][-1]["mirror"] > 0
+    capsys.readouterr()
+    i = argv.index("ground-truth")
+    bad = [
+        *argv[:i],
+        "none",
+        *argv[i + 1 :],
+        "--set",
+        "patch_weight=1",
+        "--out",
+        str(tmp_path / "r2"),
+    ]
+    assert train_main(bad) == 2
+    assert "mirror_weight / patch_weight > 0 need --pose-targets ground-truth" in (
+        capsys.readouterr().err
+    )
 
 
 # --- patch head ---------------------------------------------------------------------------

@@ -984,6 +984,13 @@ def _main(argv: list[str] | None) -> int:
         resolve_device(cfg.device, _dist_env()[2])
         check_out(cfg)
     probe = build_model(cfg)
+    labels = [f for f in ("mirror_weight", "patch_weight") if getattr(probe.config, f) > 0]
+    if labels and cfg.pose_targets != "ground-truth":
+        # without simulator labels these terms would silently never be computed
+        raise ValueError(
+            f"{' / '.join(labels)} > 0 need --pose-targets ground-truth (the simulator's "
+            f"poses and patches); got --pose-targets {cfg.pose_targets}"
+        )
     train_ds, val_ds, norm = build_datasets(
         cfg, probe.context, dataset_horizon(cfg, probe), probe.config.uses_branches
     )

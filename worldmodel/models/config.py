@@ -128,8 +128,9 @@ class ModelConfig:
     # MSE of the difference between the two members' pose changes, predicted against true,
     # in the open-loop overshoot and (with branches, whose actions the members share) along
     # every branch. The actions and the object's look are the same in both, so only what
-    # the filter has read of this trial (the taxels, the object's motion so far) can explain
-    # the difference. Needs both members in one batch (the trainer pairs them). 0 = off.
+    # the filter has read of this trial (the taxels, the object's motion so far, the measured
+    # fingertip path, which yields to the contact forces) can explain the difference. Needs
+    # both members in one batch (the trainer pairs them). 0 = off.
     mirror_weight: float = 0.0
     # Patch head (simulated data with a hidden friction patch): an MLP on the delta readout's
     # recurrent features (without the step) regresses the patch's grid cell (object x, y in

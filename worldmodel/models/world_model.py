@@ -1011,7 +1011,8 @@ class WorldModel(nn.Module):
         object's pose change: per step while filtering, relative to the last observed pose
         (frame t0-1) in the open loop. With ``mirror_weight`` and ``group (B,)`` in the batch:
         the delta loss on the difference between the two rows of each mirrored pair (same
-        actions, mirrored patch), open loop and branches (``mirror``).
+        actions, mirrored patch), open loop and branches (``mirror``). With ``patch_weight``
+        and ``patch_cell (B, 2)``: the patch head's MSE after every filtered frame (``patch``).
         """
         c = self.config
         image, tactile, pose = self._check_batch(batch)
