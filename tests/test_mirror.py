@@ -95,12 +95,15 @@ def _norm(path):
                        val_fraction=0.2).normalizer  # fmt: skip
 
 
-def test_mirror_term_equals_an_independent_computation():
+@pytest.mark.parametrize("on", ["pose", "yaw"])
+def test_mirror_term_equals_an_independent_computation(on):
     """ACTP (deterministic): the mirror term of the pair (rows 0, 2) is the mean of the open
-    loop's and the branches' MSE of (change_a - change_b), predicted against true."""
+    loop's and the branches' MSE of (change_a - change_b), predicted against true (x, y and
+    yaw, or with mirror_on="yaw" the yaw alone)."""
     torch.manual_seed(0)
     m = wm.make_model("actp", "small", **TINY, objective="control", overshoot=3,
-                      delta_readout=True, branch_weight=1.0, mirror_weight=2.0)  # fmt: skip
+                      delta_readout=True, branch_weight=1.0, mirror_weight=2.0,
+                      mirror_on=on)  # fmt: skip
     m.eval()
     m.delta_readout_trained.fill_(True)
     batch = {**branch_batch(B=4), "group": torch.tensor([0, -1, 0, 1])}  # group 1: one row
@@ -123,7 +126,8 @@ def test_mirror_term_equals_an_independent_computation():
     def sq(d):
         (pa, ta), (pb, tb) = d[0], d[2]
         e = (pa - pb) - (ta - tb)
-        return np.concatenate([e[..., :2] / s, _wrap(e[..., 2:])], -1) ** 2
+        full = np.concatenate([e[..., :2] / s, _wrap(e[..., 2:])], -1) ** 2
+        return full if on == "pose" else full[..., 2]
 
     want = 0.5 * (sq(ol).mean() + sq(br).mean())
     assert terms["mirror"] == pytest.approx(want, rel=1e-4)
@@ -150,6 +154,8 @@ def test_no_pair_in_the_batch_gives_no_term_and_the_switch_is_validated():
     with pytest.raises(ValueError, match=r"mirror_weight > 0 needs delta_readout=True and "
                        r"objective='control'; got delta_readout=False"):  # fmt: skip
         wm.model_config("svg", objective="control", mirror_weight=1.0)
+    with pytest.raises(ValueError, match=r"mirror_on='x'; allowed: 'pose', 'yaw'"):
+        wm.model_config("svg", mirror_on="x")
     with pytest.raises(ValueError, match=r"mirror_weight=-0.5; must be >= 0"):
         wm.model_config("svg", mirror_weight=-0.5)
 

@@ -132,6 +132,9 @@ class ModelConfig:
     # fingertip path, which yields to the contact forces) can explain the difference. Needs
     # both members in one batch (the trainer pairs them). 0 = off.
     mirror_weight: float = 0.0
+    # What the mirror term compares: "pose" (x, y and yaw, as the delta loss) or "yaw" (the
+    # turn only, so the pairs' position differences do not pull the position readout).
+    mirror_on: str = "pose"
     # Patch head (simulated data with a hidden friction patch): an MLP on the delta readout's
     # recurrent features (without the step) regresses the patch's grid cell (object x, y in
     # {-1, 0, 1}; no patch = (0, 0)) after every filtered frame, MSE with this weight. A
@@ -218,6 +221,10 @@ class ModelConfig:
             not self.uses_branches or (self.delta_readout and self.objective == "control"),
             f"branch_weight / branch_contrast > 0 need delta_readout=True and objective="
             f"'control'; got delta_readout={self.delta_readout!r}, objective={self.objective!r}",
+        )
+        _check(
+            self.mirror_on in ("pose", "yaw"),
+            f"mirror_on={self.mirror_on!r}; allowed: 'pose', 'yaw'",
         )
         for f in ("mirror_weight", "patch_weight"):
             _check(

@@ -998,6 +998,14 @@ class WorldModel(nn.Module):
         yaw = torch.atan2(torch.sin(d[..., 2]), torch.cos(d[..., 2]))
         return torch.cat([d[..., :2] / s, yaw[..., None]], -1).pow(2).mean()
 
+    def _mirror_loss(self, pred: Tensor, target: Tensor) -> Tensor:
+        """The mirror term of pair differences ``(..., 3)``: ``delta_loss``, or with
+        ``mirror_on="yaw"`` the MSE of the wrapped yaw error only."""
+        if self.config.mirror_on == "pose":
+            return self.delta_loss(pred, target)
+        d = pred[..., 2].float() - target[..., 2].float()
+        return torch.atan2(torch.sin(d), torch.cos(d)).pow(2).mean()
+
     def loss_control(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         """Training for control on whole trials (``objective="control"``).
 
@@ -1120,7 +1128,7 @@ class WorldModel(nn.Module):
             if pairs is not None:  # the open loop's part (relative to frame t0-1)
                 a, b = pairs
                 ol_p, ol_t = pred[:, t0 - 1 :], change[:, t0 - 1 :]
-                mirror.append(self.delta_loss(ol_p[a] - ol_p[b], ol_t[a] - ol_t[b]))
+                mirror.append(self._mirror_loss(ol_p[a] - ol_p[b], ol_t[a] - ol_t[b]))
         if c.patch_weight > 0:
             total = total + c.patch_weight * self._patch_term(batch, steps, terms)
         if branch_m is not None:
@@ -1212,7 +1220,7 @@ class WorldModel(nn.Module):
         total = total + c.branch_contrast * terms["branch_contrast"]
         if pairs is not None and mirror is not None:
             a, b = pairs
-            mirror.append(self.delta_loss(pred[a] - pred[b], target[a] - target[b]))
+            mirror.append(self._mirror_loss(pred[a] - pred[b], target[a] - target[b]))
         if c.tactile_pipeline and o["tactile"]:
             d = per_branch(o["tactile"]) - batch["branch_tactile"][:, m].float()
             terms["branch_tactile"] = d.abs().mean() if c.tactile_loss == "l1" else (d**2).mean()
