@@ -86,14 +86,12 @@ def patch_cell(patch: str) -> np.ndarray:
     """(2,) float32: the friction patch's grid cell (object x, y in {-1, 0, 1},
     ``envs.catalog.PATCH_CELLS``), (0, 0) for "none"; NaN for a patch not recorded ("") or
     not in the catalog (imported data), which the patch loss leaves out."""
-    if not patch:
-        return np.full(2, np.nan, np.float32)
-    from envs.catalog import PATCH_CELLS
+    if patch:
+        from envs.catalog import PATCH_CELLS
 
-    if patch not in PATCH_CELLS:
-        return np.full(2, np.nan, np.float32)
-    cell = PATCH_CELLS[patch]
-    return np.asarray(cell if cell is not None else (0, 0), np.float32)
+        if patch in PATCH_CELLS:
+            return np.asarray(PATCH_CELLS[patch] or (0, 0), np.float32)
+    return np.full(2, np.nan, np.float32)
 
 
 class PushDataset(Dataset):
@@ -280,9 +278,7 @@ class PushDataset(Dataset):
 
     def item_groups(self) -> np.ndarray:
         """(len(self),) int64: the ``trial_groups`` entry of each item's trial."""
-        per_trial = self.trial_groups()
-        counts = np.diff(self._cum)
-        return np.repeat(per_trial, counts)
+        return np.repeat(self._groups, np.diff(self._cum))
 
     def _file(self, fi: int) -> h5py.File:
         # one handle set per process: h5py handles must not cross a fork

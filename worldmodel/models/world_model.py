@@ -248,8 +248,6 @@ class WorldModel(nn.Module):
         o["tactile"] = step_tac
         if c.delta_readout:
             o["dpose"] = self.delta_head(self._delta_features(st, sa))
-            if c.patch_weight > 0:
-                o["patch"] = self.patch_head(self._belief_features(st))
         return o, st
 
     def _actp_step(
@@ -737,6 +735,8 @@ class WorldModel(nn.Module):
             rec, state.get("h"), state.get("tactile"), te_code, sa, eps, post_in, decode,
             state.get("skips"),
         )  # fmt: skip
+        if c.patch_weight > 0:  # filter steps only: imagine (the planner's hot path) skips it
+            o["patch"] = self.patch_head(self._belief_features(rec))
         new = {**state, **rec, "t": state["t"] + 1, "pose": pose}
         if c.scene:
             new["h"], new["skips"] = enc
