@@ -25,6 +25,11 @@ readout with the simulator's true object pose (ground truth, evaluation only).
   yaw change right? Accuracy with a Wilson interval (chance is 0.5), per seed and pooled.
 - ``--ablation anaesthetised`` also runs every tactile model with the taxels held at the
   trial's no-contact reading (``worldmodel.data.anaesthetise``), a check that touch is read.
+  ``commanded`` feeds a measured-pose model the commanded fingertip path instead
+  (``worldmodel.data.commanded``): the measured path yields to the contact forces, so it
+  carries a trace of what the taxels tell; ``anaesthetised+commanded`` takes both away.
+  Models trained on commanded poses (``pose_input="commanded"``) never see the measured path
+  and skip the ``commanded`` ablations.
 - **Paired against the first model** (with two or more models): per trial, each model's error
   minus the first model's (same ablation; 95% t interval over trials), and an exact McNemar
   test on the rotation-sign trials both score.
@@ -41,6 +46,8 @@ import numpy as np
 
 from benchmarks.common import mcnemar, mean_ci, wilson_interval
 from worldmodel.io import check_writable, write_json
+
+ABLATIONS = ["none", "anaesthetised", "commanded", "anaesthetised+commanded"]
 
 
 def parse_models(items: list[str]) -> dict[str, list[Path]]:
@@ -63,7 +70,7 @@ def evaluate_checkpoint(model, norm, batches, args, ablation: str) -> dict:
     from worldmodel.data import anaesthetise
     from worldmodel.evaluation.belief import pose_change_errors, rotation_signs
 
-    if ablation == "anaesthetised":
+    if "anaesthetised" in ablation.split("+"):
         batches = [anaesthetise(b, norm) for b in batches]
     r = pose_change_errors(model, batches, args.horizon, args.every, args.seed, args.samples)
     r["sign"] = rotation_signs(
@@ -83,7 +90,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--every", type=int, default=4, help="frames between observation points")
     ap.add_argument("--onset-delay", type=int, default=5, help="steps after contact onset")
     ap.add_argument("--min-yaw-deg", type=float, default=2.0, help="smallest turn counted")
-    ap.add_argument("--ablation", nargs="+", default=["none"], choices=["none", "anaesthetised"])
+    ap.add_argument("--ablation", nargs="+", default=["none"], choices=ABLATIONS)
     ap.add_argument("--batch-size", type=int, default=25)
     ap.add_argument("--seed", type=int, default=0, help="seed of the prior's samples")
     ap.add_argument(
@@ -114,6 +121,7 @@ def main(argv=None) -> dict:
     from tqdm import tqdm
 
     from worldmodel import checkpoint
+    from worldmodel.data.commanded import pose_input_of
     from worldmodel.evaluation.belief import load_whole_trials
 
     torch.set_num_threads(a.threads)
@@ -123,11 +131,21 @@ def main(argv=None) -> dict:
         model, norm, _ = checkpoint.load(path)
         if not getattr(model, "predicts_pose_change", False):
             raise SystemExit(f"{path}: no trained pose-change readout (delta_readout)")
-        if ablation == "anaesthetised" and not model.needs_tactile:
-            continue
+        parts = ablation.split("+")
+        pose_input = pose_input_of(model)
+        if ("anaesthetised" in parts and not model.needs_tactile) or (
+            "commanded" in parts and pose_input == "commanded"
+        ):
+            continue  # nothing to take away
         model.eval()
         # in this checkpoint's normalisation
-        batches, groups = load_whole_trials(a.data, model.context, norm, a.batch_size)
+        batches, groups = load_whole_trials(
+            a.data,
+            model.context,
+            norm,
+            a.batch_size,
+            pose_input="commanded" if "commanded" in parts else pose_input,
+        )
         r = evaluate_checkpoint(model, norm, batches, a, ablation)
         r["groups"] = groups
         results.setdefault((name, ablation), []).append((str(path), r))

@@ -35,6 +35,7 @@ def main(argv=None) -> dict:
 
     from worldmodel import checkpoint
     from worldmodel.data import PushDataset
+    from worldmodel.data.commanded import pose_input_of
 
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -67,7 +68,7 @@ def main(argv=None) -> dict:
     c, h = model.context, a.horizon or model.horizon
     ds = PushDataset(
         [str(p) for p in a.data], context=c, horizon=h, stride=a.stride, split="all",
-        normalizer=norm, ground_truth=True,
+        normalizer=norm, ground_truth=True, pose_input=pose_input_of(model),
     )  # fmt: skip
     rows = (("latent", "pixel") if model.predicts_object_pose else ()) + (
         ("change",) if change else ()

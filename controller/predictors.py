@@ -168,6 +168,12 @@ class WorldModelPredictor(BasePredictor):
     instead of the observed one (the evaluation's "anaesthetised" ablation, in closed loop): a
     tactile model keeps its memory and its vision but loses touch.
 
+    Fingertip poses: a checkpoint trained on commanded poses (``ModelConfig.pose_input =
+    "commanded"``, ``worldmodel.data.commanded``) is fed the commanded path, rebuilt from the
+    episode's first measured pose and the env's ``info["ee_target"]`` exactly as the training
+    data rebuilds it from the actions, and imagines the candidates from the current commanded
+    target; a measured-pose checkpoint reads ``obs["ee_pose"]``.
+
     Fast mode's ``object_pose``: with a trained pose-change readout, the last observed pose
     (marker estimate of the observed image, the last confident one kept) plus the predicted
     change; otherwise the absolute readout of the latent.
@@ -227,20 +233,43 @@ class WorldModelPredictor(BasePredictor):
         self.taxel_jacobian = bool(
             taxel_jacobian and memory == "episode" and self.model.model.config.tactile_pipeline
         )
+        from worldmodel.data.commanded import pose_input_of
+
+        self.pose_input = pose_input_of(self.model.model)
+        self._start: tuple[np.ndarray, np.ndarray] | None = None  # first ee_pose, ee_target
+        self._pose = None  # (7,) raw fingertip pose the model was last fed
         self.context: deque = deque(maxlen=self.model.context)
         self._estimator = None
         self.anchor: np.ndarray | None = None  # last observed object pose (x, y, yaw)
 
-    def _fed(self, obs: dict) -> dict:
-        """The observation the model sees (the no-contact taxels when anaesthetised)."""
-        return obs if self._no_touch is None else {**obs, "tactile": self._no_touch}
+    def _fed(self, obs: dict, info: dict) -> dict:
+        """The observation the model sees: the no-contact taxels when anaesthetised, the
+        commanded fingertip pose for a commanded-pose checkpoint."""
+        fed = obs if self._no_touch is None else {**obs, "tactile": self._no_touch}
+        if self.pose_input == "commanded":
+            ee0, target0 = self._start
+            pose = ee0.copy()
+            pose[:2] = ee0[:2] + (np.asarray(info["ee_target"], dtype=np.float64)[:2] - target0)
+            fed = {**fed, "ee_pose": pose}
+        self._pose = np.asarray(fed["ee_pose"], dtype=np.float64)
+        return fed
 
     def reset(self, env, obs: dict, info: dict) -> None:
         super().reset(env, obs, info)
         self._no_touch = (
             np.array(obs["tactile"], dtype=np.float64, copy=True) if self.anaesthetised else None
         )
-        obs = self._fed(obs)
+        if self.pose_input == "commanded":
+            if "ee_target" not in info:
+                raise ValueError(
+                    "this checkpoint reads commanded fingertip poses (pose_input='commanded') "
+                    "but the env's info has no 'ee_target'; give the commanded target there"
+                )
+            self._start = (
+                np.array(obs["ee_pose"], dtype=np.float64, copy=True),
+                np.array(info["ee_target"], dtype=np.float64, copy=True)[:2],
+            )
+        obs = self._fed(obs, info)
         self.model.reset(obs)
         # The belief's posterior samples come from this episode's own generator, so an episode
         # does not depend on what ran before it in the process (benchmark workers).
@@ -272,7 +301,7 @@ class WorldModelPredictor(BasePredictor):
 
     def observe(self, obs: dict, info: dict) -> None:
         super().observe(obs, info)
-        fed = self._fed(obs)
+        fed = self._fed(obs, info)
         self.context.append(fed)
         if self.memory == "episode":
             self.model.observe(fed, generator=self._belief_gen)
@@ -280,9 +309,10 @@ class WorldModelPredictor(BasePredictor):
             self._update_anchor(obs)
 
     def future_poses(self, candidates: torch.Tensor) -> np.ndarray:
-        """(K, H, 7) raw fingertip poses: integrated xy, current height and orientation."""
-        xy = self.ee_xy(candidates).double().numpy()
-        cur = np.asarray(self.obs["ee_pose"], dtype=np.float64)
+        """(K, H, 7) raw fingertip poses the model reads: xy integrated from the pose it was
+        last fed (measured or commanded), that pose's height and orientation."""
+        cur = self._pose
+        xy = integrate_ee(cur, candidates, self.limits).double().numpy()
         fut = np.broadcast_to(cur, (*xy.shape[:2], 7)).copy()
         fut[..., :2] = xy
         return fut

@@ -139,7 +139,9 @@ class TactilePushEnv(gym.Env):
     (contact and the object slid along the pad faster than 5 mm/s on average over the step),
     ``slip_speed`` (m/s, the tangential object-pad displacement at the contact / 0.1 s),
     ``reward_pos``, ``reward_yaw``, ``pos_err`` (m), ``yaw_err`` (rad),
-    ``action_clipped``, ``sim_error`` (only after an instability), ``friction_patch``
+    ``action_clipped``, ``ee_target`` (3,) (the commanded fingertip target, m: the start plus
+    the integrated clipped actions, fixed height; the arm lags it and yields to contact forces,
+    ``ee_pose`` is where it is), ``sim_error`` (only after an instability), ``friction_patch``
     (visually_identical), ``objects`` (ids), ``target`` (id).
 
     ## Arguments
@@ -593,6 +595,7 @@ class TactilePushEnv(gym.Env):
             "pos_err": pos_err,
             "yaw_err": yaw_err,
             "action_clipped": bool(clipped),
+            "ee_target": self._tip_target.copy(),
             "objects": list(self._active),
             "target": self._active[0],
         }

@@ -47,6 +47,7 @@ import numpy as np
 import torch
 
 from worldmodel.cli import ArgumentParser, add_options, config_from_namespace, run_cli
+from worldmodel.data.commanded import pose_input_of
 from worldmodel.evaluation.cache import fingerprint, load_partial, partial_path, save_partial
 from worldmodel.evaluation.config import (
     ABLATIONS,
@@ -293,7 +294,7 @@ def run(
             raise ValueError("the label 'persistence' is reserved for --persistence; rename it")
         loaded = add_persistence(loaded)
     context = resolve_context(cfg, loaded)
-    datasets = [make_dataset(cfg, context, ld.normalizer) for ld in loaded]
+    datasets = [make_dataset(cfg, context, ld.normalizer, pose_input_of(ld.model)) for ld in loaded]
     ref = datasets[0]
     for ld, ds in zip(loaded, datasets, strict=True):
         if len(ds) != len(ref) or ds.trial_keys != ref.trial_keys:

@@ -62,12 +62,13 @@ def figures(checkpoint_dir: Path, data: Path, threads: int = 2) -> dict[str, flo
     import torch
 
     from worldmodel import checkpoint
+    from worldmodel.data.commanded import pose_input_of
     from worldmodel.evaluation.belief import load_whole_trials, pose_change_errors
 
     torch.set_num_threads(threads)
     model, norm, _ = checkpoint.load(checkpoint_dir)
     model.eval()
-    batches, _ = load_whole_trials([data], model.context, norm)
+    batches, _ = load_whole_trials([data], model.context, norm, pose_input=pose_input_of(model))
     out: dict[str, float] = {}
     sums: dict[str, float] = {}
     n = 0

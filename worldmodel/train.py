@@ -865,11 +865,16 @@ def dataset_horizon(cfg: RunConfig, model: WorldModel) -> int:
 
 
 def build_datasets(
-    cfg: RunConfig, context: int, horizon: int, branches: bool = False
+    cfg: RunConfig,
+    context: int,
+    horizon: int,
+    branches: bool = False,
+    pose_input: str = "measured",
 ) -> tuple[Dataset, Dataset, Any]:
     """Train / validation ``PushDataset`` of the run's files (split by trial; normaliser fit
     on the training trials only); ``branches``: items carry the counterfactual branches
-    (models with ``branch_weight`` / ``branch_contrast``)."""
+    (models with ``branch_weight`` / ``branch_contrast``); ``pose_input``: the model's
+    ``ModelConfig.pose_input`` (measured or commanded fingertip poses)."""
     from worldmodel.data import PushDataset
 
     if not cfg.data:
@@ -884,6 +889,7 @@ def build_datasets(
         ground_truth=gt,
         whole_trials=cfg.objective == "control",
         branches=branches,
+        pose_input=pose_input,
     )
     if branches and not gt:
         raise ValueError(
@@ -992,7 +998,11 @@ def _main(argv: list[str] | None) -> int:
             f"poses and patches); got --pose-targets {cfg.pose_targets}"
         )
     train_ds, val_ds, norm = build_datasets(
-        cfg, probe.context, dataset_horizon(cfg, probe), probe.config.uses_branches
+        cfg,
+        probe.context,
+        dataset_horizon(cfg, probe),
+        probe.config.uses_branches,
+        probe.config.pose_input,
     )
     del probe
     try:

@@ -13,6 +13,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from worldmodel.data.commanded import (
+    POSE_INPUTS,
+    CommandLimits,
+    commanded_branch_poses,
+    commanded_poses,
+    limits_from_env_config,
+)
 from worldmodel.data.normalize import Normalizer
 from worldmodel.data.schema import EPISODES_GROUP, DataFormatError, json_attr
 from worldmodel.data.storage import EpisodeReader, find_files, read_arrays
@@ -101,7 +108,8 @@ class PushDataset(Dataset):
 
         image          (T, 3, 64, 64) float32 in [0, 1]
         tactile        (T, 48) float32, normalised (first-frame baseline removed, scaled)
-        pose           (T, 7) float32, normalised ee_pose
+        pose           (T, 7) float32, normalised ee_pose (``pose_input="measured"``) or the
+                       commanded fingertip path (``"commanded"``, ``worldmodel.data.commanded``)
         action         (T, 2) float32, raw action taken after each frame
         raw_tactile    (T, 4, 4, 3) float32, sensor units
         tactile_baseline (4, 4, 3) float32, the trial's first (no-contact) reading
@@ -121,7 +129,8 @@ class PushDataset(Dataset):
     the counterfactual branches (M points, N branches, H steps; ``envs.collect.BranchProtocol``)::
 
         branch_start       (M,) int64, the frame each branch point starts from
-        branch_pose        (M, N, H, 7) float32, normalised fingertip poses
+        branch_pose        (M, N, H, 7) float32, normalised fingertip poses (measured or
+                           commanded, as ``pose``)
         branch_tactile     (M, N, H, 48) float32, normalised taxels (the trial's baseline)
         branch_object_pose (M, N, H, 3) float32, the target's x, y, yaw
     ``tactile_scaling``: the taxel scaling of a normaliser fitted here ("peak" or
@@ -129,6 +138,10 @@ class PushDataset(Dataset):
     With ``normalizer=None`` a normaliser is fitted on the *training* trials of the same
     files (same seed and val_fraction), whatever ``split`` is; ``split="all"`` (evaluation
     on a held-out set) requires an explicit normaliser so no test statistics leak in.
+    ``pose_input="commanded"``: ``pose`` and ``branch_pose`` are the commanded fingertip path
+    rebuilt from the first measured pose and the actions (simulated collections only; the
+    normaliser's pose statistics stay those of the measured poses); ``raw_pose`` stays
+    measured.
     """
 
     def __init__(
@@ -145,6 +158,7 @@ class PushDataset(Dataset):
         whole_trials: bool = False,
         tactile_scaling: str = "peak",
         branches: bool = False,
+        pose_input: str = "measured",
     ):
         for name, v, lo in (
             ("context", context, 1),
@@ -159,6 +173,9 @@ class PushDataset(Dataset):
         self.ground_truth = bool(ground_truth)
         self.whole_trials = bool(whole_trials)
         self.branches = bool(branches)
+        if pose_input not in POSE_INPUTS:
+            raise ValueError(f"pose_input={pose_input!r}; allowed are {', '.join(POSE_INPUTS)}")
+        self.pose_input = pose_input
         if self.branches and not (self.whole_trials and self.ground_truth):
             raise ValueError(
                 "branches=True needs whole_trials=True and ground_truth=True (branch targets "
@@ -173,6 +190,7 @@ class PushDataset(Dataset):
             self._check_ground_truth()
         self._check_windows(all_trials)
         self.branch_config = self._check_branches() if self.branches else None
+        self._command_limits = self._read_command_limits() if pose_input == "commanded" else []
         if normalizer is None:
             if split == "all":
                 raise ValueError(
@@ -249,6 +267,18 @@ class PushDataset(Dataset):
                     "train on collections with one branch configuration",
                 )
         return first
+
+    def _read_command_limits(self) -> list[CommandLimits]:
+        """Per file: how its actions move the commanded fingertip target."""
+        out = []
+        for path in self.files:
+            with h5py.File(path, "r") as f:
+                conf = f.attrs.get("env_config")
+            try:
+                out.append(limits_from_env_config(conf, str(path)))
+            except ValueError as e:
+                raise DataFormatError(path, str(e)) from None
+        return out
 
     # --- bookkeeping ----------------------------------------------------------------
     def __len__(self) -> int:
@@ -332,7 +362,16 @@ class PushDataset(Dataset):
             keys += list(GROUND_TRUTH)
         if self.branches:
             keys += list(BRANCH_KEYS)
+            if self.pose_input == "commanded":
+                keys.append("branch_action")
         arrays = self._read(self.trials[ti], keys)
+        if self.pose_input == "commanded":
+            lim = self._command_limits[self.trials[ti].file]
+            arrays["commanded_pose"] = commanded_poses(arrays["ee_pose"], arrays["action"], lim)
+            if self.branches:
+                arrays["branch_commanded_pose"] = commanded_branch_poses(
+                    arrays["commanded_pose"], arrays["branch_start"], arrays["branch_action"], lim
+                )
         cache[ti] = arrays
         if len(cache) > SMALL_CACHE_TRIALS:
             cache.popitem(last=False)
@@ -353,7 +392,7 @@ class PushDataset(Dataset):
         item = {
             "image": torch.from_numpy(image),
             "tactile": torch.from_numpy(nz.tactile(a["tactile"], baseline).astype(np.float32)),
-            "pose": torch.from_numpy(nz.pose(a["ee_pose"]).astype(np.float32)),
+            "pose": torch.from_numpy(nz.pose(a[self._pose_key]).astype(np.float32)),
             "action": torch.from_numpy(a["action"].astype(np.float32)),
             "raw_tactile": torch.from_numpy(a["tactile"]),
             "tactile_baseline": torch.from_numpy(baseline),
@@ -368,7 +407,7 @@ class PushDataset(Dataset):
             item["slip"] = torch.from_numpy(a["slip"])
             item["patch_cell"] = torch.from_numpy(self._patch_cells[ti])
         if self.branches:
-            ee, tac = small["branch_ee_pose"], small["branch_tactile"]
+            ee, tac = small["branch_" + self._pose_key], small["branch_tactile"]
             lead = ee.shape[:3]
             pose = nz.pose(ee.reshape(-1, 7)).reshape(*lead, 7)
             taxels = nz.tactile(tac.reshape(-1, 4, 4, 3), baseline).reshape(*lead, 48)
@@ -379,6 +418,10 @@ class PushDataset(Dataset):
                 small["branch_object_pose"].astype(np.float32)
             )
         return item
+
+    @property
+    def _pose_key(self) -> str:
+        return "commanded_pose" if self.pose_input == "commanded" else "ee_pose"
 
     def episode(self, trial: int) -> dict[str, np.ndarray]:
         """All arrays of one trial of this split (raw, numpy) for evaluation and plots."""

@@ -38,17 +38,27 @@ def wrap(a):
 
 
 def load_whole_trials(
-    paths: Iterable[str | Path], context: int, normalizer: Any, batch_size: int = 25
+    paths: Iterable[str | Path],
+    context: int,
+    normalizer: Any,
+    batch_size: int = 25,
+    pose_input: str = "measured",
 ) -> tuple[list[dict[str, torch.Tensor]], np.ndarray]:
     """Every trial of ``paths`` whole, in batches (the ``KEYS`` of ``PushDataset`` items, in
-    the checkpoint's ``normalizer``), and each trial's mirrored-pair ``group`` (-1: none).
-    The trials must all have one length (as one collected split has)."""
+    the checkpoint's ``normalizer`` and ``pose_input``), and each trial's mirrored-pair
+    ``group`` (-1: none). The trials must all have one length (as one collected split has)."""
     from torch.utils.data import DataLoader
 
     from worldmodel.data import PushDataset
 
     files = [str(p) for p in paths]
-    kw = dict(split="all", normalizer=normalizer, ground_truth=True, whole_trials=True)
+    kw = dict(
+        split="all",
+        normalizer=normalizer,
+        ground_truth=True,
+        whole_trials=True,
+        pose_input=pose_input,
+    )
     lengths = {t.length for t in PushDataset(files, context=context, horizon=0, **kw).trials}
     if len(lengths) != 1:
         raise ValueError(f"trials of several lengths {sorted(lengths)}; pass one length's files")

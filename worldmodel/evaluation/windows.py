@@ -13,7 +13,8 @@ from worldmodel import metrics as M
 from worldmodel.evaluation.config import ABLATIONS, EvalConfig, Loaded
 
 
-def make_dataset(cfg: EvalConfig, context: int, normalizer: Any):
+def make_dataset(cfg: EvalConfig, context: int, normalizer: Any, pose_input: str = "measured"):
+    """The evaluation windows in one checkpoint's normalisation and fingertip poses."""
     from worldmodel.data import PushDataset
 
     return PushDataset(
@@ -25,6 +26,7 @@ def make_dataset(cfg: EvalConfig, context: int, normalizer: Any):
         val_fraction=cfg.val_fraction,
         normalizer=normalizer,
         seed=cfg.split_seed,
+        pose_input=pose_input,
     )
 
 

@@ -141,6 +141,12 @@ class ModelConfig:
     # privileged training signal, like the simulator's poses: it asks the belief to carry
     # what the trial has revealed about the patch, where the delta head can read it. 0 = off.
     patch_weight: float = 0.0
+    # Which fingertip poses the model reads (a data contract the trainer, the evaluations and
+    # the controller honour; ``worldmodel.data.commanded``): "measured" (the arm's ee_pose,
+    # which yields to the contact forces, so it carries a trace of what touch would tell) or
+    # "commanded" (the target the actions asked for: what happened at the contact can then
+    # only be seen or felt).
+    pose_input: str = "measured"
 
     @property
     def uses_branches(self) -> bool:
@@ -221,6 +227,10 @@ class ModelConfig:
             not self.uses_branches or (self.delta_readout and self.objective == "control"),
             f"branch_weight / branch_contrast > 0 need delta_readout=True and objective="
             f"'control'; got delta_readout={self.delta_readout!r}, objective={self.objective!r}",
+        )
+        _check(
+            self.pose_input in ("measured", "commanded"),
+            f"pose_input={self.pose_input!r}; allowed: 'measured', 'commanded'",
         )
         _check(
             self.mirror_on in ("pose", "yaw"),
