@@ -252,3 +252,23 @@ def test_training_reads_the_pose_input_from_the_model_config(pair, tmp_path, mon
     assert seen == ["commanded", "commanded"]  # train and validation
     model, _, _ = wm.checkpoint.load(out / "last")
     assert pose_input_of(model) == "commanded"
+
+
+def test_yield_channel_measures_the_pairs_input_differences(pair, tmp_path, capsys):
+    import benchmarks.yield_channel as yc
+
+    ck = _models(tmp_path)
+    rep = yc.main([str(pair), "--checkpoint", str(ck["measured"]), "--after", "5",
+                   "--json", str(tmp_path / "y.json")])  # fmt: skip
+    assert rep["pairs"] == 1 and json.loads((tmp_path / "y.json").read_text())["pairs"] == 1
+    # an independent computation from the items
+    _, norm, _ = wm.checkpoint.load(ck["measured"])
+    a, b = _ds(pair, "measured", norm)[0], _ds(pair, "measured", norm)[1]
+    t0 = int(np.argmax((a["contact"] | b["contact"]).numpy()))
+    want = (a["pose"][t0 : t0 + 5] - b["pose"][t0 : t0 + 5]).abs().amax(0).numpy()
+    np.testing.assert_allclose(rep["measured"]["median"], want, rtol=1e-6)
+    np.testing.assert_array_equal(rep["commanded"]["median"], np.zeros(7))
+    assert max(rep["measured"]["median"]) > 0 and rep["tactile"]["median"] > 0
+    assert "| commanded pose, model units | 0 [0] |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        yc.main([str(pair), "--checkpoint", str(tmp_path), "--after", "5"])
