@@ -25,6 +25,8 @@ import json
 from dataclasses import dataclass, field
 from typing import Any
 
+from worldmodel.data.commanded import POSE_INPUTS
+
 MODEL_NAMES = ("svg", "svg_te", "svtg", "spots", "spots_small", "spots_sop", "actp")
 PRESETS = ("paper", "small")
 
@@ -229,8 +231,8 @@ class ModelConfig:
             f"'control'; got delta_readout={self.delta_readout!r}, objective={self.objective!r}",
         )
         _check(
-            self.pose_input in ("measured", "commanded"),
-            f"pose_input={self.pose_input!r}; allowed: 'measured', 'commanded'",
+            self.pose_input in POSE_INPUTS,
+            f"pose_input={self.pose_input!r}; allowed: {', '.join(map(repr, POSE_INPUTS))}",
         )
         _check(
             self.mirror_on in ("pose", "yaw"),
