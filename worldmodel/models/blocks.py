@@ -28,11 +28,15 @@ class Encoder(nn.Module):
     """DCGAN-64 encoder: 4 stride-2 conv4x4 + norm + LeakyReLU(0.2), then conv4x4 -> g_dim.
 
     ``x: (B, C, 64, 64)`` -> ``h: (B, g_dim)`` in (-1, 1) and the four intermediate maps
-    (B, nf*2^k, 32/2^k, 32/2^k) used as decoder skips.
+    (B, nf*2^k, 32/2^k, 32/2^k) used as decoder skips; with ``keep_input`` the input frame
+    itself is a fifth skip (the base of a residual :class:`Decoder`).
     """
 
-    def __init__(self, in_ch: int, g_dim: int, nf: int, norm: str) -> None:
+    def __init__(
+        self, in_ch: int, g_dim: int, nf: int, norm: str, keep_input: bool = False
+    ) -> None:
         super().__init__()
+        self.keep_input = keep_input
         chans = [in_ch, nf, nf * 2, nf * 4, nf * 8]
         self.blocks = nn.ModuleList(
             nn.Sequential(
@@ -48,9 +52,12 @@ class Encoder(nn.Module):
         if x.shape[-2:] != (64, 64):
             raise ValueError(f"encoder expects 64x64 frames, got {tuple(x.shape)}")
         skips = []
+        frame = x
         for block in self.blocks:
             x = block(x)
             skips.append(x)
+        if self.keep_input:
+            skips.append(frame)
         return self.out(x).flatten(1), skips
 
 
@@ -58,11 +65,14 @@ class Decoder(nn.Module):
     """Mirror of :class:`Encoder` with transposed convs; skips concatenated U-Net style.
 
     ``h: (B, g_dim)``, skips from the encoder of the current input frame ->
-    ``(B, C, 64, 64)`` in [0, 1] (Sigmoid).
+    ``(B, C, 64, 64)`` in [0, 1] (Sigmoid). ``residual``: the output is the change from the
+    frame the skips came from (their fifth entry, ``Encoder(keep_input=True)``), Tanh, and
+    the frame is ``clamp(base + change, 0, 1)``: a zero output is the copy of that frame.
     """
 
-    def __init__(self, out_ch: int, g_dim: int, nf: int, norm: str) -> None:
+    def __init__(self, out_ch: int, g_dim: int, nf: int, norm: str, residual: bool = False) -> None:
         super().__init__()
+        self.residual = residual
         self.inp = nn.Sequential(
             nn.ConvTranspose2d(g_dim, nf * 8, 4, 1, 0), norm2d(norm, nf * 8), nn.LeakyReLU(0.2)
         )
@@ -75,13 +85,22 @@ class Decoder(nn.Module):
             )
             for k in range(3)
         )
-        self.out = nn.Sequential(nn.ConvTranspose2d(nf * 2, out_ch, 4, 2, 1), nn.Sigmoid())
+        act = nn.Tanh() if residual else nn.Sigmoid()
+        self.out = nn.Sequential(nn.ConvTranspose2d(nf * 2, out_ch, 4, 2, 1), act)
 
     def forward(self, h: Tensor, skips: list[Tensor]) -> Tensor:
         x = self.inp(h[:, :, None, None])
         for block, skip in zip(self.blocks, (skips[3], skips[2], skips[1]), strict=True):
             x = block(torch.cat([x, skip], 1))
-        return self.out(torch.cat([x, skips[0]], 1))
+        y = self.out(torch.cat([x, skips[0]], 1))
+        if not self.residual:
+            return y
+        if len(skips) < 5:
+            raise ValueError(
+                "a residual decoder needs the base frame as a fifth skip "
+                f"(Encoder(keep_input=True)); got {len(skips)} skips"
+            )
+        return (skips[4] + y).clamp(0.0, 1.0)
 
 
 class LSTMStack(nn.Module):

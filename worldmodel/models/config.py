@@ -93,6 +93,12 @@ class ModelConfig:
     # code) or "last_observed" (SVG: from the last observed frame, so the decoder cannot
     # re-render its own input).
     skips: str = "current"
+    # What the decoder outputs: "absolute" (the frame, Sigmoid; the paper's) or "residual"
+    # (the change from the frame its skips come from, Tanh, clamped into [0, 1]: that frame
+    # is the last observed one with skips="last_observed", the step's input otherwise). A
+    # zero output is last-frame persistence, so L1 on a mostly still scene starts from the
+    # trivial baseline instead of having to learn to re-render it.
+    scene_output: str = "absolute"
     # Guards against the posterior shortcut: KL below ``free_bits`` nats per step (batch
     # mean) is not penalised; ``kl_balance`` = alpha in (0, 1) trains the prior towards the
     # posterior with weight alpha and the posterior towards the prior with 1 - alpha
@@ -203,6 +209,15 @@ class ModelConfig:
         _check(
             self.skips in ("current", "last_observed"),
             f"skips={self.skips!r}; allowed: 'current', 'last_observed'",
+        )
+        _check(
+            self.scene_output in ("absolute", "residual"),
+            f"scene_output={self.scene_output!r}; allowed: 'absolute', 'residual'",
+        )
+        _check(
+            self.scene or self.scene_output == "absolute",
+            f"scene_output={self.scene_output!r} needs a scene pipeline; model {self.name!r} "
+            "has none",
         )
         _check(
             isinstance(self.kl_balance, (int, float)) and 0 <= self.kl_balance < 1,

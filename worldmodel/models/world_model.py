@@ -87,8 +87,9 @@ class WorldModel(nn.Module):
         td = c.tactile_dim
         if c.scene:
             ch = 6 if c.tactile_image else 3
-            self.encoder = Encoder(ch, c.g_dim, c.nf, c.norm)
-            self.decoder = Decoder(ch, c.g_dim, c.nf, c.norm)
+            residual = c.scene_output == "residual"
+            self.encoder = Encoder(ch, c.g_dim, c.nf, c.norm, keep_input=residual)
+            self.decoder = Decoder(ch, c.g_dim, c.nf, c.norm, residual=residual)
             fused = c.g_dim + td if c.mmfm else c.g_dim
             if c.mmfm:
                 self.mmfm_scene = MMFM(fused, c.norm)
@@ -165,6 +166,9 @@ class WorldModel(nn.Module):
             elif isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
                 nn.init.normal_(m.weight, 1.0, std)
                 nn.init.zeros_(m.bias)
+        if self.config.scene and self.config.scene_output == "residual":
+            # a residual decoder starts as the copy of its base frame (persistence)
+            nn.init.zeros_(self.decoder.out[0].weight)
 
     # ---------------------------------------------------------------- the rollout
     # Data-parallel training sets ``noise_shard = (rank, world)``: every rank then draws the
@@ -668,7 +672,8 @@ class WorldModel(nn.Module):
     #             sa = cat(pose0, pose_i) (as the window's first pose in training)
     #   pose      (B, pose_dim) the last observed pose
     #   h         (B, g_dim) embedding of the last observed frame (scene models)
-    #   skips     4 encoder maps of the last observed frame (scene models; decoder skips)
+    #   skips     4 encoder maps of the last observed frame (scene models; decoder skips),
+    #             and the frame itself as a fifth (scene_output="residual": the decoder's base)
     #   tactile   (B, 48) the last observed normalised taxels (models that read taxels)
     #   tac_hist  (B, c, 48) the last c taxels, oldest first (SVG-TE's encoder input)
     #   pred, prior, post   LSTM states [(h, c)] * layers of the frame predictor, the
