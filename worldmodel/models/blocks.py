@@ -61,18 +61,34 @@ class Encoder(nn.Module):
         return self.out(x).flatten(1), skips
 
 
+SCENE_OUTPUTS = ("absolute", "residual", "masked")
+# Initial logit of the masked decoder's copy mask: sigmoid(5) = 0.993 of each pixel is copied
+# from the base frame before training, and the mask's weights start at zero.
+MASK_INIT_LOGIT = 5.0
+
+
 class Decoder(nn.Module):
     """Mirror of :class:`Encoder` with transposed convs; skips concatenated U-Net style.
 
     ``h: (B, g_dim)``, skips from the encoder of the current input frame ->
-    ``(B, C, 64, 64)`` in [0, 1] (Sigmoid). ``residual``: the output is the change from the
-    frame the skips came from (their fifth entry, ``Encoder(keep_input=True)``), Tanh, and
-    the frame is ``clamp(base + change, 0, 1)``: a zero output is the copy of that frame.
+    ``(B, C, 64, 64)`` in [0, 1]. ``output`` (``ModelConfig.scene_output``):
+
+    - ``"absolute"``: the frame itself (Sigmoid; the paper's);
+    - ``"residual"``: the change from the base frame, the fifth skip
+      (``Encoder(keep_input=True)``), Tanh; the frame is ``clamp(base + change, 0, 1)``;
+    - ``"masked"``: a colour image (Sigmoid) and a one-channel copy mask ``m`` (Sigmoid); the
+      frame is ``m * base + (1 - m) * colour``. Where the scene stands still the mask
+      saturates towards 1 and the copy is exact; an additive change cannot settle at exactly
+      zero under L1 and leaves a diffuse noise floor on every still pixel.
     """
 
-    def __init__(self, out_ch: int, g_dim: int, nf: int, norm: str, residual: bool = False) -> None:
+    def __init__(
+        self, out_ch: int, g_dim: int, nf: int, norm: str, output: str = "absolute"
+    ) -> None:
         super().__init__()
-        self.residual = residual
+        if output not in SCENE_OUTPUTS:
+            raise ValueError(f"output={output!r}; allowed: {SCENE_OUTPUTS}")
+        self.output, self.out_ch = output, out_ch
         self.inp = nn.Sequential(
             nn.ConvTranspose2d(g_dim, nf * 8, 4, 1, 0), norm2d(norm, nf * 8), nn.LeakyReLU(0.2)
         )
@@ -85,22 +101,41 @@ class Decoder(nn.Module):
             )
             for k in range(3)
         )
-        act = nn.Tanh() if residual else nn.Sigmoid()
-        self.out = nn.Sequential(nn.ConvTranspose2d(nf * 2, out_ch, 4, 2, 1), act)
+        act = {"absolute": nn.Sigmoid(), "residual": nn.Tanh(), "masked": nn.Identity()}[output]
+        n_out = out_ch + 1 if output == "masked" else out_ch
+        self.out = nn.Sequential(nn.ConvTranspose2d(nf * 2, n_out, 4, 2, 1), act)
+
+    @property
+    def uses_base(self) -> bool:
+        return self.output != "absolute"
+
+    def init_output(self) -> None:
+        """Start at the copy of the base frame (after the model's normal initialisation)."""
+        conv = self.out[0]
+        with torch.no_grad():
+            if self.output == "residual":
+                conv.weight.zero_()
+            elif self.output == "masked":
+                conv.weight[:, self.out_ch :].zero_()
+                conv.bias[self.out_ch :].fill_(MASK_INIT_LOGIT)
 
     def forward(self, h: Tensor, skips: list[Tensor]) -> Tensor:
         x = self.inp(h[:, :, None, None])
         for block, skip in zip(self.blocks, (skips[3], skips[2], skips[1]), strict=True):
             x = block(torch.cat([x, skip], 1))
         y = self.out(torch.cat([x, skips[0]], 1))
-        if not self.residual:
+        if self.output == "absolute":
             return y
         if len(skips) < 5:
             raise ValueError(
-                "a residual decoder needs the base frame as a fifth skip "
+                f"a {self.output} decoder needs the base frame as a fifth skip "
                 f"(Encoder(keep_input=True)); got {len(skips)} skips"
             )
-        return (skips[4] + y).clamp(0.0, 1.0)
+        base = skips[4]
+        if self.output == "residual":
+            return (base + y).clamp(0.0, 1.0)
+        mask = torch.sigmoid(y[:, self.out_ch :])
+        return mask * base + (1 - mask) * torch.sigmoid(y[:, : self.out_ch])
 
 
 class LSTMStack(nn.Module):

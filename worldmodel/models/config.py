@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from worldmodel.data.commanded import POSE_INPUTS
+from worldmodel.models.blocks import SCENE_OUTPUTS
 
 MODEL_NAMES = ("svg", "svg_te", "svtg", "spots", "spots_small", "spots_sop", "actp")
 PRESETS = ("paper", "small")
@@ -93,11 +94,12 @@ class ModelConfig:
     # code) or "last_observed" (SVG: from the last observed frame, so the decoder cannot
     # re-render its own input).
     skips: str = "current"
-    # What the decoder outputs: "absolute" (the frame, Sigmoid; the paper's) or "residual"
-    # (the change from the frame its skips come from, Tanh, clamped into [0, 1]: that frame
-    # is the last observed one with skips="last_observed", the step's input otherwise). A
-    # zero output is last-frame persistence, so L1 on a mostly still scene starts from the
-    # trivial baseline instead of having to learn to re-render it.
+    # What the decoder outputs (blocks.Decoder): "absolute" (the frame, Sigmoid; the paper's),
+    # "residual" (the change from the frame its skips come from, Tanh, clamped into [0, 1])
+    # or "masked" (a copy mask and a colour image: mask * base + (1 - mask) * colour). The
+    # base frame is the last observed one with skips="last_observed", the step's input
+    # otherwise. Both start at (about) last-frame persistence, so L1 on a mostly still scene
+    # starts from the trivial baseline instead of having to learn to re-render it.
     scene_output: str = "absolute"
     # Guards against the posterior shortcut: KL below ``free_bits`` nats per step (batch
     # mean) is not penalised; ``kl_balance`` = alpha in (0, 1) trains the prior towards the
@@ -211,8 +213,8 @@ class ModelConfig:
             f"skips={self.skips!r}; allowed: 'current', 'last_observed'",
         )
         _check(
-            self.scene_output in ("absolute", "residual"),
-            f"scene_output={self.scene_output!r}; allowed: 'absolute', 'residual'",
+            self.scene_output in SCENE_OUTPUTS,
+            f"scene_output={self.scene_output!r}; allowed: {SCENE_OUTPUTS}",
         )
         _check(
             self.scene or self.scene_output == "absolute",

@@ -87,9 +87,10 @@ class WorldModel(nn.Module):
         td = c.tactile_dim
         if c.scene:
             ch = 6 if c.tactile_image else 3
-            residual = c.scene_output == "residual"
-            self.encoder = Encoder(ch, c.g_dim, c.nf, c.norm, keep_input=residual)
-            self.decoder = Decoder(ch, c.g_dim, c.nf, c.norm, residual=residual)
+            self.encoder = Encoder(
+                ch, c.g_dim, c.nf, c.norm, keep_input=c.scene_output != "absolute"
+            )
+            self.decoder = Decoder(ch, c.g_dim, c.nf, c.norm, output=c.scene_output)
             fused = c.g_dim + td if c.mmfm else c.g_dim
             if c.mmfm:
                 self.mmfm_scene = MMFM(fused, c.norm)
@@ -166,9 +167,8 @@ class WorldModel(nn.Module):
             elif isinstance(m, (nn.BatchNorm1d, nn.BatchNorm2d)):
                 nn.init.normal_(m.weight, 1.0, std)
                 nn.init.zeros_(m.bias)
-        if self.config.scene and self.config.scene_output == "residual":
-            # a residual decoder starts as the copy of its base frame (persistence)
-            nn.init.zeros_(self.decoder.out[0].weight)
+        if self.config.scene:  # a residual / masked decoder starts as the copy of its base
+            self.decoder.init_output()
 
     # ---------------------------------------------------------------- the rollout
     # Data-parallel training sets ``noise_shard = (rank, world)``: every rank then draws the
@@ -673,7 +673,8 @@ class WorldModel(nn.Module):
     #   pose      (B, pose_dim) the last observed pose
     #   h         (B, g_dim) embedding of the last observed frame (scene models)
     #   skips     4 encoder maps of the last observed frame (scene models; decoder skips),
-    #             and the frame itself as a fifth (scene_output="residual": the decoder's base)
+    #             and the frame itself as a fifth (scene_output "residual" / "masked": the
+    #             decoder's base)
     #   tactile   (B, 48) the last observed normalised taxels (models that read taxels)
     #   tac_hist  (B, c, 48) the last c taxels, oldest first (SVG-TE's encoder input)
     #   pred, prior, post   LSTM states [(h, c)] * layers of the frame predictor, the
