@@ -356,6 +356,14 @@ def test_max_windows_and_context_checks(data_file, normalizer, tmp_path):
     assert p["label"] == "persistence" and p["model"] == "persistence"
     assert p["summary"]["scene_mae"]["mean"] == m["summary"]["scene_mae"]["mean"]
     assert p["summary"]["tactile_mae"]["mean"] != m["summary"]["tactile_mae"]["mean"]
+    # ... so the paired scene difference is exactly zero, the taxel one is not
+    (pair,) = doc["paired_against_persistence"]
+    assert (pair["label"], pair["ablation"], pair["against"]) == ("m", "none", "persistence")
+    assert pair["scene_mae"]["mean"] == 0 and pair["scene_mae@5"]["mean"] == 0
+    assert pair["tactile_mae"]["mean"] == pytest.approx(
+        m["summary"]["tactile_mae"]["mean"] - p["summary"]["tactile_mae"]["mean"], abs=1e-12
+    )
+    assert "Paired per trial against persistence" in (tmp_path / "p" / "results.md").read_text()
     with pytest.raises(ValueError, match="context lengths"):
         E.run(
             _cfg(data_file, tmp_path),
@@ -527,3 +535,38 @@ def test_cuda_on_a_cpu_only_torch_is_one_line(data_file, tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and err.count("\n") == 1
     assert err.startswith("spots-evaluate: error: --device cuda:0: CUDA is not available")
+
+
+def test_paired_against_the_reference_is_a_paired_t_over_trials():
+    from scipy import stats
+
+    from worldmodel.evaluation.config import PassResult
+    from worldmodel.evaluation.report import paired_against, paired_table
+
+    rng = np.random.default_rng(0)
+    episode = np.repeat(np.arange(8), 3)  # 8 trials of 3 windows
+    ref = rng.uniform(0.02, 0.05, (24, 4))
+    model = ref + rng.normal(-0.003, 0.002, (24, 4))
+
+    def res(label, scores):
+        z = np.zeros(24, dtype=np.int64)
+        return PassResult(label, "none", {"scene_mae": scores}, episode, z, z.astype(float))
+
+    (e,) = paired_against([res("m", model), res("persistence", ref)], "persistence", (2,), 0.95)
+    trial = lambda x: np.stack([x[episode == t].mean(0) for t in range(8)])  # noqa: E731
+    d = trial(model)[:, 1] - trial(ref)[:, 1]
+    t = stats.ttest_1samp(d, 0.0)
+    half = stats.t.ppf(0.975, 7) * d.std(ddof=1) / np.sqrt(8)
+    got = e["scene_mae@2"]
+    assert got["mean"] == pytest.approx(d.mean(), abs=1e-12) and got["n_trials"] == 8
+    assert got["ci95"] == pytest.approx(half, rel=1e-9) and got["p"] == pytest.approx(t.pvalue)
+    assert got["relative"] == pytest.approx(d.mean() / trial(ref)[:, 1].mean())
+    d_all = trial(model).mean(1) - trial(ref).mean(1)
+    assert e["scene_mae"]["mean"] == pytest.approx(d_all.mean(), abs=1e-12)
+    assert "tactile_mae" not in e and "scene_mae@5" not in e
+    table = paired_table([e], (2,), 4)
+    assert "| m | none | " in table and "scene MAE i+2" in table and "tactile" not in table
+    other = res("persistence", ref)
+    other.episode = episode + 1  # trials 1..8 against 0..7
+    with pytest.raises(ValueError, match=r"m \[none\]: its trials differ from persistence's"):
+        paired_against([res("m", model), other], "persistence", (2,), 0.95)

@@ -64,6 +64,8 @@ from worldmodel.evaluation.config import (
 from worldmodel.evaluation.report import (
     group_runs,
     markdown_tables,
+    paired_against,
+    paired_table,
     per_trial,
     summarise,
     table_columns,
@@ -356,11 +358,17 @@ def run(
         "results": rows,
         **({"runs": runs} if runs is not None else {}),
     }
+    paired = None
+    if cfg.persistence and not cfg.group_runs:
+        paired = paired_against(passes, "persistence", cfg.steps, cfg.confidence)
+        doc["paired_against_persistence"] = paired
     paths = write_results(out, doc, rows)
     figures: list[Path] = []
     if cfg.plots or cfg.gif:
         figures = make_figures(cfg, loaded, datasets, passes, rows, indices, context, device, out)
     table = markdown_tables(rows, cfg.steps, cfg.horizon, ci_over)
+    if paired:
+        table += "\n" + paired_table(paired, cfg.steps, cfg.horizon)
     write_text(out / "results.md", table)
     echo("")
     echo(table)

@@ -111,6 +111,94 @@ def group_runs(
     return out
 
 
+PAIRED_METRICS = ("scene_mae", "tactile_mae")
+
+
+def paired_against(
+    passes: Sequence[PassResult],
+    reference: str,
+    steps: Sequence[int],
+    confidence: float,
+    metrics: Sequence[str] = PAIRED_METRICS,
+) -> list[dict[str, Any]]:
+    """Per-trial paired differences, model - ``reference`` (e.g. persistence), per ablation.
+
+    For every pass other than the reference's and every metric both have: the difference
+    of the trials' means over the horizon (``<metric>``) and at step i+k (``<metric>@<k>``),
+    each {"mean", "ci95", "p", "relative", "n_trials"} (Student-t interval and two-sided
+    paired t-test p over trials; ``relative`` = mean difference / the reference's mean).
+    Negative is the model better (lower error). Needs the same trials in both passes.
+    """
+    from scipy import stats
+
+    refs = {r.ablation: r for r in passes if r.label == reference}
+    out = []
+    for res in passes:
+        ref = refs.get(res.ablation)
+        if res.label == reference or ref is None:
+            continue
+        entry: dict[str, Any] = {"label": res.label, "ablation": res.ablation, "against": reference}
+        for name in metrics:
+            if name not in res.scores or name not in ref.scores:
+                continue
+            a, ta = per_trial(res.scores[name], res.episode)
+            b, tb = per_trial(ref.scores[name], ref.episode)
+            if not np.array_equal(ta, tb):
+                raise ValueError(
+                    f"{res.label} [{res.ablation}]: its trials differ from {reference}'s"
+                )
+            cols = {name: (a.mean(1), b.mean(1))}
+            cols.update(
+                {f"{name}@{k}": (a[:, k - 1], b[:, k - 1]) for k in steps if k <= a.shape[1]}
+            )
+            for key, (x, y) in cols.items():
+                d = x - y
+                mean, half = _ci(d, confidence)
+                p = float(stats.ttest_1samp(d, 0.0).pvalue) if len(d) > 1 else math.nan
+                base = float(y.mean())
+                entry[key] = {
+                    "mean": mean,
+                    "ci95": half,
+                    "p": p,
+                    "relative": mean / base if base else math.nan,
+                    "n_trials": len(d),
+                }
+        out.append(entry)
+    return out
+
+
+def paired_table(entries: list[dict[str, Any]], steps: Sequence[int], horizon: int) -> str:
+    """Markdown table of :func:`paired_against` (difference [95% CI], relative, p)."""
+    if not entries:
+        return ""
+    titles = {"scene_mae": "scene MAE", "tactile_mae": "tactile MAE"}
+    cols = [("", f"i+1..{horizon}"), *[(f"@{k}", f"i+{k}") for k in steps if k <= horizon]]
+    keys = [(f"{m}{s}", f"{titles[m]} {t}") for m in PAIRED_METRICS for s, t in cols]
+    keys = [(k, h) for k, h in keys if any(k in e for e in entries)]
+    ref = entries[0]["against"]
+    lines = [
+        f"**Paired per trial against {ref}** (model - {ref}: mean [95% CI], relative, "
+        "paired t p; negative = lower error than the reference)",
+        "",
+        "| Model | Ablation | " + " | ".join(h for _, h in keys) + " |",
+        "|---|---|" + "---|" * len(keys),
+    ]
+    for e in entries:
+        cells = []
+        for k, _ in keys:
+            v = e.get(k)
+            if v is None:
+                cells.append("-")
+                continue
+            lo, hi = v["mean"] - v["ci95"], v["mean"] + v["ci95"]
+            cells.append(
+                f"{v['mean']:+.4f} [{lo:+.4f}, {hi:+.4f}], {100 * v['relative']:+.1f}%, "
+                f"p = {v['p']:.2g}"
+            )
+        lines.append(f"| {e['label']} | {e['ablation']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 # --- tables and files -----------------------------------------------------------------------
 
 
