@@ -41,11 +41,14 @@ SHIP := runs/ship
 SHIP_TRAIN := --preset small --data $(SHIP)/data/visually_identical/train --objective control \
 	--pose-targets ground-truth --set delta_readout=true --batch-size 16 --epochs 20 --patience 1000 \
 	--seed 0 --resume
+# SVG and SPOTS decode frames through a copy mask over the last frame (docs/worldmodel.md,
+# "Persistence-initialised scene outputs"); ACTP has no scene decoder.
+SHIP_SCENE := --set scene_output=masked
 checkpoint-runs: $(STAMP)
 	$(PY) -m envs.collect --scenario visually_identical --split train --preset control --workers 2 --seed 0 --out $(SHIP)/data
 	$(PY) -m envs.collect --scenario visually_identical --split test_unseen --preset control --workers 2 --seed 0 --out $(SHIP)/data
-	$(PY) -m worldmodel.train --model svg $(SHIP_TRAIN) --threads 1 --out $(SHIP)/svg > $(SHIP)/svg.log 2>&1 & pid=$$!; \
-	$(PY) -m worldmodel.train --model spots $(SHIP_TRAIN) --threads 1 --out $(SHIP)/spots > $(SHIP)/spots.log 2>&1; rc=$$?; \
+	$(PY) -m worldmodel.train --model svg $(SHIP_TRAIN) $(SHIP_SCENE) --threads 1 --out $(SHIP)/svg > $(SHIP)/svg.log 2>&1 & pid=$$!; \
+	$(PY) -m worldmodel.train --model spots $(SHIP_TRAIN) $(SHIP_SCENE) --threads 1 --out $(SHIP)/spots > $(SHIP)/spots.log 2>&1; rc=$$?; \
 	wait $$pid && test $$rc -eq 0
 	$(PY) -m worldmodel.train --model actp $(SHIP_TRAIN) --threads 2 --out $(SHIP)/actp > $(SHIP)/actp.log 2>&1
 
