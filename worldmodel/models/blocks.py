@@ -29,7 +29,7 @@ class Encoder(nn.Module):
 
     ``x: (B, C, 64, 64)`` -> ``h: (B, g_dim)`` in (-1, 1) and the four intermediate maps
     (B, nf*2^k, 32/2^k, 32/2^k) used as decoder skips; with ``keep_input`` the input frame
-    itself is a fifth skip (the base of a residual :class:`Decoder`).
+    itself is a fifth skip (the base of a residual or masked :class:`Decoder`).
     """
 
     def __init__(
@@ -104,10 +104,6 @@ class Decoder(nn.Module):
         act = {"absolute": nn.Sigmoid(), "residual": nn.Tanh(), "masked": nn.Identity()}[output]
         n_out = out_ch + 1 if output == "masked" else out_ch
         self.out = nn.Sequential(nn.ConvTranspose2d(nf * 2, n_out, 4, 2, 1), act)
-
-    @property
-    def uses_base(self) -> bool:
-        return self.output != "absolute"
 
     def init_output(self) -> None:
         """Start at the copy of the base frame (after the model's normal initialisation)."""
