@@ -131,18 +131,24 @@ def paired_against(
     """
     from scipy import stats
 
-    refs = {r.ablation: r for r in passes if r.label == reference}
+    # the reference's trial means, once per (ablation, metric) rather than once per model
+    refs = {
+        (r.ablation, name): per_trial(r.scores[name], r.episode)
+        for r in passes
+        if r.label == reference
+        for name in metrics
+        if name in r.scores
+    }
     out = []
     for res in passes:
-        ref = refs.get(res.ablation)
-        if res.label == reference or ref is None:
+        if res.label == reference or not any(k[0] == res.ablation for k in refs):
             continue
         entry: dict[str, Any] = {"label": res.label, "ablation": res.ablation, "against": reference}
         for name in metrics:
-            if name not in res.scores or name not in ref.scores:
+            if name not in res.scores or (res.ablation, name) not in refs:
                 continue
             a, ta = per_trial(res.scores[name], res.episode)
-            b, tb = per_trial(ref.scores[name], ref.episode)
+            b, tb = refs[res.ablation, name]
             if not np.array_equal(ta, tb):
                 raise ValueError(
                     f"{res.label} [{res.ablation}]: its trials differ from {reference}'s"
