@@ -20,6 +20,16 @@ same call. Cost evaluation and the QP solve are not included (they do not depend
 
     nice -n 19 python benchmarks/model_speed.py --decision --models spots svg --k 256 \
         --horizon 10 --threads 2
+
+``--checkpoints DIR ...`` (with ``--decision``) times trained checkpoint directories instead
+of untrained models (e.g. the shipped ``checkpoints/svg checkpoints/spots``), with their own
+configuration and normalisation statistics.
+
+Every run first times a fixed fp32 matrix product (``machine_gflops``) and prints it, and
+stores it beside each row as ``ref_gflops``: decision times from different days or machines
+compare only at a similar reference (the 2-core CPU machines here have ranged over a factor of
+about two between days). Run nothing else meanwhile: a second heavy process on 2 cores slows
+2-thread torch calls by an order of magnitude.
 """
 
 from __future__ import annotations
@@ -36,6 +46,17 @@ import torch
 
 import worldmodel as wm
 from worldmodel.io import write_json
+
+
+def machine_gflops(n: int = 512, reps: int = 20) -> float:
+    """fp32 GFLOP/s of an n x n matrix product at torch's thread count (median of ``reps``).
+
+    A reference for the machine's speed at the moment of measuring, printed beside the
+    timings so that figures from different runs can be put side by side."""
+    g = torch.Generator().manual_seed(0)
+    a, b = torch.rand(n, n, generator=g), torch.rand(n, n, generator=g)
+    s = time_call(lambda: a @ b, 0.0, reps)
+    return 2 * n**3 / s / 1e9
 
 
 def time_call(fn, min_time: float, max_reps: int) -> float:
@@ -102,10 +123,19 @@ def bench(
 
 
 def bench_decision(
-    name: str, preset: str, K: int, h: int, min_time: float, max_reps: int
+    name: str,
+    preset: str,
+    K: int,
+    h: int,
+    min_time: float,
+    max_reps: int,
+    checkpoint: Path | None = None,
 ) -> list[dict]:
     """Median ms of one fast-mode decision (filter step + planning rollout + taxel Jacobian),
-    before (context memory + finite differences) and after (belief + forward-mode AD)."""
+    before (context memory + finite differences) and after (belief + forward-mode AD).
+
+    ``checkpoint``: a trained checkpoint directory to time instead of an untrained ``name``
+    model of ``preset`` (its own config and normalisation; ``name`` is then only the label)."""
     import tempfile
 
     import numpy as np
@@ -116,10 +146,6 @@ def bench_decision(
     from worldmodel.checkpoint import save
     from worldmodel.data import Normalizer
 
-    torch.manual_seed(0)
-    m = wm.make_model(name, preset)
-    m.pose_readout_trained.fill_(True)  # fast mode needs a readout; untrained weights suffice
-    norm = Normalizer([1.0, 0.5, 0.5], [-0.2, -0.3, 0.0, 0, 0, 0, 0], [0.25, 0.3, 0.05, 1, 1, 1, 1])
     env = type("Env", (), {"unwrapped": type("U", (), {"limits": DEFAULT_LIMITS})()})()
     rng = np.random.default_rng(0)
 
@@ -131,11 +157,20 @@ def bench_decision(
         }
 
     cand = torch.rand(K, h, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    trained = checkpoint is not None
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        save(Path(tmp) / name, m, norm)
+        if not trained:
+            torch.manual_seed(0)
+            m = wm.make_model(name, preset)
+            m.pose_readout_trained.fill_(True)  # fast mode needs a readout; untrained suffice
+            norm = Normalizer(
+                [1.0, 0.5, 0.5], [-0.2, -0.3, 0.0, 0, 0, 0, 0], [0.25, 0.3, 0.05, 1, 1, 1, 1]
+            )
+            checkpoint = Path(tmp) / name
+            save(checkpoint, m, norm)
         for label, memory in (("before", "context"), ("after", "episode")):
-            p = WorldModelPredictor(Path(tmp) / name, mode="fast", memory=memory)
+            p = WorldModelPredictor(checkpoint, mode="fast", memory=memory)
             p.reset(env, obs(0.0), {})
             p.observe(obs(0.002), {})
             o = obs(0.004)
@@ -157,7 +192,8 @@ def bench_decision(
             for _ in range(3):
                 decision()
             cpu = (time.process_time() - c0) / 3
-            row = {"model": name, "preset": preset, "mode": "fast", "decision": label,
+            row = {"model": name, "preset": None if trained else preset, "mode": "fast",
+                   "decision": label, "checkpoint": str(checkpoint) if trained else None,
                    "memory": memory, "K": K, "horizon": h, "model_calls": list(calls),
                    "ms_per_decision": 1e3 * s, "cpu_ms_per_decision": 1e3 * cpu,
                    "threads": torch.get_num_threads(),
@@ -186,28 +222,50 @@ def main(argv: list[str] | None = None) -> int:
         action="store_true",
         help="time one fast-mode decision (filter + plan + taxel Jacobian), before vs after",
     )
+    p.add_argument(
+        "--checkpoints",
+        nargs="+",
+        type=Path,
+        help="with --decision: trained checkpoint directories to time instead of --models",
+    )
     a = p.parse_args(argv)
+    if a.checkpoints and not a.decision:
+        p.error("--checkpoints times decisions: pass --decision with it")
+    for c in a.checkpoints or []:
+        if not (c / "config.json").is_file():
+            p.error(f"--checkpoints {c}: not a checkpoint directory (no config.json in it)")
     if a.threads:
         torch.set_num_threads(a.threads)
+    ref = machine_gflops()
     print(
         f"{platform.processor() or platform.machine()}, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} threads, K={a.k}, h={a.horizon}, preset {a.preset}"
+        f"{torch.get_num_threads()} threads, K={a.k}, h={a.horizon}, preset {a.preset}; "
+        f"reference fp32 512x512 matmul {ref:.1f} GFLOP/s (load {os.getloadavg()[0]:.1f})"
     )
     rows = []
     if a.decision:
-        for name in a.models:
-            rows += bench_decision(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps)
+        if a.checkpoints:
+            arms = [(c.name, c) for c in a.checkpoints]
+        else:
+            arms = [(m, None) for m in a.models]
+        for name, ckpt in arms:
+            rows += bench_decision(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps, ckpt)
+        for r in rows:
+            r["ref_gflops"] = ref
         print("\n| model | decision | model calls | ms / decision | CPU ms | load |")
         print("|---|---|---|---:|---:|---:|")
         for r in rows:
             print(f"| {r['model']} | {r['decision']} | {r['model_calls']} | "
                   f"{r['ms_per_decision']:.1f} | {r['cpu_ms_per_decision']:.1f} | "
                   f"{r['load_avg_1min']:.1f} |")  # fmt: skip
+        print(f"(reference {ref:.1f} GFLOP/s)")
         if a.json:
             write_json(a.json, rows)
         return 0
     for name in a.models:
         rows += bench(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps, a.modes, a.dtypes)
+    for r in rows:
+        r["ref_gflops"] = ref
     print("\n| model | mode | dtype | ms / call | frames / s |")
     print("|---|---|---|---:|---:|")
     for r in rows:

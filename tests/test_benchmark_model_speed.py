@@ -1,0 +1,77 @@
+"""benchmarks/model_speed.py: the decision timing on untrained and trained checkpoints, the
+machine reference and the argument errors."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+import model_speed  # noqa: E402
+
+import worldmodel as wm  # noqa: E402
+from worldmodel.checkpoint import save  # noqa: E402
+from worldmodel.data import Normalizer  # noqa: E402
+
+TINY = dict(nf=4, g_dim=12, rnn_size=12, z_dim=3, predictor_layers=1, posterior_layers=1,
+            prior_layers=1, actp_hidden=10, te_hidden=8, te_out=5, horizon=3)  # fmt: skip
+FAST = ["--k", "4", "--horizon", "2", "--min-time", "0", "--max-reps", "1", "--threads", "1"]
+
+
+def test_machine_gflops_counts_the_flops_of_the_product(monkeypatch):
+    # A product timed at exactly 1 ms: 2 n^3 flops in 1e-3 s.
+    monkeypatch.setattr(model_speed, "time_call", lambda fn, t, r: 1e-3)
+    assert model_speed.machine_gflops(n=100) == pytest.approx(2 * 100**3 / 1e-3 / 1e9)
+    assert model_speed.machine_gflops(n=64, reps=2) > 0
+
+
+def _checkpoint(tmp_path: Path, name: str) -> Path:
+    torch.manual_seed(0)
+    m = wm.make_model(name, "small", **TINY)
+    m.pose_readout_trained.fill_(True)
+    norm = Normalizer([1.0, 0.5, 0.5], [-0.2, -0.3, 0, 0, 0, 0, 0], [0.25, 0.3, 0.05, 1, 1, 1, 1])
+    return save(tmp_path / name, m, norm)
+
+
+def test_decision_times_trained_checkpoints(tmp_path, capsys):
+    ckpt = _checkpoint(tmp_path, "spots")
+    out = tmp_path / "speed.json"
+    assert (
+        model_speed.main(["--decision", "--checkpoints", str(ckpt), *FAST, "--json", str(out)]) == 0
+    )
+    rows = json.loads(out.read_text())
+    assert [(r["model"], r["decision"]) for r in rows] == [("spots", "before"), ("spots", "after")]
+    # A taxel model: the old path adds the 5-candidate finite-difference call, the new one
+    # gets the Jacobian from the planning call itself.
+    assert [r["model_calls"] for r in rows] == [[4, 5], [4]]
+    for r in rows:
+        assert r["checkpoint"] == str(ckpt) and r["preset"] is None
+        assert r["ms_per_decision"] > 0 and r["ref_gflops"] > 0 and r["threads"] == 1
+    assert "GFLOP/s" in capsys.readouterr().out
+
+
+def test_decision_on_an_untrained_model_records_the_preset(tmp_path, monkeypatch):
+    real = wm.make_model
+    monkeypatch.setattr(wm, "make_model", lambda name, preset: real(name, preset, **TINY))
+    out = tmp_path / "speed.json"
+    argv = ["--decision", "--models", "svg", *FAST, "--json", str(out)]
+    assert model_speed.main(argv) == 0
+    rows = json.loads(out.read_text())
+    assert [r["model_calls"] for r in rows] == [[4], [4]]  # no taxels, no Jacobian call
+    assert {r["preset"] for r in rows} == {"small"} and {r["checkpoint"] for r in rows} == {None}
+
+
+def test_bad_arguments_are_refused_with_the_value(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        model_speed.main(["--checkpoints", str(tmp_path)])
+    assert "pass --decision with it" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        model_speed.main(["--decision", "--checkpoints", str(tmp_path / "nope")])
+    err = capsys.readouterr().err
+    assert f"--checkpoints {tmp_path / 'nope'}: not a checkpoint directory" in err
