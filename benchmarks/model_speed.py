@@ -146,18 +146,31 @@ def bench_decision(
     from worldmodel.checkpoint import save
     from worldmodel.data import Normalizer
 
-    env = type("Env", (), {"unwrapped": type("U", (), {"limits": DEFAULT_LIMITS})()})()
-    rng = np.random.default_rng(0)
-
-    def obs(x: float) -> dict:
-        return {
-            "image": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8),
-            "tactile": rng.normal(0, 0.05, (4, 4, 3)).astype(np.float32),
-            "ee_pose": np.array([x, 0.01, 0.022, 0.0, 0.7071, 0.7071, 0.0]),
-        }
-
     cand = torch.rand(K, h, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
     trained = checkpoint is not None
+    if trained:
+        # A trained checkpoint's fast mode anchors its pose-change readout at the object pose
+        # estimated from the image: it needs the real env (camera calibration) and real frames.
+        from common import get_env
+
+        env = get_env("visually_identical", "seen")
+        first, info = env.reset(seed=0)
+        steps = [env.step(np.array([1.0, 0.0], dtype=np.float32)) for _ in range(2)]
+        frames = [(first, info)] + [(st[0], st[4]) for st in steps]
+    else:
+        env = type("Env", (), {"unwrapped": type("U", (), {"limits": DEFAULT_LIMITS})()})()
+        rng = np.random.default_rng(0)
+        frames = [
+            (
+                {
+                    "image": rng.integers(0, 255, (64, 64, 3), dtype=np.uint8),
+                    "tactile": rng.normal(0, 0.05, (4, 4, 3)).astype(np.float32),
+                    "ee_pose": np.array([x, 0.01, 0.022, 0.0, 0.7071, 0.7071, 0.0]),
+                },
+                {},
+            )
+            for x in (0.0, 0.002, 0.004)
+        ]
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         if not trained:
@@ -171,14 +184,14 @@ def bench_decision(
             save(checkpoint, m, norm)
         for label, memory in (("before", "context"), ("after", "episode")):
             p = WorldModelPredictor(checkpoint, mode="fast", memory=memory)
-            p.reset(env, obs(0.0), {})
-            p.observe(obs(0.002), {})
-            o = obs(0.004)
+            p.reset(env, *frames[0])
+            p.observe(*frames[1])
+            o, oi = frames[2]
             calls: list[int] = []
 
-            def decision(p=p, o=o, calls=calls) -> None:
+            def decision(p=p, o=o, oi=oi, calls=calls) -> None:
                 calls.clear()
-                p.observe(o, {})
+                p.observe(o, oi)
                 out = p.rollout(cand)
                 calls.append(K)
                 if p.predicts_taxels and out.get("tactile_jacobian") is None:

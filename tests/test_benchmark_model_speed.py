@@ -33,8 +33,11 @@ def test_machine_gflops_counts_the_flops_of_the_product(monkeypatch):
 
 def _checkpoint(tmp_path: Path, name: str) -> Path:
     torch.manual_seed(0)
-    m = wm.make_model(name, "small", **TINY)
+    m = wm.make_model(name, "small", **TINY, delta_readout=True)
+    # As the shipped checkpoints: a trained pose-change readout, which fast mode anchors at
+    # the object pose estimated from the env's camera, so the timing runs on the real env.
     m.pose_readout_trained.fill_(True)
+    m.delta_readout_trained.fill_(True)
     norm = Normalizer([1.0, 0.5, 0.5], [-0.2, -0.3, 0, 0, 0, 0, 0], [0.25, 0.3, 0.05, 1, 1, 1, 1])
     return save(tmp_path / name, m, norm)
 
