@@ -385,6 +385,30 @@ def summarise(episodes: list[dict]) -> dict:
 CODE_PATHS = ["envs", "controller", "worldmodel", "benchmarks", "pyproject.toml", "constraints.txt"]
 
 
+def machine_info() -> dict:
+    """Where timings were taken: the CPU's model name (/proc/cpuinfo on Linux, else what
+    ``platform`` knows), its logical cores and torch's version. Plan and decision times from
+    different CPUs are not comparable (the project's 2-core machines have differed by about
+    two times between days)."""
+    import platform
+
+    import torch
+
+    cpu = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu or platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "torch": torch.__version__,
+    }
+
+
 def _git(repo: Path, *args: str) -> bytes:
     return subprocess.run(
         ["git", *args], cwd=repo, capture_output=True, check=True, timeout=30

@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import sys
 import time
@@ -45,6 +44,7 @@ from pathlib import Path
 import torch
 
 import worldmodel as wm
+from benchmarks.common import machine_info
 from worldmodel.io import write_json
 
 
@@ -151,7 +151,7 @@ def bench_decision(
     if trained:
         # A trained checkpoint's fast mode anchors its pose-change readout at the object pose
         # estimated from the image: it needs the real env (camera calibration) and real frames.
-        from common import get_env
+        from benchmarks.common import get_env
 
         env = get_env("visually_identical", "seen")
         first, info = env.reset(seed=0)
@@ -251,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(a.threads)
     ref = machine_gflops()
     print(
-        f"{platform.processor() or platform.machine()}, torch {torch.__version__}, "
+        f"{machine_info()['cpu']}, torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads, K={a.k}, h={a.horizon}, preset {a.preset}; "
         f"reference fp32 512x512 matmul {ref:.1f} GFLOP/s (load {os.getloadavg()[0]:.1f})"
     )
@@ -264,7 +264,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, ckpt in arms:
             rows += bench_decision(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps, ckpt)
         for r in rows:
-            r["ref_gflops"] = ref
+            r["ref_gflops"], r["cpu"] = ref, machine_info()["cpu"]
         print("\n| model | decision | model calls | ms / decision | CPU ms | load |")
         print("|---|---|---|---:|---:|---:|")
         for r in rows:
@@ -278,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in a.models:
         rows += bench(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps, a.modes, a.dtypes)
     for r in rows:
-        r["ref_gflops"] = ref
+        r["ref_gflops"], r["cpu"] = ref, machine_info()["cpu"]
     print("\n| model | mode | dtype | ms / call | frames / s |")
     print("|---|---|---|---:|---:|")
     for r in rows:

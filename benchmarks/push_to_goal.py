@@ -43,6 +43,7 @@ from benchmarks.common import (
     group_name,
     is_policy,
     label,
+    machine_info,
     make_controller,
     make_tasks,
     mean_ci,
@@ -391,6 +392,7 @@ def run(cfg: BenchConfig) -> dict:
     print(f"\n{len(recs)} episodes in {time.perf_counter() - t0:.0f} s (seed {cfg.seed})")
     episodes_out = [{k: v for k, v in r.items() if k != "plan_ms"} for r in recs]
     config = cfg.run_config() | {"code_version": version, "cache": str(cache)}
+    config["machine"] = machine_info()  # the plan times' hardware
     result = {"config": config, "summary": summary, "paired": paired, "episodes": episodes_out}
     if cfg.json is not None:
         write_json(cfg.json, result)

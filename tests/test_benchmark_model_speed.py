@@ -4,20 +4,16 @@ machine reference and the argument errors."""
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 
 import pytest
 import torch
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "benchmarks"))
-
-import model_speed  # noqa: E402
-
-import worldmodel as wm  # noqa: E402
-from worldmodel.checkpoint import save  # noqa: E402
-from worldmodel.data import Normalizer  # noqa: E402
+import worldmodel as wm
+from benchmarks import model_speed
+from benchmarks.common import machine_info
+from worldmodel.checkpoint import save
+from worldmodel.data import Normalizer
 
 TINY = dict(nf=4, g_dim=12, rnn_size=12, z_dim=3, predictor_layers=1, posterior_layers=1,
             prior_layers=1, actp_hidden=10, te_hidden=8, te_out=5, horizon=3)  # fmt: skip
@@ -56,6 +52,7 @@ def test_decision_times_trained_checkpoints(tmp_path, capsys):
     for r in rows:
         assert r["checkpoint"] == str(ckpt) and r["preset"] is None
         assert r["ms_per_decision"] > 0 and r["ref_gflops"] > 0 and r["threads"] == 1
+        assert r["cpu"] == machine_info()["cpu"] != ""
     assert "GFLOP/s" in capsys.readouterr().out
 
 

@@ -250,6 +250,7 @@ def test_run_writes_json_csv_plot_gif_and_resumes(tmp_path, capsys, monkeypatch)
     assert "success (95% CI)" in text and "heuristic" in text
     data = json.loads(out.read_text())
     assert data["config"]["code_version"] == common.code_version()
+    assert data["config"]["machine"] == common.machine_info()  # the plan times' hardware
     s = data["summary"]["visually_identical/reach"]
     assert set(s) == {"heuristic", "random"}
     for key in (
