@@ -389,7 +389,7 @@ def machine_info() -> dict:
     """Where timings were taken: the CPU's model name (/proc/cpuinfo on Linux, else what
     ``platform`` knows), its logical cores and torch's version. Plan and decision times from
     different CPUs are not comparable (the project's 2-core machines have differed by about
-    two times between days)."""
+    2.5 times in decision time between days)."""
     import platform
 
     import torch

@@ -26,10 +26,11 @@ of untrained models (e.g. the shipped ``checkpoints/svg checkpoints/spots``), wi
 configuration and normalisation statistics.
 
 Every run first times a fixed fp32 matrix product (``machine_gflops``) and prints it, and
-stores it beside each row as ``ref_gflops``: decision times from different days or machines
-compare only at a similar reference (the 2-core CPU machines here have ranged over a factor of
-about two between days). Run nothing else meanwhile: a second heavy process on 2 cores slows
-2-thread torch calls by an order of magnitude.
+stores it beside each row as ``ref_gflops``, with the CPU's model as ``cpu``: decision times
+from different days or machines compare only at a similar reference (the project's 2-core
+machines have differed by about 2.5 times in decision time between days: another CPU). Run
+nothing else meanwhile: a second heavy process on 2 cores slows 2-thread torch calls by an
+order of magnitude.
 """
 
 from __future__ import annotations
@@ -55,8 +56,13 @@ def machine_gflops(n: int = 512, reps: int = 20) -> float:
     timings so that figures from different runs can be put side by side."""
     g = torch.Generator().manual_seed(0)
     a, b = torch.rand(n, n, generator=g), torch.rand(n, n, generator=g)
-    s = time_call(lambda: a @ b, 0.0, reps)
-    return 2 * n**3 / s / 1e9
+    a @ b  # warm-up
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        a @ b
+        times.append(time.perf_counter() - t)
+    return 2 * n**3 / statistics.median(times) / 1e9
 
 
 def time_call(fn, min_time: float, max_reps: int) -> float:
@@ -249,9 +255,9 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--checkpoints {c}: not a checkpoint directory (no config.json in it)")
     if a.threads:
         torch.set_num_threads(a.threads)
-    ref = machine_gflops()
+    ref, cpu = machine_gflops(), machine_info()["cpu"]
     print(
-        f"{machine_info()['cpu']}, torch {torch.__version__}, "
+        f"{cpu}, torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads, K={a.k}, h={a.horizon}, preset {a.preset}; "
         f"reference fp32 512x512 matmul {ref:.1f} GFLOP/s (load {os.getloadavg()[0]:.1f})"
     )
@@ -264,7 +270,7 @@ def main(argv: list[str] | None = None) -> int:
         for name, ckpt in arms:
             rows += bench_decision(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps, ckpt)
         for r in rows:
-            r["ref_gflops"], r["cpu"] = ref, machine_info()["cpu"]
+            r["ref_gflops"], r["cpu"] = ref, cpu
         print("\n| model | decision | model calls | ms / decision | CPU ms | load |")
         print("|---|---|---|---:|---:|---:|")
         for r in rows:
@@ -278,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     for name in a.models:
         rows += bench(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps, a.modes, a.dtypes)
     for r in rows:
-        r["ref_gflops"], r["cpu"] = ref, machine_info()["cpu"]
+        r["ref_gflops"], r["cpu"] = ref, cpu
     print("\n| model | mode | dtype | ms / call | frames / s |")
     print("|---|---|---|---:|---:|")
     for r in rows:

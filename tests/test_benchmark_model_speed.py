@@ -20,10 +20,13 @@ TINY = dict(nf=4, g_dim=12, rnn_size=12, z_dim=3, predictor_layers=1, posterior_
 FAST = ["--k", "4", "--horizon", "2", "--min-time", "0", "--max-reps", "1", "--threads", "1"]
 
 
-def test_machine_gflops_counts_the_flops_of_the_product(monkeypatch):
-    # A product timed at exactly 1 ms: 2 n^3 flops in 1e-3 s.
-    monkeypatch.setattr(model_speed, "time_call", lambda fn, t, r: 1e-3)
-    assert model_speed.machine_gflops(n=100) == pytest.approx(2 * 100**3 / 1e-3 / 1e9)
+def test_machine_gflops_is_the_median_product_rate(monkeypatch):
+    # A stubbed clock: the warm-up is untimed, then the products take 1, 3 and 2 ms, so the
+    # median is 2 ms and the rate 2 n^3 flops / 2e-3 s.
+    ticks = iter([0.0, 1e-3, 10.0, 10.003, 20.0, 20.002])
+    monkeypatch.setattr(model_speed.time, "perf_counter", lambda: next(ticks))
+    assert model_speed.machine_gflops(n=100, reps=3) == pytest.approx(2 * 100**3 / 2e-3 / 1e9)
+    monkeypatch.undo()
     assert model_speed.machine_gflops(n=64, reps=2) > 0
 
 
