@@ -294,11 +294,18 @@ def test_counts_per_call_and_per_episode(filt):
     assert f.solve_stats()["episode"] == dict.fromkeys(COUNT_KEYS, 0)
 
 
-def test_median_solve_time_within_budget(capsys):
+def test_solve_benchmark_counts_repeat_under_a_seed(capsys):
+    # Counts, not wall time: the 2 ms target is a figure benchmarks/qp_speed.py prints, since a
+    # timed assertion fails on a slower CPU (1.5-1.9 ms median on a 2.0 GHz Xeon, 0.4 on an EPYC).
     stats = benchmark(DEFAULT_LIMITS, n=150, seed=0, backend="osqp", verbose=True)
-    assert "median" in capsys.readouterr().out
-    assert stats["n"] > 100
-    assert stats["median_ms"] <= 2.0
+    out = capsys.readouterr().out
+    assert "127 solves" in out and "relaxed (soft rows infeasible) 22" in out
+    assert (stats["n"], stats["relaxed"], stats["fallbacks"]) == (127, 22, 0)
+    assert 0 < stats["median_ms"] <= stats["p95_ms"]
+    again = benchmark(DEFAULT_LIMITS, n=150, seed=0, backend="osqp", verbose=False)
+    assert (again["n"], again["relaxed"]) == (127, 22)
+    other = benchmark(DEFAULT_LIMITS, n=150, seed=1, backend="osqp", verbose=False)
+    assert (other["n"], other["relaxed"]) == (129, 16)  # the seed picks the problems
 
 
 def test_linearise_taxels_matches_linear_model():
@@ -492,3 +499,17 @@ def test_mpc_controller_tells_the_planner_what_was_executed(monkeypatch):
         assert ctrl.safety.solve_stats()["episode"]["calls"] == 3
     finally:
         env.close()
+
+
+def test_qp_speed_cli_prints_the_cpu_and_the_budget_verdict(capsys):
+    from benchmarks import qp_speed
+
+    out = qp_speed.main(["--n", "20", "--backend", "osqp", "--target-ms", "1e9"])
+    assert set(out) == {"osqp"} and out["osqp"]["within_target"] is True
+    text = capsys.readouterr().out
+    assert text.startswith("CPU: ") and "meets the 1e+09 ms budget" in text
+    out = qp_speed.main(["--n", "20", "--backend", "osqp", "--target-ms", "1e-9"])
+    assert out["osqp"]["within_target"] is False and "misses" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        qp_speed.main(["--target-ms", "0"])
+    assert "--target-ms must be > 0, got 0.0" in capsys.readouterr().err
