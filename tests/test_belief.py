@@ -234,7 +234,8 @@ def test_free_bits_and_kl_balancing():
     b = tiny("svg", kl_balance=0.8)
     mq, mp = mu_q.clone().requires_grad_(), mu_p.clone().requires_grad_()
     loss, plain = b._kl_terms(mq, lv_q, mp, lv_p)
-    assert float(loss.detach()) == pytest.approx(float(plain.detach()))  # same value, split gradient
+    # the same value as the plain KL, with its gradient split 0.8 / 0.2
+    assert float(loss.detach()) == pytest.approx(float(plain.detach()))
     loss.backward()
     gq, gp = mq.grad.abs().sum(), mp.grad.abs().sum()
     assert float(gp / gq) == pytest.approx(0.8 / 0.2)
