@@ -36,6 +36,7 @@ order of magnitude.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import statistics
 import sys
@@ -56,13 +57,7 @@ def machine_gflops(n: int = 512, reps: int = 20) -> float:
     timings so that figures from different runs can be put side by side."""
     g = torch.Generator().manual_seed(0)
     a, b = torch.rand(n, n, generator=g), torch.rand(n, n, generator=g)
-    a @ b  # warm-up
-    times = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        a @ b
-        times.append(time.perf_counter() - t)
-    return 2 * n**3 / statistics.median(times) / 1e9
+    return 2 * n**3 / time_call(lambda: a @ b, min_time=math.inf, max_reps=reps) / 1e9
 
 
 def time_call(fn, min_time: float, max_reps: int) -> float:
@@ -261,16 +256,27 @@ def main(argv: list[str] | None = None) -> int:
         f"{torch.get_num_threads()} threads, K={a.k}, h={a.horizon}, preset {a.preset}; "
         f"reference fp32 512x512 matmul {ref:.1f} GFLOP/s (load {os.getloadavg()[0]:.1f})"
     )
-    rows = []
     if a.decision:
         if a.checkpoints:
             arms = [(c.name, c) for c in a.checkpoints]
         else:
             arms = [(m, None) for m in a.models]
-        for name, ckpt in arms:
-            rows += bench_decision(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps, ckpt)
-        for r in rows:
-            r["ref_gflops"], r["cpu"] = ref, cpu
+        rows = [
+            row
+            for name, ckpt in arms
+            for row in bench_decision(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps, ckpt)
+        ]
+    else:
+        rows = [
+            row
+            for name in a.models
+            for row in bench(
+                name, a.preset, a.k, a.horizon, a.min_time, a.max_reps, a.modes, a.dtypes
+            )
+        ]
+    for r in rows:
+        r["ref_gflops"], r["cpu"] = ref, cpu
+    if a.decision:
         print("\n| model | decision | model calls | ms / decision | CPU ms | load |")
         print("|---|---|---|---:|---:|---:|")
         for r in rows:
@@ -278,18 +284,12 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['ms_per_decision']:.1f} | {r['cpu_ms_per_decision']:.1f} | "
                   f"{r['load_avg_1min']:.1f} |")  # fmt: skip
         print(f"(reference {ref:.1f} GFLOP/s)")
-        if a.json:
-            write_json(a.json, rows)
-        return 0
-    for name in a.models:
-        rows += bench(name, a.preset, a.k, a.horizon, a.min_time, a.max_reps, a.modes, a.dtypes)
-    for r in rows:
-        r["ref_gflops"], r["cpu"] = ref, cpu
-    print("\n| model | mode | dtype | ms / call | frames / s |")
-    print("|---|---|---|---:|---:|")
-    for r in rows:
-        print(f"| {r['model']} | {r['mode']} | {r['dtype']} | {r['ms_per_call']:.1f} | "
-              f"{r['frames_per_s']:.0f} |")  # fmt: skip
+    else:
+        print("\n| model | mode | dtype | ms / call | frames / s |")
+        print("|---|---|---|---:|---:|")
+        for r in rows:
+            print(f"| {r['model']} | {r['mode']} | {r['dtype']} | {r['ms_per_call']:.1f} | "
+                  f"{r['frames_per_s']:.0f} |")  # fmt: skip
     if a.json:
         write_json(a.json, rows)
     return 0

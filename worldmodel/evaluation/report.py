@@ -139,9 +139,10 @@ def paired_against(
         for name in metrics
         if name in r.scores
     }
+    ref_ablations = {r.ablation for r in passes if r.label == reference}
     out = []
     for res in passes:
-        if res.label == reference or not any(k[0] == res.ablation for k in refs):
+        if res.label == reference or res.ablation not in ref_ablations:
             continue
         entry: dict[str, Any] = {"label": res.label, "ablation": res.ablation, "against": reference}
         for name in metrics:
