@@ -53,7 +53,7 @@ checkpoint-runs: $(STAMP)
 	$(PY) -m worldmodel.train --model actp $(SHIP_TRAIN) --threads 2 --out $(SHIP)/actp > $(SHIP)/actp.log 2>&1
 
 checkpoints: checkpoint-runs
-	$(PY) -m worldmodel.ship --runs $(SHIP) --out checkpoints
+	$(PY) -m benchmarks.ship_checkpoints --runs $(SHIP) --out checkpoints
 
 # The shipped RL baselines (checkpoints/rl/tqc, sac, ppo): the three runs of docs/rl.md, TQC and
 # SAC side by side (one thread each), then PPO; each ships its best evaluation's policy. A rerun

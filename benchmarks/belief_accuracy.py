@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import mcnemar, mean_ci, wilson_interval
-from worldmodel.io import check_writable, write_json
+from core.io import check_writable, write_json
 
 ABLATIONS = ["none", "anaesthetised", "commanded", "anaesthetised+commanded"]
 

@@ -46,8 +46,8 @@ from typing import Literal
 
 import numpy as np
 
-from worldmodel.cli import UsageError, option, parse_config, run_cli
-from worldmodel.io import check_writable, sha256_bytes
+from core.cli import UsageError, option, parse_config, run_cli
+from core.io import check_writable, sha256_bytes
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -95,7 +95,7 @@ class StudyConfig:
     subsets: bool = option(False, help="print tighter-filter subsets of the logged tasks")
 
     def __post_init__(self) -> None:
-        from envs.catalog import FRICTION_PATCHES
+        from core.patches import FRICTION_PATCHES
 
         self.push_steps = tuple(int(v) for v in self.push_steps)
         if len(self.push_steps) != 2 or not 1 <= self.push_steps[0] <= self.push_steps[1]:
@@ -137,7 +137,7 @@ def design_key(design: dict) -> str:
 
 
 def belief_patch(bracket: str, true_patch: str) -> str:
-    from envs.catalog import mirror_patch
+    from core.patches import mirror_patch
 
     return {"true": true_patch, "blind": "none", "mirror": mirror_patch(true_patch)}[bracket]
 
@@ -232,7 +232,7 @@ def belief_predictor(belief: str, repeat: int = 1):
 
 
 def make_controller(cfg: StudyConfig, bracket: str, seed: int):
-    from controller.mpc import MPCConfig, MPCController
+    from controller import MPCConfig, MPCController
 
     kw = {
         "horizon": cfg.horizon,
@@ -261,7 +261,7 @@ def run(cfg: StudyConfig) -> list[dict]:
     """Run (or resume) one design point; returns its episode records."""
     import torch
 
-    from controller.mpc import run_episode
+    from controller import run_episode
 
     torch.set_num_threads(1)
     set_friction(cfg.patch_friction, cfg.base_friction)

@@ -17,8 +17,8 @@ from typing import Literal
 import numpy as np
 from scipy import stats
 
-from worldmodel.cli import option
-from worldmodel.io import sha256_bytes
+from core.cli import option
+from core.io import sha256_bytes
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -308,9 +308,9 @@ def model_arm(spec: str) -> tuple[Path, dict, dict]:
 
 
 def check_device(device: str) -> None:
-    """Refuse a torch device this torch cannot use (``worldmodel.devices``: one message for
+    """Refuse a torch device this torch cannot use (``core.devices``: one message for
     every CLI of the project)."""
-    from worldmodel.devices import resolve_device
+    from core.devices import resolve_device
 
     resolve_device(device)
 
@@ -479,7 +479,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     """A controller for a --predictor value. The safety filter and the cost take the env's
     limits (speed, dt, workspace, calibrated taxel limits) when the controller is reset.
     predictor: an already loaded ``worldmodel.inference.Predictor`` for a checkpoint spec."""
-    from controller.mpc import (
+    from controller import (
         HeuristicController,
         IdleController,
         MPCConfig,

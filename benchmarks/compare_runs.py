@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from worldmodel.cli import UsageError, option, parse_config, run_cli
-from worldmodel.io import atomic_write, check_writable
+from core.cli import UsageError, option, parse_config, run_cli
+from core.io import atomic_write, check_writable
 
 PROG = "compare_runs"
 TASK_KEYS = ("seed", "patch", "start", "goal")

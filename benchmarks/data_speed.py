@@ -25,9 +25,9 @@ from pathlib import Path
 import torch
 from torch.utils.data import DataLoader
 
+from core.io import write_json
 from envs.collect import PushProtocol, collect_split
 from worldmodel.data import PushDataset
-from worldmodel.io import write_json
 
 
 def time_collection(n: int, workers: int, root: Path) -> float:

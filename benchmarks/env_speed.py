@@ -20,9 +20,9 @@ import gymnasium as gym
 import numpy as np
 
 import envs
+from core.cli import option, parse_config
+from core.io import check_writable, write_json
 from envs.tactile_push import TactilePushEnv
-from worldmodel.cli import option, parse_config
-from worldmodel.io import check_writable, write_json
 
 BUILTIN = ("visually_identical", "household")
 

@@ -30,8 +30,8 @@ from benchmarks.common import (
     make_controller,
     make_tasks,
 )
-from worldmodel.cli import ArgumentParser
-from worldmodel.io import check_writable, write_json
+from core.cli import ArgumentParser
+from core.io import check_writable, write_json
 
 
 def parse_args(argv=None) -> argparse.Namespace:

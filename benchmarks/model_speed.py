@@ -47,7 +47,7 @@ import torch
 
 import worldmodel as wm
 from benchmarks.common import machine_info
-from worldmodel.io import write_json
+from core.io import write_json
 
 
 def machine_gflops(n: int = 512, reps: int = 20) -> float:
@@ -143,7 +143,7 @@ def bench_decision(
 
     from controller.predictors import WorldModelPredictor
     from controller.safety import linearise_taxels
-    from envs.limits import DEFAULT_LIMITS
+    from core.limits import DEFAULT_LIMITS
     from worldmodel.checkpoint import save
     from worldmodel.data import Normalizer
 

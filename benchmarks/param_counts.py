@@ -24,7 +24,7 @@ from pathlib import Path
 import torch
 
 import worldmodel as wm
-from worldmodel.io import write_json
+from core.io import write_json
 
 TABLE1 = {
     "svg": 18_010_027,

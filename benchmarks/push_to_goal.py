@@ -52,8 +52,8 @@ from benchmarks.common import (
     summarise,
     wilson_interval,
 )
-from worldmodel.cli import UsageError, parse_config, run_cli
-from worldmodel.io import (
+from core.cli import UsageError, parse_config, run_cli
+from core.io import (
     atomic_path,
     check_writable,
     check_writable_dir,
@@ -144,7 +144,7 @@ def run_job(job: dict, cfg_dict: dict) -> dict:
     """One episode of one predictor (runs in a worker process)."""
     import torch
 
-    from controller.mpc import run_episode
+    from controller import run_episode
 
     cfg = BenchConfig(**cfg_dict)
     # The cores are shared out among the workers (one worker: every core, as a robot would).

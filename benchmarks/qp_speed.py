@@ -15,7 +15,7 @@ import logging
 
 from benchmarks.common import machine_info
 from controller.safety import benchmark
-from envs.limits import DEFAULT_LIMITS  # the env's default limits (no MuJoCo scene needed)
+from core.limits import DEFAULT_LIMITS  # the env's default limits (no MuJoCo scene needed)
 
 
 def main(argv=None) -> dict:

@@ -39,8 +39,8 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.common import BenchConfig, get_env, make_controller, make_tasks, mean_ci
+from core.io import check_writable, write_json
 from worldmodel.evaluation.belief import wrap
-from worldmodel.io import check_writable, write_json
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -201,7 +201,7 @@ def run_job(job: dict) -> dict:
     """One episode (a worker process): per subset and model the metrics' episode means."""
     import torch
 
-    from controller.mpc import run_episode
+    from controller import run_episode
 
     cfg = BenchConfig(**job["cfg"])
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // cfg.workers))

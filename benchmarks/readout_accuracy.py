@@ -21,7 +21,7 @@ import argparse
 import math
 from pathlib import Path
 
-from worldmodel.io import check_writable, write_json
+from core.io import check_writable, write_json
 
 
 def _yaw_err(a, b):

@@ -43,8 +43,8 @@ from typing import Literal
 
 import numpy as np
 
-from worldmodel.cli import UsageError, option, parse_config, run_cli
-from worldmodel.io import atomic_path, check_writable_dir, write_csv
+from core.cli import UsageError, option, parse_config, run_cli
+from core.io import atomic_path, check_writable_dir, write_csv
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -334,7 +334,7 @@ def save_resume(model, cfg: TrainRLConfig, rows: list[dict], best: dict, done: l
     """Write the run's state to ``cfg.out/resume`` (each file atomically, state.json last)."""
     import torch
 
-    from worldmodel.io import atomic_write, sha256_file
+    from core.io import atomic_write, sha256_file
 
     d = cfg.out / RESUME_DIR
     d.mkdir(parents=True, exist_ok=True)
@@ -384,7 +384,7 @@ def load_resume(model, cfg: TrainRLConfig) -> dict | None:
     run or a damaged one."""
     import torch
 
-    from worldmodel.io import sha256_file
+    from core.io import sha256_file
 
     d = cfg.out / RESUME_DIR
     if not (d / "state.json").is_file():
@@ -576,7 +576,7 @@ def train(cfg: TrainRLConfig, argv: list[str] | None = None) -> dict:
         f"[{best['success_lo']:.2f}, {best['success_hi']:.2f}] at {best['steps']} steps; "
         f"{model.num_timesteps} steps in {time.perf_counter() - t0:.0f} s"
     )
-    from worldmodel.io import atomic_write
+    from core.io import atomic_write
 
     with atomic_write(summary_path) as f:
         json.dump(
@@ -648,7 +648,7 @@ def ship_policy(run_dir: Path, dest: Path) -> Path:
         "on the same held-out tasks and matches the recorded figures.",
     ]
     text = "\n".join(lines) + "\n"
-    from worldmodel.io import atomic_write
+    from core.io import atomic_write
 
     with atomic_write(dest / "README.md") as f:
         f.write(text)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from worldmodel.io import check_writable, write_json
+from core.io import check_writable, write_json
 
 DIMS = ("x", "y", "z", "qw", "qx", "qy", "qz")
 RAW_SCALE = np.array([1e3, 1e3, 1e3, 1e3, 1e3, 1e3, 1e3])  # m -> mm, quaternion -> 1e-3

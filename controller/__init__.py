@@ -1,16 +1,16 @@
 """Sampling MPC on vision + touch world models: planners, predictors, marker pose, costs, QP
 safety filter, controllers and the closed loop. See docs/controller.md."""
 
-from controller.costs import CostConfig, GoalCost
-from controller.mpc import (
+from controller.base import Controller
+from controller.baselines import (
     HeuristicConfig,
     HeuristicController,
     IdleController,
-    MPCConfig,
-    MPCController,
     RandomController,
-    run_episode,
 )
+from controller.costs import CostConfig, GoalCost
+from controller.loop import EpisodeLog, run_episode
+from controller.mpc import MPCConfig, MPCController
 from controller.planners import (
     CEMConfig,
     CEMPlanner,
@@ -22,13 +22,15 @@ from controller.planners import (
 )
 from controller.predictors import OraclePredictor, WorldModelPredictor
 from controller.safety import SafetyConfig, SafetyFilter
-from worldmodel.pose import CameraCalibration, MarkerPoseEstimator, PoseConfig
+from core.pose import CameraCalibration, MarkerPoseEstimator, PoseConfig
 
 __all__ = [
     "CEMConfig",
     "CEMPlanner",
     "CameraCalibration",
+    "Controller",
     "CostConfig",
+    "EpisodeLog",
     "GoalCost",
     "HeuristicConfig",
     "HeuristicController",

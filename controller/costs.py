@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from controller.limits import check_limits
-from worldmodel.pose import MarkerPoseEstimator, wrap_angle
+from core.pose import MarkerPoseEstimator, wrap_angle
 
 # CostConfig fields taken from the env, with the EnvLimits field each comes from.
 ENV_FIELDS = {

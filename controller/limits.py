@@ -1,7 +1,7 @@
 """The env's control and sensing constants, read from the env object.
 
 The controller never imports ``envs``: it reads ``env.unwrapped.limits`` by attribute (an
-``envs.limits.EnvLimits`` for the simulated env; a real robot's driver can provide any object
+``core.limits.EnvLimits`` for the simulated env; a real robot's driver can provide any object
 with the same fields). Every constant the controller needs about the env (control period,
 fingertip speed, workspace, taxel thresholds) comes from there, so a controller built by hand
 cannot disagree with the env it drives.
@@ -13,7 +13,7 @@ from typing import Any
 
 __all__ = ["LIMIT_FIELDS", "check_limits", "env_limits"]
 
-# The fields the controller reads (envs.limits.EnvLimits has them all).
+# The fields the controller reads (core.limits.EnvLimits has them all).
 LIMIT_FIELDS = (
     "dt",
     "max_speed",
@@ -33,7 +33,7 @@ def check_limits(limits: Any) -> Any:
     if missing:
         raise ValueError(
             f"env limits {type(limits).__name__} lack {', '.join(missing)} "
-            f"(need an envs.limits.EnvLimits-like object with {', '.join(LIMIT_FIELDS)})"
+            f"(need a core.limits.EnvLimits-like object with {', '.join(LIMIT_FIELDS)})"
         )
     return limits
 
@@ -45,6 +45,6 @@ def env_limits(env: Any) -> Any:
     if limits is None:
         raise ValueError(
             f"env {type(inner).__name__} has no .unwrapped.limits: the controller reads the "
-            "env's dt, max_speed, workspace and taxel limits from it (envs.limits.EnvLimits)"
+            "env's dt, max_speed, workspace and taxel limits from it (core.limits.EnvLimits)"
         )
     return check_limits(limits)

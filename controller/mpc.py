@@ -1,4 +1,4 @@
-"""Controllers (sampling MPC, scripted heuristic, random) and the closed loop ``run_episode``.
+"""Sampling MPC: ``MPCConfig`` and ``MPCController`` (the protocol is ``controller.base``).
 
 Every controller has ``reset(env, obs, info)`` and ``act(obs, info) -> (action (2,), log dict)``
 and ``observe(obs, info)`` after each step. ``MPCController`` = predictor + planner + cost +
@@ -22,19 +22,20 @@ from it (prior-policy seeding of sampling MPC).
 
 from __future__ import annotations
 
-import itertools
-import math
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 import torch
 
+from controller.base import Controller, PoseTracker, estimator_for
+from controller.baselines import HeuristicConfig, HeuristicController
 from controller.costs import CostConfig, GoalCost
 from controller.limits import env_limits
 from controller.planners import make_planner
 from controller.predictors import BasePredictor
+from controller.rl import PolicyPrior
 from controller.safety import (
     FilterResult,
     SafetyConfig,
@@ -42,7 +43,7 @@ from controller.safety import (
     linearise_taxels,
     observed_slip_ratio,
 )
-from worldmodel.pose import MarkerPoseEstimator, PoseConfig
+from core.pose import PoseConfig
 
 
 @dataclass
@@ -104,41 +105,6 @@ class MPCConfig:
             )
 
 
-class _PoseTracker:
-    """Current object pose from the observed image; keeps the last confident estimate."""
-
-    def __init__(self, estimator: MarkerPoseEstimator, min_conf: float) -> None:
-        self.estimator, self.min_conf = estimator, min_conf
-        self.pose: np.ndarray | None = None
-        self.confidence = 0.0
-
-    def update(self, obs: dict) -> np.ndarray:
-        est = self.estimator(torch.from_numpy(np.ascontiguousarray(obs["image"])))
-        self.confidence = float(est["confidence"])
-        if self.confidence >= self.min_conf or self.pose is None:
-            self.pose = est["pose"].double().numpy()
-        return self.pose
-
-
-def _estimator_for(env, pose_cfg: PoseConfig) -> MarkerPoseEstimator:
-    return MarkerPoseEstimator(env.unwrapped.camera_calibration(), pose_cfg)
-
-
-class Controller:
-    """Interface of all controllers."""
-
-    name = "controller"
-
-    def reset(self, env, obs: dict, info: dict) -> None:
-        raise NotImplementedError
-
-    def act(self, obs: dict, info: dict) -> tuple[np.ndarray, dict]:
-        raise NotImplementedError
-
-    def observe(self, obs: dict, info: dict) -> None:
-        pass
-
-
 class MPCController(Controller):
     def __init__(self, predictor: BasePredictor, config: MPCConfig | None = None, seed: int = 0):
         self.config = c = config or MPCConfig()
@@ -163,9 +129,9 @@ class MPCController(Controller):
         self.limits = env_limits(env)
         if self.safety is not None:
             self.safety.bind(self.limits)
-        est = _estimator_for(env, c.pose)
+        est = estimator_for(env, c.pose)
         self.cost = GoalCost(c.cost.with_env(self.limits), est)
-        self.tracker = _PoseTracker(est, c.min_pose_confidence)
+        self.tracker = PoseTracker(est, c.min_pose_confidence)
         self.prev_action = np.zeros(2)
 
     def observe(self, obs: dict, info: dict) -> None:
@@ -271,273 +237,5 @@ def _make_prior(c: MPCConfig):
     if c.prior == "heuristic":
         return HeuristicController(c.prior_config, c.pose)
     if c.prior == "policy":
-        from controller.rl import PolicyPrior  # imports this module: load it lazily
-
         return PolicyPrior(c.prior_policy)
     return None
-
-
-@dataclass
-class HeuristicConfig:
-    """Scripted "push through the object toward the goal".
-
-    half_extents: object half sizes (object-frame x, y; m; the box by default) used to place
-    the contact point; clearance: gap kept when going around the object (m); yaw_gain: lateral
-    contact offset per radian of yaw error (m/rad), max_offset: its limit (m); gain: velocity
-    per metre of tracking error (1/m, in action units); reach_tol: position error at which it
-    stops pushing (m)."""
-
-    half_extents: tuple[float, float] = (0.0505, 0.0805)
-    finger_radius: float = 0.012
-    clearance: float = 0.03
-    yaw_gain: float = 0.04
-    max_offset: float = 0.035
-    reach_tol: float = 0.008
-
-    def __post_init__(self) -> None:
-        for k, v in asdict(self).items():
-            vals = v if isinstance(v, tuple) else (v,)
-            if any(not x > 0 for x in vals):
-                raise ValueError(f"{k} must be > 0, got {v}")
-
-
-def _rot(yaw: float) -> np.ndarray:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return np.array([[c, -s], [s, c]])
-
-
-def _ray_extent(half: tuple[float, float], yaw: float, direction: np.ndarray) -> float:
-    """Distance from the centre of a yawed rectangle to its boundary along a unit direction."""
-    d = _rot(yaw).T @ direction
-    with np.errstate(divide="ignore"):
-        return float(min(half[0] / max(abs(d[0]), 1e-9), half[1] / max(abs(d[1]), 1e-9)))
-
-
-class HeuristicController(Controller):
-    """Go behind the object (around it if needed), then push along the object-to-goal line
-    with a lateral contact offset that turns the object toward the goal yaw. Uses the same
-    image pose estimate as the MPC controllers, no model."""
-
-    name = "heuristic"
-
-    def __init__(self, config: HeuristicConfig | None = None, pose: PoseConfig | None = None):
-        self.config = config or HeuristicConfig()
-        self.pose_cfg = pose or PoseConfig()
-
-    def reset(self, env, obs: dict, info: dict) -> None:
-        self.tracker = _PoseTracker(_estimator_for(env, self.pose_cfg), 0.3)
-        lim = env_limits(env)
-        self.step_length = lim.dt * lim.max_speed  # m per step at |u| = 1
-        self.phase = "approach"
-
-    def act(self, obs: dict, info: dict) -> tuple[np.ndarray, dict]:
-        c = self.config
-        t0 = time.perf_counter()
-        obj = self.tracker.update(obs)
-        goal = np.asarray(obs["desired_goal"], dtype=np.float64)
-        ee = np.asarray(obs["ee_pose"][:2], dtype=np.float64)
-        d = goal[:2] - obj[:2]
-        dist = float(np.linalg.norm(d))
-        yaw_err = math.remainder(goal[2] - obj[2], 2 * math.pi)
-        if dist < c.reach_tol:
-            u = np.zeros(2)
-            self.phase = "done"
-        else:
-            u_dir = d / dist
-            perp = np.array([-u_dir[1], u_dir[0]])
-            # Off-centre contact turns the object: an offset along +perp turns it clockwise.
-            s = float(np.clip(-c.yaw_gain * yaw_err, -c.max_offset, c.max_offset))
-            ext = _ray_extent(c.half_extents, obj[2], -u_dir)
-            contact = obj[:2] - (ext + c.finger_radius) * u_dir + s * perp
-            rel = ee - obj[:2]
-            along, across = float(rel @ u_dir), float(rel @ perp)
-            radius = max(c.half_extents) + c.finger_radius + c.clearance
-            gap = float(np.linalg.norm(ee - contact))
-            if self.phase == "push" and gap > 0.03:
-                self.phase = "approach"  # lost the object: start over
-            if self.phase != "push":
-                if along > -ext and abs(across) < radius:
-                    # Beside or in front of the object: go around it on the nearer side.
-                    side = 1.0 if across >= 0 else -1.0
-                    target = obj[:2] + side * radius * perp + min(along, 0.0) * u_dir
-                    target = target - 0.02 * u_dir
-                    self.phase = "around"
-                elif gap > 0.012:
-                    target = contact - 0.008 * u_dir  # line up just behind the contact point
-                    self.phase = "behind"
-                else:
-                    self.phase = "push"
-            if self.phase == "push":
-                # Track the contact point moving forward: pushes the object toward the goal.
-                target = contact + 0.02 * u_dir
-            v = (target - ee) / self.step_length
-            n = float(np.linalg.norm(v))
-            speed = min(1.0, max(0.3, dist / 0.04)) if self.phase == "push" else 1.0
-            u = v / n * min(n, speed) if n > 1e-9 else np.zeros(2)
-        log = {
-            "u_plan": u.tolist(),
-            "u": u.tolist(),
-            "phase": self.phase,
-            "plan_ms": 1e3 * (time.perf_counter() - t0),
-            "intervened": False,
-            "filter_status": "off",
-            "pose_estimate": obj.tolist(),
-            "pose_confidence": self.tracker.confidence,
-        }
-        return u, log
-
-
-class IdleController(Controller):
-    """Does nothing (zero action every step): the floor any controller must beat; its success
-    rate is the share of tasks already solved at the start."""
-
-    name = "idle"
-
-    def reset(self, env, obs: dict, info: dict) -> None:
-        pass
-
-    def act(self, obs: dict, info: dict) -> tuple[np.ndarray, dict]:
-        log = {
-            "u_plan": [0.0, 0.0],
-            "u": [0.0, 0.0],
-            "plan_ms": 0.0,
-            "intervened": False,
-            "filter_status": "off",
-        }
-        return np.zeros(2), log
-
-
-class RandomController(Controller):
-    """Uniform random actions held `repeat` steps (chance-level lower bound, no model)."""
-
-    name = "random"
-
-    def __init__(self, seed: int = 0, repeat: int = 3) -> None:
-        if repeat < 1:
-            raise ValueError(f"repeat must be >= 1, got {repeat}")
-        self.seed, self.repeat = seed, repeat
-
-    def reset(self, env, obs: dict, info: dict) -> None:
-        self.rng = np.random.default_rng(self.seed)
-        self.t = 0
-        self.u = np.zeros(2)
-
-    def act(self, obs: dict, info: dict) -> tuple[np.ndarray, dict]:
-        t0 = time.perf_counter()
-        if self.t % self.repeat == 0:
-            self.u = self.rng.uniform(-1, 1, 2)
-        self.t += 1
-        log = {
-            "u_plan": self.u.tolist(),
-            "u": self.u.tolist(),
-            "plan_ms": 1e3 * (time.perf_counter() - t0),
-            "intervened": False,
-            "filter_status": "off",
-        }
-        return self.u.copy(), log
-
-
-@dataclass
-class EpisodeLog:
-    """steps: one dict per control step (controller log + observation summary + what the
-    env reported); summary: success, pos_err_m, yaw_err_deg, steps, slip_events,
-    plan_ms_median/p95, filter_interventions, first_success_step; frames: rendered images
-    (only when run_episode(record=True))."""
-
-    steps: list[dict] = field(default_factory=list)
-    summary: dict = field(default_factory=dict)
-    frames: list[np.ndarray] = field(default_factory=list)
-
-
-def _obs_summary(obs: dict, limits) -> dict:
-    tac = np.asarray(obs["tactile"], dtype=np.float64)
-    return {
-        "ee_xy": np.asarray(obs["ee_pose"][:2], dtype=np.float64).tolist(),
-        "normal_sum": float(tac[..., 0].sum()),
-        "shear_max": float(np.linalg.norm(tac[..., 1:], axis=-1).max()),
-        "taxels_in_contact": int((tac[..., 0] > limits.taxel_contact_threshold).sum()),
-    }
-
-
-def run_episode(
-    env,
-    controller: Controller,
-    seed: int | None = None,
-    options: dict | None = None,
-    max_steps: int | None = None,
-    stop_on_success: bool = True,
-    record: bool = False,
-    progress=None,
-) -> EpisodeLog:
-    """Run one closed-loop episode and return its log.
-
-    env: a ``TactilePush-v0`` env (wrapped or not); seed/options: passed to ``env.reset``.
-    max_steps: cap on control steps (default: the env's time limit, 80). stop_on_success: end
-    as soon as the env reports success (success = reached the goal within the episode).
-    record: keep the observation images (64x64) as frames. progress: optional callable(step).
-    Per step the log records the observation summary, the planned and executed (filtered)
-    action, the predicted vs observed taxels and object pose of the next step, cost terms,
-    planning time and the env's info.
-    """
-    limits = env_limits(env)
-    obs, info = env.reset(seed=seed, options=options)
-    controller.reset(env, obs, info)
-    limit = max_steps or getattr(env.spec, "max_episode_steps", None) or 80
-    log = EpisodeLog()
-    if record:
-        log.frames.append(np.asarray(obs["image"]).copy())
-    first_success = 0 if info.get("is_success") else None
-    for t in range(limit):
-        if first_success is not None and stop_on_success:
-            break
-        u, step = controller.act(obs, info)
-        step["t"] = t
-        step["obs"] = _obs_summary(obs, limits)
-        obs, reward, terminated, truncated, info = env.step(np.asarray(u, dtype=np.float32))
-        controller.observe(obs, info)
-        step["reward"] = float(reward)
-        step["object_pose"] = np.asarray(info["object_pose"], dtype=np.float64).tolist()
-        step["pos_err"] = float(info["pos_err"])
-        step["yaw_err"] = float(info["yaw_err"])
-        step["contact"] = bool(info["contact"])
-        step["slip"] = bool(info["slip"])
-        pred = step.get("predicted", {})
-        if "tactile" in pred:
-            obs_tac = np.asarray(obs["tactile"], dtype=np.float64)
-            step["tactile_pred_mae"] = float(np.abs(pred.pop("tactile") - obs_tac).mean())
-        if "object_pose" in pred:
-            p = np.asarray(pred["object_pose"])
-            step["pose_pred_err_m"] = float(
-                np.linalg.norm(p[:2] - np.asarray(info["object_pose"])[:2])
-            )
-        if record:
-            log.frames.append(np.asarray(obs["image"]).copy())
-        log.steps.append(step)
-        if progress is not None:
-            progress(t)
-        if info.get("is_success") and first_success is None:
-            first_success = t + 1
-        if terminated or truncated:
-            if "sim_error" in info:
-                step["sim_error"] = info["sim_error"]
-            break
-    plan_ms = np.array([s["plan_ms"] for s in log.steps]) if log.steps else np.zeros(1)
-    log.summary = {
-        "success": first_success is not None,
-        "first_success_step": first_success,
-        "steps": len(log.steps),
-        "pos_err_m": float(info["pos_err"]),
-        "yaw_err_deg": float(math.degrees(info["yaw_err"])),
-        "slip_events": int(sum(s["slip"] for s in log.steps)),
-        # pushes broken off: a step in contact followed by one without
-        "contact_losses": int(
-            sum(a["contact"] and not b["contact"] for a, b in itertools.pairwise(log.steps))
-        ),
-        "filter_relaxed": int(sum(bool(s.get("filter_relaxed")) for s in log.steps)),
-        "plan_ms_median": float(np.median(plan_ms)),
-        "plan_ms_p95": float(np.percentile(plan_ms, 95)),
-        "filter_interventions": int(sum(s["intervened"] for s in log.steps)),
-        "filter_fallbacks": int(sum(s.get("filter_status") == "fallback" for s in log.steps)),
-        "sim_error": any("sim_error" in s for s in log.steps),
-    }
-    return log

@@ -127,7 +127,7 @@ class OraclePredictor(BasePredictor):
                 f"belief={self.belief!r} needs a scenario with a hidden friction patch "
                 f"(visually_identical); this env's info has none"
             )
-        from envs.catalog import mirror_patch  # the oracle already depends on the env
+        from core.patches import mirror_patch
 
         patch = "none" if self.belief == "blind" else mirror_patch(info["friction_patch"])
         self._belief = {"friction_patch": patch}
@@ -282,7 +282,7 @@ class WorldModelPredictor(BasePredictor):
         if self.memory == "episode":
             self.model.observe(obs, generator=self._belief_gen)
         if self.use_pose_change:
-            from worldmodel.pose import MarkerPoseEstimator, PoseConfig
+            from core.pose import MarkerPoseEstimator, PoseConfig
 
             calib = getattr(getattr(env, "unwrapped", env), "camera_calibration", None)
             if calib is None:

@@ -35,8 +35,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from controller.mpc import Controller
-from worldmodel.io import atomic_path, sha256_file, write_json
+from controller.base import Controller
+from core.io import atomic_path, sha256_file, write_json
 
 __all__ = [
     "POLICY_FORMAT",

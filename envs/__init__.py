@@ -6,19 +6,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from gymnasium.envs.registration import register, registry
 
+from core.limits import DEFAULT_LIMITS, EnvLimits
+from core.patches import FRICTION_PATCHES, SEEN_PATCHES, UNSEEN_PATCHES
 from envs.catalog import (
-    FRICTION_PATCHES,
     HOUSEHOLD_CATALOG,
     MARKER_OFFSET,
     MARKER_RGB,
     SEEN_OBJECTS,
-    SEEN_PATCHES,
     UNSEEN_OBJECTS,
-    UNSEEN_PATCHES,
     ObjectSpec,
     marker_mask,
 )
-from envs.limits import DEFAULT_LIMITS, EnvLimits
 from envs.scene import CONTROL_DT, PHYSICS_DT
 from envs.vector import PaddedObjectPoses, make_vector_env
 

@@ -45,9 +45,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 
-from worldmodel.cli import ArgumentParser, option, parse_config, run_cli
+from core.cli import ArgumentParser, option, parse_config, run_cli
+from core.io import check_writable, check_writable_dir, write_json
 from worldmodel.data.shards import ShardJob, ShardSummary, run_sharded
-from worldmodel.io import check_writable, check_writable_dir, write_json
 
 ENV_ID = "TactilePush-v0"
 SCENARIO_SPLITS: dict[str, tuple[str, ...]] = {

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from envs.catalog import FRICTION_PATCHES
+from core.cli import option, parse_config, run_cli
+from core.io import atomic_path, check_writable_dir, write_json
+from core.patches import FRICTION_PATCHES
 from envs.tactile_push import TactilePushEnv
 from envs.video import write_video
-from worldmodel.cli import option, parse_config, run_cli
-from worldmodel.io import atomic_path, check_writable_dir, write_json
 
 
 @dataclass

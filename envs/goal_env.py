@@ -19,7 +19,7 @@ Observation ``Dict`` (SB3 rejects nested spaces, so everything is top level):
 | ``tactile`` | (4, 4, 3) | float32 | taxels (only with ``image_obs=True``) |
 
 The object pose in ``observation`` and ``achieved_goal`` is what the MPC controller sees: the
-marker estimate (``worldmodel.pose.MarkerPoseEstimator``) on the camera image, the last
+marker estimate (``core.pose.MarkerPoseEstimator``) on the camera image, the last
 confident estimate kept while the arm hides the markers (confidence < ``min_pose_confidence``).
 ``achieved_goal="true"`` puts the simulator's pose there instead (confidence 1): a privileged
 upper bound, not a deployable policy.
@@ -52,10 +52,10 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from core.pose import MarkerPoseEstimator
 from envs import scene
 from envs.tactile_push import IMAGE_SIZE, POS_WEIGHT, YAW_WEIGHT, TactilePushEnv
 from envs.tasks import Task, get_suite, sample_task
-from worldmodel.pose import MarkerPoseEstimator
 
 __all__ = ["OBS_SIZE", "GoalObservation", "TactilePushGoalEnv", "goal_reward"]
 

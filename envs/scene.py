@@ -8,9 +8,9 @@ import math
 
 import numpy as np
 
+from core.limits import DEFAULT_LIMITS
 from envs import catalog as cat
 from envs import panda
-from envs.limits import DEFAULT_LIMITS
 
 PHYSICS_DT = 0.002  # s
 CONTROL_DT = DEFAULT_LIMITS.dt  # s, an alias: EnvLimits.dt is the one definition

@@ -19,10 +19,10 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
+from core.limits import EnvLimits
 from envs import catalog as cat
 from envs import options as opt
 from envs import panda, physics, scene
-from envs.limits import EnvLimits
 from envs.oracle import oracle_rollout
 from envs.rendering import CameraRenderer
 from envs.scenarios import OBJECT_SETS, SCENARIOS, ObjectHandle, Scenario

@@ -9,7 +9,7 @@ from pathlib import Path
 import imageio.v2 as imageio
 import numpy as np
 
-from worldmodel.io import atomic_path
+from core.io import atomic_path
 
 SUFFIXES = (".gif", ".mp4")
 
@@ -18,7 +18,7 @@ def write_video(frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathLi
     """Save ``frames`` (T of (H, W, 3) uint8) to ``path``; the suffix picks the format.
 
     ``.gif`` is written with Pillow; ``.mp4`` needs the ``imageio-ffmpeg`` package. The file is
-    written to a temporary name beside it and moved into place (``worldmodel.io.atomic_path``),
+    written to a temporary name beside it and moved into place (``core.io.atomic_path``),
     so a crash never leaves half a file. Returns the path.
     """
     path = Path(path)

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from controller.predictors import OraclePredictor
-from envs.catalog import FRICTION_PATCHES, mirror_patch
+from core.patches import FRICTION_PATCHES, mirror_patch
 from envs.tactile_push import TactilePushEnv
 
 START = dict(object_pose=(0.0, 0.0, 0.0), ee_start=(-0.075, 0.02))

@@ -18,8 +18,8 @@ import benchmarks.belief_accuracy as ba
 import envs  # noqa: F401  (registers the env ids)
 import worldmodel as wm
 from controller.predictors import WorldModelPredictor
+from core.limits import DEFAULT_LIMITS
 from envs.collect import PushProtocol, collect_split
-from envs.limits import DEFAULT_LIMITS
 from worldmodel.checkpoint import save
 from worldmodel.data import DataFormatError, PushDataset
 from worldmodel.data.commanded import (

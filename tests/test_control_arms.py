@@ -8,10 +8,10 @@ import pytest
 import torch
 from toys import CamEnv
 
-from controller.mpc import MPCConfig, MPCController
+from controller import MPCConfig, MPCController
 from controller.predictors import BasePredictor, WorldModelPredictor
 from controller.safety import observed_slip_ratio
-from envs.limits import DEFAULT_LIMITS
+from core.limits import DEFAULT_LIMITS
 
 _Env = CamEnv
 

@@ -14,7 +14,7 @@ from controller.costs import (
     slip_terms,
     turn_offset,
 )
-from envs.limits import DEFAULT_LIMITS, EnvLimits
+from core.limits import DEFAULT_LIMITS, EnvLimits
 
 GOAL = torch.tensor([0.10, 0.05, 0.3])
 GOAL_NO_TURN = torch.tensor([0.10, 0.05, 0.0])

@@ -7,7 +7,7 @@ import torch
 gym = pytest.importorskip("gymnasium")
 envs = pytest.importorskip("envs")
 
-from controller.mpc import (  # noqa: E402
+from controller import (  # noqa: E402
     HeuristicController,
     MPCConfig,
     MPCController,
@@ -143,7 +143,7 @@ def test_controllers_take_the_env_limits(env, task):
 
 
 def test_contact_losses_count_pushes_broken_off(env, task):
-    from controller.mpc import Controller
+    from controller import Controller
 
     class PushThenBack(Controller):
         """Pushes for 6 steps, pulls back for 3, pushes again: one broken-off push."""

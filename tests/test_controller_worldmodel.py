@@ -8,10 +8,10 @@ import torch
 from controller.costs import CostConfig, GoalCost
 from controller.planners import CEMConfig, CEMPlanner
 from controller.predictors import WorldModelPredictor
-from worldmodel.pose import MarkerPoseEstimator
+from core.pose import MarkerPoseEstimator
 
 wm = pytest.importorskip("worldmodel")
-from envs.limits import DEFAULT_LIMITS  # noqa: E402
+from core.limits import DEFAULT_LIMITS  # noqa: E402
 from worldmodel.checkpoint import save  # noqa: E402
 from worldmodel.data import Normalizer  # noqa: E402
 

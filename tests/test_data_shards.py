@@ -82,7 +82,7 @@ def test_resume_repairs_partial_state(tmp_path):
     (out / "manifest.json").write_text(json.dumps(manifest))
     (out / "train-00002.h5").unlink()
     (out / "train-00003.h5.tmp999").write_bytes(b"half written")
-    # worldmodel.io temporaries of the manifest and of a shard, killed mid-write
+    # core.io temporaries of the manifest and of a shard, killed mid-write
     (out / ".manifest.json.k1x2.tmp").write_text("{")
     (out / ".train-00004.h5.q9z8.tmp").write_bytes(b"half written")
     with pytest.warns(UserWarning, match="train-00002.h5: missing or changed"):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import envs
-from envs.limits import DEFAULT_LIMITS, EnvLimits
+from core.limits import DEFAULT_LIMITS, EnvLimits
 from envs.tactile_push import TactilePushEnv
 
 

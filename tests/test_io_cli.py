@@ -1,4 +1,4 @@
-"""worldmodel.io (atomic writes, checksums, writability) and worldmodel.cli (dataclass CLIs)."""
+"""core.io (atomic writes, checksums, writability) and core.cli (dataclass CLIs)."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ from typing import Literal
 
 import pytest
 
-from worldmodel import io
-from worldmodel.cli import UsageError, option, parse_config, run_cli
+from core import io
+from core.cli import UsageError, option, parse_config, run_cli
 
 
 def test_atomic_write_replaces_only_on_success(tmp_path):
@@ -131,6 +131,6 @@ def test_run_cli_maps_usage_errors_and_interrupts(capsys):
 
 
 def test_io_and_cli_import_without_torch():
-    code = "import sys, worldmodel.io, worldmodel.cli; print('torch' in sys.modules)"
+    code = "import sys, core.io, core.cli; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"

@@ -194,7 +194,7 @@ def test_training_cli_pairs_the_members(mirrored, tmp_path, capsys):
 
 
 def test_patch_cells_follow_the_catalog():
-    from envs.catalog import PATCH_CELLS
+    from core.patches import PATCH_CELLS
 
     assert patch_cell("edge_l").tolist() == [0.0, 1.0]
     assert patch_cell("corner_br").tolist() == [-1.0, -1.0]

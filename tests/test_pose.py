@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from worldmodel.pose import CameraCalibration, MarkerPoseEstimator, PoseConfig
+from core.pose import CameraCalibration, MarkerPoseEstimator, PoseConfig
 
 # Synthetic markers are ~1.9 px in area (radius 1.1 cm at ~70 px/m): confidence 1 at 0.8 px.
 # A perspective homography of roughly the env's camera (table 0.8 m x 0.9 m into 64 x 64).

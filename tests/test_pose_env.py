@@ -7,7 +7,7 @@ import torch
 gym = pytest.importorskip("gymnasium")
 envs = pytest.importorskip("envs")
 
-from worldmodel.pose import MarkerPoseEstimator  # noqa: E402
+from core.pose import MarkerPoseEstimator  # noqa: E402
 
 
 def test_pose_accuracy_on_env_frames():

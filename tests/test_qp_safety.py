@@ -17,7 +17,7 @@ from controller.safety import (
     linearise_taxels,
     push_contact_model,
 )
-from envs.limits import DEFAULT_LIMITS, EnvLimits
+from core.limits import DEFAULT_LIMITS, EnvLimits
 
 # A tighter workspace than the env's (a deliberate margin) and a more conservative slip limit
 # (a deliberate override of the env's taxel_mu_limit); the rest comes from the env's limits.
@@ -463,7 +463,7 @@ def test_planner_warm_start_learns_the_executed_action(name):
 def test_mpc_controller_tells_the_planner_what_was_executed(monkeypatch):
     gym = pytest.importorskip("gymnasium")
     import envs  # noqa: F401 - registers TactilePush-v0
-    from controller.mpc import MPCConfig, MPCController
+    from controller import MPCConfig, MPCController
     from controller.predictors import OraclePredictor
 
     torch.set_num_threads(1)

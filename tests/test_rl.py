@@ -15,7 +15,7 @@ import pytest
 import benchmarks.push_to_goal as ptg
 import envs
 from benchmarks import train_rl
-from controller.mpc import HeuristicController, MPCConfig, MPCController, run_episode
+from controller import HeuristicController, MPCConfig, MPCController, run_episode
 from controller.predictors import OraclePredictor
 from controller.rl import (
     MPCPolicy,

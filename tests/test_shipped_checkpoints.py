@@ -1,15 +1,22 @@
 """The shipped world-model checkpoints (checkpoints/svg, spots, actp): each loads with its
 integrity checks, carries its provenance, and reproduces its recorded figures on the reproduce
-set collected afresh (``worldmodel.ship.REPRODUCE``) within ``worldmodel.ship.TOLERANCE``."""
+set collected afresh (``benchmarks.ship_checkpoints.REPRODUCE``) within
+``benchmarks.ship_checkpoints.TOLERANCE``."""
 
 import json
 from pathlib import Path
 
 import pytest
 
+from benchmarks.ship_checkpoints import (
+    NAMES,
+    TOLERANCE,
+    collect_reproduce_set,
+    figures,
+    within_tolerance,
+)
+from core.io import sha256_file
 from worldmodel import checkpoint
-from worldmodel.io import sha256_file
-from worldmodel.ship import NAMES, TOLERANCE, collect_reproduce_set, figures, within_tolerance
 
 ROOT = Path(__file__).resolve().parents[1] / "checkpoints"
 

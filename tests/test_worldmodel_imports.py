@@ -10,7 +10,7 @@ from pathlib import Path
 CODE = """
 import sys
 import numpy as np
-import worldmodel.data, worldmodel.io, worldmodel.cli
+import worldmodel.data, core.io, core.cli
 from worldmodel.data import EpisodeReader, EpisodeWriter
 
 path = sys.argv[1]
@@ -31,7 +31,7 @@ with EpisodeReader(path) as r:
     a = r.read(r.names[0])
 assert list(r.lengths) == [T], r.lengths
 assert float(a["ee_pose"][3, 6]) == 27.0 and int(a["image"][0, 0, 0, 0]) == 7
-worldmodel.io.sha256_file(path)
+core.io.sha256_file(path)
 heavy = sorted(m for m in ("torch", "mujoco", "gymnasium", "envs") if m in sys.modules)
 print("loaded:", heavy)
 """

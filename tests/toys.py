@@ -1,6 +1,6 @@
 """Stand-ins shared by the controller tests (imported by name: tests/ is on sys.path)."""
 
-from envs.limits import DEFAULT_LIMITS
+from core.limits import DEFAULT_LIMITS
 
 # A camera calibration of the 64 x 64 view, enough for the marker pose estimator.
 CALIB = {

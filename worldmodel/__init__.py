@@ -1,9 +1,9 @@
 """Vision + touch world models (SPOTS paper): models, training, checkpoints, inference.
 
 Importing ``worldmodel`` loads nothing heavy: the model API (``make_model``, ``WorldModel``,
-...) loads torch and the model code on first use, so ``worldmodel.data``, ``worldmodel.io``
-and ``worldmodel.cli`` (the dataset format, file helpers and CLI generator shared with
-``envs``) import without torch. This package never imports MuJoCo, gymnasium or ``envs``.
+...) loads torch and the model code on first use, so ``worldmodel.data`` (the dataset
+format, shared with ``envs.collect``) imports without torch. This package imports only
+``core`` below it, and never MuJoCo, gymnasium or ``envs``.
 """
 
 from __future__ import annotations

@@ -40,8 +40,9 @@ import torch
 from safetensors import SafetensorError, safe_open
 from safetensors.torch import load_file, save_file
 
+from core.io import sha256_bytes, sha256_file, write_text
+
 from . import __version__
-from .io import sha256_bytes, sha256_file, write_text
 from .models import ModelConfig, WorldModel
 
 FORMAT = "spots-worldmodel-checkpoint"

@@ -46,7 +46,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from worldmodel.cli import ArgumentParser, add_options, config_from_namespace, run_cli
+from core.cli import ArgumentParser, add_options, config_from_namespace, run_cli
+from core.io import write_text
 from worldmodel.data.commanded import pose_input_of
 from worldmodel.evaluation.cache import fingerprint, load_partial, partial_path, save_partial
 from worldmodel.evaluation.config import (
@@ -82,7 +83,6 @@ from worldmodel.evaluation.windows import (
     window_indices,
     window_scores,
 )
-from worldmodel.io import write_text
 from worldmodel.plots import make_figures
 
 __all__ = [

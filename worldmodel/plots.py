@@ -18,7 +18,7 @@ object correctly covers the yellow region with object colour, a static predictio
 the object where the mask has a hole.
 
 Figures use matplotlib's object API with the Agg canvas (no pyplot state, no display) and
-are written atomically (``worldmodel.io.atomic_path``).
+are written atomically (``core.io.atomic_path``).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from worldmodel.io import atomic_path
+from core.io import atomic_path
 
 CENTRE_TAXELS = ((1, 1), (1, 2), (2, 1), (2, 2))
 AXES = ("normal", "shear x", "shear y")

@@ -44,9 +44,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from worldmodel import __version__
-from worldmodel import checkpoint as ckpt
-from worldmodel.cli import (
+from core.cli import (
     ArgumentParser,
     UsageError,
     add_options,
@@ -54,8 +52,10 @@ from worldmodel.cli import (
     option,
     run_cli,
 )
-from worldmodel.devices import DEVICE_PATTERN, resolve_device
-from worldmodel.io import sha256_file, write_csv, write_json
+from core.devices import DEVICE_PATTERN, resolve_device
+from core.io import sha256_file, write_csv, write_json
+from worldmodel import __version__
+from worldmodel import checkpoint as ckpt
 from worldmodel.models import (
     MODEL_NAMES,
     PRESETS,

@@ -13,6 +13,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from core import patches
 from envs import catalog as cat
 from envs import scene
 from envs.scenarios.base import Footprint, Scenario
@@ -33,13 +34,13 @@ class VisuallyIdentical(Scenario):
 
     def __init__(self, object_set: str = "seen", friction_patch: str | None = None):
         super().__init__(object_set)
-        if friction_patch is not None and friction_patch not in cat.FRICTION_PATCHES:
+        if friction_patch is not None and friction_patch not in patches.FRICTION_PATCHES:
             raise ValueError(
-                f"friction_patch must be None or one of {cat.FRICTION_PATCHES}, "
+                f"friction_patch must be None or one of {patches.FRICTION_PATCHES}, "
                 f"got {friction_patch!r}"
             )
         self.default_patch = friction_patch
-        self.patch_pool = cat.SEEN_PATCHES if object_set == "seen" else cat.UNSEEN_PATCHES
+        self.patch_pool = patches.SEEN_PATCHES if object_set == "seen" else patches.UNSEEN_PATCHES
         self.patch = "none"
         self._supports: dict[tuple[int, int], int] = {}
 
@@ -62,7 +63,7 @@ class VisuallyIdentical(Scenario):
 
     def configure(self, model) -> None:
         # MuJoCo combines friction by element-wise maximum: each support sets its own.
-        cell = cat.PATCH_CELLS[self.patch]
+        cell = patches.PATCH_CELLS[self.patch]
         for key, g in self._supports.items():
             model.geom_friction[g, 0] = cat.PATCH_FRICTION if key == cell else cat.BASE_FRICTION
 
@@ -72,10 +73,10 @@ class VisuallyIdentical(Scenario):
         ``geom_friction`` of the nine supports changes; restored on exit)."""
         with super().planning_belief(model, belief):
             patch = belief.get("friction_patch", self.patch)
-            if patch not in cat.FRICTION_PATCHES:
+            if patch not in patches.FRICTION_PATCHES:
                 raise ValueError(
                     f"unknown friction_patch {patch!r} in the planning belief; "
-                    f"allowed: {cat.FRICTION_PATCHES}"
+                    f"allowed: {patches.FRICTION_PATCHES}"
                 )
             ids = list(self._supports.values())
             saved = model.geom_friction[ids].copy()
@@ -93,8 +94,10 @@ class VisuallyIdentical(Scenario):
         patch = options.get("friction_patch")
         if patch is None:
             return {}
-        if not isinstance(patch, str) or patch not in cat.FRICTION_PATCHES:
-            raise ValueError(f"unknown friction_patch {patch!r}; allowed: {cat.FRICTION_PATCHES}")
+        if not isinstance(patch, str) or patch not in patches.FRICTION_PATCHES:
+            raise ValueError(
+                f"unknown friction_patch {patch!r}; allowed: {patches.FRICTION_PATCHES}"
+            )
         return {"friction_patch": patch}
 
     def begin_episode(self, rng: np.random.Generator, opts: dict) -> list[str]:
@@ -112,13 +115,13 @@ class VisuallyIdentical(Scenario):
         return cat.BOX_SIZE[2] / 2
 
     def state_code(self) -> float:
-        return float(cat.FRICTION_PATCHES.index(self.patch))
+        return float(patches.FRICTION_PATCHES.index(self.patch))
 
     def restore_state_code(self, code: float) -> None:
         p = int(code)
-        if not 0 <= p < len(cat.FRICTION_PATCHES):
+        if not 0 <= p < len(patches.FRICTION_PATCHES):
             raise ValueError(f"state has an invalid friction patch index {p}")
-        self.patch = cat.FRICTION_PATCHES[p]
+        self.patch = patches.FRICTION_PATCHES[p]
 
     def info(self) -> dict:
         return {"friction_patch": self.patch}

@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from core.limits import EnvLimits  # simulated data: the env's own constants
+
 POSE_INPUTS = ("measured", "commanded")
 
 __all__ = [
@@ -37,7 +39,7 @@ __all__ = [
 class CommandLimits:
     """How one action becomes a commanded fingertip step: ``step`` m per action unit
     (``dt * max_speed``) and the workspace box ((x0, x1), (y0, y1)) m the target is clipped
-    to. Values from ``envs.limits.EnvLimits``."""
+    to. Values from ``core.limits.EnvLimits``."""
 
     def __init__(self, step: float, workspace) -> None:
         step = float(step)
@@ -86,8 +88,6 @@ def limits_from_env_config(env_config: str | Mapping | None, where: str = "") ->
             f"the actions of the simulated env (envs.*); this collection's env_config has "
             f"entry_point={entry or None!r}. Use pose_input='measured' for it"
         )
-    from envs.limits import EnvLimits  # simulated data: the env's own constants
-
     kw = conf.get("kwargs") or {}
     limits = EnvLimits(**({"max_speed": float(kw["max_speed"])} if "max_speed" in kw else {}))
     dt = conf.get("control_dt")

@@ -91,10 +91,10 @@ def split_trials(trials: list[Trial], split: str, val_fraction: float, seed: int
 
 def patch_cell(patch: str) -> np.ndarray:
     """(2,) float32: the friction patch's grid cell (object x, y in {-1, 0, 1},
-    ``envs.catalog.PATCH_CELLS``), (0, 0) for "none"; NaN for a patch not recorded ("") or
+    ``core.patches.PATCH_CELLS``), (0, 0) for "none"; NaN for a patch not recorded ("") or
     not in the catalog (imported data), which the patch loss leaves out."""
     if patch:
-        from envs.catalog import PATCH_CELLS
+        from core.patches import PATCH_CELLS
 
         if patch in PATCH_CELLS:
             return np.asarray(PATCH_CELLS[patch] or (0, 0), np.float32)

@@ -20,9 +20,9 @@ from typing import Any
 
 import numpy as np
 
+from core.io import atomic_path, write_json
 from worldmodel.data.schema import BRANCH_FIELDS, FIELDS, DataFormatError
 from worldmodel.data.storage import EpisodeReader, find_files
-from worldmodel.io import atomic_path, write_json
 
 AXES = ("normal", "shear_x", "shear_y")
 # A fingertip step that differs from the previous one by more than this (m) counts as a change

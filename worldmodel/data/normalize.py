@@ -28,7 +28,7 @@ from typing import Any, TypeVar
 import numpy as np
 import torch
 
-from worldmodel.io import write_json
+from core.io import write_json
 
 Array = TypeVar("Array", np.ndarray, torch.Tensor)
 NORMALIZER_VERSION = 1

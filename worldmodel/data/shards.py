@@ -33,9 +33,9 @@ from typing import Any
 
 from tqdm import tqdm
 
+from core.io import atomic_path, sha256_file
 from worldmodel.data.schema import SCHEMA_VERSION, DataFormatError
 from worldmodel.data.storage import MANIFEST_NAME, EpisodeReader, EpisodeWriter
-from worldmodel.io import atomic_path, sha256_file
 
 # make_episode(i) -> (arrays, episode attributes); must be picklable for workers > 1.
 EpisodeFn = Callable[[int], tuple[Mapping[str, Any], Mapping[str, Any]]]

@@ -13,6 +13,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from core.io import atomic_path
 from worldmodel.data.schema import (
     BRANCH_FIELDS,
     EPISODES_GROUP,
@@ -25,7 +26,6 @@ from worldmodel.data.schema import (
     decode_attr,
     open_h5,
 )
-from worldmodel.io import atomic_path
 
 GZIP_LEVEL = 4
 MANIFEST_NAME = "manifest.json"
@@ -82,7 +82,7 @@ class EpisodeWriter:
         extra_attrs: Mapping[str, Any] | None = None,
     ):
         self.path = Path(path)
-        # worldmodel.io.atomic_path owns the temporary sibling (".NAME.XXXX.tmp": never
+        # core.io.atomic_path owns the temporary sibling (".NAME.XXXX.tmp": never
         # matched as a dataset file, removed by a sharded collection's restart)
         self._atomic = contextlib.ExitStack()
         self.tmp_path = self._atomic.enter_context(atomic_path(self.path, suffix=".tmp"))

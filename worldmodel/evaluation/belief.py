@@ -6,8 +6,8 @@ steps with the trial's own future fingertip poses; the pose-change readout (rela
 last observed frame) is compared with the simulator's true change. "The object stands still"
 (persistence) predicts no change, so its error is the size of the true change.
 
-Used by ``benchmarks/belief_accuracy.py`` (the issue-10 tables) and ``worldmodel.ship`` (the
-shipped checkpoints' recorded figures).
+Used by ``benchmarks/belief_accuracy.py`` (the issue-10 tables) and
+``benchmarks.ship_checkpoints`` (the shipped checkpoints' recorded figures).
 """
 
 from __future__ import annotations

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
+from core.io import atomic_write, sha256_bytes
 from worldmodel.evaluation.config import RESULTS_VERSION, EvalConfig, Loaded, PassResult
-from worldmodel.io import atomic_write, sha256_bytes
 
 
 def fingerprint(cfg: EvalConfig, ld: Loaded, ablation: str, context: int, n: int) -> str:

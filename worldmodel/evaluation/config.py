@@ -9,8 +9,8 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from worldmodel.cli import option
-from worldmodel.devices import DEVICE_PATTERN, resolve_device
+from core.cli import option
+from core.devices import DEVICE_PATTERN, resolve_device
 
 ABLATIONS = ("none", "anaesthetised", "occluded")
 SCENE_METRICS = ("scene_mae", "scene_mse", "scene_psnr", "scene_ssim")

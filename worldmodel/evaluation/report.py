@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from core.io import write_text
 from worldmodel import metrics as M
 from worldmodel.evaluation.config import (
     HIGHER_IS_BETTER,
@@ -22,7 +23,6 @@ from worldmodel.evaluation.config import (
     SCENE_METRICS,
     PassResult,
 )
-from worldmodel.io import write_text
 
 # --- aggregation ----------------------------------------------------------------------------
 

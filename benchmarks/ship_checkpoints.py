@@ -1,7 +1,7 @@
 """Package trained runs as the repository's shipped checkpoints, with provenance and figures.
 
     make checkpoints                                          # collect, train, then this step
-    python -m worldmodel.ship --runs runs/ship --out checkpoints [--names svg spots actp]
+    python -m benchmarks.ship_checkpoints --runs runs/ship --out checkpoints [--names ...]
 
 For every name, ``RUNS/<name>/best`` (config.json + model.safetensors, normaliser inside the
 config) is copied to ``OUT/<name>/``, and ``OUT/<name>/provenance.json`` records where it comes
@@ -32,7 +32,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from worldmodel.io import sha256_file, write_json
+from core.io import sha256_file, write_json
 
 NAMES = ("svg", "spots", "actp")
 # The reproduce set: collected by `python -m envs.collect` with these arguments.

@@ -6,7 +6,7 @@ import re
 
 import torch
 
-from worldmodel.cli import UsageError
+from core.cli import UsageError
 
 DEVICE_PATTERN = r"auto|cpu|cuda(:\d+)?"
 
