@@ -25,15 +25,7 @@ import torch
 
 import worldmodel as wm
 from core.io import write_json
-
-TABLE1 = {
-    "svg": 18_010_027,
-    "svg_te": 18_115_327,
-    "svtg": 38_766_766,
-    "spots": 21_051_051,
-    "spots_small": 18_250_180,
-    "spots_sop": 21_026_475,
-}
+from worldmodel.models.config import PAPER_PARAM_COUNTS as TABLE1
 
 
 def counts(preset: str) -> list[dict]:

@@ -8,6 +8,7 @@ from torch.utils.data import DataLoader
 
 import worldmodel as wm
 from worldmodel.models.blocks import image_to_taxels, kl_gaussian, taxels_to_image
+from worldmodel.models.config import PAPER_PARAM_COUNTS
 from worldmodel.models.synthetic import SyntheticPushDataset
 
 TINY = dict(
@@ -269,23 +270,12 @@ def test_config_validation_messages():
     assert wm.ModelConfig.from_dict(cfg.to_dict()) == cfg
 
 
-# Table 1 of the paper; ours differ by < 0.02% (see benchmarks/param_counts.py)
-TABLE1 = {
-    "svg": 18_010_027,
-    "svg_te": 18_115_327,
-    "svtg": 38_766_766,
-    "spots": 21_051_051,
-    "spots_small": 18_250_180,
-    "spots_sop": 21_026_475,
-}
-
-
-@pytest.mark.parametrize("name", list(TABLE1))
+@pytest.mark.parametrize("name", list(PAPER_PARAM_COUNTS))
 def test_paper_parameter_counts(name):
     with torch.device("meta"):
         m = wm.make_model(name, "paper")
     n = wm.count_parameters(m)
-    assert abs(n - TABLE1[name]) / TABLE1[name] < 2e-4, n
+    assert abs(n - PAPER_PARAM_COUNTS[name]) / PAPER_PARAM_COUNTS[name] < 2e-4, n
 
 
 def test_svtg_taxel_image_round_trip():

@@ -30,6 +30,16 @@ from worldmodel.models.blocks import SCENE_OUTPUTS
 
 MODEL_NAMES = ("svg", "svg_te", "svtg", "spots", "spots_small", "spots_sop", "actp")
 PRESETS = ("paper", "small")
+# Table 1 of the paper: parameter counts at the paper preset (ACTP is not in it). Ours differ by
+# < 0.02% (benchmarks/param_counts.py prints both and says why).
+PAPER_PARAM_COUNTS: dict[str, int] = {
+    "svg": 18_010_027,
+    "svg_te": 18_115_327,
+    "svtg": 38_766_766,
+    "spots": 21_051_051,
+    "spots_small": 18_250_180,
+    "spots_sop": 21_026_475,
+}
 
 
 def _check(cond: bool, msg: str) -> None:
