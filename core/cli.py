@@ -21,7 +21,9 @@ Field names map to ``--kebab-case`` flags. Types: ``int``, ``float``, ``str``, `
 one-line ``prog: error: ...`` on stderr with exit status 2, like argparse's own usage errors.
 
 :func:`run_cli` wraps a ``main``: usage errors -> one line + exit 2, Ctrl-C -> one line
-("interrupted, rerun to resume") + exit 130, no traceback for either.
+("interrupted, rerun to resume") + exit 130, no traceback for either. :func:`cli_main` is a
+script's whole ``main``: parse into the config, run the body under :func:`run_cli`, return
+the exit status (``--help`` and usage errors included, never ``SystemExit``).
 """
 
 from __future__ import annotations
@@ -35,7 +37,15 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_hints
 
-__all__ = ["ArgumentParser", "UsageError", "add_options", "option", "parse_config", "run_cli"]
+__all__ = [
+    "ArgumentParser",
+    "UsageError",
+    "add_options",
+    "cli_main",
+    "option",
+    "parse_config",
+    "run_cli",
+]
 
 T = TypeVar("T")
 _MISSING = dataclasses.MISSING
@@ -237,3 +247,34 @@ def run_cli(
         print(f"\n{prog}: interrupted{hint}", file=sys.stderr)
         return 130
     return 0 if rc is None else int(rc)
+
+
+def cli_main(
+    cls: type[T],
+    body: Callable[[T], object],
+    argv: Sequence[str] | None = None,
+    *,
+    prog: str,
+    description: str | None = None,
+    epilog: str | None = None,
+    user_errors: tuple[type[BaseException], ...] = (),
+    resumable: bool = True,
+) -> int:
+    """A script's whole ``main``: ``argv`` -> ``cls`` (:func:`parse_config`), then ``body(cfg)``
+    under :func:`run_cli`; returns the exit status instead of raising ``SystemExit``.
+
+    0 after ``--help`` or when ``body`` returns None or a non-int (a script's results, for
+    callers in code), ``body``'s int otherwise; 2 for usage errors (argparse's,
+    ``__post_init__``'s, and ``UsageError`` / ``user_errors`` raised by ``body``), each one
+    line on stderr; 130 on Ctrl-C.
+    """
+    try:
+        cfg = parse_config(cls, argv, prog=prog, description=description, epilog=epilog)
+    except SystemExit as e:  # --help (0), or a usage error already reported on one line (2)
+        return int(e.code or 0)
+
+    def call() -> int | None:
+        rc = body(cfg)
+        return rc if isinstance(rc, int) and not isinstance(rc, bool) else None
+
+    return run_cli(call, prog, user_errors, resumable)

@@ -14,7 +14,7 @@ from typing import Literal
 import pytest
 
 from core import io
-from core.cli import UsageError, option, parse_config, run_cli
+from core.cli import UsageError, cli_main, option, parse_config, run_cli
 
 
 def test_atomic_write_replaces_only_on_success(tmp_path):
@@ -128,6 +128,30 @@ def test_run_cli_maps_usage_errors_and_interrupts(capsys):
     assert run_cli(lambda: None, "bench") == 0
     with pytest.raises(KeyError):  # not a user error: the traceback stays
         run_cli(bug, "bench")
+
+
+def test_cli_main_returns_the_exit_status_and_ignores_results(capsys):
+    seen = []
+
+    def body(cfg: _Cfg) -> dict:
+        seen.append(cfg)
+        if cfg.out == Path("bad"):
+            raise UsageError(f"--out {cfg.out}: not allowed")
+        if cfg.out == Path("stop"):
+            raise KeyboardInterrupt
+        return {"results": 1}  # a script's results: not an exit status
+
+    assert cli_main(_Cfg, body, ["--model", "svg"], prog="p") == 0
+    assert seen == [_Cfg(model="svg")]
+    assert cli_main(_Cfg, body, ["--help"], prog="p") == 0
+    assert "--model" in capsys.readouterr().out
+    assert cli_main(_Cfg, body, ["--model", "svg", "--epochs", "0"], prog="p") == 2
+    assert capsys.readouterr().err == "p: error: epochs=0; must be >= 1 (see --help)\n"
+    assert cli_main(_Cfg, body, ["--model", "svg", "--out", "bad"], prog="p") == 2
+    assert capsys.readouterr().err == "p: error: --out bad: not allowed\n"
+    assert cli_main(_Cfg, body, ["--model", "svg", "--out", "stop"], prog="p") == 130
+    assert cli_main(_Cfg, lambda cfg: 3, ["--model", "svg"], prog="p") == 3
+    assert len(seen) == 3  # bodies run only after a good parse
 
 
 def test_io_and_cli_import_without_torch():
