@@ -43,6 +43,8 @@ from safetensors.torch import load_file, save_file
 from core.io import sha256_bytes, sha256_file, write_text
 
 from . import __version__
+from .data import SCHEMA_VERSION as DATA_SCHEMA_VERSION
+from .data.normalize import Normalizer
 from .models import ModelConfig, WorldModel
 
 FORMAT = "spots-worldmodel-checkpoint"
@@ -73,14 +75,6 @@ def config_checksum(meta: dict[str, Any]) -> str:
     body = {k: v for k, v in meta.items() if k != CONFIG_CHECKSUM}
     text = json.dumps(body, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
     return sha256_bytes(text.encode())
-
-
-def _data_schema_version() -> int | None:
-    try:
-        from .data import SCHEMA_VERSION
-    except ImportError:
-        return None
-    return int(SCHEMA_VERSION)
 
 
 def save(
@@ -121,7 +115,7 @@ def save(
             "model": model.config.name,
             "model_config": model.config.to_dict(),
             "normalizer": norm,
-            "data_schema_version": _data_schema_version(),
+            "data_schema_version": int(DATA_SCHEMA_VERSION),
             "extra": extra or {},
             "files": files,
         }
@@ -268,8 +262,6 @@ def load(
     model.to(map_location).eval()
     normalizer = None
     if meta.get("normalizer") is not None:
-        from .data.normalize import Normalizer
-
         try:
             normalizer = Normalizer.from_dict(meta["normalizer"])
         except ValueError as e:

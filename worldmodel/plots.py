@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from core.io import atomic_path
+from worldmodel.evaluation.windows import example_predictions, example_truth, pick_examples
 
 CENTRE_TAXELS = ((1, 1), (1, 2), (2, 1), (2, 2))
 AXES = ("normal", "shear x", "shear y")
@@ -402,7 +403,6 @@ def make_figures(
     """Metric curves of ``rows``; per ablation taxel traces, frame strips and the GIF of the
     example windows (most ground-truth contact, one per trial). Returns the written paths.
     ``cfg``, ``loaded``, ``passes``: ``worldmodel.evaluation.config`` records."""
-    from worldmodel.evaluation.windows import example_predictions, example_truth, pick_examples
 
     written: list[Path] = []
     train_h = int(getattr(loaded[0].model, "horizon", 0)) or None

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from core.patches import PATCH_CELLS
 from worldmodel.data.commanded import (
     POSE_INPUTS,
     CommandLimits,
@@ -94,8 +95,6 @@ def patch_cell(patch: str) -> np.ndarray:
     ``core.patches.PATCH_CELLS``), (0, 0) for "none"; NaN for a patch not recorded ("") or
     not in the catalog (imported data), which the patch loss leaves out."""
     if patch:
-        from core.patches import PATCH_CELLS
-
         if patch in PATCH_CELLS:
             return np.asarray(PATCH_CELLS[patch] or (0, 0), np.float32)
     return np.full(2, np.nan, np.float32)

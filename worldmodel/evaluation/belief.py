@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from worldmodel.data import PushDataset
+
 KEYS = ("image", "tactile", "pose", "raw_tactile", "tactile_baseline", "target_pose", "contact")
 
 __all__ = [
@@ -48,8 +50,6 @@ def load_whole_trials(
     the checkpoint's ``normalizer`` and ``pose_input``), and each trial's mirrored-pair
     ``group`` (-1: none). The trials must all have one length (as one collected split has)."""
     from torch.utils.data import DataLoader
-
-    from worldmodel.data import PushDataset
 
     files = [str(p) for p in paths]
     kw = dict(

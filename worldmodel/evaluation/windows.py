@@ -10,12 +10,12 @@ import numpy as np
 import torch
 
 from worldmodel import metrics as M
+from worldmodel.data import PushDataset, anaesthetise, occlude
 from worldmodel.evaluation.config import ABLATIONS, EvalConfig, Loaded
 
 
 def make_dataset(cfg: EvalConfig, context: int, normalizer: Any, pose_input: str = "measured"):
     """The evaluation windows in one checkpoint's normalisation and fingertip poses."""
-    from worldmodel.data import PushDataset
 
     return PushDataset(
         cfg.data,
@@ -54,12 +54,8 @@ def model_inputs(
     and pose (B, T, 7), with the future frames (t >= context) of image and tactile zeroed.
     """
     if ablation == "anaesthetised":
-        from worldmodel.data import anaesthetise
-
         batch = anaesthetise(batch, normalizer)
     elif ablation == "occluded":
-        from worldmodel.data import occlude
-
         batch = occlude(batch)
     elif ablation != "none":
         raise ValueError(f"ablation must be one of {ABLATIONS}, got {ablation!r}")
