@@ -14,20 +14,51 @@ measured on a shared machine are pessimistic; the load average is printed next t
 
 from __future__ import annotations
 
-import argparse
 import os
 import platform
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 from torch.utils.data import DataLoader
 
+from core.cli import cli_main, option
 from core.io import write_json
 from envs.collect import PushProtocol, collect_split
 from worldmodel.data import PushDataset
+
+PROG = "data_speed"
+
+
+@dataclass
+class DataSpeedConfig:
+    """How many pushes to collect and time, and the loader settings to time."""
+
+    episodes: int = option(100, help="pushes to collect and time")
+    workers: int = option(2, help="collection processes")
+    target: int = option(1000, help="pushes to extrapolate to")
+    batch: int = option(32, help="loader batch size")
+    batches: int = option(40, help="batches timed per setting")
+    loader_workers: list[int] = option(
+        default_factory=lambda: [0, 2], help="DataLoader num_workers settings", nargs="+"
+    )
+    json: Path | None = option(None, help="also write the figures here (JSON)")
+
+    def __post_init__(self) -> None:
+        if self.workers < 1:
+            raise ValueError(f"--workers must be >= 1, got {self.workers}")
+        if self.episodes < 4 * self.workers:  # the smaller run is a quarter, >= 1 per worker
+            raise ValueError(
+                f"--episodes must be >= 4 x --workers ({4 * self.workers}), got {self.episodes}"
+            )
+        for name in ("target", "batch", "batches"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if any(w < 0 for w in self.loader_workers):
+            raise ValueError(f"--loader-workers {self.loader_workers}: allowed are counts >= 0")
 
 
 def time_collection(n: int, workers: int, root: Path) -> float:
@@ -69,52 +100,39 @@ def loader_rate(ds: PushDataset, batch: int, workers: int, n_batches: int) -> fl
     return n / (time.perf_counter() - t)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--episodes", type=int, default=100, help="pushes to collect and time")
-    p.add_argument("--workers", type=int, default=2, help="collection processes")
-    p.add_argument("--target", type=int, default=1000, help="pushes to extrapolate to")
-    p.add_argument("--batch", type=int, default=32)
-    p.add_argument("--batches", type=int, default=40, help="batches timed per setting")
-    p.add_argument("--loader-workers", type=int, nargs="+", default=[0, 2])
-    p.add_argument("--json", type=Path, default=None)
-    args = p.parse_args(argv)
-    if args.workers < 1 or args.episodes < 4 * args.workers:
-        p.error(
-            f"need --workers >= 1 and --episodes >= 4 x workers, got {args.episodes}, "
-            f"{args.workers}"
-        )
+def run(cfg: DataSpeedConfig) -> dict:
+    """Time the collection and the loader; print and return the figures."""
     torch.set_num_threads(1)
     load0 = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         # two runs of different size: the difference removes start-up (imports, forkserver,
         # env construction) from the steady rate
-        n_a = max(2 * args.workers, args.episodes // 4)
-        t_a = time_collection(n_a, args.workers, root / "few")
-        total = time_collection(args.episodes, args.workers, root / "many")
-        steady = (args.episodes - n_a) / max(total - t_a, 1e-9)
+        n_a = max(2 * cfg.workers, cfg.episodes // 4)
+        t_a = time_collection(n_a, cfg.workers, root / "few")
+        total = time_collection(cfg.episodes, cfg.workers, root / "many")
+        steady = (cfg.episodes - n_a) / max(total - t_a, 1e-9)
         startup = max(t_a - n_a / steady, 0.0)
-        est = startup + args.target / steady
+        est = startup + cfg.target / steady
         ds = PushDataset(root / "many", context=2, horizon=5, split="train")
-        rates = {w: loader_rate(ds, args.batch, w, args.batches) for w in args.loader_workers}
+        rates = {w: loader_rate(ds, cfg.batch, w, cfg.batches) for w in cfg.loader_workers}
     load1 = os.getloadavg()[0]
     result = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cpus",
         "load_average": [round(load0, 2), round(load1, 2)],
         "collection": {
-            "episodes": args.episodes,
-            "workers": args.workers,
+            "episodes": cfg.episodes,
+            "workers": cfg.workers,
             "frames": 40,
             "seconds": round(total, 2),
             "startup_s": round(startup, 2),
-            "episodes_per_s": round(args.episodes / total, 3),
+            "episodes_per_s": round(cfg.episodes / total, 3),
             "steady_episodes_per_s": round(steady, 3),
-            f"estimated_s_for_{args.target}": round(est, 1),
+            f"estimated_s_for_{cfg.target}": round(est, 1),
         },
         "loader": {
             "windows": len(ds),
-            "batch": args.batch,
+            "batch": cfg.batch,
             "context": 2,
             "horizon": 5,
             "windows_per_s": {str(w): round(r, 1) for w, r in rates.items()},
@@ -122,20 +140,25 @@ def main(argv: list[str] | None = None) -> int:
     }
     c = result["collection"]
     print(
-        f"collection: {args.episodes} pushes x 40 frames, {args.workers} workers: "
+        f"collection: {cfg.episodes} pushes x 40 frames, {cfg.workers} workers: "
         f"{total:.1f} s ({c['episodes_per_s']:.2f} ep/s; steady {steady:.2f} ep/s, "
         f"start-up {startup:.1f} s)"
     )
-    print(f"  -> {args.target} pushes: ~{est:.0f} s ({est / 60:.1f} min)")
+    print(f"  -> {cfg.target} pushes: ~{est:.0f} s ({est / 60:.1f} min)")
     for w, r in rates.items():
-        print(f"loader: {r:8.1f} windows/s (batch {args.batch}, num_workers={w})")
+        print(f"loader: {r:8.1f} windows/s (batch {cfg.batch}, num_workers={w})")
     print(
         f"load average {load0:.2f} -> {load1:.2f} on {result['machine']} (shared machine: "
         "figures are pessimistic)"
     )
-    if args.json:
-        write_json(args.json, result)
-    return 0
+    if cfg.json:
+        write_json(cfg.json, result)
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    return cli_main(DataSpeedConfig, run, argv, prog=PROG, description=__doc__, resumable=False)
 
 
 if __name__ == "__main__":

@@ -17,15 +17,26 @@ Why ours differ from Table 1 (all by < 0.02%):
 
 from __future__ import annotations
 
-import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 
 import worldmodel as wm
+from core.cli import cli_main, option
 from core.io import write_json
 from worldmodel.models.config import PAPER_PARAM_COUNTS as TABLE1
+
+PROG = "param_counts"
+
+
+@dataclass
+class CountsConfig:
+    """The preset to count and where to write the rows."""
+
+    preset: str = option("paper", help="model sizes", choices=wm.PRESETS)
+    json: Path | None = option(None, help="also write the rows as JSON")
 
 
 def counts(preset: str) -> list[dict]:
@@ -49,13 +60,10 @@ def counts(preset: str) -> list[dict]:
     return rows
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--preset", default="paper", choices=wm.PRESETS)
-    p.add_argument("--json", type=Path, help="also write the rows as JSON")
-    a = p.parse_args(argv)
-    rows = counts(a.preset)
-    print(f"| model ({a.preset}) | ours | Table 1 | diff | diff % | + pose readout |")
+def run(cfg: CountsConfig) -> list[dict]:
+    """Print the table (ours vs Table 1) and return its rows."""
+    rows = counts(cfg.preset)
+    print(f"| model ({cfg.preset}) | ours | Table 1 | diff | diff % | + pose readout |")
     print("|---|---:|---:|---:|---:|---:|")
     for r in rows:
         paper = "-" if r["paper"] is None else f"{r['paper']:,}"
@@ -67,9 +75,14 @@ def main(argv: list[str] | None = None) -> int:
     bad = [r["model"] for r in rows if r["diff_pct"] is not None and abs(r["diff_pct"]) > 10]
     if bad:
         print(f"differences over 10%: {bad}")
-    if a.json:
-        write_json(a.json, rows)
-    return 0
+    if cfg.json:
+        write_json(cfg.json, rows)
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    return cli_main(CountsConfig, run, argv, prog=PROG, description=__doc__, resumable=False)
 
 
 if __name__ == "__main__":

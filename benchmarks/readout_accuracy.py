@@ -17,54 +17,69 @@ model's training horizon (e.g. 10). Prints position error (cm) and yaw error (de
 
 from __future__ import annotations
 
-import argparse
 import math
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
+import torch
+from torch.utils.data import DataLoader
+from tqdm import tqdm
+
+from core.cli import UsageError, cli_main, option
 from core.io import check_writable, write_json
+from worldmodel import checkpoint
+from worldmodel.data import PushDataset
+from worldmodel.data.commanded import pose_input_of
+
+PROG = "readout_accuracy"
+
+
+@dataclass
+class ReadoutConfig:
+    """The checkpoint, the trials and the windows to score."""
+
+    checkpoint: Path = option(help="checkpoint directory", positional=True)
+    data: list[Path] = option(help="HDF5 files or directories", positional=True)
+    stride: int = option(8, help="window stride")
+    batch_size: int = option(32, help="windows per batch")
+    seed: int = option(0, help="seed of the prior's samples")
+    threads: int = option(1, help="torch threads")
+    horizon: int | None = option(None, help="steps after the context (default: model's)")
+    json: Path | None = option(None, help="also write the rows here (JSON)")
+
+    def __post_init__(self) -> None:
+        for name in ("stride", "batch_size", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(
+                    f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
+                )
+        if self.horizon is not None and self.horizon < 1:
+            raise ValueError(f"--horizon must be >= 1, got {self.horizon}")
+        if not (Path(self.checkpoint) / "config.json").is_file():
+            raise ValueError(
+                f"checkpoint {self.checkpoint}: not a checkpoint directory (no config.json)"
+            )
 
 
 def _yaw_err(a, b):
     return (a - b).add(math.pi).remainder(2 * math.pi).sub(math.pi).abs()
 
 
-def main(argv=None) -> dict:
-    import torch
-    from torch.utils.data import DataLoader
-    from tqdm import tqdm
-
-    from worldmodel import checkpoint
-    from worldmodel.data import PushDataset
-    from worldmodel.data.commanded import pose_input_of
-
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    ap.add_argument("checkpoint", type=Path)
-    ap.add_argument("data", nargs="+", type=Path, help="HDF5 files or directories")
-    ap.add_argument("--stride", type=int, default=8, help="window stride")
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--seed", type=int, default=0, help="seed of the prior's samples")
-    ap.add_argument("--threads", type=int, default=1)
-    ap.add_argument(
-        "--horizon", type=int, default=None, help="steps after the context (default: model's)"
-    )
-    ap.add_argument("--json", type=Path)
-    a = ap.parse_args(argv)
-    if a.stride < 1 or a.batch_size < 1:
-        ap.error(f"--stride and --batch-size must be >= 1, got {a.stride}, {a.batch_size}")
-    if a.horizon is not None and a.horizon < 1:
-        ap.error(f"--horizon must be >= 1, got {a.horizon}")
+def run(a: ReadoutConfig) -> dict:
+    """Score the readout per step on every window; print the table and return the rows."""
     if a.json is not None:
         try:
             check_writable(a.json, "--json")
         except ValueError as e:
-            ap.error(str(e))
+            raise UsageError(str(e)) from None
     torch.set_num_threads(a.threads)
     model, norm, _ = checkpoint.load(a.checkpoint)
     change = bool(getattr(model, "predicts_pose_change", False))
     if not model.predicts_object_pose and not change:
-        ap.error(f"{a.checkpoint} has no trained object-pose readout (predicts_object_pose)")
+        raise UsageError(
+            f"{a.checkpoint} has no trained object-pose readout (predicts_object_pose)"
+        )
     c, h = model.context, a.horizon or model.horizon
     ds = PushDataset(
         [str(p) for p in a.data], context=c, horizon=h, stride=a.stride, split="all",
@@ -126,5 +141,10 @@ def main(argv=None) -> dict:
     return out
 
 
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    return cli_main(ReadoutConfig, run, argv, prog=PROG, description=__doc__, resumable=False)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -4,17 +4,21 @@
 import math
 
 import numpy as np
-import pytest
 import torch
 
 import benchmarks.readout_accuracy as ra
 import worldmodel as wm
+from core.cli import parse_config
 from worldmodel.checkpoint import save
 from worldmodel.data import EpisodeReader, Normalizer
 from worldmodel.models.synthetic import write_synthetic_h5
 
 
-def test_rows_and_reference(tmp_path):
+def _run(argv: list[str]) -> dict:
+    return ra.run(parse_config(ra.ReadoutConfig, argv))
+
+
+def test_rows_and_reference(tmp_path, capsys):
     data = tmp_path / "syn.h5"
     write_synthetic_h5(data, n_trials=3, length=8)
     torch.manual_seed(0)
@@ -22,11 +26,11 @@ def test_rows_and_reference(tmp_path):
     norm = Normalizer([1.0, 0.5, 0.5], [-1, -1, -1, -1, -1, -1, -1], [1, 1, 1, 1, 1, 1, 1])
     ck = tmp_path / "ck"
     save(ck, model, norm)
-    with pytest.raises(SystemExit):  # no trained readout yet: a clear argument error
-        ra.main([str(ck), str(data)])
+    assert ra.main([str(ck), str(data)]) == 2  # no trained readout yet: a clear usage error
+    assert "has no trained object-pose readout" in capsys.readouterr().err
     model.pose_readout_trained.fill_(True)
     save(ck, model, norm)
-    out = ra.main([str(ck), str(data), "--stride", "1", "--json", str(tmp_path / "r.json")])
+    out = _run([str(ck), str(data), "--stride", "1", "--json", str(tmp_path / "r.json")])
     c, h = model.context, model.horizon
     # independent reference: last context pose vs each future pose, over all windows
     pos, n = np.zeros(h), 0
@@ -58,7 +62,7 @@ def test_pose_change_row_adds_the_change_to_the_last_observed_pose(tmp_path):
         model.delta_head.net[-1].weight.zero_()
         model.delta_head.net[-1].bias.zero_()
     save(ck, model, norm)
-    out = ra.main([str(ck), str(data), "--stride", "1", "--horizon", "6"])
+    out = _run([str(ck), str(data), "--stride", "1", "--horizon", "6"])
     assert set(out["rows"]) == {"change", "still"}
     assert len(out["rows"]["change"]["pos_err_cm"]) == 6
     np.testing.assert_allclose(
@@ -67,7 +71,6 @@ def test_pose_change_row_adds_the_change_to_the_last_observed_pose(tmp_path):
     with torch.no_grad():  # a constant 1 cm step in x per step: errors differ from "still"
         model.delta_head.net[-1].bias.copy_(torch.tensor([0.1, 0.0, 0.0]))  # x / pose_scale
     save(ck, model, norm)
-    moved = ra.main([str(ck), str(data), "--stride", "1", "--horizon", "6"])
+    moved = _run([str(ck), str(data), "--stride", "1", "--horizon", "6"])
     assert moved["rows"]["change"]["pos_err_cm"] != out["rows"]["still"]["pos_err_cm"]
-    with pytest.raises(SystemExit):
-        ra.main([str(ck), str(data), "--horizon", "0"])
+    assert ra.main([str(ck), str(data), "--horizon", "0"]) == 2

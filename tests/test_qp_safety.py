@@ -504,12 +504,12 @@ def test_mpc_controller_tells_the_planner_what_was_executed(monkeypatch):
 def test_qp_speed_cli_prints_the_cpu_and_the_budget_verdict(capsys):
     from benchmarks import qp_speed
 
-    out = qp_speed.main(["--n", "20", "--backend", "osqp", "--target-ms", "1e9"])
-    assert set(out) == {"osqp"} and out["osqp"]["within_target"] is True
+    assert qp_speed.main(["--n", "20", "--backend", "osqp", "--target-ms", "1e9"]) == 0
     text = capsys.readouterr().out
     assert text.startswith("CPU: ") and "meets the 1e+09 ms budget" in text
-    out = qp_speed.main(["--n", "20", "--backend", "osqp", "--target-ms", "1e-9"])
+    out = qp_speed.run(qp_speed.QPSpeedConfig(n=20, backend="osqp", target_ms=1e9))
+    assert set(out) == {"osqp"} and out["osqp"]["within_target"] is True
+    out = qp_speed.run(qp_speed.QPSpeedConfig(n=20, backend="osqp", target_ms=1e-9))
     assert out["osqp"]["within_target"] is False and "misses" in capsys.readouterr().out
-    with pytest.raises(SystemExit):
-        qp_speed.main(["--target-ms", "0"])
+    assert qp_speed.main(["--target-ms", "0"]) == 2
     assert "--target-ms must be > 0, got 0.0" in capsys.readouterr().err
