@@ -42,6 +42,7 @@ __all__ = [
     "UsageError",
     "add_options",
     "cli_main",
+    "config_parser",
     "option",
     "parse_config",
     "run_cli",
@@ -74,12 +75,14 @@ def option(
     nargs: str | int | None = None,
     positional: bool = False,
     cli: bool = True,
+    repeat: bool = False,
 ) -> Any:
     """A dataclass field that is also a command-line option.
 
     ``default`` / ``default_factory`` as in ``dataclasses.field`` (neither: a required
     option). ``flag`` overrides the generated ``--name``; ``short`` adds e.g. ``-o``;
-    ``cli=False`` keeps a field out of the parser (set by code, not typed by users).
+    ``cli=False`` keeps a field out of the parser (set by code, not typed by users);
+    ``repeat=True`` makes a list field's flag take one value and repeat (``--set a --set b``).
     """
     meta = {
         "help": help,
@@ -90,6 +93,7 @@ def option(
         "nargs": nargs,
         "positional": positional,
         "cli": cli,
+        "repeat": repeat,
     }
     if default_factory is not _MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
@@ -159,7 +163,10 @@ def add_options(
         if origin in (list, tuple):
             args = [a for a in get_args(tp) if a is not Ellipsis]
             conv, choices = _scalar(args[0])
-            kw["nargs"] = meta["nargs"] or ("+" if not has_default else "*")
+            if meta.get("repeat"):
+                kw["action"] = "append"
+            else:
+                kw["nargs"] = meta["nargs"] or ("+" if not has_default else "*")
         else:
             conv, choices = _scalar(tp)
             if meta["nargs"]:
@@ -203,6 +210,25 @@ def config_from_namespace(cls: type[T], ns: argparse.Namespace, **extra: Any) ->
     return cls(**kw)
 
 
+def config_parser(
+    cls: type,
+    *,
+    prog: str | None = None,
+    description: str | None = None,
+    epilog: str | None = None,
+) -> ArgumentParser:
+    """The parser :func:`parse_config` parses with: one option per CLI field of ``cls``,
+    ``description`` and ``epilog`` printed as written."""
+    parser = ArgumentParser(
+        prog=prog,
+        description=description,
+        epilog=epilog,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_options(parser, cls)
+    return parser
+
+
 def parse_config(
     cls: type[T],
     argv: Sequence[str] | None = None,
@@ -212,13 +238,7 @@ def parse_config(
     epilog: str | None = None,
 ) -> T:
     """Parse ``argv`` into ``cls``; bad values (argparse's or ``__post_init__``'s) exit 2."""
-    parser = ArgumentParser(
-        prog=prog,
-        description=description,
-        epilog=epilog,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    add_options(parser, cls)
+    parser = config_parser(cls, prog=prog, description=description, epilog=epilog)
     ns = parser.parse_args(argv)
     try:
         return config_from_namespace(cls, ns)
