@@ -36,8 +36,8 @@ class PaddedObjectPoses(gym.Wrapper):
 
 
 def _make(env_kwargs: dict) -> gym.Env:
-    import envs  # noqa: F401 - registers the id in a spawned worker
-
+    # A spawned worker unpickles this function by importing envs.vector, which imports the envs
+    # package first: the id is registered there.
     return PaddedObjectPoses(gym.make(ENV_ID, **env_kwargs))
 
 

@@ -281,7 +281,7 @@ def test_out_that_is_a_file_is_refused_before_any_work(tmp_path, capsys):
 
 
 def test_ctrl_c_prints_one_line_and_exits_130(tmp_path, capsys, monkeypatch):
-    import envs.collect as collect_mod
+    import envs.collection.cli as collect_mod  # where collect() looks up collect_split
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
