@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 from .config import MODEL_NAMES, PRESETS, ModelConfig, TrainConfig, model_config, train_config
@@ -16,8 +17,6 @@ def make_model(
     with :class:`ModelConfig` field overrides, or from a ready ``ModelConfig``."""
     if isinstance(name_or_config, ModelConfig):
         if overrides:
-            import dataclasses
-
             name_or_config = dataclasses.replace(name_or_config, **overrides)
         return WorldModel(name_or_config)
     if not isinstance(name_or_config, str):

@@ -18,6 +18,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from worldmodel.data import EpisodeWriter
+
 
 class SyntheticPushDataset(Dataset):
     def __init__(self, n_trials: int = 16, length: int = 7, window: int = 7, seed: int = 0):
@@ -98,8 +100,6 @@ class SyntheticPushDataset(Dataset):
 def write_synthetic_h5(path, n_trials: int = 8, length: int = 20, seed: int = 0):
     """Write synthetic trials as a real dataset file (``worldmodel.data`` HDF5 schema), so
     ``python -m worldmodel.train --data PATH`` can be smoke-tested without a simulator."""
-    from worldmodel.data import EpisodeWriter
-
     ds = SyntheticPushDataset(n_trials, length, length, seed)
     with EpisodeWriter(path, scenario="synthetic", split="train", seed=seed) as w:
         for e in range(n_trials):
