@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 import torch
+from safetensors.torch import load_file
 from torch.utils.data import DataLoader
 
 import worldmodel as wm
+from worldmodel import checkpoint
 from worldmodel.models.blocks import image_to_taxels, kl_gaussian, taxels_to_image
 from worldmodel.models.config import PAPER_PARAM_COUNTS
 from worldmodel.models.synthetic import SyntheticPushDataset
@@ -283,3 +287,25 @@ def test_svtg_taxel_image_round_trip():
     img = taxels_to_image(t)
     assert img.shape == (6, 3, 64, 64)
     assert torch.allclose(image_to_taxels(img), t, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["svg", "spots", "actp"])
+def test_shipped_checkpoint_weights_are_exactly_the_models_state(name):
+    """The shipped checkpoints' tensors are the state dict of the model their config builds:
+    the same keys and shapes (a renamed or re-ordered submodule would break them), loaded
+    strictly and bit for bit."""
+    d = Path(__file__).resolve().parents[1] / "checkpoints" / name
+    tensors = load_file(str(d / "model.safetensors"))
+    meta = checkpoint.read_meta(d)
+    fresh = wm.WorldModel(wm.ModelConfig.from_dict(meta["model_config"]))
+    own = fresh.state_dict()
+    assert sorted(own) == sorted(tensors)
+    assert {k: tuple(v.shape) for k, v in own.items()} == {
+        k: tuple(v.shape) for k, v in tensors.items()
+    }
+    result = fresh.load_state_dict(tensors, strict=True)
+    assert not result.missing_keys and not result.unexpected_keys
+    model, _, _ = checkpoint.load(d)
+    for k, v in model.state_dict().items():
+        assert v.dtype == tensors[k].dtype and torch.equal(v, tensors[k]), k
+    assert model.predicts_pose_change  # the trained-flag buffers came from the file too
