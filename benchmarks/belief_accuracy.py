@@ -37,16 +37,25 @@ readout with the simulator's true object pose (ground truth, evaluation only).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
+import sys
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
 from benchmarks.common import mcnemar, mean_ci, wilson_interval
+from core.cli import UsageError, cli_main, option
 from core.io import check_writable, write_json
+from worldmodel import checkpoint
+from worldmodel.data import anaesthetise
+from worldmodel.data.commanded import pose_input_of
+from worldmodel.evaluation.belief import load_whole_trials, pose_change_errors, rotation_signs
 
+PROG = "belief_accuracy"
 ABLATIONS = ["none", "anaesthetised", "commanded", "anaesthetised+commanded"]
 
 
@@ -65,11 +74,48 @@ def parse_models(items: list[str]) -> dict[str, list[Path]]:
     return out
 
 
-def evaluate_checkpoint(model, norm, batches, args, ablation: str) -> dict:
-    """Per-trial pose-change errors (n_trials, H) and rotation-sign records of one model."""
-    from worldmodel.data import anaesthetise
-    from worldmodel.evaluation.belief import pose_change_errors, rotation_signs
+@dataclass
+class BeliefConfig:
+    """The test trials, the models (one checkpoint per training seed) and the measures."""
 
+    data: list[Path] = option(help="HDF5 files or directories (test split)", positional=True)
+    models: list[str] = option(help="NAME=DIR[,DIR...] per model", nargs="+")
+    horizon: int = option(10, help="steps imagined")
+    steps: list[int] = option(default_factory=lambda: [1, 5, 10], help="steps reported", nargs="+")
+    every: int = option(4, help="frames between observation points")
+    onset_delay: int = option(5, help="steps after contact onset")
+    min_yaw_deg: float = option(2.0, help="smallest turn counted")
+    ablation: list[str] = option(
+        default_factory=lambda: ["none"], help="input ablations", choices=ABLATIONS, nargs="+"
+    )
+    batch_size: int = option(25, help="trials per batch")
+    seed: int = option(0, help="seed of the prior's samples")
+    samples: int = option(
+        1, help="noise draws averaged per prediction (the belief's expected change)"
+    )
+    threads: int = option(2, help="torch threads")
+    json: Path | None = option(None, help="also write the report here (JSON)")
+
+    def __post_init__(self) -> None:
+        for name in ("horizon", "every", "batch_size", "threads", "samples"):
+            if getattr(self, name) < 1:
+                raise ValueError(
+                    f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
+                )
+        if self.onset_delay < 0:
+            raise ValueError(f"--onset-delay must be >= 0, got {self.onset_delay}")
+        bad = [s for s in self.steps if not 1 <= s <= self.horizon]
+        if bad:
+            raise ValueError(f"--steps {bad}: allowed are 1 .. --horizon ({self.horizon})")
+        self.model_dirs()  # NAME=DIR[,DIR...] with checkpoint directories
+
+    def model_dirs(self) -> dict[str, list[Path]]:
+        """{name: [checkpoint dirs]} from ``--models``."""
+        return parse_models(self.models)
+
+
+def evaluate_checkpoint(model, norm, batches, args: BeliefConfig, ablation: str) -> dict:
+    """Per-trial pose-change errors (n_trials, H) and rotation-sign records of one model."""
     if "anaesthetised" in ablation.split("+"):
         batches = [anaesthetise(b, norm) for b in batches]
     r = pose_change_errors(model, batches, args.horizon, args.every, args.seed, args.samples)
@@ -79,58 +125,20 @@ def evaluate_checkpoint(model, norm, batches, args, ablation: str) -> dict:
     return r
 
 
-def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    ap.add_argument("data", nargs="+", type=Path, help="HDF5 files or directories (test split)")
-    ap.add_argument("--models", nargs="+", required=True, help="NAME=DIR[,DIR...] per model")
-    ap.add_argument("--horizon", type=int, default=10, help="steps imagined (default 10)")
-    ap.add_argument("--steps", type=int, nargs="+", default=[1, 5, 10], help="steps reported")
-    ap.add_argument("--every", type=int, default=4, help="frames between observation points")
-    ap.add_argument("--onset-delay", type=int, default=5, help="steps after contact onset")
-    ap.add_argument("--min-yaw-deg", type=float, default=2.0, help="smallest turn counted")
-    ap.add_argument("--ablation", nargs="+", default=["none"], choices=ABLATIONS)
-    ap.add_argument("--batch-size", type=int, default=25)
-    ap.add_argument("--seed", type=int, default=0, help="seed of the prior's samples")
-    ap.add_argument(
-        "--samples",
-        type=int,
-        default=1,
-        help="noise draws averaged per prediction (the belief's expected change; default 1)",
-    )
-    ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--json", type=Path)
-    a = ap.parse_args(argv)
-    for name in ("horizon", "every", "batch_size", "threads", "samples"):
-        if getattr(a, name) < 1:
-            ap.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(a, name)}")
-    if a.onset_delay < 0:
-        ap.error(f"--onset-delay must be >= 0, got {a.onset_delay}")
-    bad = [s for s in a.steps if not 1 <= s <= a.horizon]
-    if bad:
-        ap.error(f"--steps {bad}: allowed are 1 .. --horizon ({a.horizon})")
-    try:
-        models = parse_models(a.models)
-        if a.json is not None:
+def run(a: BeliefConfig) -> dict:
+    """Score every (model, seed, ablation); print the tables and return the report."""
+    if a.json is not None:
+        try:
             check_writable(a.json, "--json")
-    except ValueError as e:
-        ap.error(str(e))
-
-    import torch
-    from tqdm import tqdm
-
-    from worldmodel import checkpoint
-    from worldmodel.data.commanded import pose_input_of
-    from worldmodel.evaluation.belief import load_whole_trials
-
+        except ValueError as e:
+            raise UsageError(str(e)) from None
     torch.set_num_threads(a.threads)
     results: dict = {}
-    runs = [(n, p, ab) for n, ps in models.items() for ab in a.ablation for p in ps]
+    runs = [(n, p, ab) for n, ps in a.model_dirs().items() for ab in a.ablation for p in ps]
     for name, path, ablation in tqdm(runs, desc="checkpoints", unit="ckpt"):
         model, norm, _ = checkpoint.load(path)
         if not getattr(model, "predicts_pose_change", False):
-            raise SystemExit(f"{path}: no trained pose-change readout (delta_readout)")
+            raise UsageError(f"{path}: no trained pose-change readout (delta_readout)")
         parts = ablation.split("+")
         pose_input = pose_input_of(model)
         if ("anaesthetised" in parts and not model.needs_tactile) or (
@@ -156,7 +164,7 @@ def main(argv=None) -> dict:
     return report
 
 
-def summarise(results: dict, a) -> dict:
+def summarise(results: dict, a: BeliefConfig) -> dict:
     rows = []
     per_row: dict = {}  # (name, ablation) -> (pos, yaw, {trial: sign right})
     for (name, ablation), runs in results.items():
@@ -217,7 +225,7 @@ def summarise(results: dict, a) -> dict:
             }
         )
     return {
-        "config": json.loads(json.dumps(vars(a), default=str)),
+        "config": json.loads(json.dumps(asdict(a), default=str)),
         "rows": rows,
         "paired": paired_against_first(per_row, a.steps),
     }
@@ -255,7 +263,7 @@ def paired_against_first(per_row: dict, steps: list[int]) -> list[dict]:
     return out
 
 
-def print_report(report: dict, a) -> None:
+def print_report(report: dict, a: BeliefConfig) -> None:
     print("\n## Pose change vs persistence (per trial, paired; cm / deg)")
     head = "| model | ablation | seeds | " + " | ".join(
         f"step {k}: model / still / reduction [95% CI]" for k in a.steps
@@ -314,5 +322,10 @@ def print_report(report: dict, a) -> None:
             )
 
 
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    return cli_main(BeliefConfig, run, argv, prog=PROG, description=__doc__, resumable=False)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -35,19 +35,82 @@ order of magnitude.
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import statistics
 import sys
+import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 
 import worldmodel as wm
-from benchmarks.common import machine_info
+from benchmarks.common import get_env, machine_info
+from controller.predictors import WorldModelPredictor
+from controller.safety import linearise_taxels
+from core.cli import cli_main, option
 from core.io import write_json
+from core.limits import DEFAULT_LIMITS
+from worldmodel.checkpoint import save
+from worldmodel.data import Normalizer
+
+PROG = "model_speed"
+MODES = ("pixel", "latent")
+DTYPES = ("fp32", "bf16")
+
+
+@dataclass
+class SpeedConfig:
+    """What to time: the models (or trained checkpoints), K x h, the modes and dtypes."""
+
+    preset: str = option("small", help="model sizes", choices=wm.PRESETS)
+    models: list[str] = option(
+        default_factory=lambda: list(wm.MODEL_NAMES),
+        help="models to time",
+        choices=wm.MODEL_NAMES,
+        nargs="+",
+    )
+    k: int = option(256, help="candidate pose sequences")
+    horizon: int = option(5, help="predicted steps per candidate")
+    threads: int | None = option(None, help="torch threads (default: torch's)")
+    min_time: float = option(1.0, help="seconds of timed calls")
+    max_reps: int = option(7, help="most timed calls")
+    modes: list[str] = option(
+        default_factory=lambda: list(MODES), help="rollout modes", choices=MODES, nargs="+"
+    )
+    dtypes: list[str] = option(
+        default_factory=lambda: list(DTYPES), help="precisions", choices=DTYPES, nargs="+"
+    )
+    json: Path | None = option(None, help="also write the rows here (JSON)")
+    decision: bool = option(
+        False, help="time one fast-mode decision (filter + plan + taxel Jacobian), before vs after"
+    )
+    checkpoints: list[Path] | None = option(
+        None,
+        help="with --decision: trained checkpoint directories to time instead of --models",
+        nargs="+",
+    )
+
+    def __post_init__(self) -> None:
+        for name in ("k", "horizon", "max_reps"):
+            if getattr(self, name) < 1:
+                raise ValueError(
+                    f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
+                )
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {self.threads}")
+        if not self.min_time >= 0:
+            raise ValueError(f"--min-time must be >= 0, got {self.min_time}")
+        if self.checkpoints and not self.decision:
+            raise ValueError("--checkpoints times decisions: pass --decision with it")
+        for c in self.checkpoints or []:
+            if not (Path(c) / "config.json").is_file():
+                raise ValueError(
+                    f"--checkpoints {c}: not a checkpoint directory (no config.json in it)"
+                )
 
 
 def machine_gflops(n: int = 512, reps: int = 20) -> float:
@@ -137,23 +200,11 @@ def bench_decision(
 
     ``checkpoint``: a trained checkpoint directory to time instead of an untrained ``name``
     model of ``preset`` (its own config and normalisation; ``name`` is then only the label)."""
-    import tempfile
-
-    import numpy as np
-
-    from controller.predictors import WorldModelPredictor
-    from controller.safety import linearise_taxels
-    from core.limits import DEFAULT_LIMITS
-    from worldmodel.checkpoint import save
-    from worldmodel.data import Normalizer
-
     cand = torch.rand(K, h, 2, generator=torch.Generator().manual_seed(0)) * 2 - 1
     trained = checkpoint is not None
     if trained:
         # A trained checkpoint's fast mode anchors its pose-change readout at the object pose
         # estimated from the image: it needs the real env (camera calibration) and real frames.
-        from benchmarks.common import get_env
-
         env = get_env("visually_identical", "seen")
         first, info = env.reset(seed=0)
         steps = [env.step(np.array([1.0, 0.0], dtype=np.float32)) for _ in range(2)]
@@ -219,35 +270,8 @@ def bench_decision(
     return rows
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--preset", default="small", choices=wm.PRESETS)
-    p.add_argument("--models", nargs="+", default=list(wm.MODEL_NAMES), choices=wm.MODEL_NAMES)
-    p.add_argument("--k", type=int, default=256, help="candidate pose sequences")
-    p.add_argument("--horizon", type=int, default=5)
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
-    p.add_argument("--min-time", type=float, default=1.0, help="seconds of timed calls")
-    p.add_argument("--max-reps", type=int, default=7)
-    p.add_argument("--modes", nargs="+", default=["pixel", "latent"], choices=["pixel", "latent"])
-    p.add_argument("--dtypes", nargs="+", default=["fp32", "bf16"], choices=["fp32", "bf16"])
-    p.add_argument("--json", type=Path)
-    p.add_argument(
-        "--decision",
-        action="store_true",
-        help="time one fast-mode decision (filter + plan + taxel Jacobian), before vs after",
-    )
-    p.add_argument(
-        "--checkpoints",
-        nargs="+",
-        type=Path,
-        help="with --decision: trained checkpoint directories to time instead of --models",
-    )
-    a = p.parse_args(argv)
-    if a.checkpoints and not a.decision:
-        p.error("--checkpoints times decisions: pass --decision with it")
-    for c in a.checkpoints or []:
-        if not (c / "config.json").is_file():
-            p.error(f"--checkpoints {c}: not a checkpoint directory (no config.json in it)")
+def run(a: SpeedConfig) -> list[dict]:
+    """Time every arm; print the table and return the rows."""
     if a.threads:
         torch.set_num_threads(a.threads)
     ref, cpu = machine_gflops(), machine_info()["cpu"]
@@ -292,7 +316,12 @@ def main(argv: list[str] | None = None) -> int:
                   f"{r['frames_per_s']:.0f} |")  # fmt: skip
     if a.json:
         write_json(a.json, rows)
-    return 0
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    return cli_main(SpeedConfig, run, argv, prog=PROG, description=__doc__, resumable=False)
 
 
 if __name__ == "__main__":

@@ -18,12 +18,18 @@ taxels. Median and 90th percentile over the pairs.
 
 from __future__ import annotations
 
-import argparse
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from core.cli import UsageError, cli_main, option
 from core.io import check_writable, write_json
+from worldmodel import checkpoint
+from worldmodel.data import PushDataset
+
+PROG = "yield_channel"
 
 DIMS = ("x", "y", "z", "qw", "qx", "qy", "qz")
 RAW_SCALE = np.array([1e3, 1e3, 1e3, 1e3, 1e3, 1e3, 1e3])  # m -> mm, quaternion -> 1e-3
@@ -39,8 +45,6 @@ def pair_differences(data, normalizer, after: int) -> dict[str, np.ndarray]:
     ``measured_raw`` (n, 7) in raw units (``RAW_SCALE``), ``tactile`` / ``tactile_raw`` (n,)
     the largest taxel difference (normalised / N), all the largest over the ``after`` frames
     from the pair's first contact frame."""
-    from worldmodel.data import PushDataset
-
     kw = dict(context=1, horizon=0, split="all", normalizer=normalizer, ground_truth=True,
               whole_trials=True)  # fmt: skip
     lengths = {t.length for t in PushDataset(data, **kw).trials}
@@ -83,26 +87,29 @@ def summary(d: dict[str, np.ndarray]) -> dict:
             **{k: stats(v) for k, v in d.items()}}  # fmt: skip
 
 
-def main(argv=None) -> dict:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    ap.add_argument("data", nargs="+", type=Path, help="HDF5 files or directories with pairs")
-    ap.add_argument("--checkpoint", type=Path, required=True, help="whose input units to use")
-    ap.add_argument("--after", type=int, default=5, help="frames from the first contact")
-    ap.add_argument("--json", type=Path)
-    a = ap.parse_args(argv)
-    if a.after < 1:
-        ap.error(f"--after must be >= 1, got {a.after}")
-    if not (a.checkpoint / "config.json").is_file():
-        ap.error(f"--checkpoint {a.checkpoint} is not a checkpoint directory")
+@dataclass
+class YieldConfig:
+    """The mirrored-pair trials, whose input units, and the frames compared."""
+
+    data: list[Path] = option(help="HDF5 files or directories with pairs", positional=True)
+    checkpoint: Path = option(help="whose input units to use")
+    after: int = option(5, help="frames from the first contact")
+    json: Path | None = option(None, help="also write the report here (JSON)")
+
+    def __post_init__(self) -> None:
+        if self.after < 1:
+            raise ValueError(f"--after must be >= 1, got {self.after}")
+        if not (Path(self.checkpoint) / "config.json").is_file():
+            raise ValueError(f"--checkpoint {self.checkpoint} is not a checkpoint directory")
+
+
+def run(a: YieldConfig) -> dict:
+    """Measure the pairs' input differences; print the table and return the report."""
     if a.json is not None:
         try:
             check_writable(a.json, "--json")
         except ValueError as e:
-            ap.error(str(e))
-    from worldmodel import checkpoint
-
+            raise UsageError(str(e)) from None
     _, norm, _ = checkpoint.load(a.checkpoint)
     rep = summary(pair_differences([str(p) for p in a.data], norm, a.after))
     rep["config"] = {"data": [str(p) for p in a.data], "checkpoint": str(a.checkpoint),
@@ -127,5 +134,10 @@ def main(argv=None) -> dict:
     return rep
 
 
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    return cli_main(YieldConfig, run, argv, prog=PROG, description=__doc__, resumable=False)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -10,6 +10,7 @@ import torch
 
 import benchmarks.belief_accuracy as ba
 import worldmodel as wm
+from core.cli import parse_config
 from worldmodel.checkpoint import save
 from worldmodel.data import EpisodeReader, Normalizer
 from worldmodel.evaluation.belief import (
@@ -100,9 +101,13 @@ def test_rotation_signs_use_the_contact_onset(setup):
     assert all(math.isfinite(r[1]) for r in recs)
 
 
+def _run(argv: list[str]) -> dict:
+    return ba.run(parse_config(ba.BeliefConfig, argv))
+
+
 def test_cli_table_and_errors(setup, tmp_path, capsys):
     d, _ = setup
-    out = ba.main(
+    out = _run(
         [str(d / "syn.h5"), "--models", f"spots={d / 'ck'},{d / 'ck'}", "--horizon", "4",
          "--steps", "1", "4", "--every", "3", "--onset-delay", "2", "--ablation", "none",
          "anaesthetised", "--json", str(tmp_path / "r.json"), "--threads", "1"]
@@ -118,13 +123,11 @@ def test_cli_table_and_errors(setup, tmp_path, capsys):
     assert (tmp_path / "r.json").is_file()
     assert "Rotation sign on mirrored pairs" in capsys.readouterr().out
     assert out["paired"] == []  # one model: nothing to pair
-    with pytest.raises(SystemExit):
-        ba.main([str(d / "syn.h5"), "--models", "spots"])  # not NAME=DIR
-    with pytest.raises(SystemExit):
-        ba.main([str(d / "syn.h5"), "--models", f"spots={d / 'ck'}", "--steps", "11"])
+    assert ba.main([str(d / "syn.h5"), "--models", "spots"]) == 2  # not NAME=DIR
+    assert "--models 'spots': expected NAME=DIR" in capsys.readouterr().err
+    assert ba.main([str(d / "syn.h5"), "--models", f"spots={d / 'ck'}", "--steps", "11"]) == 2
     assert "allowed are 1 .. --horizon" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        ba.main([str(d / "syn.h5"), "--models", f"spots={d / 'ck'}", "--samples", "0"])
+    assert ba.main([str(d / "syn.h5"), "--models", f"spots={d / 'ck'}", "--samples", "0"]) == 2
     assert "--samples must be >= 1, got 0" in capsys.readouterr().err
 
 
@@ -134,7 +137,7 @@ def test_paired_rows_are_per_trial_differences_against_the_first_model(setup, tm
     other = wm.make_model("spots", preset="small", delta_readout=True)
     other.delta_readout_trained.fill_(True)
     save(d / "ck2", other, NORM)
-    out = ba.main(
+    out = _run(
         [str(d / "syn.h5"), "--models", f"a={d / 'ck'}", f"same={d / 'ck'}", f"b={d / 'ck2'}",
          "--horizon", "4", "--steps", "1", "4", "--every", "3", "--onset-delay", "2",
          "--threads", "1"]

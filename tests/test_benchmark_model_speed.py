@@ -71,10 +71,8 @@ def test_decision_on_an_untrained_model_records_the_preset(tmp_path, monkeypatch
 
 
 def test_bad_arguments_are_refused_with_the_value(tmp_path, capsys):
-    with pytest.raises(SystemExit):
-        model_speed.main(["--checkpoints", str(tmp_path)])
+    assert model_speed.main(["--checkpoints", str(tmp_path)]) == 2
     assert "pass --decision with it" in capsys.readouterr().err
-    with pytest.raises(SystemExit):
-        model_speed.main(["--decision", "--checkpoints", str(tmp_path / "nope")])
+    assert model_speed.main(["--decision", "--checkpoints", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err
     assert f"--checkpoints {tmp_path / 'nope'}: not a checkpoint directory" in err

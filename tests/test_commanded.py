@@ -258,8 +258,7 @@ def test_yield_channel_measures_the_pairs_input_differences(pair, tmp_path, caps
     import benchmarks.yield_channel as yc
 
     ck = _models(tmp_path)
-    rep = yc.main([str(pair), "--checkpoint", str(ck["measured"]), "--after", "5",
-                   "--json", str(tmp_path / "y.json")])  # fmt: skip
+    rep = yc.run(yc.YieldConfig([pair], ck["measured"], after=5, json=tmp_path / "y.json"))
     assert rep["pairs"] == 1 and json.loads((tmp_path / "y.json").read_text())["pairs"] == 1
     # an independent computation from the items
     _, norm, _ = wm.checkpoint.load(ck["measured"])
@@ -270,5 +269,5 @@ def test_yield_channel_measures_the_pairs_input_differences(pair, tmp_path, caps
     np.testing.assert_array_equal(rep["commanded"]["median"], np.zeros(7))
     assert max(rep["measured"]["median"]) > 0 and rep["tactile"]["median"] > 0
     assert "| commanded pose, model units | 0 [0] |" in capsys.readouterr().out
-    with pytest.raises(SystemExit):
-        yc.main([str(pair), "--checkpoint", str(tmp_path), "--after", "5"])
+    assert yc.main([str(pair), "--checkpoint", str(tmp_path), "--after", "5"]) == 2
+    assert "is not a checkpoint directory" in capsys.readouterr().err
