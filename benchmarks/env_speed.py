@@ -20,10 +20,11 @@ import gymnasium as gym
 import numpy as np
 
 import envs
-from core.cli import option, parse_config
+from core.cli import UsageError, cli_main, option
 from core.io import check_writable, write_json
 from envs.tactile_push import TactilePushEnv
 
+PROG = "env_speed"
 BUILTIN = ("visually_identical", "household")
 
 
@@ -44,8 +45,6 @@ class SpeedConfig:
             raise ValueError(f"--steps must be >= 10, got {self.steps}")
         if self.resets < 3:
             raise ValueError(f"--resets must be >= 3, got {self.resets}")
-        if self.json is not None:
-            check_writable(self.json, "--json")
 
 
 def reset_time(scenario: str, resets: int, seed: int) -> dict:
@@ -172,8 +171,13 @@ def _rows(r: dict) -> list[tuple[str, str, str]]:
     return rows
 
 
-def main(argv: list[str] | None = None) -> dict:
-    cfg = parse_config(SpeedConfig, argv, prog="env_speed", description=__doc__)
+def run(cfg: SpeedConfig) -> dict:
+    """Measure every scenario; print the figures and return them."""
+    if cfg.json is not None:
+        try:
+            check_writable(cfg.json, "--json")
+        except ValueError as e:
+            raise UsageError(str(e)) from None
     result: dict = {
         "steps": cfg.steps,
         "seed": cfg.seed,
@@ -199,5 +203,10 @@ def main(argv: list[str] | None = None) -> dict:
     return result
 
 
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    return cli_main(SpeedConfig, run, argv, prog=PROG, description=__doc__, resumable=False)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -8,6 +8,7 @@ import sys
 import pytest
 
 from benchmarks import env_speed
+from core.cli import parse_config
 
 
 def _run(args, cwd):
@@ -51,16 +52,13 @@ def test_demo_bad_values_one_line_exit_2(tmp_path, args, message):
 
 def test_env_speed_reports_reset_time_for_each_scenario(tmp_path, capsys):
     out = tmp_path / "speed.json"
-    res = env_speed.main(
-        ["--steps", "10", "--resets", "3", "--skip-vector", "--skip-oracle", "--json", str(out)]
-    )
+    argv = ["--steps", "10", "--resets", "3", "--skip-vector", "--skip-oracle", "--json", str(out)]
+    res = env_speed.run(parse_config(env_speed.SpeedConfig, argv))
     assert set(res["scenarios"]) == {"visually_identical", "household"}
     for r in res["scenarios"].values():
         assert r["reset"]["reset_ms_median"] > 0 and r["single"]["steps_per_s"] > 0
     assert json.loads(out.read_text())["steps"] == 10
     text = capsys.readouterr().out
     assert text.count("  reset ") == 2
-    with pytest.raises(SystemExit) as e:
-        env_speed.main(["--steps", "5"])
-    assert e.value.code == 2
+    assert env_speed.main(["--steps", "5"]) == 2
     assert "env_speed: error: --steps must be >= 10, got 5" in capsys.readouterr().err
