@@ -1,4 +1,5 @@
-"""Validation of ``TactilePushEnv.reset`` options: numbers, regions and table footprints.
+"""Validation of ``TactilePushEnv`` input: reset options (numbers, regions and table footprints)
+and actions.
 
 Every refusal is one ``ValueError`` line naming the option, the bad value and what is allowed.
 """
@@ -8,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 
 from envs import scene
-from envs.scenarios import SCENARIOS, Footprint
+from envs.scenarios import SCENARIOS, Footprint, Scenario
 
 COMMON_OPTIONS = ("object_pose", "ee_start", "goal")
 ON_TABLE = ((-0.35, 0.35), (-0.40, 0.40))  # allowed object / goal centres in reset options
@@ -69,3 +70,46 @@ def check_keys(options: dict, scenario: str, accepted: tuple[str, ...]) -> None:
         raise ValueError(
             f"unknown reset option(s) {unknown} for scenario {scenario!r}; allowed: {accepted}"
         )
+
+
+def parse_reset(options, scenario: str, accepted: tuple[str, ...], ee_workspace, scene: Scenario):
+    """The checked reset ``options`` (None: none) as a dict: the common ones as arrays
+    (``object_pose``, ``goal`` on the table region, ``ee_start`` in ``ee_workspace``), then
+    those of ``scene`` (``Scenario.parse_options``)."""
+    if options is None:
+        return {}
+    if not isinstance(options, dict):
+        raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
+    check_keys(options, scenario, accepted)
+    out: dict = {}
+    pose = vector(options, "object_pose", 3)
+    if pose is not None:
+        check_region("object_pose", pose, ON_TABLE)
+        out["object_pose"] = pose
+    goal = vector(options, "goal", 3)
+    if goal is not None:
+        check_region("goal", goal, ON_TABLE)
+        out["goal"] = goal
+    ee = vector(options, "ee_start", 2)
+    if ee is not None:
+        check_region("ee_start", ee, ee_workspace)
+        out["ee_start"] = ee
+    out.update(scene.parse_options(options))
+    return out
+
+
+def check_action(action, space) -> tuple[np.ndarray, bool]:
+    """(the action as float64 (2,) clipped to [-1, 1], whether clipping changed it); a
+    non-numeric, wrongly shaped or non-finite action is refused naming ``space``."""
+    arr = np.asarray(action)
+    if arr.dtype.kind not in "fiu":
+        raise ValueError(f"action must be numeric for {space}, got dtype {arr.dtype} ({action!r})")
+    if arr.shape != (2,):
+        raise ValueError(
+            f"action must have shape (2,) for {space}, got shape {arr.shape} ({action!r})"
+        )
+    arr = arr.astype(np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"action must be finite for {space}, got {action!r}")
+    clipped = np.clip(arr, -1.0, 1.0)
+    return clipped, bool(np.any(clipped != arr))

@@ -1,12 +1,15 @@
-"""Offscreen rendering of the fixed scene camera, with a guard against EGL after fork()."""
+"""Offscreen rendering of the fixed scene camera, with a guard against EGL after fork(), and its
+pinhole calibration."""
 
 from __future__ import annotations
 
+import math
 import os
 
 import mujoco
 import numpy as np
 
+from envs import catalog as cat
 from envs import scene
 
 # Process that created an EGL context. Mesa's EGL does not survive fork(): a forked child that
@@ -84,6 +87,39 @@ class CameraRenderer:
             r.scene,
         )
         return r
+
+    def calibration(
+        self, model: mujoco.MjModel, scratch: mujoco.MjData, size: int, marker_height: float
+    ) -> dict:
+        """Pinhole model of the ``size`` x ``size`` camera on the plane ``marker_height`` m above
+        the table (``TactilePushEnv.camera_calibration`` documents the keys); ``scratch``: a
+        data of ``model`` to compute the camera pose in."""
+        m = model
+        cam = self.cam.fixedcamid
+        # The camera is fixed in the world; mj_camlight computes its pose.
+        mujoco.mj_kinematics(m, scratch)
+        mujoco.mj_camlight(m, scratch)
+        pos = scratch.cam_xpos[cam]
+        rot = scratch.cam_xmat[cam].reshape(3, 3)  # columns: camera x, y, z in world
+        h = marker_height
+        f = 0.5 * size / math.tan(math.radians(m.cam_fovy[cam]) / 2)
+        c = 0.5 * size - 0.5
+        # camera coordinates of (x, y, h): rot.T @ ([x, y, h] - pos) = M @ (x, y, 1)
+        plane = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, h]])
+        plane[:, 2] -= pos
+        cam_m = rot.T @ plane
+        # u = f x / (-z) + c ; v = -f y / (-z) + c  (image rows grow downwards)
+        proj = np.array([[f, 0.0, -c], [0.0, -f, -c], [0.0, 0.0, -1.0]])
+        hom = proj @ cam_m
+        hom = hom / hom[2, 2]
+        return {
+            "width": size,
+            "height": size,
+            "homography": hom.tolist(),
+            "marker_rgb": {k: list(v) for k, v in cat.MARKER_RGB.items()},
+            "marker_offset": cat.MARKER_OFFSET,
+            "marker_height": h,
+        }
 
     @property
     def sizes(self) -> tuple[int, ...]:

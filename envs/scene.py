@@ -24,6 +24,7 @@ ROBOT_BASE = (-0.47, 0.0, 0.0)  # on a pedestal at the table's -x edge
 # normal + hinge about the vertical) that carries 16 dome geoms at 6 mm pitch.
 FINGER_LENGTH = 0.13  # m, flange to pad centre
 PAD_HEIGHT = 0.022  # m, pad centre above the table (objects are >= 2 cm tall)
+FINGER_CLEARANCE = 0.02  # m, footprint radius of the fingertip for sampling free starts and spots
 TAXEL_PITCH = 0.006  # m
 DOME_RADIUS = 0.0025  # m
 SENSOR_DEPTH = 0.0175  # m, touch_grid site behind the dome centres

@@ -1,9 +1,10 @@
 """The tactile pushing environment ``TactilePush-v0`` (gymnasium + MuJoCo).
 
 The robot, the sensor, the gymnasium API, rewards and the planner interface live here; what
-depends on the objects is the scenario's (``envs.scenarios``); option checks are in
-``envs.options``, physics read-outs in ``envs.physics``, rendering in ``envs.rendering`` and the
-batched oracle in ``envs.oracle``.
+depends on the objects is the scenario's (``envs.scenarios``); option and action checks are in
+``envs.options``, sampled starts in ``envs.starts``, physics read-outs in ``envs.physics``,
+rendering and the camera calibration in ``envs.rendering``, the state vector in
+``envs.sim_state`` and the batched oracle in ``envs.oracle``.
 """
 
 from __future__ import annotations
@@ -20,9 +21,8 @@ import numpy as np
 from gymnasium import spaces
 
 from core.limits import EnvLimits
-from envs import catalog as cat
 from envs import options as opt
-from envs import panda, physics, scene
+from envs import panda, physics, scene, sim_state, starts
 from envs.oracle import oracle_rollout
 from envs.rendering import CameraRenderer
 from envs.scenarios import OBJECT_SETS, SCENARIOS, ObjectHandle, Scenario
@@ -30,11 +30,6 @@ from envs.scenarios import OBJECT_SETS, SCENARIOS, ObjectHandle, Scenario
 IMAGE_SIZE = 64
 POS_WEIGHT = 10.0  # reward per metre of position error
 YAW_WEIGHT = 1.0  # reward per radian of yaw error
-STATE_VERSION = 1
-MAX_OBJECTS = cat.CLUSTER_SIZE[1]
-ON_TABLE = opt.ON_TABLE
-SAMPLE_REGION = ((-0.06, 0.10), (-0.12, 0.12))  # sampled target positions
-FINGER_CLEARANCE = 0.02  # m, footprint radius of the fingertip for sampling free starts
 START_MARGIN = 0.002  # m, a given ee_start must be this far outside every object footprint
 
 
@@ -316,16 +311,7 @@ class TactilePushEnv(gym.Env):
     def target_outline(self, pose) -> np.ndarray:
         """(n, 2) table-frame outline of the target at ``pose`` (x, y, yaw): the four corners of
         a box footprint, 24 points of a round one."""
-        fp = self.scene.footprint(self.target)
-        if fp.half is None:
-            ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
-            local = fp.radius * np.stack([np.cos(ang), np.sin(ang)], 1)
-        else:
-            hx, hy = fp.half
-            local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
-        x, y, yaw = (float(v) for v in pose)
-        rot = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
-        return local @ rot.T + np.array([x, y])
+        return self.scene.footprint(self.target).outline(pose)
 
     def _use(self, active: list[str]) -> None:
         """Make the model simulate ``active`` (target first): the scenario's model for them,
@@ -367,44 +353,12 @@ class TactilePushEnv(gym.Env):
 
     # ------------------------------------------------------------------ validation
     def _parse_options(self, options) -> dict:
-        if options is None:
-            return {}
-        if not isinstance(options, dict):
-            raise ValueError(f"options must be a dict or None, got {type(options).__name__}")
-        opt.check_keys(options, self.scenario, self._reset_options)
-        out: dict = {}
-        pose = opt.vector(options, "object_pose", 3)
-        if pose is not None:
-            opt.check_region("object_pose", pose, opt.ON_TABLE)
-            out["object_pose"] = pose
-        goal = opt.vector(options, "goal", 3)
-        if goal is not None:
-            opt.check_region("goal", goal, opt.ON_TABLE)
-            out["goal"] = goal
-        ee = opt.vector(options, "ee_start", 2)
-        if ee is not None:
-            opt.check_region("ee_start", ee, self.limits.ee_workspace)
-            out["ee_start"] = ee
-        out.update(self.scene.parse_options(options))
-        return out
+        return opt.parse_reset(
+            options, self.scenario, self._reset_options, self.limits.ee_workspace, self.scene
+        )
 
     def _check_action(self, action) -> tuple[np.ndarray, bool]:
-        arr = np.asarray(action)
-        if arr.dtype.kind not in "fiu":
-            raise ValueError(
-                f"action must be numeric for {self.action_space}, got dtype {arr.dtype} "
-                f"({action!r})"
-            )
-        if arr.shape != (2,):
-            raise ValueError(
-                f"action must have shape (2,) for {self.action_space}, got shape {arr.shape} "
-                f"({action!r})"
-            )
-        arr = arr.astype(np.float64)
-        if not np.all(np.isfinite(arr)):
-            raise ValueError(f"action must be finite for {self.action_space}, got {action!r}")
-        clipped = np.clip(arr, -1.0, 1.0)
-        return clipped, bool(np.any(clipped != arr))
+        return opt.check_action(action, self.action_space)
 
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -420,39 +374,14 @@ class TactilePushEnv(gym.Env):
             opt.check_on_table("goal", target, opts["goal"], scen.footprint(target))
         self._sim_error = None
 
-        pose = opts.get("object_pose")
-        if pose is None:
-            (x0, x1), (y0, y1) = SAMPLE_REGION
-            pose = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1), rng.uniform(-np.pi, np.pi)])
-        goal = opts.get("goal")
-        push_dir = rng.uniform(-np.pi / 3, np.pi / 3)
-        if goal is None:
-            dist = rng.uniform(0.06, 0.15)
-            gxy = pose[:2] + dist * np.array([math.cos(push_dir), math.sin(push_dir)])
-            (x0, x1), (y0, y1) = opt.ON_TABLE
-            gxy = np.clip(gxy, [x0, y0], [x1, y1])
-            goal = np.array(
-                [gxy[0], gxy[1], physics.wrap(pose[2] + rng.uniform(-np.pi / 4, np.pi / 4))]
-            )
-        else:
-            if np.linalg.norm(goal[:2] - pose[:2]) > 1e-6:
-                push_dir = math.atan2(goal[1] - pose[1], goal[0] - pose[0])
-        goal = goal.copy()
-        goal[2] = physics.wrap(goal[2])
-        r_target = scen.radius(target)
-
-        ee = opts.get("ee_start")
-        if ee is None:
-            u = np.array([math.cos(push_dir), math.sin(push_dir)])
-            perp = np.array([-u[1], u[0]])
-            for _ in range(50):
-                back = r_target + FINGER_CLEARANCE + rng.uniform(0.005, 0.03)
-                cand = pose[:2] - back * u + rng.uniform(-0.03, 0.03) * perp
-                (x0, x1), (y0, y1) = self.limits.ee_workspace
-                cand = np.clip(cand, [x0, y0], [x1, y1])
-                if np.linalg.norm(cand - pose[:2]) >= r_target + FINGER_CLEARANCE:
-                    break
-            ee = cand
+        pose, goal, ee = starts.sample_start(
+            rng,
+            opts.get("object_pose"),
+            opts.get("goal"),
+            opts.get("ee_start"),
+            scen.radius(target),
+            self.limits.ee_workspace,
+        )
         active, poses = scen.place_others(rng, active, pose, ee, opts)
         poses = {target: pose, **poses}
         self._use(active)
@@ -603,72 +532,16 @@ class TactilePushEnv(gym.Env):
         return info
 
     # ------------------------------------------------------------------ planner interface
-    def _header_size(self) -> int:
-        return 3 + MAX_OBJECTS + 7 + 3 + 3 + 1 + 48
-
     def get_sim_state(self) -> np.ndarray:
-        """Everything a step depends on, as one float64 vector.
-
-        Layout: [version, the scenario's state code (e.g. the friction patch index; -1: none),
-        number of active objects, active object indices (6, -1 padded), commanded joint
-        positions (7), fingertip target (3), goal (3), slip speed, last tactile reading (48)] +
-        MuJoCo's ``mjSTATE_INTEGRATION`` state (time, qpos, qvel, act, plugin state, controls,
-        applied forces, mocap, solver warm start).
-        """
-        head = np.full(self._header_size(), -1.0)
-        head[0] = STATE_VERSION
-        head[1] = self.scene.state_code()
-        head[2] = len(self._active)
-        for i, oid in enumerate(self._active):
-            head[3 + i] = self.object_ids.index(oid)
-        k = 3 + MAX_OBJECTS
-        head[k : k + 7] = self._q_cmd
-        head[k + 7 : k + 10] = self._tip_target
-        head[k + 10 : k + 13] = self._goal
-        head[k + 13] = self._slip_speed
-        head[k + 14 :] = self._tactile.reshape(-1)
-        phys = np.empty(self._nphys)
-        mujoco.mj_getState(self.model, self.data, phys, self._state_spec)
-        return np.concatenate([head, phys])
+        """Everything a step depends on, as one float64 vector (bit-exact; the layout is in
+        ``envs.sim_state``: a header of the episode's fields, then MuJoCo's
+        ``mjSTATE_INTEGRATION`` state, solver warm start included)."""
+        return sim_state.get_state(self)
 
     def set_sim_state(self, state) -> None:
         """Restore a vector from :meth:`get_sim_state` of an env with the same scenario (the
         episode goes on from there: ``step`` is allowed again)."""
-        state = np.asarray(state, dtype=np.float64)
-        if state.ndim != 1 or state.size <= self._header_size() or state[0] != STATE_VERSION:
-            raise ValueError(
-                f"state must be a 1-D vector of version {STATE_VERSION} from get_sim_state() "
-                f"of a {self.scenario!r} env, got shape {state.shape}"
-            )
-        head, phys = state[: self._header_size()], state[self._header_size() :]
-        n_act = int(head[2])
-        idx = [int(i) for i in head[3 : 3 + n_act]]
-        if not 1 <= n_act <= MAX_OBJECTS or any(not 0 <= i < len(self.object_ids) for i in idx):
-            raise ValueError(
-                f"state names objects {idx}, invalid for scenario {self.scenario!r}: pass a "
-                f"vector from get_sim_state() of a {self.scenario!r} env"
-            )
-        active = [self.object_ids[i] for i in idx]
-        self.scene.check_active(active)
-        self._use(active)
-        if phys.shape != (self._nphys,):
-            raise ValueError(
-                f"state must come from get_sim_state() of a {self.scenario!r} env: the physics "
-                f"part has {phys.size} values, objects {active} need {self._nphys}"
-            )
-        self.scene.restore_state_code(head[1])
-        self.scene.configure(self.model)
-        k = 3 + MAX_OBJECTS
-        self._q_cmd = head[k : k + 7].copy()
-        self._tip_target = head[k + 7 : k + 10].copy()
-        self._goal = head[k + 10 : k + 13].copy()
-        self._slip_speed = float(head[k + 13])
-        self._tactile = head[k + 14 :].reshape(4, 4, 3).astype(np.float32)
-        mujoco.mj_setState(self.model, self.data, phys, self._state_spec)
-        mujoco.mj_forward(self.model, self.data)
-        self._sim_error = None
-        self._has_reset = True
-        self._ended = None
+        sim_state.set_state(self, state)
 
     def camera_calibration(self) -> dict:
         """Pinhole model of the 64 x 64 observation camera on the plane of the marker tops.
@@ -678,32 +551,9 @@ class TactilePushEnv(gym.Env):
         "marker_rgb" {"a", "b"} (0-255, as rendered), "marker_offset" (m), "marker_height" (m,
         the plane of the homography: the current target's marker tops)}``.
         """
-        m = self.model
-        cam = self._camera.cam.fixedcamid
-        # The camera is fixed in the world; mj_camlight computes its pose.
-        mujoco.mj_kinematics(m, self._scratch)
-        mujoco.mj_camlight(m, self._scratch)
-        pos = self._scratch.cam_xpos[cam]
-        rot = self._scratch.cam_xmat[cam].reshape(3, 3)  # columns: camera x, y, z in world
-        h = self._marker_height()
-        f = 0.5 * IMAGE_SIZE / math.tan(math.radians(m.cam_fovy[cam]) / 2)
-        c = 0.5 * IMAGE_SIZE - 0.5
-        # camera coordinates of (x, y, h): rot.T @ ([x, y, h] - pos) = M @ (x, y, 1)
-        plane = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, h]])
-        plane[:, 2] -= pos
-        cam_m = rot.T @ plane
-        # u = f x / (-z) + c ; v = -f y / (-z) + c  (image rows grow downwards)
-        proj = np.array([[f, 0.0, -c], [0.0, -f, -c], [0.0, 0.0, -1.0]])
-        hom = proj @ cam_m
-        hom = hom / hom[2, 2]
-        return {
-            "width": IMAGE_SIZE,
-            "height": IMAGE_SIZE,
-            "homography": hom.tolist(),
-            "marker_rgb": {k: list(v) for k, v in cat.MARKER_RGB.items()},
-            "marker_offset": cat.MARKER_OFFSET,
-            "marker_height": h,
-        }
+        return self._camera.calibration(
+            self.model, self._scratch, IMAGE_SIZE, self._marker_height()
+        )
 
     def oracle_rollout(
         self, actions, nthread: int | None = None, belief: dict | None = None

@@ -50,6 +50,19 @@ class Footprint:
         local = np.array([c * rel[0] + s_ * rel[1], -s_ * rel[0] + c * rel[1]])
         return bool(np.all(np.abs(local) < np.array(self.half) + margin))
 
+    def outline(self, pose) -> np.ndarray:
+        """(n, 2) table-frame outline at ``pose`` (x, y, yaw): the four corners of a box, 24
+        points of a circle."""
+        if self.half is None:
+            ang = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+            local = self.radius * np.stack([np.cos(ang), np.sin(ang)], 1)
+        else:
+            hx, hy = self.half
+            local = np.array([[hx, hy], [-hx, hy], [-hx, -hy], [hx, -hy]])
+        x, y, yaw = (float(v) for v in pose)
+        rot = np.array([[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]])
+        return local @ rot.T + np.array([x, y])
+
 
 @dataclass
 class ObjectHandle:

@@ -24,7 +24,6 @@ from envs.scenarios.base import Footprint, ObjectHandle, Scenario
 MAX_OBJECTS = cat.CLUSTER_SIZE[1]
 CLUSTER_REGION = ((-0.16, 0.24), (-0.28, 0.28))  # sampled positions of the other objects
 CLUSTER_RADIUS = 0.32  # m, the others lie this close to the target at most
-FINGER_CLEARANCE = 0.02  # m, footprint radius of the fingertip for sampling free spots
 SLOT_GEOMS = 2  # geoms per slot: the shape, and the mug's handle (a hidden stub otherwise)
 PARK = (1.5, 1.5, 0.3)  # m, parked slot i sits at PARK + (0.3 i, 0, 0), far off the table
 # Stand-ins for a parked slot and for an unused second geom: massless where possible, never in
@@ -251,7 +250,7 @@ class Household(Scenario):
             xy = np.array([rng.uniform(x0, x1), rng.uniform(y0, y1)])
             if np.linalg.norm(xy - centre) > CLUSTER_RADIUS:
                 continue
-            if np.linalg.norm(xy - ee) < r + FINGER_CLEARANCE + 0.005:
+            if np.linalg.norm(xy - ee) < r + scene.FINGER_CLEARANCE + 0.005:
                 continue
             if all(np.linalg.norm(xy - p) >= r + rp + 0.005 for p, rp in placed):
                 return xy
