@@ -7,7 +7,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from core.cli import ArgumentParser, option, parse_config, run_cli
+from core.cli import option, parse_config, run_cli
 from core.io import check_writable, check_writable_dir, write_json
 from envs.collection.branches import BranchProtocol
 from envs.collection.config import (
@@ -20,8 +20,8 @@ from envs.collection.config import (
 )
 from envs.collection.protocols import PushProtocol
 from envs.collection.runner import collect_split
-from worldmodel.data.importer import add_import_arguments, run_import
-from worldmodel.data.inspection import add_inspect_arguments, run_inspect
+from worldmodel.data.importer import main as import_main
+from worldmodel.data.inspection import main as inspect_main
 from worldmodel.data.shards import ShardSummary
 
 _D = PushProtocol()
@@ -224,17 +224,11 @@ def main(argv: list[str] | None = None) -> int:
     the ``inspect`` / ``import-real`` subcommands."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "inspect":
-        p = ArgumentParser(
-            prog=f"{PROG} inspect", description="Check and summarise pushing datasets."
-        )
-        add_inspect_arguments(p)
-        return run_inspect(p.parse_args(argv[1:]))
+        description = "Check and summarise pushing datasets."
+        return inspect_main(argv[1:], prog=f"{PROG} inspect", description=description)
     if argv and argv[0] == "import-real":
-        p = ArgumentParser(
-            prog=f"{PROG} import-real", description="Import real-robot trials (SPOTS layout)."
-        )
-        add_import_arguments(p)
-        return run_import(p.parse_args(argv[1:]))
+        description = "Import real-robot trials (SPOTS layout)."
+        return import_main(argv[1:], prog=f"{PROG} import-real", description=description)
     cfg = parse_config(
         CollectConfig,
         argv,

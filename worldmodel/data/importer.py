@@ -31,15 +31,19 @@ Needs numpy, h5py and Pillow only (no MuJoCo). CLI::
 
 from __future__ import annotations
 
-import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from PIL import Image
 
+from core.cli import cli_main, option
 from worldmodel.data.schema import DataFormatError
-from worldmodel.data.storage import EpisodeWriter
+from worldmodel.data.storage import EpisodeReader, EpisodeWriter
+
+PROG = "python -m worldmodel.data.importer"
 
 # The real recordings' action scale and frame period (see the module docstring).
 REAL_MAX_SPEED = 0.05
@@ -198,61 +202,65 @@ def import_real(
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m worldmodel.data.importer",
-        description="Import real-robot pushing trials (SPOTS layout).",
-    )
-    add_import_arguments(p)
-    args = p.parse_args(argv)
-    return run_import(args)
+@dataclass
+class ImportConfig:
+    """The source folder, the output file and the recording's conventions."""
 
-
-def add_import_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("src", type=Path, help="folder of per-trial folders")
-    p.add_argument("out", type=Path, help="output .h5 file")
-    p.add_argument("--split", default="train", help="split name stored in the file")
-    p.add_argument("--scenario", default="real", help="scenario name stored in the file")
-    p.add_argument(
-        "--quat-order",
-        default="xyzw",
-        choices=QUAT_ORDERS,
-        help="order of the quaternion columns in robot_states.csv",
+    src: Path = option(help="folder of per-trial folders", positional=True)
+    out: Path = option(help="output .h5 file", positional=True)
+    split: str = option("train", help="split name stored in the file")
+    scenario: str = option("real", help="scenario name stored in the file")
+    quat_order: Literal["xyzw", "wxyz"] = option(
+        "xyzw", help="order of the quaternion columns in robot_states.csv"
     )
-    p.add_argument(
-        "--max-speed",
-        type=float,
-        default=REAL_MAX_SPEED,
-        help="m/s that action 1.0 stands for in the recording (default: the SPOTS "
-        f"recordings' {REAL_MAX_SPEED})",
+    max_speed: float = option(
+        REAL_MAX_SPEED,
+        help="m/s that action 1.0 stands for in the recording; the default is the SPOTS "
+        "recordings'",
     )
-    p.add_argument(
-        "--dt",
-        type=float,
-        default=REAL_DT,
-        help=f"seconds per recorded frame (default: the SPOTS recordings' {REAL_DT}, 10 Hz)",
+    dt: float = option(
+        REAL_DT, help="seconds per recorded frame; the default is the SPOTS recordings' (10 Hz)"
     )
 
+    def __post_init__(self) -> None:
+        if not self.max_speed > 0:
+            raise ValueError(f"--max-speed must be > 0 (m/s), got {self.max_speed}")
+        if not self.dt > 0:
+            raise ValueError(f"--dt must be > 0 (s), got {self.dt}")
 
-def run_import(args: argparse.Namespace) -> int:
-    try:
-        out = import_real(
-            args.src,
-            args.out,
-            split=args.split,
-            scenario=args.scenario,
-            quat_order=args.quat_order,
-            max_speed=args.max_speed,
-            dt=args.dt,
-        )
-    except DataFormatError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    from worldmodel.data.storage import EpisodeReader
 
+def run_import(cfg: ImportConfig) -> None:
+    """Convert ``cfg.src`` into ``cfg.out`` and print what was written."""
+    out = import_real(
+        cfg.src,
+        cfg.out,
+        split=cfg.split,
+        scenario=cfg.scenario,
+        quat_order=cfg.quat_order,
+        max_speed=cfg.max_speed,
+        dt=cfg.dt,
+    )
     with EpisodeReader(out) as r:
         print(f"wrote {out}: {len(r)} trials, {sum(r.lengths)} frames")
-    return 0
+
+
+def main(
+    argv: list[str] | None = None,
+    *,
+    prog: str = PROG,
+    description: str = "Import real-robot pushing trials (SPOTS layout).",
+) -> int:
+    """The CLI (also ``python -m envs.collect import-real``): 0 on success, 2 for bad input or
+    a source that cannot be read (one line on stderr), 130 on Ctrl-C."""
+    return cli_main(
+        ImportConfig,
+        run_import,
+        argv,
+        prog=prog,
+        description=description,
+        user_errors=(DataFormatError,),
+        resumable=False,
+    )
 
 
 if __name__ == "__main__":

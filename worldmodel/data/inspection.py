@@ -11,19 +11,21 @@ file, the episode and the problem (exit status 2). CLI::
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections import Counter
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from core.cli import UsageError, cli_main, option
 from core.io import atomic_path, write_json
 from worldmodel.data.schema import BRANCH_FIELDS, FIELDS, DataFormatError
 from worldmodel.data.storage import EpisodeReader, find_files
 
+PROG = "python -m worldmodel.data.inspection"
 AXES = ("normal", "shear_x", "shear_y")
 # A fingertip step that differs from the previous one by more than this (m) counts as a change
 # of the action: how often the data show the fingertip's motion change, which a world model
@@ -235,47 +237,66 @@ def format_report(report: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def add_inspect_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("paths", nargs="+", type=Path, help="dataset files or directories")
-    p.add_argument(
-        "--png",
-        type=Path,
-        default=None,
+@dataclass
+class InspectConfig:
+    """The datasets to read in full and where the sheet and the report go."""
+
+    paths: list[Path] = option(help="dataset files or directories", positional=True)
+    png: Path | None = option(
+        None,
         help="sample sheet to write (default: inspect.png in the first directory, "
         "or FILE.inspect.png)",
     )
-    p.add_argument("--json", type=Path, default=None, help="also write the report as JSON")
-    p.add_argument("--samples", type=int, default=4, help="episodes shown in the sheet")
+    json: Path | None = option(None, help="also write the report as JSON")
+    samples: int = option(4, help="episodes shown in the sheet")
 
+    def __post_init__(self) -> None:
+        if self.samples < 0:
+            raise ValueError(f"--samples must be >= 0, got {self.samples}")
 
-def run_inspect(args: argparse.Namespace) -> int:
-    first = args.paths[0]
-    png = args.png or (
-        first / "inspect.png" if first.is_dir() else first.with_name(first.name + ".inspect.png")
-    )
-    try:
-        report = inspect_dataset(args.paths, png=png, n_sample=args.samples)
-    except DataFormatError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:  # e.g. a read-only dataset folder for the default sheet path
-        print(
-            f"error: cannot write the sample sheet {png} ({e}); choose one with --png",
-            file=sys.stderr,
+    def sheet_path(self) -> Path:
+        """``--png``, or beside the first path."""
+        first = Path(self.paths[0])
+        if self.png is not None:
+            return Path(self.png)
+        return (
+            first / "inspect.png"
+            if first.is_dir()
+            else first.with_name(first.name + ".inspect.png")
         )
-        return 1
+
+
+def run_inspect(cfg: InspectConfig) -> None:
+    """Read everything, print the report, write the sheet (and the JSON)."""
+    png = cfg.sheet_path()
+    try:
+        report = inspect_dataset(cfg.paths, png=png, n_sample=cfg.samples)
+    except OSError as e:  # e.g. a read-only dataset folder for the default sheet path
+        raise UsageError(
+            f"cannot write the sample sheet {png} ({e}); choose one with --png"
+        ) from None
     print(format_report(report))
-    if args.json:
-        write_json(args.json, report)
-    return 0
+    if cfg.json:
+        write_json(cfg.json, report)
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(
-        prog="python -m worldmodel.data.inspection", description=__doc__.split("\n")[0]
+def main(
+    argv: list[str] | None = None,
+    *,
+    prog: str = PROG,
+    description: str = __doc__,
+) -> int:
+    """The CLI (also ``python -m envs.collect inspect``): 0 on success, 2 for bad input or a
+    dataset problem (one line on stderr naming the file, the episode and the problem)."""
+    return cli_main(
+        InspectConfig,
+        run_inspect,
+        argv,
+        prog=prog,
+        description=description,
+        user_errors=(DataFormatError,),
+        resumable=False,
     )
-    add_inspect_arguments(p)
-    return run_inspect(p.parse_args(argv))
 
 
 if __name__ == "__main__":
