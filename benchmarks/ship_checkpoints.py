@@ -21,7 +21,6 @@ object pose at steps 1, 5 and 10 with persistence's next to it
 
 from __future__ import annotations
 
-import argparse
 import datetime as dt
 import json
 import os
@@ -29,10 +28,20 @@ import platform
 import shutil
 import sys
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from core.cli import UsageError, cli_main, option
 from core.io import sha256_file, write_json
+from envs.collect import main as collect_main
+from worldmodel import checkpoint
+from worldmodel.data.commanded import pose_input_of
+from worldmodel.evaluation.belief import load_whole_trials, pose_change_errors
+
+PROG = "ship_checkpoints"
 
 NAMES = ("svg", "spots", "actp")
 # The reproduce set: collected by `python -m envs.collect` with these arguments.
@@ -49,8 +58,6 @@ __all__ = ["COMMAND", "NAMES", "REPRODUCE", "TOLERANCE", "collect_reproduce_set"
 
 def collect_reproduce_set(out: Path) -> Path:
     """Collect the reproduce set into ``out`` (resumes; the same trials on every machine)."""
-    from envs.collect import main as collect_main
-
     rc = collect_main([*REPRODUCE, "--out", str(out), "--no-progress"])
     if rc != 0:
         raise RuntimeError(f"collecting the reproduce set failed (exit {rc})")
@@ -59,12 +66,6 @@ def collect_reproduce_set(out: Path) -> Path:
 
 def figures(checkpoint_dir: Path, data: Path, threads: int = 2) -> dict[str, float]:
     """The recorded figures of one checkpoint on ``data`` (see the module doc)."""
-    import torch
-
-    from worldmodel import checkpoint
-    from worldmodel.data.commanded import pose_input_of
-    from worldmodel.evaluation.belief import load_whole_trials, pose_change_errors
-
     torch.set_num_threads(threads)
     model, norm, _ = checkpoint.load(checkpoint_dir)
     model.eval()
@@ -167,7 +168,7 @@ def _replace_dir(src: Path, dst: Path) -> None:
 def ship(runs: Path, out: Path, names: list[str], threads: int = 2) -> dict[str, Any]:
     missing = [n for n in names if not (runs / n / "best" / "config.json").is_file()]
     if missing:
-        raise SystemExit(f"no trained run for {missing} in {runs} (run `make checkpoint-runs`)")
+        raise UsageError(f"no trained run for {missing} in {runs} (run `make checkpoint-runs`)")
     shipped = {}
     with tempfile.TemporaryDirectory() as tmp:
         data = collect_reproduce_set(Path(tmp))
@@ -190,15 +191,32 @@ def ship(runs: Path, out: Path, names: list[str], threads: int = 2) -> dict[str,
     return shipped
 
 
+@dataclass
+class ShipConfig:
+    """Where the trained runs are, where the shipped checkpoints go, and which."""
+
+    runs: Path = option(Path("runs/ship"), help="trained run folders")
+    out: Path = option(Path("checkpoints"), help="shipped folder")
+    names: list[str] = option(
+        default_factory=lambda: list(NAMES), help="runs to ship", choices=NAMES, nargs="+"
+    )
+    threads: int = option(2, help="torch threads of the reproduce figures")
+
+    def __post_init__(self) -> None:
+        if self.threads < 1:
+            raise ValueError(f"--threads must be >= 1, got {self.threads}")
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--runs", type=Path, default=Path("runs/ship"), help="trained run folders")
-    ap.add_argument("--out", type=Path, default=Path("checkpoints"), help="shipped folder")
-    ap.add_argument("--names", nargs="+", default=list(NAMES), choices=NAMES)
-    ap.add_argument("--threads", type=int, default=2)
-    a = ap.parse_args(argv)
-    ship(a.runs, a.out, a.names, a.threads)
-    return 0
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    return cli_main(
+        ShipConfig,
+        lambda cfg: ship(cfg.runs, cfg.out, cfg.names, cfg.threads),
+        argv,
+        prog=PROG,
+        description=__doc__,
+        resumable=False,  # the reproduce set is collected into a temporary folder
+    )
 
 
 if __name__ == "__main__":
