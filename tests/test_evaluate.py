@@ -389,8 +389,7 @@ def test_config_errors(data_file, tmp_path, kw, match):
 
 
 def test_cli_rejects_bad_arguments(capsys, tmp_path, data_file):
-    with pytest.raises(SystemExit):
-        E.main(["--checkpoints", "a", "--data", "b", "--horizon", "0"])
+    assert E.main(["--checkpoints", "a", "--data", "b", "--horizon", "0"]) == 2
     assert "horizon must be an integer >= 1" in capsys.readouterr().err
     out = tmp_path / "never"
     rc = E.main(

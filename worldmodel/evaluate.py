@@ -46,8 +46,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from core.cli import ArgumentParser, add_options, config_from_namespace, run_cli
+from core.cli import ArgumentParser, add_options, cli_main, parse_config
 from core.io import write_text
+from worldmodel.checkpoint import load
 from worldmodel.data.commanded import pose_input_of
 from worldmodel.evaluation.cache import fingerprint, load_partial, partial_path, save_partial
 from worldmodel.evaluation.config import (
@@ -141,8 +142,6 @@ def default_labels(paths: Sequence[str]) -> list[str]:
 
 def load_checkpoint(path: str, device: torch.device) -> tuple[Any, Any, dict[str, Any]]:
     """``worldmodel.checkpoint.load`` (kept as a module attribute so tests can swap it)."""
-    from worldmodel.checkpoint import load
-
     return load(path, map_location=device)
 
 
@@ -379,36 +378,35 @@ def run(
 # --- CLI ------------------------------------------------------------------------------------
 
 
+PROG = "spots-evaluate"
+DESCRIPTION = "Evaluate world-model checkpoints (SPOTS paper tables, ablations, plots)."
+
+
 def build_parser() -> ArgumentParser:
     """The ``spots-evaluate`` parser, generated from ``EvalConfig``."""
-    p = ArgumentParser(
-        prog="spots-evaluate",
-        description="Evaluate world-model checkpoints (SPOTS paper tables, ablations, plots).",
-    )
+    p = ArgumentParser(prog=PROG, description=DESCRIPTION)
     add_options(p, EvalConfig)
     return p
 
 
 def parse_args(argv: Sequence[str] | None = None) -> EvalConfig:
     """argv -> EvalConfig; bad values exit 2 with one line (argparse's or EvalConfig's)."""
-    p = build_parser()
-    ns = p.parse_args(argv)
-    try:
-        return config_from_namespace(EvalConfig, ns)
-    except (ValueError, TypeError) as e:
-        p.error(str(e))
+    return parse_config(EvalConfig, argv, prog=PROG, description=DESCRIPTION)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The CLI: 0 on success; a bad setting, checkpoint or data file: one line and exit 2,
+    not a traceback; Ctrl-C: one line, exit 130 (rerunning reuses the finished passes in
+    OUT/partial)."""
     argv = list(sys.argv[1:] if argv is None else argv)
-    cfg = parse_args(argv)
-
-    def body() -> None:
-        run(cfg, argv=["spots-evaluate", *argv])
-
-    # a bad checkpoint, data file or setting: one line and exit 2, not a traceback;
-    # Ctrl-C: one line, exit 130 (rerunning reuses the finished passes in OUT/partial)
-    return run_cli(body, "spots-evaluate", user_errors=(ValueError,))
+    return cli_main(
+        EvalConfig,
+        lambda cfg: run(cfg, argv=[PROG, *argv]),
+        argv,
+        prog=PROG,
+        description=DESCRIPTION,
+        user_errors=(ValueError,),
+    )
 
 
 if __name__ == "__main__":
