@@ -44,6 +44,7 @@ another ``task_offset`` (held-out tasks).
 
 from __future__ import annotations
 
+import inspect
 import math
 from typing import ClassVar
 
@@ -64,6 +65,7 @@ REWARD_TYPES = ("sparse", "dense")
 ACHIEVED_GOALS = ("marker", "true")
 TASK_OPTIONS = ("task_seed", "friction_patch")
 SEED_RETRIES = 5
+MIN_POSE_CONFIDENCE = 0.3  # below this, the last confident marker estimate is kept
 
 
 def _wrap(a: np.ndarray) -> np.ndarray:
@@ -108,7 +110,7 @@ class GoalObservation:
         env,
         achieved_goal: str = "marker",
         image_obs: bool = False,
-        min_pose_confidence: float = 0.3,
+        min_pose_confidence: float = MIN_POSE_CONFIDENCE,
     ) -> None:
         if achieved_goal not in ACHIEVED_GOALS:
             raise ValueError(
@@ -176,30 +178,26 @@ class GoalObservation:
 class TactilePushGoalEnv(gym.Env):
     """Goal-conditioned tactile pushing (see the module docstring).
 
-    ``gymnasium.make("TactilePushGoal-v0", scenario="visually_identical", object_set="seen",
-    friction_patch=None, suite="reach", reward_type="sparse", achieved_goal="marker",
-    image_obs=False, task_pool=None, task_offset=0, min_pose_confidence=0.3, max_speed=0.05,
-    success_pos_tol=0.02, success_yaw_tol=10.0, render_mode=None)``.
+    ``gymnasium.make("TactilePushGoal-v0", suite="reach", reward_type="sparse",
+    achieved_goal="marker", image_obs=False, task_pool=None, task_offset=0,
+    min_pose_confidence=0.3, **env_kwargs)``: ``env_kwargs`` are ``TactilePush-v0``'s
+    (``scenario``, ``object_set``, ``friction_patch``, ``max_speed``, ``success_pos_tol``,
+    ``success_yaw_tol``, ``render_mode``, ``render_size``), passed to the inner
+    :class:`TactilePushEnv` with its defaults and checks; the rewards use its tolerances.
     """
 
-    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metadata: ClassVar[dict] = dict(TactilePushEnv.metadata)
 
     def __init__(
         self,
-        scenario: str = "visually_identical",
-        object_set: str = "seen",
-        friction_patch: str | None = None,
         suite: str = "reach",
         reward_type: str = "sparse",
         achieved_goal: str = "marker",
         image_obs: bool = False,
         task_pool: int | None = None,
         task_offset: int = 0,
-        min_pose_confidence: float = 0.3,
-        max_speed: float = 0.05,
-        success_pos_tol: float = 0.02,
-        success_yaw_tol: float = 10.0,
-        render_mode: str | None = None,
+        min_pose_confidence: float = MIN_POSE_CONFIDENCE,
+        **env_kwargs,
     ):
         if reward_type not in REWARD_TYPES:
             raise ValueError(f"reward_type={reward_type!r}; allowed: {', '.join(REWARD_TYPES)}")
@@ -211,16 +209,17 @@ class TactilePushGoalEnv(gym.Env):
             raise ValueError(f"task_pool={task_pool!r}; allowed: None or an integer >= 1")
         if not (isinstance(task_offset, int) and task_offset >= 0):
             raise ValueError(f"task_offset={task_offset!r}; allowed: an integer >= 0")
+        base_args = list(inspect.signature(TactilePushEnv).parameters)
+        unknown = sorted(set(env_kwargs) - set(base_args))
+        if unknown:
+            own = [a for a in inspect.signature(type(self)).parameters if a != "env_kwargs"]
+            raise TypeError(
+                f"TactilePushGoalEnv got unexpected keyword argument(s) {unknown}; allowed: "
+                f"{', '.join(own)} and TactilePushEnv's {', '.join(base_args)}"
+            )
         self.suite = get_suite(suite)
-        self.inner = TactilePushEnv(
-            scenario=scenario,
-            object_set=object_set,
-            friction_patch=friction_patch,
-            max_speed=max_speed,
-            success_pos_tol=success_pos_tol,
-            success_yaw_tol=success_yaw_tol,
-            render_mode=render_mode,
-        )
+        self.inner = TactilePushEnv(**env_kwargs)
+        scenario = self.inner.scenario
         if self.suite.scenario is not None and self.suite.scenario != scenario:
             raise ValueError(
                 f"suite {self.suite.name!r} is for scenario {self.suite.scenario!r}, "
@@ -229,8 +228,7 @@ class TactilePushGoalEnv(gym.Env):
         self.reward_type, self.achieved_goal_source = reward_type, achieved_goal
         self.image_obs, self.min_pose_confidence = bool(image_obs), float(min_pose_confidence)
         self.task_pool, self.task_offset = task_pool, task_offset
-        self.render_mode = render_mode
-        self.success_pos_tol, self.success_yaw_tol = success_pos_tol, success_yaw_tol
+        self.render_mode = self.inner.render_mode
         (tx, ty) = scene.TABLE_HALF
         goal_box = spaces.Box(
             np.array([-tx, -ty, -math.pi], np.float32),
@@ -260,6 +258,16 @@ class TactilePushGoalEnv(gym.Env):
     @property
     def limits(self):
         return self.inner.limits
+
+    @property
+    def success_pos_tol(self) -> float:
+        """m, the inner env's position tolerance of success (and of the sparse reward)."""
+        return self.inner.success_pos_tol
+
+    @property
+    def success_yaw_tol(self) -> float:
+        """deg, the inner env's yaw tolerance of success (and of the sparse reward)."""
+        return self.inner.success_yaw_tol
 
     # ------------------------------------------------------------------ goal API
     def compute_reward(self, achieved_goal, desired_goal, info) -> np.ndarray:

@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 from gymnasium import spaces
 
-from core.limits import EnvLimits
+from core.limits import DEFAULT_LIMITS, EnvLimits
 from envs import options as opt
 from envs import panda, physics, scene, sim_state, starts
 from envs.oracle import oracle_rollout
@@ -181,7 +181,7 @@ class TactilePushEnv(gym.Env):
         scenario: str = "visually_identical",
         object_set: str = "seen",
         friction_patch: str | None = None,
-        max_speed: float = 0.05,
+        max_speed: float = DEFAULT_LIMITS.max_speed,
         success_pos_tol: float = 0.02,
         success_yaw_tol: float = 10.0,
         render_mode: str | None = None,

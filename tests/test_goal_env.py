@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 import envs
+from core.limits import DEFAULT_LIMITS
 from envs.goal_env import OBS_SIZE, TactilePushGoalEnv, goal_reward
+from envs.tactile_push import TactilePushEnv
 from envs.tasks import SUITES, SuiteConfig, register_suite, sample_task
 
 SHORT = "_test_goal_short"
@@ -125,6 +127,53 @@ def test_image_obs_adds_top_level_keys():
 def test_bad_arguments_are_refused(kwargs, message):
     with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
         TactilePushGoalEnv(**kwargs)
+
+
+def test_base_env_arguments_reach_the_inner_env():
+    env = gym.make(
+        envs.GOAL_ENV_ID,
+        suite=SHORT,
+        scenario="household",
+        object_set="unseen",
+        max_speed=0.03,
+        success_pos_tol=0.05,
+    )
+    base = env.unwrapped
+    assert (base.inner.scenario, base.inner.object_set) == ("household", "unseen")
+    assert base.limits.max_speed == base.inner.max_speed == 0.03
+    # the sparse reward uses the inner env's tolerance: 4 cm off succeeds at 5 cm, not at 2 cm
+    assert base.success_pos_tol == 0.05
+    assert base.compute_reward(np.array([0.04, 0.0, 0.0]), np.zeros(3), None) == 0.0
+    env.close()
+    # without them, the base env's defaults (core.limits.EnvLimits) hold
+    plain = TactilePushGoalEnv(suite=SHORT)
+    assert plain.limits == DEFAULT_LIMITS and plain.inner.scenario == "visually_identical"
+    assert plain.compute_reward(np.array([0.04, 0.0, 0.0]), np.zeros(3), None) == -1.0
+    plain.close()
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"max_speed": -1.0},
+        {"success_yaw_tol": float("nan")},
+        {"scenario": "kitchen"},
+        {"scenario": "household", "friction_patch": "center"},
+    ],
+)
+def test_bad_base_env_arguments_get_the_base_envs_message(kwargs):
+    with pytest.raises(ValueError) as base_error:
+        TactilePushEnv(**kwargs)
+    with pytest.raises(ValueError) as goal_error:
+        gym.make(envs.GOAL_ENV_ID, suite=SHORT, **kwargs)
+    assert str(goal_error.value) == str(base_error.value) and str(base_error.value)
+
+
+def test_unknown_arguments_name_the_allowed_ones():
+    with pytest.raises(TypeError, match=r"argument\(s\) \['speed'\]; allowed: suite, .*"):
+        TactilePushGoalEnv(suite=SHORT, speed=0.03)
+    with pytest.raises(TypeError, match=r"TactilePushEnv's scenario, object_set, .*max_speed"):
+        TactilePushGoalEnv(speed=0.03)
 
 
 def test_bad_reset_options_are_refused(goal_env):
