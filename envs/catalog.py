@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 # --- visually_identical: the paper's box -----------------------------------------------------
 # 16.1 x 10.1 x 4.9 cm, 1.1 kg; the long side lies along the object frame's y axis.
 BOX_SIZE = (0.101, 0.161, 0.049)  # full extents along object x, y, z (m)
@@ -37,8 +39,6 @@ def marker_mask(image, which: str, tol: int = 60):
 
     A simple per-channel threshold around :data:`MARKER_RGB`: every channel within ``tol``.
     """
-    import numpy as np
-
     if which not in MARKER_RGB:
         raise ValueError(f"marker must be one of {sorted(MARKER_RGB)}, got {which!r}")
     ref = np.asarray(MARKER_RGB[which], dtype=np.int16)

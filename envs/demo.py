@@ -16,6 +16,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import imageio.v2 as imageio
 import numpy as np
 from tqdm import tqdm
 
@@ -103,8 +104,6 @@ def main(argv: list[str] | None = None) -> dict:
     gif = write_video(video, args.out / f"{args.scenario}.gif", fps=10)
     rows = [np.concatenate(r["obs"], axis=1) for r in results.values()]
     strip = np.kron(np.concatenate(rows, axis=0), np.ones((4, 4, 1), np.uint8))
-    import imageio.v2 as imageio
-
     png = args.out / f"{args.scenario}_obs.png"
     with atomic_path(png) as tmp:
         imageio.imwrite(tmp, strip, format="PNG")

@@ -39,7 +39,7 @@ def write_video(frames: Sequence[np.ndarray] | np.ndarray, path: str | os.PathLi
             )
     if suffix == ".mp4":
         try:
-            import imageio_ffmpeg  # noqa: F401
+            import imageio_ffmpeg  # noqa: F401 - optional: only .mp4 needs it
         except ImportError as exc:
             raise RuntimeError(
                 "writing .mp4 needs the imageio-ffmpeg package (pip install imageio-ffmpeg); "
