@@ -17,11 +17,11 @@ from worldmodel.models.synthetic import SyntheticPushDataset, write_synthetic_h5
 from worldmodel.train import (
     GlobalBatchSampler,
     RunConfig,
-    _pose_target_fn,
     build_parser,
     fit_pose_readout,
     main,
     parse_args,
+    pose_target_fn,
     train,
 )
 
@@ -147,7 +147,7 @@ def test_fit_readout_on_a_frozen_model(tmp_path):
     m = ckpt.load(tmp_path / "r" / "best")[0]
     assert not m.predicts_object_pose
     frozen = {k: v.clone() for k, v in m.state_dict().items() if not k.startswith("pose_")}
-    stats = fit_pose_readout(m, tr, va, _pose_target_fn("batch"), epochs=30)
+    stats = fit_pose_readout(m, tr, va, pose_target_fn("batch"), epochs=30)
     assert stats["val_pose_mse_after"] < 0.8 * stats["val_pose_mse_before"]
     assert m.predicts_object_pose
     assert all(torch.equal(v, m.state_dict()[k]) for k, v in frozen.items())
@@ -287,6 +287,7 @@ def test_parse_args_keeps_the_old_flags(tmp_path, capsys):
     assert not cfg.sync_bn and not cfg.progress and cfg.bf16 and cfg.resume and cfg.fit_readout
     assert cfg.lr_schedule == "cosine" and cfg.batch_size == 8 and cfg.max_steps == 5
     assert cfg.overrides == {"g_dim": 12, "name": "x"}
+    assert type(cfg) is RunConfig  # --set lives on only as the overrides (saved run config)
     d = parse_args(["--model", "spots", "--out", "r"])
     assert d.sync_bn and d.progress and d.epochs is None and d.preset == "small"
     bad_args = [
@@ -300,6 +301,16 @@ def test_parse_args_keeps_the_old_flags(tmp_path, capsys):
         assert e.value.code == 2
         err = capsys.readouterr().err
         assert err.startswith("spots-train: error: ") and msg in err and err.count("\n") == 1
+
+
+def test_help_lists_set_once_and_prints_the_run_folder_rules_as_written(capsys):
+    with pytest.raises(SystemExit) as e:
+        parse_args(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: spots-train ") and out.count("--set FIELD=VALUE") == 2
+    assert "\nrun folder rules:\n  a non-empty --out is refused unless --resume (continue " in out
+    assert "These may change on --resume: --out, --data, --device," in out
 
 
 def test_cli_trains_the_control_objective_on_whole_trials(tmp_path, capsys):
