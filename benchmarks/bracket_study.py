@@ -232,17 +232,15 @@ def belief_predictor(belief: str, repeat: int = 1):
 
 
 def make_controller(cfg: StudyConfig, bracket: str, seed: int):
-    from controller import MPCConfig, MPCController
+    from controller import CEMConfig, MPCConfig, MPCController
 
-    kw = {
-        "horizon": cfg.horizon,
-        "population": cfg.population,
-        "elites": max(2, cfg.population // 6),
-        "iterations": cfg.iterations,
-    }
-    return MPCController(
-        belief_predictor(bracket, cfg.repeat), MPCConfig(planner="cem", planner_kwargs=kw), seed
+    plan = CEMConfig(
+        horizon=cfg.horizon,
+        population=cfg.population,
+        elites=max(2, cfg.population // 6),
+        iterations=cfg.iterations,
     )
+    return MPCController(belief_predictor(bracket, cfg.repeat), MPCConfig(planner=plan), seed)
 
 
 # ----------------------------------------------------------------------------------- run

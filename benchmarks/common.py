@@ -17,6 +17,7 @@ from typing import Literal
 import numpy as np
 from scipy import stats
 
+from controller.planner_configs import PLANNER_CONFIGS, PlannerConfig, RandomShootingConfig
 from core.cli import option
 from core.io import sha256_bytes
 
@@ -58,7 +59,6 @@ FULL_PREDICTORS = [
     "oracle", "oracle-blind", "oracle-mirror", "heuristic", "random", "idle",
     "svg", "spots", "spots-anaesthetised", "svg-slip-guard", *RL_BASELINES,
 ]  # fmt: skip
-MIN_POPULATION = {"cem": 2, "mppi": 2, "random_shooting": 1}
 # RL policies (controller.rl): --predictor rl:<name> is checkpoints/rl/<name>/, or any folder
 # with policy.json + policy.safetensors.
 RL_PREFIX = "rl:"
@@ -189,7 +189,7 @@ class BenchConfig:
             if v is not None and v < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {v}")
         if self.population is not None:
-            need = max(MIN_POPULATION[p] for p in self.planners_used())
+            need = max(PLANNER_CONFIGS[p].MIN_POPULATION for p in self.planners_used())
             if self.population < need:
                 used = sorted(self.planners_used())
                 verb = "needs" if len(used) == 1 else "need"
@@ -464,15 +464,15 @@ def code_key(repo: Path = REPO) -> str:
 
 
 # ------------------------------------------------------------------------------ controllers
-def planner_kwargs(cfg: BenchConfig, planner: str, model: bool) -> dict:
+def planner_config(cfg: BenchConfig, planner: str, model: bool) -> PlannerConfig:
     # The default run's oracle is the cheaper K=24; --full gives it the models' budget.
     population = cfg.population or (64 if model or cfg.full else 24)
     if planner == "random_shooting":
-        return {"horizon": cfg.horizon, "population": population * cfg.iterations}
+        return RandomShootingConfig(horizon=cfg.horizon, population=population * cfg.iterations)
     kw = {"horizon": cfg.horizon, "population": population, "iterations": cfg.iterations}
     if planner == "cem":
         kw["elites"] = max(2, population // 6)
-    return kw
+    return PLANNER_CONFIGS[planner](**kw)
 
 
 def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
@@ -505,8 +505,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     if spec in ORACLES:
         planner = "random_shooting" if spec == "oracle-rs" else cfg.planner
         mpc = MPCConfig(
-            planner=planner,
-            planner_kwargs=planner_kwargs(cfg, planner, False),
+            planner=planner_config(cfg, planner, False),
             # Random shooting stays the pure "same budget, no optimiser, no prior" baseline.
             **({"prior": None} if spec == "oracle-rs" else prior_kw),
         )
@@ -535,8 +534,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         mpc_kw["cost"] = CostConfig(slip_weight=0.0, contact_weight=0.0, force_weight=0.0)
         mpc_kw["safety"] = SafetyConfig(slip_constraints=False)
     mpc = MPCConfig(
-        planner=cfg.planner,
-        planner_kwargs=planner_kwargs(cfg, cfg.planner, True),
+        planner=planner_config(cfg, cfg.planner, True),
         **prior_kw,
         **mpc_kw,
     )

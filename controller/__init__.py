@@ -11,20 +11,20 @@ from controller.baselines import (
 from controller.costs import CostConfig, GoalCost
 from controller.loop import EpisodeLog, run_episode
 from controller.mpc import MPCConfig, MPCController
-from controller.planners import (
+from controller.planner_configs import (
+    PLANNER_CONFIGS,
     CEMConfig,
-    CEMPlanner,
     MPPIConfig,
-    MPPIPlanner,
+    PlannerConfig,
     RandomShootingConfig,
-    RandomShootingPlanner,
-    make_planner,
 )
+from controller.planners import CEMPlanner, MPPIPlanner, RandomShootingPlanner, make_planner
 from controller.predictors import OraclePredictor, WorldModelPredictor
 from controller.safety import SafetyConfig, SafetyFilter
 from core.pose import CameraCalibration, MarkerPoseEstimator, PoseConfig
 
 __all__ = [
+    "PLANNER_CONFIGS",
     "CEMConfig",
     "CEMPlanner",
     "CameraCalibration",
@@ -41,6 +41,7 @@ __all__ = [
     "MPPIPlanner",
     "MarkerPoseEstimator",
     "OraclePredictor",
+    "PlannerConfig",
     "PoseConfig",
     "RandomController",
     "RandomShootingConfig",

@@ -23,7 +23,7 @@ from it (prior-policy seeding of sampling MPC).
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -33,6 +33,7 @@ from controller.base import Controller, PoseTracker, estimator_for
 from controller.baselines import HeuristicConfig, HeuristicController
 from controller.costs import CostConfig, GoalCost
 from controller.limits import env_limits
+from controller.planner_configs import PLANNER_CONFIGS, CEMConfig, PlannerConfig
 from controller.planners import make_planner
 from controller.predictors import BasePredictor
 from controller.rl import PolicyPrior
@@ -48,8 +49,10 @@ from core.pose import PoseConfig
 
 @dataclass
 class MPCConfig:
-    """planner: "cem" | "mppi" | "random_shooting"; planner_kwargs: fields of its config
-    (horizon, population, ...); cost, safety, pose: the configs of those parts.
+    """planner: the planner's typed config (``CEMConfig``, ``MPPIConfig`` or
+    ``RandomShootingConfig``, ``controller.planner_configs``; its ``seed`` is replaced by the
+    controller's); default CEM with horizon 5, 64 candidates, 8 elites and 2 iterations.
+    cost, safety, pose: the configs of those parts.
     use_filter: pass the first action through the QP filter. fd_eps: finite-difference step
     (action units) of the taxel Jacobian. min_pose_confidence: below this, the image pose
     estimate of the current state is ignored and the last confident one kept.
@@ -64,9 +67,8 @@ class MPCConfig:
     scaled by ``slip_guard_scale`` (slower pushes slip less). Off by default; the benchmark's
     ``svg-slip-guard`` arm turns it on."""
 
-    planner: str = "cem"
-    planner_kwargs: dict = field(
-        default_factory=lambda: {"horizon": 5, "population": 64, "elites": 8, "iterations": 2}
+    planner: PlannerConfig = field(
+        default_factory=lambda: CEMConfig(horizon=5, population=64, elites=8, iterations=2)
     )
     cost: CostConfig = field(default_factory=CostConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
@@ -93,9 +95,11 @@ class MPCConfig:
                 f"prior={self.prior!r}, prior_policy={self.prior_policy!r}: a policy directory "
                 "goes with prior='policy' and only with it"
             )
-        if self.planner not in ("cem", "mppi", "random_shooting"):
+        configs = tuple(PLANNER_CONFIGS.values())
+        if not isinstance(self.planner, configs):
             raise ValueError(
-                f"planner must be 'cem', 'mppi' or 'random_shooting', got {self.planner!r}"
+                f"planner must be a planner config ({', '.join(c.__name__ for c in configs)}), "
+                f"got {self.planner!r}"
             )
         if not self.fd_eps > 0:
             raise ValueError(f"fd_eps must be > 0, got {self.fd_eps}")
@@ -110,9 +114,7 @@ class MPCController(Controller):
         self.config = c = config or MPCConfig()
         self.predictor = predictor
         self.name = predictor.name
-        kw = dict(c.planner_kwargs)
-        kw.setdefault("seed", seed)
-        self.planner = make_planner(c.planner, **kw)
+        self.planner = make_planner(replace(c.planner, seed=seed))
         self.safety = SafetyFilter(c.safety) if c.use_filter else None
         self.cost: GoalCost | None = None
         self.prev_action = np.zeros(2)

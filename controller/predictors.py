@@ -36,6 +36,10 @@ import numpy as np
 import torch
 
 from controller.limits import env_limits
+from core.patches import mirror_patch
+from core.pose import MarkerPoseEstimator, PoseConfig
+from worldmodel.data.commanded import pose_input_of
+from worldmodel.inference import Predictor
 
 
 def integrate_ee(ee_xy, candidates: torch.Tensor, limits: Any) -> torch.Tensor:
@@ -127,8 +131,6 @@ class OraclePredictor(BasePredictor):
                 f"belief={self.belief!r} needs a scenario with a hidden friction patch "
                 f"(visually_identical); this env's info has none"
             )
-        from core.patches import mirror_patch
-
         patch = "none" if self.belief == "blind" else mirror_patch(info["friction_patch"])
         self._belief = {"friction_patch": patch}
 
@@ -191,8 +193,6 @@ class WorldModelPredictor(BasePredictor):
         anaesthetised: bool = False,
     ):
         super().__init__()
-        from worldmodel.inference import Predictor
-
         if mode not in ("exact", "fast"):
             raise ValueError(f"mode must be 'exact' or 'fast', got {mode!r}")
         if memory not in ("episode", "context"):
@@ -233,8 +233,6 @@ class WorldModelPredictor(BasePredictor):
         self.taxel_jacobian = bool(
             taxel_jacobian and memory == "episode" and self.model.model.config.tactile_pipeline
         )
-        from worldmodel.data.commanded import pose_input_of
-
         self.pose_input = pose_input_of(self.model.model)
         self._start: tuple[np.ndarray, np.ndarray] | None = None  # first ee_pose, ee_target
         self._pose = None  # (7,) raw fingertip pose the model was last fed
@@ -282,8 +280,6 @@ class WorldModelPredictor(BasePredictor):
         if self.memory == "episode":
             self.model.observe(obs, generator=self._belief_gen)
         if self.use_pose_change:
-            from core.pose import MarkerPoseEstimator, PoseConfig
-
             calib = getattr(getattr(env, "unwrapped", env), "camera_calibration", None)
             if calib is None:
                 raise ValueError(

@@ -16,6 +16,7 @@ import torch
 pytest.importorskip("envs")
 import benchmarks.common as common
 import benchmarks.push_to_goal as ptg
+from controller.planner_configs import PLANNER_CONFIGS
 from controller.planners import make_planner
 
 stats = pytest.importorskip("scipy.stats")
@@ -105,16 +106,16 @@ def test_bad_arguments_are_refused(argv, message, capsys):
 
 def test_population_minimum_is_what_each_planner_needs():
     # The table's minimum runs; one less is refused by the planner itself.
-    for planner, need in common.MIN_POPULATION.items():
+    for planner, plan_cls in PLANNER_CONFIGS.items():
+        need = plan_cls.MIN_POPULATION
         cfg = common.BenchConfig(predictor=["oracle"], planner=planner, population=need)
-        kw = common.planner_kwargs(cfg, planner, model=False)
-        p = make_planner(planner, **kw, seed=0)
+        p = make_planner(common.planner_config(cfg, planner, model=False))
         res = p.plan(lambda c: {}, lambda preds, c: (c**2).sum((1, 2)))
         assert res.actions.shape == (5, 2)
         if need > 1:
             cfg.population = need - 1
             with pytest.raises(ValueError, match="population"):
-                make_planner(planner, **common.planner_kwargs(cfg, planner, False), seed=0)
+                make_planner(common.planner_config(cfg, planner, False))
     # Random shooting alone (oracle-rs) accepts 1.
     assert common.BenchConfig(predictor=["oracle-rs"], population=1).population == 1
 
@@ -471,8 +472,8 @@ def test_default_run_is_the_turn_suite_with_its_brackets():
 def test_full_run_config():
     cfg = common.BenchConfig(full=True)
     assert cfg.episodes == 100 and "oracle-mirror" in cfg.predictor
-    assert common.planner_kwargs(cfg, "cem", model=False)["population"] == 64
-    assert common.planner_kwargs(common.BenchConfig(), "cem", model=False)["population"] == 24
+    assert common.planner_config(cfg, "cem", model=False).population == 64
+    assert common.planner_config(common.BenchConfig(), "cem", model=False).population == 24
     with pytest.raises(ValueError, match="--quick and --full exclude each other"):
         common.BenchConfig(full=True, quick=True)
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 from toys import CamEnv
 
-from controller import MPCConfig, MPCController
+from controller import CEMConfig, MPCConfig, MPCController
 from controller.predictors import BasePredictor, WorldModelPredictor
 from controller.safety import observed_slip_ratio
 from core.limits import DEFAULT_LIMITS
@@ -63,9 +63,7 @@ def test_slip_guard_slows_the_filtered_action_only_when_the_taxels_slip(slipping
     taxels = _taxels(2.0, 3.5 if slipping else 0.5)
     actions = {}
     for guard in (False, True):
-        cfg = MPCConfig(
-            slip_guard=guard, planner_kwargs={"horizon": 3, "population": 16, "elites": 4}
-        )
+        cfg = MPCConfig(slip_guard=guard, planner=CEMConfig(horizon=3, population=16, elites=4))
         ctrl = MPCController(_Pushing(), cfg, seed=0)
         obs = _obs(taxels)
         ctrl.reset(_Env(), obs, {})

@@ -8,10 +8,12 @@ gym = pytest.importorskip("gymnasium")
 envs = pytest.importorskip("envs")
 
 from controller import (  # noqa: E402
+    CEMConfig,
     HeuristicController,
     MPCConfig,
     MPCController,
     RandomController,
+    RandomShootingConfig,
     run_episode,
 )
 from controller.predictors import OraclePredictor, integrate_ee  # noqa: E402
@@ -47,16 +49,14 @@ def test_oracle_mpc_reaches_goal_and_random_shooting_does_worse(env, task):
     cem = MPCController(
         OraclePredictor(),
         MPCConfig(
-            planner="cem",
-            planner_kwargs=dict(horizon=5, population=16, iterations=2, elites=3),
+            planner=CEMConfig(horizon=5, population=16, iterations=2, elites=3),
             prior="heuristic",
         ),
     )
     rs = MPCController(
         OraclePredictor(),
         MPCConfig(
-            planner="random_shooting",
-            planner_kwargs=dict(horizon=5, population=budget),
+            planner=RandomShootingConfig(horizon=5, population=budget),
             prior=None,  # the pure "no optimiser, no prior" baseline
         ),
     )
@@ -107,13 +107,27 @@ def test_mpc_prior_validation():
     assert isinstance(ctrl.prior, HeuristicController)
 
 
+def test_mpc_takes_a_typed_planner_config_seeded_by_the_controller():
+    names = "CEMConfig, MPPIConfig, RandomShootingConfig"
+    with pytest.raises(
+        ValueError, match=rf"planner must be a planner config \({names}\), got 'cem'"
+    ):
+        MPCConfig(planner="cem")  # the old name + dict form is refused, naming what is allowed
+    plan = RandomShootingConfig(horizon=3, population=7, seed=99)
+    ctrl = MPCController(OraclePredictor(), MPCConfig(planner=plan), seed=5)
+    assert ctrl.planner.config == RandomShootingConfig(horizon=3, population=7, seed=5)
+    assert plan.seed == 99  # the caller's config is not changed
+    default = MPCController(OraclePredictor(), seed=2).planner.config
+    assert default == CEMConfig(horizon=5, population=64, elites=8, iterations=2, seed=2)
+
+
 def test_controllers_take_the_env_limits(env, task):
     from dataclasses import replace
 
     from controller.safety import SafetyConfig
 
-    kw = dict(horizon=2, population=4, elites=2, iterations=1)
-    ctrl = MPCController(OraclePredictor(), MPCConfig(planner_kwargs=kw))
+    plan = CEMConfig(horizon=2, population=4, elites=2, iterations=1)
+    ctrl = MPCController(OraclePredictor(), MPCConfig(planner=plan))
     heur = HeuristicController()
     lim = env.unwrapped.limits
     obs, info = env.reset(seed=3, options=task)

@@ -6,7 +6,8 @@ import pytest
 import torch
 
 from controller.costs import CostConfig, GoalCost
-from controller.planners import CEMConfig, CEMPlanner
+from controller.planner_configs import CEMConfig
+from controller.planners import CEMPlanner
 from controller.predictors import WorldModelPredictor
 from core.pose import MarkerPoseEstimator
 
@@ -157,8 +158,8 @@ def test_mpc_uses_the_predictors_jacobian_without_an_extra_call(ckpt, monkeypatc
 
     monkeypatch.setattr(mpc, "linearise_taxels", no_fd)
     p = WorldModelPredictor(ckpt, mode="fast")
-    kw = dict(horizon=3, population=6, elites=2, iterations=2)
-    ctrl = mpc.MPCController(p, mpc.MPCConfig(planner_kwargs=kw))
+    plan = CEMConfig(horizon=3, population=6, elites=2, iterations=2)
+    ctrl = mpc.MPCController(p, mpc.MPCConfig(planner=plan))
     obs = {**_obs(), "desired_goal": np.array([0.1, 0.0, 0.0])}
     ctrl.reset(_CamEnv(), obs, {})
     calls = _count_calls(p)

@@ -6,11 +6,16 @@ import math
 import pytest
 import torch
 
-from controller.planners import (
+from controller.planner_configs import (
+    PLANNER_CONFIGS,
     CEMConfig,
-    CEMPlanner,
     MPPIConfig,
+    RandomShootingConfig,
+)
+from controller.planners import (
+    CEMPlanner,
     MPPIPlanner,
+    RandomShootingPlanner,
     coloured_noise,
     make_planner,
     mppi_weights,
@@ -165,14 +170,33 @@ def test_config_validation_messages():
         MPPIConfig(noise_cov=[[1.0, 2.0], [2.0, 1.0]])
     with pytest.raises(ValueError, match="action_low must be < action_high"):
         CEMConfig(action_low=1.0, action_high=1.0)
-    with pytest.raises(ValueError, match=r"planner must be one of .* got 'pso'"):
+    with pytest.raises(ValueError, match=r"make_planner takes a CEMConfig, .* got 'pso'"):
         make_planner("pso")
-    assert isinstance(make_planner("mppi", noise_cov=[[0.2, 0.05], [0.05, 0.1]]), MPPIPlanner)
+    cov = MPPIConfig(noise_cov=[[0.2, 0.05], [0.05, 0.1]])
+    assert isinstance(make_planner(cov), MPPIPlanner) and make_planner(cov).config is cov
+    assert isinstance(make_planner(RandomShootingConfig()), RandomShootingPlanner)
+
+
+@pytest.mark.parametrize(
+    ("cls", "allowed"), [(CEMConfig, 2), (MPPIConfig, 2), (RandomShootingConfig, 1)]
+)
+def test_each_planner_config_refuses_a_population_below_its_minimum(cls, allowed):
+    # CEM and MPPI keep the shifted plan as candidate 0 next to at least one sample; random
+    # shooting scores any number of sequences. The message names the value and the minimum.
+    assert cls.MIN_POPULATION == allowed
+    assert cls(population=allowed, **({"elites": 1} if cls is CEMConfig else {})).population
+    for bad in (allowed - 1, -3):
+        with pytest.raises(ValueError, match=rf"population={bad}: allowed is an integer >= "
+                           rf"{allowed} \({cls.POPULATION_RULE}\)"):  # fmt: skip
+            cls(population=bad)
+    assert PLANNER_CONFIGS[cls.name] is cls
+    with pytest.raises(ValueError, match=r"elites must be in \[1, population=4\], got 5"):
+        CEMConfig(population=4, elites=5)  # the elites must fit the population
 
 
 def test_random_shooting_is_worse_than_cem_at_equal_budget():
     cem = CEMPlanner(CEMConfig(horizon=6, population=100, elites=10, iterations=4))
-    rs = make_planner("random_shooting", horizon=6, population=400)
+    rs = make_planner(RandomShootingConfig(horizon=6, population=400))
     a, b = cem.plan(rollout, cost), rs.plan(rollout, cost)
     assert a.n_evaluated == b.n_evaluated == 400
     assert a.cost < b.cost
@@ -188,7 +212,7 @@ def test_prior_is_a_first_iteration_candidate_and_never_beaten(name):
         return rollout(cand)
 
     if name == "random_shooting":
-        p = make_planner("random_shooting", horizon=6, population=20)
+        p = make_planner(RandomShootingConfig(horizon=6, population=20))
     else:
         p = PLANNERS[name](seed=1)
     res = p.plan(spy, cost, prior=ref.actions)
@@ -198,7 +222,7 @@ def test_prior_is_a_first_iteration_candidate_and_never_beaten(name):
     assert res.cost <= float(cost(rollout(ref.actions[None]), ref.actions[None])) + 1e-6
     # Without the prior, random shooting with 20 candidates does far worse than the prior.
     if name == "random_shooting":
-        plain = make_planner("random_shooting", horizon=6, population=20).plan(rollout, cost)
+        plain = make_planner(RandomShootingConfig(horizon=6, population=20)).plan(rollout, cost)
         assert plain.cost > res.cost
     # Later iterations and later calls get no prior.
     if len(seen) > 1:
@@ -450,6 +474,6 @@ def test_new_option_validation_messages():
     p = CEMPlanner(CEMConfig(horizon=6, population=20, elites=10, elite_carry=0.5))
     with pytest.raises(ValueError, match="prior must hold 1 to 14 sequences, got 15"):
         p.plan(rollout, cost, prior=torch.zeros(15, 6, 2))
-    # The options reach the configs through make_planner (MPCConfig.planner_kwargs).
-    m = make_planner("mppi", temperature_mode="absolute", temperature=0.2, noise_beta=1.0)
+    # The options reach the planner through its typed config (MPCConfig.planner).
+    m = make_planner(MPPIConfig(temperature_mode="absolute", temperature=0.2, noise_beta=1.0))
     assert m.config.temperature == 0.2 and m.config.noise_beta == 1.0

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from controller.planner_configs import CEMConfig, MPPIConfig
 from controller.planners import make_planner
 from controller.safety import (
     COUNT_KEYS,
@@ -431,10 +432,11 @@ def test_explicit_values_that_contradict_the_env_are_refused():
 
 @pytest.mark.parametrize("name", ["cem", "mppi"])
 def test_planner_warm_start_learns_the_executed_action(name):
+    cls = {"cem": CEMConfig, "mppi": MPPIConfig}[name]
     kw = dict(horizon=1, population=8, seed=0) | ({"elites": 2} if name == "cem" else {})
     if name == "cem":
         kw["elite_carry"] = 0.5
-    p = make_planner(name, **kw)
+    p = make_planner(cls(**kw))
 
     def rollout(c):
         return c
@@ -450,7 +452,7 @@ def test_planner_warm_start_learns_the_executed_action(name):
     if name == "cem":
         np.testing.assert_allclose(p.elites[:, 0].numpy(), [[0.1, -0.2]], atol=1e-7)
     # A longer horizon: step 0 replaced before the shift, the rest of the plan kept.
-    q = make_planner(name, **(kw | {"horizon": 3}))
+    q = make_planner(cls(**(kw | {"horizon": 3})))
     q.plan(rollout, cost, shift=False)
     before = q.mean.clone()
     q.notify_executed(np.array([0.1, -0.2]))
@@ -470,7 +472,7 @@ def test_mpc_controller_tells_the_planner_what_was_executed(monkeypatch):
     env = gym.make("TactilePush-v0", scenario="visually_identical", object_set="unseen")
     try:
         cfg = MPCConfig(
-            planner_kwargs=dict(horizon=2, population=8, elites=2, iterations=1),
+            planner=CEMConfig(horizon=2, population=8, elites=2, iterations=1),
             safety=SafetyConfig(rate_limit=0.05),  # the filter intervenes on most steps
         )
         ctrl = MPCController(OraclePredictor(), cfg, seed=0)

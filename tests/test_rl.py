@@ -15,7 +15,13 @@ import pytest
 import benchmarks.push_to_goal as ptg
 import envs
 from benchmarks import train_rl
-from controller import HeuristicController, MPCConfig, MPCController, run_episode
+from controller import (
+    CEMConfig,
+    HeuristicController,
+    MPCConfig,
+    MPCController,
+    run_episode,
+)
 from controller.predictors import OraclePredictor
 from controller.rl import (
     MPCPolicy,
@@ -248,7 +254,7 @@ def test_mpc_policy_runs_through_sb3_evaluate_policy():
     venv.seed(5)
     mpc = MPCController(
         OraclePredictor(),
-        MPCConfig(planner_kwargs={"horizon": 3, "population": 8, "elites": 2, "iterations": 1}),
+        MPCConfig(planner=CEMConfig(horizon=3, population=8, elites=2, iterations=1)),
     )
     rewards, lengths = evaluate_policy(
         MPCPolicy(mpc, venv), venv, n_eval_episodes=2, return_episode_rewards=True, warn=False
@@ -323,7 +329,7 @@ def test_policy_seeded_mpc_uses_the_policy_rollout(vi_env):
 
     task = sample_task(vi_env, SHORT, 0)
     cfg = MPCConfig(
-        planner_kwargs={"horizon": 3, "population": 8, "elites": 2, "iterations": 1},
+        planner=CEMConfig(horizon=3, population=8, elites=2, iterations=1),
         prior="policy",
         prior_policy=str(SMOKE),
     )
