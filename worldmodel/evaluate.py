@@ -46,7 +46,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from core.cli import ArgumentParser, add_options, cli_main, parse_config
+from core.cli import ArgumentParser, cli_main, config_parser, parse_config
 from core.io import write_text
 from worldmodel.checkpoint import load
 from worldmodel.data.commanded import pose_input_of
@@ -383,10 +383,8 @@ DESCRIPTION = "Evaluate world-model checkpoints (SPOTS paper tables, ablations, 
 
 
 def build_parser() -> ArgumentParser:
-    """The ``spots-evaluate`` parser, generated from ``EvalConfig``."""
-    p = ArgumentParser(prog=PROG, description=DESCRIPTION)
-    add_options(p, EvalConfig)
-    return p
+    """The ``spots-evaluate`` parser, generated from ``EvalConfig`` (the one ``main`` uses)."""
+    return config_parser(EvalConfig, prog=PROG, description=DESCRIPTION)
 
 
 def parse_args(argv: Sequence[str] | None = None) -> EvalConfig:
