@@ -20,6 +20,16 @@ Field names map to ``--kebab-case`` flags. Types: ``int``, ``float``, ``str``, `
 ``bool`` (``--flag`` / ``--no-flag``). A ``ValueError`` raised by ``__post_init__`` becomes a
 one-line ``prog: error: ...`` on stderr with exit status 2, like argparse's own usage errors.
 
+A field whose type is itself a dataclass is a nested config: its CLI fields become an option
+group (titled with the field's name, described by its help) with their own flags (not
+prefixed), their defaults read from the field's default instance, so scripts can share one
+group of options and each give it its own defaults::
+
+    planner: PlannerOptions = option(
+        default_factory=lambda: PlannerOptions(population=256), help="planning budget",
+        exclude=("name",),  # a field of the group this script does not offer (kept as given)
+    )
+
 :func:`run_cli` wraps a ``main``: usage errors -> one line + exit 2, Ctrl-C -> one line
 ("interrupted, rerun to resume") + exit 130, no traceback for either. :func:`cli_main` is a
 script's whole ``main``: parse into the config, run the body under :func:`run_cli`, return
@@ -76,13 +86,16 @@ def option(
     positional: bool = False,
     cli: bool = True,
     repeat: bool = False,
+    exclude: Sequence[str] = (),
 ) -> Any:
     """A dataclass field that is also a command-line option.
 
     ``default`` / ``default_factory`` as in ``dataclasses.field`` (neither: a required
     option). ``flag`` overrides the generated ``--name``; ``short`` adds e.g. ``-o``;
     ``cli=False`` keeps a field out of the parser (set by code, not typed by users);
-    ``repeat=True`` makes a list field's flag take one value and repeat (``--set a --set b``).
+    ``repeat=True`` makes a list field's flag take one value and repeat (``--set a --set b``);
+    ``exclude`` names fields of a nested config (a dataclass-typed field) left out of this CLI:
+    they keep the values of the field's default.
     """
     meta = {
         "help": help,
@@ -94,6 +107,7 @@ def option(
         "positional": positional,
         "cli": cli,
         "repeat": repeat,
+        "exclude": tuple(exclude),
     }
     if default_factory is not _MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
@@ -122,6 +136,20 @@ def _scalar(tp: Any) -> tuple[Callable[[str], Any], tuple[Any, ...] | None]:
     raise TypeError(f"unsupported option type {tp!r}")
 
 
+def _is_config(tp: Any) -> bool:
+    """A nested config: a dataclass type (its fields become an option group)."""
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _field_default(f: dataclasses.Field) -> tuple[bool, Any]:
+    """(has a default, the default: a fresh one from a default_factory; None without)."""
+    if f.default is not _MISSING:
+        return True, f.default
+    if f.default_factory is not _MISSING:
+        return True, f.default_factory()
+    return False, None
+
+
 def _default_text(value: Any) -> str:
     if isinstance(value, (list, tuple)):
         return " ".join(str(v) for v in value) or "none"
@@ -132,8 +160,15 @@ def add_options(
     parser: argparse.ArgumentParser | argparse._ArgumentGroup,
     cls: type,
     exclude: Sequence[str] = (),
+    *,
+    prefix: str = "",
+    defaults: Any = None,
 ) -> list[str]:
-    """Add one argument per CLI field of dataclass ``cls``; returns the field names added."""
+    """Add one argument per CLI field of dataclass ``cls``; returns their destinations (the
+    field names; ``group.field`` inside a nested config, see the module doc).
+
+    prefix: the destinations' prefix (a nested config's ``name.``); defaults: an instance of
+    ``cls`` whose values are the defaults (a nested config's default), else the fields' own."""
     hints = get_type_hints(cls)
     added = []
     for f in dataclasses.fields(cls):
@@ -141,15 +176,24 @@ def add_options(
         if f.name in exclude or not meta.get("cli", True) or "help" not in meta:
             continue
         tp, optional = _unwrap_optional(hints[f.name])
-        has_default = f.default is not _MISSING or f.default_factory is not _MISSING
-        default = (
-            f.default
-            if f.default is not _MISSING
-            else (f.default_factory() if f.default_factory is not _MISSING else None)
-        )
+        has_default, default = _field_default(f)
+        if defaults is not None:
+            has_default, default = True, getattr(defaults, f.name)
+        if _is_config(tp):
+            if optional or meta["positional"]:
+                raise TypeError(f"nested config {f.name!r} cannot be optional or positional")
+            group = parser
+            if isinstance(parser, argparse.ArgumentParser):  # groups do not nest in argparse
+                group = parser.add_argument_group(f.name, meta["help"])
+            added += add_options(
+                group, tp, meta["exclude"], prefix=f"{prefix}{f.name}.", defaults=default
+            )
+            continue
+        if prefix and meta["positional"]:
+            raise TypeError(f"positional option {f.name!r} cannot sit in a nested config")
         flag = meta["flag"] or "--" + f.name.replace("_", "-")
         names = [flag] + ([meta["short"]] if meta["short"] else [])
-        kw: dict[str, Any] = {"dest": f.name, "help": meta["help"]}
+        kw: dict[str, Any] = {"dest": prefix + f.name, "help": meta["help"]}
         if meta["metavar"]:
             kw["metavar"] = meta["metavar"]
         if tp is bool:
@@ -157,7 +201,7 @@ def add_options(
             kw["default"] = bool(default)
             kw["help"] += f" (default: {'on' if default else 'off'})"
             parser.add_argument(*names, **kw)
-            added.append(f.name)
+            added.append(prefix + f.name)
             continue
         origin = get_origin(tp)
         if origin in (list, tuple):
@@ -175,6 +219,8 @@ def add_options(
         choices = meta["choices"] or choices
         if choices:
             kw["choices"] = choices
+        elif prefix:
+            kw.setdefault("metavar", f.name.upper())  # argparse would show the dotted dest
         if meta["positional"]:
             kw.pop("dest")
             names = [f.name]
@@ -190,24 +236,33 @@ def add_options(
         if optional and not meta["positional"]:
             kw.setdefault("default", None)
         parser.add_argument(*names, **kw)
-        added.append(f.name)
+        added.append(prefix + f.name)
     return added
 
 
-def config_from_namespace(cls: type[T], ns: argparse.Namespace, **extra: Any) -> T:
-    """Build ``cls`` from the parsed fields (tuples restored) plus ``extra`` keyword values."""
+def config_from_namespace(
+    cls: type[T], ns: argparse.Namespace, *, prefix: str = "", base: Any = None, **extra: Any
+) -> T:
+    """Build ``cls`` from the parsed fields (tuples restored, nested configs built from their
+    ``name.field`` destinations) plus ``extra`` keyword values. prefix: the destinations'
+    prefix; base: an instance whose values the fields missing from ``ns`` keep (a nested
+    config's default)."""
     hints = get_type_hints(cls)
     kw: dict[str, Any] = {}
     for f in dataclasses.fields(cls):
-        if not hasattr(ns, f.name):
-            continue
-        value = getattr(ns, f.name)
         tp, _ = _unwrap_optional(hints[f.name])
+        if _is_config(tp) and f.metadata.get("cli", True) and "help" in f.metadata:
+            sub = getattr(base, f.name) if base is not None else _field_default(f)[1]
+            kw[f.name] = config_from_namespace(tp, ns, prefix=f"{prefix}{f.name}.", base=sub)
+            continue
+        if not hasattr(ns, prefix + f.name):
+            continue
+        value = getattr(ns, prefix + f.name)
         if get_origin(tp) is tuple and isinstance(value, list):
             value = tuple(value)
         kw[f.name] = value
     kw.update(extra)
-    return cls(**kw)
+    return dataclasses.replace(base, **kw) if base is not None else cls(**kw)
 
 
 def config_parser(

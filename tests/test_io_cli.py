@@ -154,6 +154,71 @@ def test_cli_main_returns_the_exit_status_and_ignores_results(capsys):
     assert len(seen) == 3  # bodies run only after a good parse
 
 
+@dataclass
+class _Budget:
+    """A group of options shared by several configs (a nested config)."""
+
+    name: Literal["cem", "mppi"] = option("cem", flag="--planner", help="planner")
+    population: int | None = option(None, help="candidates (None: the run's default)")
+    iterations: int = option(2, help="iterations")
+
+    def __post_init__(self) -> None:
+        if self.iterations < 1:
+            raise ValueError(f"--iterations must be >= 1, got {self.iterations}")
+
+
+@dataclass
+class _Run:
+    name: str = option("run", help="run name")  # the group's field of the same name: no clash
+    budget: _Budget = option(default_factory=_Budget, help="the planning budget")
+    seeds: tuple[int, ...] = option((0,), help="seeds")
+
+
+@dataclass
+class _Study:
+    budget: _Budget = option(
+        default_factory=lambda: _Budget(name="mppi", population=24),
+        help="the study's budget",
+        exclude=("name",),
+    )
+
+
+def test_nested_config_is_an_option_group_with_its_own_defaults(capsys):
+    assert parse_config(_Run, []) == _Run()
+    cfg = parse_config(_Run, ["--planner", "mppi", "--population", "5", "--name", "x"])
+    assert cfg == _Run(name="x", budget=_Budget(name="mppi", population=5, iterations=2))
+    assert parse_config(_Run, ["--seeds", "1", "2"]).seeds == (1, 2)
+    # Another config gives the same group other defaults and leaves a field out.
+    assert parse_config(_Study, []).budget == _Budget(name="mppi", population=24, iterations=2)
+    assert parse_config(_Study, ["--population", "8"]).budget == _Budget("mppi", 8, 2)
+    with pytest.raises(SystemExit):
+        parse_config(_Study, ["--help"], prog="study")
+    text = capsys.readouterr().out
+    assert "budget:\n  the study's budget" in text and "(default: 24)" in text
+    assert "--planner" not in text
+    with pytest.raises(SystemExit):
+        parse_config(_Run, ["--help"], prog="run")
+    text = capsys.readouterr().out
+    assert "budget:\n  the planning budget" in text and "--planner {cem,mppi}" in text
+    assert "iterations (default: 2)" in text and "--population POPULATION" in text
+
+
+@pytest.mark.parametrize(
+    ("cls", "argv", "message"),
+    [
+        (_Run, ["--iterations", "0"], "--iterations must be >= 1, got 0"),  # the group's check
+        (_Run, ["--planner", "pso"], "invalid choice: 'pso'"),
+        (_Study, ["--planner", "cem"], "unrecognized arguments: --planner cem"),
+    ],
+)
+def test_nested_config_errors_are_one_line_exit_2(cls, argv, message, capsys):
+    with pytest.raises(SystemExit) as e:
+        parse_config(cls, argv, prog="prog")
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("prog: error: ") and message in err
+
+
 def test_io_and_cli_import_without_torch():
     code = "import sys, core.io, core.cli; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
