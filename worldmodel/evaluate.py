@@ -45,6 +45,8 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.data import DataLoader, Subset
+from tqdm import tqdm
 
 from core.cli import ArgumentParser, cli_main, config_parser, parse_config
 from core.io import write_text
@@ -219,8 +221,6 @@ def evaluate_pass(
     device: torch.device,
 ) -> PassResult:
     """Score one checkpoint under one ablation on the chosen windows."""
-    from torch.utils.data import DataLoader, Subset
-
     loader = DataLoader(
         Subset(dataset, indices.tolist()),
         batch_size=cfg.batch_size,
@@ -264,8 +264,6 @@ def evaluate_pass(
 def _progress(it, enabled: bool, desc: str):
     if not enabled:
         return it
-    from tqdm import tqdm
-
     return tqdm(it, desc=desc, unit="batch", dynamic_ncols=True, leave=False)
 
 
