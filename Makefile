@@ -41,8 +41,8 @@ SHIP := runs/ship
 SHIP_TRAIN := --preset small --data $(SHIP)/data/visually_identical/train --objective control \
 	--pose-targets ground-truth --set delta_readout=true --batch-size 16 --epochs 20 --patience 1000 \
 	--seed 0 --resume
-# SVG and SPOTS decode frames through a copy mask over the last frame (docs/worldmodel.md,
-# "Persistence-initialised scene outputs"); ACTP has no scene decoder.
+# SVG and SPOTS decode frames through a copy mask over the last frame (docs/experiments/
+# 2026-12-16-masked-scene-decoder.md); ACTP has no scene decoder.
 SHIP_SCENE := --set scene_output=masked
 checkpoint-runs: $(STAMP)
 	$(PY) -m envs.collect --scenario visually_identical --split train --preset control --workers 2 --seed 0 --out $(SHIP)/data

@@ -135,7 +135,8 @@ def test_segmentation_leaves_frames_unchanged(vi_env):
 
 def test_household_target_in_view_others_counted(hh_env):
     """Target fully in view at every sampled reset; the others lie around it in a wider region
-    (CLUSTER_REGION), so only some of them are: the counts are pinned here and in docs/envs.md."""
+    (CLUSTER_REGION), so only some of them are: the counts are pinned here and in
+    docs/experiments/2026-12-15-camera-framing.md."""
     m = hh_env.model
     full = part = total = 0
     for s in range(30):
