@@ -41,7 +41,8 @@ CAMERA_NAME = "scene_cam"
 # The camera frames the pushing workspace, not the whole table: from +x at 67 deg elevation (as
 # the whole-table framing was) but zoomed about 1.9x, the most that keeps in view the whole box
 # at every start and the marker centres at every goal of 50 reach tasks, and the pad and flange
-# during their contact (a search over those; docs/experiments/2026-12-15-camera-framing.md has the figures).
+# during their contact (a search over those; the figures are in
+# docs/experiments/2026-12-15-camera-framing.md).
 CAMERA_POS = np.array([0.45, -0.008, 1.065])
 CAMERA_TARGET = np.array([0.003, 0.007, 0.0])
 CAMERA_FOVY = 21.4  # deg, vertical (= horizontal: square images)

@@ -252,8 +252,8 @@ register_suite(
         description="short pushes (3-7 cm, little rotation) within the env's 80-step limit",
     )
 )
-# The design study (docs/experiments/2026-12-15-bracket-study.md, tuning seeds 1000+) measured this suite's
-# information brackets: oracle 19/24, blind 13/24 (A-C +25 points, McNemar p = 0.031),
+# The design study (docs/experiments/2026-12-15-bracket-study.md, tuning seeds 1000+) measured
+# this suite's information brackets: oracle 19/24, blind 13/24 (A-C +25 points, McNemar p = 0.031),
 # mirror 11/24; shorter pushes or smaller rotations left no gap.
 register_suite(
     SuiteConfig(
