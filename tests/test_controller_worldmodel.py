@@ -106,7 +106,22 @@ def _count_calls(p):
     return calls
 
 
+@pytest.mark.numerics
 def test_episode_memory_filters_every_step_and_context_memory_does_not(ckpt):
+    def rollout_with_draws(p, cand):
+        """The rollout and the rows of each latent noise draw it made."""
+        inner, rows = p.model.model._randn, []
+
+        def spy(n, *a, **k):
+            rows.append(n)
+            return inner(n, *a, **k)
+
+        p.model.model._randn = spy
+        try:
+            return p.rollout(cand)["tactile"], rows
+        finally:
+            del p.model.model._randn
+
     ep = WorldModelPredictor(ckpt, mode="exact")
     ep.reset(ENV, _obs(), {})
     assert ep.model.state["t"] == 1
@@ -114,15 +129,23 @@ def test_episode_memory_filters_every_step_and_context_memory_does_not(ckpt):
         ep.observe(_obs(0.002 * (i + 1)), {})
     assert ep.model.state["t"] == 5
     cand = torch.zeros(2, 3, 2)
-    a = ep.rollout(cand)["tactile"]
+    a, draws_ep = rollout_with_draws(ep, cand)
     cx = WorldModelPredictor(ckpt, mode="exact", memory="context")
     cx.reset(ENV, _obs(), {})
     for i in range(4):
         cx.observe(_obs(0.002 * (i + 1)), {})
-    b = cx.rollout(cand)["tactile"]
+    b, draws_cx = rollout_with_draws(cx, cand)
     assert a.shape == b.shape == (2, 3, 4, 4, 3)
-    assert torch.equal(a[0], a[1])  # common random numbers
-    assert not torch.equal(b[0], b[1])  # the old path: each candidate its own noise
+    # Common random numbers: one noise row per imagined step, shared by both candidates; the
+    # old path draws one per candidate. Asserted on the draws, exactly: the two identical
+    # candidates' predictions are two rows of one batch, and batched kernels need not give
+    # identical rows (MKL's SSE4.2 GEMM, torch's on an AMD EPYC, differs by 1.5e-8 here; the
+    # other kernels of docs/experiments/2026-12-18-cross-cpu-tolerances.md by 0). Independent
+    # noise moves this untrained model's taxels by as little (1.5e-8), so the values alone
+    # could not tell the two paths apart.
+    assert draws_ep == [1, 1, 1]
+    assert draws_cx[-3:] == [2, 2, 2]
+    torch.testing.assert_close(a[0], a[1], rtol=0, atol=1e-6)
     assert (a - b).abs().max() > 1e-6  # the belief remembers more than the last 2 frames
     with pytest.raises(ValueError, match="memory must be 'episode' or 'context', got 'none'"):
         WorldModelPredictor(ckpt, memory="none")

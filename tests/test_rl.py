@@ -359,6 +359,18 @@ def test_the_baselines_are_shipped():
         assert files < 3_000_000, f"checkpoints/rl/{name} is {files} bytes"
 
 
+# The recorded figures come from the Intel Xeon (AVX-512) that trained the policies. Measured
+# across CPU kernels (docs/experiments/2026-12-18-cross-cpu-tolerances.md): MKL's SSE4.2 GEMM
+# (what torch's MKL runs on an AMD EPYC) changes the policy's actions in their last bits and the
+# closed loop carries that on: ppo 14 -> 13 of 20 successes, sac's mean position error 1.860 ->
+# 1.804 cm (-3.0 %), mean yaw errors within 1.7 %; MKL's AVX2 GEMM moved ppo's errors by
+# 0.2 %; ATen, numpy, OpenBLAS and oneDNN kernels alone changed nothing. Tolerances: 2 episodes
+# of the success count, 8 % of the mean errors.
+SUCCESS_TOL_EPISODES = 2
+ERROR_REL_TOL = 0.08
+
+
+@pytest.mark.numerics
 @pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_policy_reproduces_its_recorded_figures(name):
     from benchmarks.train_rl import evaluate
@@ -374,6 +386,8 @@ def test_shipped_policy_reproduces_its_recorded_figures(name):
         res = evaluate(load_policy(d), env, prov["eval_episodes"])
     finally:
         env.close()
-    assert res["success_rate"] == prov["eval_success"]
-    assert res["pos_err_cm"] == pytest.approx(prov["eval_pos_err_cm"], abs=1e-3)
-    assert res["yaw_err_deg"] == pytest.approx(prov["eval_yaw_err_deg"], abs=1e-2)
+    n = prov["eval_episodes"]
+    got, want = round(res["success_rate"] * n), round(prov["eval_success"] * n)
+    assert abs(got - want) <= SUCCESS_TOL_EPISODES, f"{name}: {got} of {n} vs {want} recorded"
+    assert res["pos_err_cm"] == pytest.approx(prov["eval_pos_err_cm"], rel=ERROR_REL_TOL)
+    assert res["yaw_err_deg"] == pytest.approx(prov["eval_yaw_err_deg"], rel=ERROR_REL_TOL)
