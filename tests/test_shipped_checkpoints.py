@@ -36,6 +36,13 @@ def test_checkpoints_are_small_and_complete():
     assert total <= 20 * 2**20  # the budget: <= 20 MB in all
 
 
+# TOLERANCE (2 % + 1e-4 per figure) is the shipped provenance's own. Measured across CPU
+# kernels (docs/experiments/2026-12-18-cross-cpu-tolerances.md: ATen default / avx2, numpy
+# without AVX-512 / AVX2, OpenBLAS Haswell / Nehalem, MKL AVX2 / SSE4.2, oneDNN AVX2 / SSE4.1):
+# the reproduce set collects to the same figures within 1.6e-7 relative (the box pushes of
+# visually_identical do not amplify last bits), so the tolerance covers the CPU with a margin
+# of 1e5.
+@pytest.mark.numerics
 @pytest.mark.parametrize("name", NAMES)
 def test_shipped_checkpoint_reproduces_its_recorded_figures(name, reproduce_set):
     d = ROOT / name
