@@ -19,10 +19,11 @@ with uniform friction fails often (a large ``oracle`` - ``oracle-blind`` gap)?
   ``true`` (the episode's patch; = ``oracle``), ``blind`` (``none``; = ``oracle-blind``),
   ``mirror`` (left/right mirrored cell, fl<->fr, bl<->br; = ``oracle-mirror``). The real
   episode always keeps the true patch.
-- Planner: CEM (``--population`` x ``--iterations``, elites population // 6), horizon
-  ``--horizon`` macro actions each held ``--repeat`` control steps in the rollout (the MPC still
-  replans every step and executes the first action once); the QP safety filter linearises
-  the next step's taxels (no repeat for one-step rollouts).
+- Planner: the benchmark's oracle MPC (``benchmarks.common.make_controller``): CEM
+  (``--population`` x ``--iterations``, elites max(2, population // 6)), horizon ``--horizon``
+  macro actions each held ``--repeat`` control steps in the rollout (the MPC still replans
+  every step and executes the first action once); the QP safety filter linearises the next
+  step's taxels (no repeat for one-step rollouts).
 - Budget: ``ceil(--budget-factor x scripted push steps)`` control steps; success = the env's
   (within 2 cm and 10 deg at any step; the episode then ends).
 - ``--patch-friction`` / ``--base-friction`` override ``envs.catalog.PATCH_FRICTION`` /
@@ -37,19 +38,24 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Literal
 
+import gymnasium as gym
 import numpy as np
+import torch
 
-from core.cli import UsageError, option, parse_config, run_cli
+from benchmarks import stats
+from benchmarks.common import BenchConfig, PlannerOptions, make_controller
+from controller import run_episode
+from core.cli import UsageError, cli_main, option
 from core.io import check_writable, sha256_bytes
-
-os.environ.setdefault("MUJOCO_GL", "egl")
+from core.patches import FRICTION_PATCHES, mirror_patch
+from envs import catalog  # importing envs registers TactilePush-v0
+from envs.physics import wrap
 
 PROG = "bracket_study"
 BRACKETS = ("true", "blind", "mirror")
@@ -79,10 +85,12 @@ class StudyConfig:
     brackets: list[Literal["true", "blind", "mirror"]] = option(
         default_factory=lambda: list(BRACKETS), help="planning-copy beliefs to run", nargs="+"
     )
-    horizon: int = option(5, help="planning horizon (macro actions)")
+    planner: PlannerOptions = option(
+        default_factory=lambda: PlannerOptions(population=24),
+        help="the oracle MPC's CEM budget (horizon in macro actions)",
+        exclude=("name",),
+    )
     repeat: int = option(1, help="control steps each macro action is held in rollouts")
-    population: int = option(24, help="CEM candidates per iteration")
-    iterations: int = option(2, help="CEM iterations per control step")
     budget_factor: float = option(1.3, help="step budget = factor x scripted push steps")
     patch_friction: float = option(0.9, help="sandpaper cell friction (catalog: 0.9)")
     base_friction: float = option(0.15, help="other support cells' friction (catalog: 0.15)")
@@ -95,8 +103,6 @@ class StudyConfig:
     subsets: bool = option(False, help="print tighter-filter subsets of the logged tasks")
 
     def __post_init__(self) -> None:
-        from core.patches import FRICTION_PATCHES
-
         self.push_steps = tuple(int(v) for v in self.push_steps)
         if len(self.push_steps) != 2 or not 1 <= self.push_steps[0] <= self.push_steps[1]:
             raise ValueError(
@@ -104,13 +110,16 @@ class StudyConfig:
             )
         if self.seed < 1000:
             raise ValueError(f"--seed {self.seed}: study seeds must be >= 1000 (0-999: reporting)")
-        for name in ("tasks", "horizon", "repeat", "population", "iterations", "max_tries"):
+        for name in ("tasks", "repeat", "max_tries"):
             if getattr(self, name) < 1:
                 raise ValueError(
                     f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}"
                 )
-        if self.population < 2:
-            raise ValueError(f"--population must be >= 2 (CEM), got {self.population}")
+        if self.planner.name != "cem" or self.planner.population is None:
+            raise ValueError(
+                f"the study plans with CEM at an explicit population (its design records it), "
+                f"got planner {self.planner.name!r}, population {self.planner.population}"
+            )
         for name in ("budget_factor", "patch_friction", "base_friction", "speed"):
             if not getattr(self, name) > 0:
                 raise ValueError(
@@ -124,10 +133,18 @@ class StudyConfig:
         bad = [p for p in self.patches if p not in FRICTION_PATCHES]
         if bad:
             raise ValueError(f"--patches {bad}: allowed are {FRICTION_PATCHES}")
+        self.bench()  # the brackets' controllers' config checks itself (the population, ...)
+
+    def bench(self) -> BenchConfig:
+        """The benchmark config the brackets' oracle MPCs are built from (``make_controller``)."""
+        brackets = [BRACKET_NAMES[b] for b in self.brackets]
+        return BenchConfig(predictor=brackets, planner=self.planner, oracle_repeat=self.repeat)
 
     def design(self) -> dict:
-        """The fields that decide the episodes (JSON-ready)."""
+        """The fields that decide the episodes (JSON-ready; the planner's flat, as the log's
+        design keys have always had them)."""
         d = asdict(self)
+        d |= {k: d["planner"][k] for k in ("horizon", "population", "iterations")}
         return {k: (list(d[k]) if isinstance(d[k], tuple) else d[k]) for k in
                 TASK_FIELDS + PLAN_FIELDS + PHYS_FIELDS}  # fmt: skip
 
@@ -137,24 +154,16 @@ def design_key(design: dict) -> str:
 
 
 def belief_patch(bracket: str, true_patch: str) -> str:
-    from core.patches import mirror_patch
-
     return {"true": true_patch, "blind": "none", "mirror": mirror_patch(true_patch)}[bracket]
 
 
 def set_friction(patch_friction: float, base_friction: float) -> None:
     """Override the catalog frictions in this process (the scenario reads them at reset)."""
-    from envs import catalog
-
     catalog.PATCH_FRICTION = float(patch_friction)
     catalog.BASE_FRICTION = float(base_friction)
 
 
 def make_env():
-    import gymnasium as gym
-
-    import envs  # noqa: F401 - registers TactilePush-v0
-
     # The study's budgets exceed the registered 80-step limit; run_episode caps the steps.
     return gym.make(
         "TactilePush-v0", scenario="visually_identical", object_set="unseen",
@@ -173,8 +182,6 @@ def sample_task(env, cfg: StudyConfig, index: int) -> dict:
     Returns {"options" (for env.reset), "seed", "patch", "push_steps" (n), "dist_cm",
     "yaw_change_deg", "tries"}. Raises TaskSamplingError when no attempt passes the filters.
     """
-    from envs.physics import wrap
-
     seed = cfg.seed + index
     patch = cfg.patches[index % len(cfg.patches)]
     for attempt in range(cfg.max_tries):
@@ -221,28 +228,6 @@ def sample_task(env, cfg: StudyConfig, index: int) -> dict:
     )
 
 
-# ------------------------------------------------------------------------------ predictor
-def belief_predictor(belief: str, repeat: int = 1):
-    """The benchmark's information bracket: an oracle planning on a simulator copy whose
-    hidden patch is the true one, none (blind) or the mirror, macro actions held ``repeat``
-    control steps (``controller.predictors.OraclePredictor``)."""
-    from controller.predictors import OraclePredictor
-
-    return OraclePredictor(belief=belief, repeat=repeat)
-
-
-def make_controller(cfg: StudyConfig, bracket: str, seed: int):
-    from controller import CEMConfig, MPCConfig, MPCController
-
-    plan = CEMConfig(
-        horizon=cfg.horizon,
-        population=cfg.population,
-        elites=max(2, cfg.population // 6),
-        iterations=cfg.iterations,
-    )
-    return MPCController(belief_predictor(bracket, cfg.repeat), MPCConfig(planner=plan), seed)
-
-
 # ----------------------------------------------------------------------------------- run
 def read_log(path: Path) -> list[dict]:
     recs = []
@@ -257,10 +242,6 @@ def read_log(path: Path) -> list[dict]:
 
 def run(cfg: StudyConfig) -> list[dict]:
     """Run (or resume) one design point; returns its episode records."""
-    import torch
-
-    from controller import run_episode
-
     torch.set_num_threads(1)
     set_friction(cfg.patch_friction, cfg.base_friction)
     design = cfg.design()
@@ -271,6 +252,7 @@ def run(cfg: StudyConfig) -> list[dict]:
         if r["design_key"] == key and r["task"] < cfg.tasks
     }
     env = make_env()
+    bench = cfg.bench()
     for i in range(cfg.tasks):
         if all((i, b) in done for b in cfg.brackets):
             continue
@@ -282,7 +264,7 @@ def run(cfg: StudyConfig) -> list[dict]:
             if (i, b) in done:
                 continue
             belief = belief_patch(b, task["patch"])  # logged; the predictor derives it too
-            ctrl = make_controller(cfg, b, task["seed"])
+            ctrl = make_controller(BRACKET_NAMES[b], bench, task["seed"])
             t0 = time.perf_counter()
             log = run_episode(
                 env, ctrl, seed=task["seed"], options=task["options"], max_steps=budget
@@ -317,9 +299,7 @@ def run(cfg: StudyConfig) -> list[dict]:
 # -------------------------------------------------------------------------------- report
 def mcnemar(a: list[bool], b: list[bool]) -> tuple[int, int, float]:
     """Discordant pairs (a only, b only) and the exact two-sided McNemar p-value."""
-    from benchmarks.common import mcnemar as paired
-
-    t = paired(a, b)
+    t = stats.mcnemar(a, b)
     return t["a_only"], t["b_only"], t["p_value"]
 
 
@@ -453,25 +433,25 @@ def subset_report(path: Path, max_dists=(8.0, 9.0, 10.0, 12.0), min_yaws=(25.0, 
     return "\n".join(rows)
 
 
-def main(argv: list[str] | None = None) -> int:
+def study(cfg: StudyConfig) -> None:
+    """The CLI's body: the report (``--report`` / ``--subsets``) or a run of the design point."""
+    if cfg.report or cfg.subsets:
+        print(report(cfg.out) if cfg.report else subset_report(cfg.out))
+        return
     try:
-        cfg = parse_config(StudyConfig, argv, prog=PROG, description=__doc__)
-    except SystemExit as e:
-        return int(e.code or 0)
+        check_writable(cfg.out, "--out")
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+    recs = run(cfg)
+    print(report(cfg.out).split("\n\n")[0])
+    print(f"{len(recs)} episodes of design {design_key(cfg.design())} in {cfg.out}")
 
-    def body() -> None:
-        if cfg.report or cfg.subsets:
-            print(report(cfg.out) if cfg.report else subset_report(cfg.out))
-            return
-        try:
-            check_writable(cfg.out, "--out")
-        except ValueError as e:
-            raise UsageError(str(e)) from None
-        recs = run(cfg)
-        print(report(cfg.out).split("\n\n")[0])
-        print(f"{len(recs)} episodes of design {design_key(cfg.design())} in {cfg.out}")
 
-    return run_cli(body, PROG, user_errors=(TaskSamplingError,))
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    return cli_main(
+        StudyConfig, study, argv, prog=PROG, description=__doc__, user_errors=(TaskSamplingError,)
+    )
 
 
 if __name__ == "__main__":

@@ -22,7 +22,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.stats import ttest_rel
 
+from benchmarks.stats import mcnemar, wilson_interval
 from core.cli import UsageError, option, parse_config, run_cli
 from core.io import atomic_write, check_writable
 
@@ -79,10 +81,6 @@ def _same_task(ra: dict, rb: dict) -> str | None:
 def compare(a: dict, b: dict, predictors: list[str] | None = None) -> list[dict]:
     """One row per (group, predictor) in both runs; raises UsageError when the episodes of a
     pair are not the same tasks."""
-    from scipy.stats import ttest_rel
-
-    from benchmarks.common import mcnemar, wilson_interval
-
     ea, eb = _by_key(a), _by_key(b)
     keys = [k for k in ea if k in eb and (predictors is None or k[1] in predictors)]
     if predictors is not None:

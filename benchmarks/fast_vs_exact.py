@@ -1,7 +1,8 @@
 """How often the fast (latent) and the exact (pixel) planning modes pick the same action.
 
     python benchmarks/fast_vs_exact.py runs/spots/best [--episodes 4] [--steps 12]
-        [--population 256] [--iterations 1] [--seed 0] [--suite reach] [--json out.json]
+        [--planner cem] [--horizon 5] [--population 256] [--iterations 1] [--seed 0]
+        [--suite reach] [--json out.json]
 
 Both modes plan with the same checkpoint, planner, cost, filter and seed from the same
 observations: on each of the benchmark's paired episodes (``benchmarks.common.make_tasks``, unseen
@@ -15,74 +16,74 @@ modes comes from ``push_to_goal.py --mode fast`` vs ``--mode exact`` on the same
 
 from __future__ import annotations
 
-import argparse
+import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from tqdm import tqdm
 
-from benchmarks.common import (
-    BUILTIN,
-    BenchConfig,
-    check_predictor,
-    get_env,
-    label,
-    make_controller,
-    make_tasks,
-)
-from core.cli import ArgumentParser
+from benchmarks.arms import BUILTIN, check_predictor, label
+from benchmarks.common import BenchConfig, PlannerOptions, get_env, make_controller, make_tasks
+from core.cli import cli_main, option, parse_config
 from core.io import check_writable, write_json
+from envs.tasks import get_suite
+
+PROG = "fast_vs_exact"
 
 
-def parse_args(argv=None) -> argparse.Namespace:
-    ap = ArgumentParser(
-        prog="fast_vs_exact",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+@dataclass
+class FastVsExactConfig:
+    """The checkpoint, the episodes and decisions compared, and both modes' planner."""
+
+    checkpoint: str = option(help="a world-model checkpoint dir", positional=True)
+    episodes: int = option(4, help="paired episodes (the benchmark's, unseen corner patches)")
+    steps: int = option(12, help="decisions compared per episode")
+    planner: PlannerOptions = option(
+        default_factory=lambda: PlannerOptions(population=256, iterations=1),
+        help="both modes' planner (the same budget and seed)",
     )
-    ap.add_argument("checkpoint", help="a world-model checkpoint dir")
-    ap.add_argument("--episodes", type=int, default=4)
-    ap.add_argument("--steps", type=int, default=12, help="decisions compared per episode")
-    ap.add_argument("--population", type=int, default=256)
-    ap.add_argument("--iterations", type=int, default=1)
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--suite", default="reach", help="task suite (envs.tasks.SUITES)")
-    ap.add_argument("--tol", type=float, default=0.25, help="agreement radius (action units)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads")
-    ap.add_argument("--json", type=Path)
-    a = ap.parse_args(argv)
-    for name in ("episodes", "steps", "population", "iterations", "threads"):
-        if getattr(a, name) < 1:
-            ap.error(f"--{name} must be >= 1, got {getattr(a, name)}")
-    if not a.tol > 0:
-        ap.error(f"--tol must be > 0, got {a.tol}")
-    if a.checkpoint in BUILTIN:
-        ap.error(f"checkpoint must be a world-model checkpoint directory, got {a.checkpoint!r}")
-    try:
-        a.checkpoint = check_predictor(a.checkpoint)
-        from envs.tasks import get_suite
+    seed: int = option(0, help="seed of the paired episodes")
+    suite: str = option("reach", help="task suite (envs.tasks.SUITES)")
+    tol: float = option(0.25, help="agreement radius (action units)")
+    threads: int = option(1, help="torch threads")
+    json: Path | None = option(None, help="write the summary and every decision as JSON")
 
-        get_suite(a.suite)  # an unknown name: ValueError listing the known ones
-        if a.json is not None:
-            check_writable(a.json, "--json")
-    except ValueError as e:
-        ap.error(str(e))
-    return a
+    def __post_init__(self) -> None:
+        for name in ("episodes", "steps", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if not self.tol > 0:
+            raise ValueError(f"--tol must be > 0, got {self.tol}")
+        if self.checkpoint in BUILTIN:
+            raise ValueError(
+                f"checkpoint must be a world-model checkpoint directory, got {self.checkpoint!r}"
+            )
+        self.checkpoint = check_predictor(self.checkpoint)
+        get_suite(self.suite)  # an unknown name: ValueError listing the known ones
+        self.bench("fast")  # the planner's options check themselves
+        if self.json is not None:
+            check_writable(self.json, "--json")
+
+    def bench(self, mode: str) -> BenchConfig:
+        """The benchmark config of one planning mode."""
+        return BenchConfig(
+            predictor=[self.checkpoint], episodes=self.episodes, seed=self.seed,
+            planner=self.planner, mode=mode,
+        )  # fmt: skip
 
 
-def main(argv=None) -> dict:
-    import torch
-    from tqdm import tqdm
+def parse_args(argv: list[str] | None = None) -> FastVsExactConfig:
+    """The config from the command line (bad values: one line on stderr, exit 2)."""
+    return parse_config(FastVsExactConfig, argv, prog=PROG, description=__doc__)
 
-    a = parse_args(argv)
+
+def run(a: FastVsExactConfig) -> dict:
+    """Compare the modes decision by decision; prints the table, returns the summary."""
     torch.set_num_threads(a.threads)
-    modes = {
-        m: BenchConfig(
-            predictor=[a.checkpoint], episodes=a.episodes, seed=a.seed,
-            population=a.population, iterations=a.iterations, mode=m,
-        )
-        for m in ("exact", "fast")
-    }  # fmt: skip
+    modes = {m: a.bench(m) for m in ("exact", "fast")}
     tasks = make_tasks("visually_identical", a.suite, modes["exact"])
     env = get_env("visually_identical", modes["exact"].object_set)
     rows = []
@@ -133,8 +134,8 @@ def main(argv=None) -> dict:
         "cosine_mean": float(np.mean([r["cosine"] for r in rows])),
         "fast_ms_median": float(np.median([r["fast_ms"] for r in rows])),
         "exact_ms_median": float(np.median([r["exact_ms"] for r in rows])),
-        "population": a.population,
-        "iterations": a.iterations,
+        "population": a.planner.population,
+        "iterations": a.planner.iterations,
         "seed": a.seed,
     }
     print("| checkpoint | decisions | agree (< tol) | distance median / mean | mean cosine "
@@ -152,5 +153,10 @@ def main(argv=None) -> dict:
     return summary
 
 
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    return cli_main(FastVsExactConfig, run, argv, prog=PROG, description=__doc__, resumable=False)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

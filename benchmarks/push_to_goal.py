@@ -31,28 +31,18 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
+from PIL import Image, ImageDraw
+from tqdm import tqdm
 
-from benchmarks.common import (
-    BUILTIN,
-    MODEL_ARMS,
-    BenchConfig,
-    arm_checkpoint,
-    code_key,
-    code_version,
-    get_env,
-    group_name,
-    is_policy,
-    label,
-    machine_info,
-    make_controller,
-    make_tasks,
-    mean_ci,
-    paired_tests,
-    policy_dir,
-    summarise,
-    wilson_interval,
-)
-from core.cli import UsageError, parse_config, run_cli
+from benchmarks.arms import BUILTIN, MODEL_ARMS, arm_checkpoint, is_policy, label, policy_dir
+from benchmarks.common import BenchConfig, get_env, group_name, make_controller, make_tasks
+from benchmarks.provenance import code_key, code_version, machine_info
+from benchmarks.stats import paired_tests, summarise
+from controller import run_episode
+from controller.predictors import WorldModelPredictor
+from controller.rl import PolicyError, load_policy, policy_files
+from core.cli import UsageError, cli_main, parse_config
 from core.io import (
     atomic_path,
     check_writable,
@@ -61,9 +51,11 @@ from core.io import (
     write_csv,
     write_json,
 )
+from envs.video import write_video  # writes to a temporary name, then moves it into place
+from worldmodel.checkpoint import CheckpointError, read_meta
 
 PROG = "push_to_goal"
-__all__ = ["BenchConfig", "main", "mean_ci", "parse_args", "run", "wilson_interval"]
+__all__ = ["BenchConfig", "main", "parse_args", "run"]
 
 
 def parse_args(argv: list[str] | None = None) -> BenchConfig:
@@ -91,8 +83,6 @@ def preflight(cfg: BenchConfig) -> dict:
     idents = {}
     for spec in [*cfg.predictor, *([cfg.prior_policy] if cfg.prior_policy else [])]:
         if is_policy(spec):
-            from controller.rl import PolicyError, load_policy, policy_files
-
             try:  # loads the weights and checks their sha256 against policy.json
                 load_policy(policy_dir(spec))
             except PolicyError as e:
@@ -101,9 +91,6 @@ def preflight(cfg: BenchConfig) -> dict:
             continue
         if spec in BUILTIN and spec not in MODEL_ARMS:
             continue
-        from controller.predictors import WorldModelPredictor
-        from worldmodel.checkpoint import CheckpointError, read_meta
-
         ckpt = arm_checkpoint(spec)
         try:
             # Loads and verifies config and weights (sha256), and checks the mode fits.
@@ -142,10 +129,6 @@ def _ignore_sigint() -> None:
 
 def run_job(job: dict, cfg_dict: dict) -> dict:
     """One episode of one predictor (runs in a worker process)."""
-    import torch
-
-    from controller import run_episode
-
     cfg = BenchConfig(**cfg_dict)
     # The cores are shared out among the workers (one worker: every core, as a robot would).
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // cfg.workers))
@@ -221,10 +204,10 @@ def print_tables(summary: dict, paired: dict | None = None) -> None:
 
 
 def plot_summary(summary: dict, episodes: list[dict], out_dir: Path) -> Path:
-    import matplotlib
+    import matplotlib  # heavy (about 0.5 s, in every worker too): only for --plots
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after use("Agg"): no display needed
 
     scen = list(summary)
     fig, axes = plt.subplots(len(scen), 3, figsize=(13, 3.6 * len(scen)), squeeze=False)
@@ -276,10 +259,6 @@ def gif_path(cfg: BenchConfig, scenario: str, suite: str, predictor: str) -> Pat
 
 def write_gif(frames, path: Path, goal_outline: list | None = None) -> None:
     """Frames upscaled 4x (nearest), with the goal pose drawn as a ghost outline."""
-    from PIL import Image, ImageDraw
-
-    from envs.video import write_video  # writes to a temporary name, then moves it into place
-
     arr = np.asarray(frames, dtype=np.uint8)
     scale = 4
     arr = arr.repeat(scale, axis=1).repeat(scale, axis=2)  # 64 -> 256 px, nearest neighbour
@@ -298,8 +277,6 @@ def write_gif(frames, path: Path, goal_outline: list | None = None) -> None:
 # --------------------------------------------------------------------------------------- run
 def run(cfg: BenchConfig) -> dict:
     """Run (or resume) the benchmark; returns {"config", "summary", "episodes"}."""
-    from tqdm import tqdm
-
     checkpoints = preflight(cfg)
     version = code_version()
     key = cache_key(cfg, checkpoints, code_key())
@@ -416,15 +393,7 @@ def run(cfg: BenchConfig) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
-    try:
-        cfg = parse_args(argv)
-    except SystemExit as e:  # argparse's usage errors and --help
-        return int(e.code or 0)
-
-    def body() -> None:
-        run(cfg)
-
-    return run_cli(body, PROG)
+    return cli_main(BenchConfig, run, argv, prog=PROG, description=__doc__)
 
 
 if __name__ == "__main__":

@@ -31,18 +31,27 @@ reports ``--seed 0``). Every episode is one job (``--workers`` processes).
 
 from __future__ import annotations
 
-import argparse
+import multiprocessing as mp
 import os
+import sys
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
+from scipy.stats import spearmanr
+from tqdm import tqdm
 
-from benchmarks.common import BenchConfig, get_env, make_controller, make_tasks, mean_ci
+from benchmarks.common import BenchConfig, PlannerOptions, get_env, make_controller, make_tasks
+from benchmarks.stats import mean_ci
+from controller import run_episode
+from controller.predictors import OraclePredictor
+from core.cli import cli_main, option
 from core.io import check_writable, write_json
 from worldmodel.evaluation.belief import wrap
 
-os.environ.setdefault("MUJOCO_GL", "egl")
+PROG = "ranking_accuracy"
 
 GOAL_TERMS = ("goal_final", "goal_progress")
 METRICS = ("rho_cost", "rho_goal", "regret_cost", "regret_goal", "yaw_sign", "pos_err_cm",
@@ -52,8 +61,6 @@ PAIRED_COLUMNS = METRICS[:5]  # the paired table's columns (the pose errors are 
 
 def spearman(pred: np.ndarray, true: np.ndarray) -> float:
     """Rank correlation of two cost vectors (K,); 0 when either is constant (no order)."""
-    from scipy.stats import spearmanr
-
     if np.ptp(pred) == 0 or np.ptp(true) == 0:
         return 0.0
     return float(spearmanr(pred, true).statistic)
@@ -132,8 +139,6 @@ class RankingProbe:
     The records of one episode are in ``self.records`` ({name: [decision stats]})."""
 
     def __init__(self, driver, models: dict, every: int, min_yaw: float) -> None:
-        from controller.predictors import OraclePredictor
-
         self.driver, self.models, self.every, self.min_yaw = driver, models, every, min_yaw
         self.truth = OraclePredictor("true")
         self.name = f"probe({driver.name})"
@@ -199,10 +204,6 @@ def episode_means(recs: list[dict], subset: str) -> dict:
 
 def run_job(job: dict) -> dict:
     """One episode (a worker process): per subset and model the metrics' episode means."""
-    import torch
-
-    from controller import run_episode
-
     cfg = BenchConfig(**job["cfg"])
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // cfg.workers))
     env = get_env("visually_identical", cfg.object_set)
@@ -284,79 +285,88 @@ def print_report(summary: dict, subset: str) -> None:
             print(f"| {pair} | {cells} |")
 
 
-def main(argv: list[str] | None = None) -> dict:
-    ap = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    ap.add_argument("--models", nargs="+", default=["svg", "spots", "spots-anaesthetised"],
-                    help="push_to_goal --predictor specs of world models (arms or checkpoint "
-                    "directories); the first is the paired baseline")  # fmt: skip
-    ap.add_argument("--driver", default="oracle", help="the MPC whose episodes are probed")
-    ap.add_argument("--suite", default="turn", help="task suite (envs.tasks.SUITES)")
-    ap.add_argument("--episodes", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=1, help="episode seed (0 = the reporting seed)")
-    ap.add_argument("--every", type=int, default=2, help="steps between decision points")
-    ap.add_argument("--population", type=int, default=64, help="candidates per decision")
-    ap.add_argument("--horizon", type=int, default=5, help="planning horizon (steps)")
-    ap.add_argument(
-        "--max-steps", type=int, help="control steps per episode (default: the suite's)"
-    )
-    ap.add_argument("--min-yaw-deg", type=float, default=2.0, help="smallest turn counted")
-    ap.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
-    ap.add_argument("--json", type=Path)
-    a = ap.parse_args(argv)
-    for name in ("episodes", "every", "workers", "horizon"):
-        if getattr(a, name) < 1:
-            ap.error(f"--{name} must be >= 1, got {getattr(a, name)}")
-    if a.population < 2:
-        ap.error(f"--population must be >= 2 (a ranking needs two candidates), got {a.population}")
-    try:
-        cfg = BenchConfig(
-            predictor=[a.driver, *a.models],
-            suite=[a.suite],
-            episodes=a.episodes,
-            seed=a.seed,
-            population=a.population,
-            horizon=a.horizon,
-            workers=a.workers,
-            max_steps=a.max_steps,
-        )
-        if a.json is not None:
-            check_writable(a.json, "--json")
-    except ValueError as e:
-        ap.error(str(e))
-    from tqdm import tqdm
+@dataclass
+class RankingConfig:
+    """The probe's models, driver, episodes and candidates."""
 
-    cfg_dict = {k: v for k, v in vars(cfg).items() if not k.startswith("_")}
-    extra = {"cfg": cfg_dict, "driver": a.driver, "models": a.models, "every": a.every,
-             "min_yaw": a.min_yaw_deg}  # fmt: skip
-    jobs = [{**t, **extra} for t in make_tasks("visually_identical", a.suite, cfg)]
+    models: list[str] = option(
+        default_factory=lambda: ["svg", "spots", "spots-anaesthetised"],
+        help="push_to_goal --predictor specs of world models (arms or checkpoint directories); "
+        "the first is the paired baseline",
+        nargs="+",
+    )
+    driver: str = option("oracle", help="the MPC whose episodes are probed")
+    suite: str = option("turn", help="task suite (envs.tasks.SUITES)")
+    episodes: int = option(20, help="paired episodes")
+    seed: int = option(1, help="episode seed (0 = the reporting seed)")
+    every: int = option(2, help="steps between decision points")
+    planner: PlannerOptions = option(
+        default_factory=lambda: PlannerOptions(population=64),
+        help="the driver's planner: the candidates scored at a decision are its first "
+        "iteration's (--population sequences of --horizon actions)",
+    )
+    max_steps: int | None = option(None, help="control steps per episode (default: the suite's)")
+    min_yaw_deg: float = option(2.0, help="smallest turn counted")
+    workers: int = option(min(2, os.cpu_count() or 1), help="episode worker processes")
+    json: Path | None = option(None, help="write config, summary and episodes as JSON")
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "every", "workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        k = self.planner.population
+        if k is not None and k < 2:
+            raise ValueError(f"--population must be >= 2 (a ranking needs two candidates), got {k}")
+        self.bench()  # the specs, the suite and the planner check themselves
+        if self.json is not None:
+            check_writable(self.json, "--json")
+
+    def bench(self) -> BenchConfig:
+        """The benchmark config the driver and the models are built from."""
+        return BenchConfig(
+            predictor=[self.driver, *self.models],
+            suite=[self.suite],
+            episodes=self.episodes,
+            seed=self.seed,
+            planner=self.planner,
+            workers=self.workers,
+            max_steps=self.max_steps,
+        )
+
+
+def run(cfg: RankingConfig) -> dict:
+    """Probe the episodes; prints the tables and returns {"config", "summary", "episodes",
+    "wall_s"} (also written to --json)."""
+    bench = cfg.bench()
+    cfg_dict = {k: v for k, v in vars(bench).items() if not k.startswith("_")}
+    extra = {"cfg": cfg_dict, "driver": cfg.driver, "models": cfg.models, "every": cfg.every,
+             "min_yaw": cfg.min_yaw_deg}  # fmt: skip
+    jobs = [{**t, **extra} for t in make_tasks("visually_identical", cfg.suite, bench)]
     t0 = time.perf_counter()
-    if a.workers == 1:
+    if cfg.workers == 1:
         episodes = [run_job(j) for j in tqdm(jobs, desc="episodes", unit="ep")]
     else:
-        import multiprocessing as mp
-
-        with mp.get_context("spawn").Pool(a.workers) as pool:
+        with mp.get_context("spawn").Pool(cfg.workers) as pool:
             episodes = list(
                 tqdm(pool.imap(run_job, jobs), total=len(jobs), desc="episodes", unit="ep")
             )
-    summary = {sub: summarise(episodes, a.models, sub) for sub in SUBSETS}
+    summary = {sub: summarise(episodes, cfg.models, sub) for sub in SUBSETS}
     for sub in SUBSETS:
         print_report(summary[sub], sub)
     decisions = sum(e["decisions"] for e in episodes)
     wall = time.perf_counter() - t0
     print(f"\n{len(episodes)} episodes, {decisions} decision points, {wall:.0f} s")
-    report = {
-        "config": {**vars(a), "json": None if a.json is None else str(a.json)},
-        "summary": summary,
-        "episodes": episodes,
-        "wall_s": wall,
-    }
-    if a.json is not None:
-        write_json(a.json, report)
+    config = asdict(cfg) | {"json": None if cfg.json is None else str(cfg.json)}
+    report = {"config": config, "summary": summary, "episodes": episodes, "wall_s": wall}
+    if cfg.json is not None:
+        write_json(cfg.json, report)
     return report
 
 
+def main(argv: list[str] | None = None) -> int:
+    """The CLI: 0 on success, 2 for bad input (one line on stderr), 130 on Ctrl-C."""
+    return cli_main(RankingConfig, run, argv, prog=PROG, description=__doc__, resumable=False)
+
+
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -8,6 +8,7 @@ import pytest
 import torch
 
 import benchmarks.fast_vs_exact as fve
+from controller.planner_configs import MPPIConfig
 
 wm = pytest.importorskip("worldmodel")
 from worldmodel.checkpoint import save  # noqa: E402
@@ -45,8 +46,10 @@ def test_argument_errors(ckpt, capsys, argv, message):
 
 def test_compares_both_modes_per_decision(ckpt, tmp_path):
     out = tmp_path / "fve.json"
-    s = fve.main(
-        [str(ckpt), "--episodes", "1", "--steps", "2", "--population", "4", "--json", str(out)]
+    s = fve.run(
+        fve.parse_args(
+            [str(ckpt), "--episodes", "1", "--steps", "2", "--population", "4", "--json", str(out)]
+        )
     )
     doc = json.loads(out.read_text())
     rows = doc["decisions"]
@@ -58,3 +61,14 @@ def test_compares_both_modes_per_decision(ckpt, tmp_path):
         assert -1.0 - 1e-9 <= r["cosine"] <= 1.0 + 1e-9
         assert r["fast_ms"] > 0 and r["exact_ms"] > 0
     assert s["agreement_rate"] == pytest.approx(np.mean([r["agree"] for r in rows]))
+
+
+def test_both_modes_plan_with_the_shared_planner_options(ckpt, capsys):
+    cfg = fve.parse_args([str(ckpt), "--planner", "mppi", "--horizon", "3"])
+    assert cfg.planner == fve.PlannerOptions("mppi", 3, 256, 1)  # the script's defaults kept
+    for mode in ("exact", "fast"):
+        ctrl = fve.make_controller(cfg.checkpoint, cfg.bench(mode), seed=4)
+        assert ctrl.planner.config == MPPIConfig(horizon=3, population=256, iterations=1, seed=4)
+        assert ctrl.predictor.mode == mode
+    assert fve.main([str(ckpt), "--population", "1"]) == 2  # MPPI / CEM need two candidates
+    assert "--population 1: allowed is an integer >= 2" in capsys.readouterr().err

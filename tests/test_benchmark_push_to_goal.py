@@ -15,8 +15,15 @@ import torch
 
 pytest.importorskip("envs")
 import benchmarks.common as common
+import benchmarks.provenance as provenance
 import benchmarks.push_to_goal as ptg
-from controller.planner_configs import PLANNER_CONFIGS
+import benchmarks.stats as bstats
+from controller.planner_configs import (
+    PLANNER_CONFIGS,
+    CEMConfig,
+    MPPIConfig,
+    RandomShootingConfig,
+)
 from controller.planners import make_planner
 
 stats = pytest.importorskip("scipy.stats")
@@ -30,17 +37,17 @@ SHORT = [
 def test_wilson_interval_reference_values():
     for k, n in ((7, 10), (0, 10), (10, 10), (3, 40)):
         ref = stats.binomtest(k, n).proportion_ci(confidence_level=0.95, method="wilson")
-        lo, hi = ptg.wilson_interval(k, n)
+        lo, hi = bstats.wilson_interval(k, n)
         assert lo == pytest.approx(ref.low, abs=1e-9) and hi == pytest.approx(ref.high, abs=1e-9)
-    assert ptg.wilson_interval(0, 0) == (0.0, 1.0)
+    assert bstats.wilson_interval(0, 0) == (0.0, 1.0)
     # Exact at the ends (round-off put the upper bound of 10/10 at 0.9999999999999999 below
     # the rate, and the plot's error bars went negative).
-    assert ptg.wilson_interval(10, 10)[1] == 1.0 and ptg.wilson_interval(0, 10)[0] == 0.0
+    assert bstats.wilson_interval(10, 10)[1] == 1.0 and bstats.wilson_interval(0, 10)[0] == 0.0
     for k in range(11):
-        lo, hi = ptg.wilson_interval(k, 10)
+        lo, hi = bstats.wilson_interval(k, 10)
         assert lo <= k / 10 <= hi
     ref = stats.binomtest(7, 10).proportion_ci(confidence_level=0.9, method="wilson")
-    assert ptg.wilson_interval(7, 10, level=0.9) == pytest.approx((ref.low, ref.high), abs=1e-9)
+    assert bstats.wilson_interval(7, 10, level=0.9) == pytest.approx((ref.low, ref.high), abs=1e-9)
 
 
 def test_plot_survives_intervals_that_end_at_the_rate(tmp_path):
@@ -58,13 +65,13 @@ def test_plot_survives_intervals_that_end_at_the_rate(tmp_path):
 
 def test_mean_ci_is_the_student_t_interval():
     x = [1.0, 2.5, 2.0, 4.0, 3.5]
-    m, lo, hi = ptg.mean_ci(x)
+    m, lo, hi = bstats.mean_ci(x)
     ref = stats.t.interval(0.95, len(x) - 1, loc=np.mean(x), scale=stats.sem(x))
     assert m == pytest.approx(2.6) and (lo, hi) == pytest.approx(ref, rel=1e-12)
     # Two values: the t quantile with 1 degree of freedom is 12.71, not the normal 1.96.
-    m, lo, hi = ptg.mean_ci([0.0, 2.0])
+    m, lo, hi = bstats.mean_ci([0.0, 2.0])
     assert hi - m == pytest.approx(12.706204736174707 * 1.0, rel=1e-9)
-    assert np.isnan(ptg.mean_ci([1.0])[1]) and np.isnan(ptg.mean_ci([])[0])
+    assert np.isnan(bstats.mean_ci([1.0])[1]) and np.isnan(bstats.mean_ci([])[0])
 
 
 def _refused(argv, capsys, *, cache=None):
@@ -105,19 +112,77 @@ def test_bad_arguments_are_refused(argv, message, capsys):
 
 
 def test_population_minimum_is_what_each_planner_needs():
-    # The table's minimum runs; one less is refused by the planner itself.
+    # Each planner config's minimum runs through the benchmark; one less is refused with the
+    # benchmark's message, which names the value and the planners' minimum.
     for planner, plan_cls in PLANNER_CONFIGS.items():
         need = plan_cls.MIN_POPULATION
-        cfg = common.BenchConfig(predictor=["oracle"], planner=planner, population=need)
-        p = make_planner(common.planner_config(cfg, planner, model=False))
+        spec = "oracle-rs" if planner == "random_shooting" else "oracle"
+        plan = common.PlannerOptions(name=planner, population=need)
+        cfg = common.BenchConfig(predictor=[spec], planner=plan)
+        p = make_planner(cfg.planner_config(spec))
         res = p.plan(lambda c: {}, lambda preds, c: (c**2).sum((1, 2)))
         assert res.actions.shape == (5, 2)
-        if need > 1:
-            cfg.population = need - 1
-            with pytest.raises(ValueError, match="population"):
-                make_planner(common.planner_config(cfg, planner, False))
-    # Random shooting alone (oracle-rs) accepts 1.
-    assert common.BenchConfig(predictor=["oracle-rs"], population=1).population == 1
+        bad = common.PlannerOptions(name=planner, population=need - 1)
+        with pytest.raises(ValueError, match=rf"--population {need - 1}: allowed is an integer"):
+            common.BenchConfig(predictor=[spec], planner=bad)
+        with pytest.raises(ValueError, match=rf"population={need - 1}: allowed is an integer"):
+            bad.config(model=False)  # the typed config refuses it itself
+    # Random shooting alone (oracle-rs) accepts 1 (it scores population x iterations).
+    one = common.BenchConfig(predictor=["oracle-rs"], planner=common.PlannerOptions(population=1))
+    assert one.planner_config("oracle-rs") == RandomShootingConfig(horizon=5, population=2)
+
+
+def _cem(population: int, elites: int, iterations: int = 2) -> CEMConfig:
+    return CEMConfig(horizon=5, population=population, elites=elites, iterations=iterations)
+
+
+@pytest.mark.parametrize(
+    ("argv", "oracle", "model", "oracle_rs"),
+    [
+        # The default run: the oracles at K = 24, the world models at 64 (elites K // 6).
+        ([], _cem(24, 4), _cem(64, 10), RandomShootingConfig(horizon=5, population=48)),
+        # --quick: every arm at 16 (elites at least 2).
+        (["--quick"], _cem(16, 2), _cem(16, 2), RandomShootingConfig(horizon=5, population=32)),
+        # --full: the oracles at the models' budget.
+        (["--full"], _cem(64, 10), _cem(64, 10), RandomShootingConfig(horizon=5, population=128)),
+        # An explicit budget reaches every arm; random shooting gets population x iterations.
+        (
+            ["--population", "30", "--iterations", "3", "--horizon", "4"],
+            CEMConfig(horizon=4, population=30, elites=5, iterations=3),
+            CEMConfig(horizon=4, population=30, elites=5, iterations=3),
+            RandomShootingConfig(horizon=4, population=90),
+        ),
+        (
+            ["--planner", "mppi"],
+            MPPIConfig(horizon=5, population=24, iterations=2),
+            MPPIConfig(horizon=5, population=64, iterations=2),
+            RandomShootingConfig(horizon=5, population=48),
+        ),
+    ],
+)
+def test_bench_config_builds_the_planner_configs_of_each_arm(argv, oracle, model, oracle_rs):
+    cfg = ptg.parse_args(["--predictor", "oracle", "oracle-rs", "heuristic", *argv])
+    assert cfg.planner_config("oracle") == cfg.planner_config("oracle-blind") == oracle
+    assert cfg.planner_config("svg") == cfg.planner_config("runs/x/best") == model
+    assert cfg.planner_config("oracle-rs") == oracle_rs
+    ctrl = common.make_controller("oracle", cfg, seed=3)  # what the controller plans with
+    assert ctrl.planner.config == dataclasses.replace(oracle, seed=3)
+    rs = common.make_controller("oracle-rs", cfg, seed=3)
+    assert rs.planner.config == dataclasses.replace(oracle_rs, seed=3) and rs.config.prior is None
+
+
+def test_planner_flags_and_defaults_are_the_benchmarks(capsys):
+    with pytest.raises(SystemExit):
+        ptg.parse_args(["--help"])
+    text = capsys.readouterr().out
+    for flag, default in (
+        ("--planner {cem,mppi,random_shooting}", "MPC planner (default: cem)"),
+        ("--horizon HORIZON", "planning horizon (steps) (default: 5)"),
+        ("--iterations ITERATIONS", "planner iterations per step (default: 2)"),
+        ("--population POPULATION", "(default 24 oracle, 64 models and full, quick 16)"),
+    ):
+        assert flag in text and default in " ".join(text.split()), (flag, default)
+    assert common.BenchConfig().planner == common.PlannerOptions("cem", 5, None, 2)
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this torch has CUDA")
@@ -195,16 +260,16 @@ def test_cache_key_covers_config_checkpoints_and_code_version():
 
 
 def test_code_version_git_and_fallback(monkeypatch):
-    v = common.code_version()
+    v = provenance.code_version()
     assert v.startswith("git:") and len(v.split("+")[0]) == 4 + 40
 
     def no_git(*a, **k):
         raise FileNotFoundError("git")
 
-    monkeypatch.setattr(common.subprocess, "run", no_git)
+    monkeypatch.setattr(provenance.subprocess, "run", no_git)
     from importlib.metadata import version
 
-    assert common.code_version() == f"package:{version('spots-mpc')}"
+    assert provenance.code_version() == f"package:{version('spots-mpc')}"
 
 
 def test_code_key_ignores_docs_commits_but_not_code_changes(tmp_path):
@@ -222,20 +287,20 @@ def test_code_key_ignores_docs_commits_but_not_code_changes(tmp_path):
     git("init", "-q")
     git("add", ".")
     git("commit", "-qm", "one")
-    key, version = common.code_key(tmp_path), common.code_version(tmp_path)
+    key, version = provenance.code_key(tmp_path), provenance.code_version(tmp_path)
     assert key.startswith("code:") and version.startswith("git:")
     (tmp_path / "README.md").write_text("more docs\n")
     git("commit", "-qam", "docs only")
-    assert common.code_key(tmp_path) == key  # the cache survives a docs commit
-    assert common.code_version(tmp_path) != version  # the provenance names the new commit
+    assert provenance.code_key(tmp_path) == key  # the cache survives a docs commit
+    assert provenance.code_version(tmp_path) != version  # the provenance names the new commit
     (tmp_path / "envs" / "a.py").write_text("x = 2\n")
-    dirty = common.code_key(tmp_path)
-    assert dirty != key and "+dirty:" in common.code_version(tmp_path)
+    dirty = provenance.code_key(tmp_path)
+    assert dirty != key and "+dirty:" in provenance.code_version(tmp_path)
     git("commit", "-qam", "code")
-    committed = common.code_key(tmp_path)
+    committed = provenance.code_key(tmp_path)
     assert committed not in (key, dirty)
     (tmp_path / "envs" / "new.py").write_text("y = 0\n")  # untracked code counts too
-    assert common.code_key(tmp_path) != committed
+    assert provenance.code_key(tmp_path) != committed
 
 
 def test_run_writes_json_csv_plot_gif_and_resumes(tmp_path, capsys, monkeypatch):
@@ -250,8 +315,8 @@ def test_run_writes_json_csv_plot_gif_and_resumes(tmp_path, capsys, monkeypatch)
     text = capsys.readouterr().out
     assert "success (95% CI)" in text and "heuristic" in text
     data = json.loads(out.read_text())
-    assert data["config"]["code_version"] == common.code_version()
-    assert data["config"]["machine"] == common.machine_info()  # the plan times' hardware
+    assert data["config"]["code_version"] == provenance.code_version()
+    assert data["config"]["machine"] == provenance.machine_info()  # the plan times' hardware
     s = data["summary"]["visually_identical/reach"]
     assert set(s) == {"heuristic", "random"}
     for key in (
@@ -406,14 +471,14 @@ def test_mcnemar_is_the_exact_two_sided_binomial_on_discordant_pairs():
 
     a = [True] * 9 + [False] * 3 + [True] * 5 + [False] * 3
     b = [False] * 9 + [True] * 3 + [True] * 5 + [False] * 3
-    t = common.mcnemar(a, b)
+    t = bstats.mcnemar(a, b)
     assert (t["n"], t["a_only"], t["b_only"]) == (20, 9, 3)
     ref = min(1.0, 2 * sum(comb(12, k) for k in range(4)) / 2**12)  # 0.146
     assert t["p_value"] == pytest.approx(ref, rel=1e-12)
-    assert common.mcnemar([True, False], [True, False])["p_value"] == 1.0
-    assert common.mcnemar([True] * 8, [False] * 8)["p_value"] == pytest.approx(2 / 2**8)
+    assert bstats.mcnemar([True, False], [True, False])["p_value"] == 1.0
+    assert bstats.mcnemar([True] * 8, [False] * 8)["p_value"] == pytest.approx(2 / 2**8)
     with pytest.raises(ValueError, match="equal lengths, got 2 and 1"):
-        common.mcnemar([True, False], [True])
+        bstats.mcnemar([True, False], [True])
 
 
 def test_paired_tests_cover_every_pair_on_shared_episodes():
@@ -422,7 +487,7 @@ def test_paired_tests_cover_every_pair_on_shared_episodes():
         for p, res in (("oracle", [1, 1, 1, 0]), ("random", [0, 0, 1, 0]), ("idle", [0, 0, 0]))
         for e, s in enumerate(res)
     ]
-    out = common.paired_tests(recs, ["oracle", "random", "idle"])
+    out = bstats.paired_tests(recs, ["oracle", "random", "idle"])
     assert list(out) == ["oracle vs random", "oracle vs idle", "random vs idle"]
     assert out["oracle vs random"] == {"n": 4, "a_only": 2, "b_only": 0, "p_value": 0.5}
     assert out["random vs idle"]["n"] == 3  # only the episodes both ran
@@ -472,8 +537,8 @@ def test_default_run_is_the_turn_suite_with_its_brackets():
 def test_full_run_config():
     cfg = common.BenchConfig(full=True)
     assert cfg.episodes == 100 and "oracle-mirror" in cfg.predictor
-    assert common.planner_config(cfg, "cem", model=False).population == 64
-    assert common.planner_config(common.BenchConfig(), "cem", model=False).population == 24
+    assert cfg.planner_config("oracle").population == 64
+    assert common.BenchConfig().planner_config("oracle").population == 24
     with pytest.raises(ValueError, match="--quick and --full exclude each other"):
         common.BenchConfig(full=True, quick=True)
 

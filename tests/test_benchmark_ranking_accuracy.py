@@ -11,6 +11,7 @@ from scipy.stats import rankdata
 
 import benchmarks.ranking_accuracy as ra
 from controller.costs import CostConfig, GoalCost
+from core.cli import parse_config
 
 
 def test_spearman_and_regret_against_hand_computations():
@@ -57,11 +58,10 @@ def test_decision_stats_of_a_perfect_and_a_mirrored_prediction():
 
 
 def test_probe_on_real_episodes(tmp_path, capsys):
-    out = ra.main(
-        ["--driver", "oracle", "--models", "oracle", "svg", "--episodes", "2", "--every", "2",
-         "--population", "8", "--max-steps", "6", "--workers", "1", "--json",
-         str(tmp_path / "r.json")]
-    )  # fmt: skip
+    argv = ["--driver", "oracle", "--models", "oracle", "svg", "--episodes", "2", "--every", "2",
+            "--population", "8", "--max-steps", "6", "--workers", "1", "--json",
+            str(tmp_path / "r.json")]  # fmt: skip
+    out = ra.run(parse_config(ra.RankingConfig, argv))
     rows = out["summary"]["all"]["rows"]
     assert rows["oracle"]["decisions"] == rows["svg"]["decisions"] == 2 * 3  # steps 0, 2, 4
     # the simulator as a "model" is the truth: perfect order, no regret, no pose error
@@ -92,7 +92,16 @@ def test_probe_on_real_episodes(tmp_path, capsys):
     ],
 )
 def test_bad_arguments_are_refused(argv, message, capsys):
-    with pytest.raises(SystemExit) as e:
-        ra.main(argv)
-    assert e.value.code == 2
-    assert message in capsys.readouterr().err
+    assert ra.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("ranking_accuracy: error: ") and err.count("\n") == 1
+    assert message in err
+
+
+def test_the_driver_plans_with_the_shared_planner_options():
+    cfg = parse_config(ra.RankingConfig, ["--models", "oracle", "--population", "12"])
+    bench = cfg.bench()
+    assert bench.planner == ra.PlannerOptions(population=12)  # cem, horizon 5, 2 iterations
+    driver = ra.make_controller(cfg.driver, bench, seed=0)
+    assert (driver.planner.config.population, driver.planner.config.elites) == (12, 2)
+    assert parse_config(ra.RankingConfig, ["--models", "oracle"]).planner.population == 64

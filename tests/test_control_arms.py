@@ -127,11 +127,12 @@ def test_anaesthetised_predictor_sees_the_first_reading_at_every_step(spots_ckpt
 def test_push_to_goal_default_runs_svg_and_spots_arms(tmp_path, monkeypatch, spots_ckpt):
     import shutil
 
+    import benchmarks.arms as arms
     import benchmarks.common as bc
 
-    monkeypatch.setattr(bc, "CHECKPOINTS", tmp_path)
+    monkeypatch.setattr(arms, "CHECKPOINTS", tmp_path)
     with pytest.raises(ValueError, match=r"spots: its shipped checkpoint .* is missing"):
-        bc.check_predictor("spots")
+        arms.check_predictor("spots")
     shutil.copytree(spots_ckpt, tmp_path / "spots")
     shutil.copytree(spots_ckpt, tmp_path / "svg")  # stands in for SVG: only the wiring counts
     assert bc.BenchConfig().predictor == [
@@ -156,19 +157,20 @@ def test_push_to_goal_default_runs_svg_and_spots_arms(tmp_path, monkeypatch, spo
 
 
 def test_any_checkpoint_directory_gets_an_anaesthetised_arm(spots_ckpt, tmp_path):
+    import benchmarks.arms as arms
     import benchmarks.common as bc
 
     spec = f"{spots_ckpt}+anaesthetised"
-    assert bc.check_predictor(spec) == spec
-    assert bc.arm_checkpoint(spec) == Path(spots_ckpt)
+    assert arms.check_predictor(spec) == spec
+    assert arms.arm_checkpoint(spec) == Path(spots_ckpt)
     cfg = bc.BenchConfig(predictor=[spec, str(spots_ckpt)])
     numb = bc.make_controller(spec, cfg, seed=0)
     plain = bc.make_controller(str(spots_ckpt), cfg, seed=0)
     assert numb.predictor.anaesthetised and not plain.predictor.anaesthetised
-    assert bc.label(spec) == "/".join(Path(spec).parts[-2:])
+    assert arms.label(spec) == "/".join(Path(spec).parts[-2:])
     with pytest.raises(ValueError, match=r"not a checkpoint directory .* optionally followed by "
                        r"\+anaesthetised"):  # fmt: skip
-        bc.check_predictor(f"{tmp_path}/nothing+anaesthetised")
+        arms.check_predictor(f"{tmp_path}/nothing+anaesthetised")
 
 
 def test_an_episode_does_not_depend_on_the_global_torch_generator(spots_ckpt):

@@ -1,0 +1,112 @@
+"""The benchmarks' arms: what a ``--predictor`` value names, checked before any episode runs.
+
+A spec is a built-in arm (``BUILTIN``: the oracle brackets, the baselines and the world-model
+arms on the shipped checkpoints), a checkpoint directory (optionally ``DIR+anaesthetised``),
+``rl:<name>`` (a shipped policy in ``checkpoints/rl/``) or a policy directory. The controller
+of each is built by ``benchmarks.common.make_controller``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+# Information brackets: the oracle plans on a simulator copy whose hidden patch is the true one
+# ("oracle"), uniform friction ("oracle-blind") or the mirrored patch ("oracle-mirror");
+# "oracle-rs" is the oracle with random shooting (the same budget, no optimiser, no prior).
+ORACLES = ("oracle", "oracle-blind", "oracle-mirror", "oracle-rs")
+# World-model MPC arms on the shipped checkpoints (checkpoints/<name>/, `make checkpoints`):
+# arm -> (checkpoint, WorldModelPredictor options, MPCConfig options). The two control arms of
+# the full run: SPOTS fed no-contact taxels (is it touch, or the belief's memory?) and SVG with
+# a reactive slip guard on the observed taxels (touch as feedback rather than prediction).
+MODEL_ARMS: dict[str, tuple[str, dict, dict]] = {
+    "svg": ("svg", {}, {}),
+    "spots": ("spots", {}, {}),
+    "spots-anaesthetised": ("spots", {"anaesthetised": True}, {}),
+    "svg-slip-guard": ("svg", {}, {"slip_guard": True}),
+    # diagnostic: SPOTS' belief and pose readout with the taxel terms left out of the cost and
+    # the filter (is touch helping through the dynamics, or through the slip costs?)
+    "spots-no-touch-cost": ("spots", {}, {"taxel_terms": False}),
+}
+BASELINES = ("heuristic", "random", "idle")
+BUILTIN = (*ORACLES, *BASELINES, *MODEL_ARMS)
+# A checkpoint directory with this suffix is that model anaesthetised (the control arm of any
+# checkpoint, e.g. a tuning run's: runs/x/best+anaesthetised).
+ANAESTHETISED = "+anaesthetised"
+# RL policies (controller.rl): --predictor rl:<name> is checkpoints/rl/<name>/, or any folder
+# with policy.json + policy.safetensors.
+RL_PREFIX = "rl:"
+CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+RL_DIR = CHECKPOINTS / "rl"
+
+
+def is_policy(spec: str) -> bool:
+    """An RL policy spec (rl:<name> or a policy directory), not a world-model checkpoint."""
+    return spec.startswith(RL_PREFIX) or (Path(spec) / "policy.json").is_file()
+
+
+def plans(spec: str) -> bool:
+    """Whether the arm is an MPC controller (an oracle or a world model), i.e. has a planner."""
+    return spec not in BASELINES and not is_policy(spec)
+
+
+def policy_dir(spec: str) -> Path:
+    """The directory of a policy spec."""
+    return RL_DIR / spec[len(RL_PREFIX) :] if spec.startswith(RL_PREFIX) else Path(spec)
+
+
+def check_predictor(spec: str, policy_only: bool = False) -> str:
+    """A --predictor value: a built-in name, a checkpoint directory, rl:<name> (a policy in
+    checkpoints/rl/) or a policy directory (else ValueError)."""
+    if is_policy(spec) or policy_only:
+        d = policy_dir(spec)
+        if (d / "policy.json").is_file() and (d / "policy.safetensors").is_file():
+            return spec if spec.startswith(RL_PREFIX) else str(d)
+        shipped = sorted(p.parent.name for p in RL_DIR.glob("*/policy.json"))
+        raise ValueError(
+            f"policy {spec!r}: no policy.json + policy.safetensors in {d} (shipped: "
+            f"{', '.join(RL_PREFIX + n for n in shipped) or 'none'}; or a policy directory)"
+        )
+    if spec in MODEL_ARMS:
+        ckpt = arm_checkpoint(spec)
+        if not (ckpt / "config.json").is_file():
+            raise ValueError(
+                f"--predictor {spec}: its shipped checkpoint {ckpt} is missing (rebuild it with "
+                "`make checkpoints`, or pass a checkpoint directory)"
+            )
+        return spec
+    if spec in BUILTIN:
+        return spec
+    base, suffix = (
+        (spec[: -len(ANAESTHETISED)], ANAESTHETISED) if spec.endswith(ANAESTHETISED) else (spec, "")
+    )
+    p = Path(base)
+    if p.is_dir() and (p / "config.json").exists():
+        return str(p) + suffix
+    raise ValueError(
+        f"--predictor {spec!r}: not one of {', '.join(BUILTIN)} and not a checkpoint directory "
+        f"(a folder with config.json + model.safetensors, optionally followed by {ANAESTHETISED})"
+    )
+
+
+def arm_checkpoint(spec: str) -> Path:
+    """The checkpoint directory of a world-model spec: a shipped arm's (``MODEL_ARMS``) or the
+    directory itself (without an ``+anaesthetised`` suffix)."""
+    return model_arm(spec)[0]
+
+
+def model_arm(spec: str) -> tuple[Path, dict, dict]:
+    """A world-model spec -> (checkpoint directory, WorldModelPredictor options, MPCConfig
+    options): a shipped arm (``MODEL_ARMS``), ``DIR+anaesthetised`` or a checkpoint DIR."""
+    if spec in MODEL_ARMS:
+        name, pred_kw, mpc_kw = MODEL_ARMS[spec]
+        return CHECKPOINTS / name, dict(pred_kw), dict(mpc_kw)
+    if spec.endswith(ANAESTHETISED):
+        return Path(spec[: -len(ANAESTHETISED)]), {"anaesthetised": True}, {}
+    return Path(spec), {}, {}
+
+
+def label(spec: str) -> str:
+    """Short display name: built-ins as they are, checkpoints as parent/name ("spots/best")."""
+    if spec in BUILTIN or spec.startswith(RL_PREFIX):
+        return spec
+    return "/".join(Path(spec).parts[-2:])
