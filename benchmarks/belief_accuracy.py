@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from benchmarks.common import mcnemar, mean_ci, wilson_interval
+from benchmarks.stats import mcnemar, mean_ci, wilson_interval
 from core.cli import UsageError, cli_main, option
 from core.io import check_writable, write_json
 from worldmodel import checkpoint

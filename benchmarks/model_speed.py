@@ -48,7 +48,8 @@ import numpy as np
 import torch
 
 import worldmodel as wm
-from benchmarks.common import get_env, machine_info
+from benchmarks.common import get_env
+from benchmarks.provenance import machine_info
 from controller.predictors import WorldModelPredictor
 from controller.safety import linearise_taxels
 from core.cli import cli_main, option

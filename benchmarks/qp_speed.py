@@ -17,7 +17,7 @@ import sys
 from dataclasses import dataclass
 from typing import Literal
 
-from benchmarks.common import machine_info
+from benchmarks.provenance import machine_info
 from controller.safety import benchmark
 from core.cli import cli_main, option
 from core.limits import DEFAULT_LIMITS  # the env's default limits (no MuJoCo scene needed)

@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 import envs  # noqa: F401 - registers TactilePushGoal-v0
-from benchmarks.common import wilson_interval
 from benchmarks.rl_config import EVAL_TASK_OFFSET, TRAIN_TASK_OFFSET, TrainRLConfig, config_json
+from benchmarks.stats import wilson_interval
 from core.io import atomic_path, atomic_write, sha256_file
 
 

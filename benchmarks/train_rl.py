@@ -49,7 +49,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from benchmarks.common import code_version
+from benchmarks.provenance import code_version
 from benchmarks.rl_config import EVAL_TASK_OFFSET, TRAIN_TASK_OFFSET, TrainRLConfig, config_json
 from benchmarks.rl_sb3 import (
     RESUME_DIR,

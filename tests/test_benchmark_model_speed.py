@@ -11,7 +11,7 @@ import torch
 
 import worldmodel as wm
 from benchmarks import model_speed
-from benchmarks.common import machine_info
+from benchmarks.provenance import machine_info
 from worldmodel.checkpoint import save
 from worldmodel.data import Normalizer
 
