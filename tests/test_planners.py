@@ -12,14 +12,8 @@ from controller.planner_configs import (
     MPPIConfig,
     RandomShootingConfig,
 )
-from controller.planners import (
-    CEMPlanner,
-    MPPIPlanner,
-    RandomShootingPlanner,
-    coloured_noise,
-    make_planner,
-    mppi_weights,
-)
+from controller.planners import CEMPlanner, MPPIPlanner, RandomShootingPlanner, make_planner
+from controller.sampling import coloured_noise, mppi_weights
 
 X0 = torch.tensor([0.0, 0.0])
 GOAL = torch.tensor([0.8, -0.5])
