@@ -92,8 +92,9 @@ class PlannerOptions:
     horizon: int = option(5, help="planning horizon (steps)")
     population: int | None = option(
         None,
-        help=f"candidates per iteration (default {DEFAULT_POPULATION['oracle']} oracle, "
-        f"{DEFAULT_POPULATION['model']} models and full, quick {DEFAULT_POPULATION['quick']})",
+        help="candidates per iteration",
+        unset=f"default {DEFAULT_POPULATION['oracle']} oracle, {DEFAULT_POPULATION['model']} "
+        f"models and full, quick {DEFAULT_POPULATION['quick']}",
     )
     iterations: int = option(2, help="planner iterations per step")
 

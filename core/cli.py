@@ -87,6 +87,7 @@ def option(
     cli: bool = True,
     repeat: bool = False,
     exclude: Sequence[str] = (),
+    unset: str | None = None,
 ) -> Any:
     """A dataclass field that is also a command-line option.
 
@@ -95,7 +96,8 @@ def option(
     ``cli=False`` keeps a field out of the parser (set by code, not typed by users);
     ``repeat=True`` makes a list field's flag take one value and repeat (``--set a --set b``);
     ``exclude`` names fields of a nested config (a dataclass-typed field) left out of this CLI:
-    they keep the values of the field's default.
+    they keep the values of the field's default; ``unset`` says in ``--help`` what leaving
+    the option out means while its default is None ("default: the suite's budget").
     """
     meta = {
         "help": help,
@@ -108,6 +110,7 @@ def option(
         "cli": cli,
         "repeat": repeat,
         "exclude": tuple(exclude),
+        "unset": unset,
     }
     if default_factory is not _MISSING:
         return dataclasses.field(default_factory=default_factory, metadata=meta)
@@ -231,6 +234,8 @@ def add_options(
             kw["default"] = default
             if default is not None and default != [] and default != ():
                 kw["help"] += f" (default: {_default_text(default)})"
+            elif default is None and meta.get("unset"):
+                kw["help"] += f" ({meta['unset']})"
         else:
             kw["required"] = True
         if optional and not meta["positional"]:

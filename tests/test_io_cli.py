@@ -159,7 +159,7 @@ class _Budget:
     """A group of options shared by several configs (a nested config)."""
 
     name: Literal["cem", "mppi"] = option("cem", flag="--planner", help="planner")
-    population: int | None = option(None, help="candidates (None: the run's default)")
+    population: int | None = option(None, help="candidates", unset="default: the run's")
     iterations: int = option(2, help="iterations")
 
     def __post_init__(self) -> None:
@@ -194,13 +194,14 @@ def test_nested_config_is_an_option_group_with_its_own_defaults(capsys):
     with pytest.raises(SystemExit):
         parse_config(_Study, ["--help"], prog="study")
     text = capsys.readouterr().out
-    assert "budget:\n  the study's budget" in text and "(default: 24)" in text
-    assert "--planner" not in text
+    assert "budget:\n  the study's budget" in text and "candidates (default: 24)" in text
+    assert "--planner" not in text and "the run's" not in text
     with pytest.raises(SystemExit):
         parse_config(_Run, ["--help"], prog="run")
     text = capsys.readouterr().out
     assert "budget:\n  the planning budget" in text and "--planner {cem,mppi}" in text
     assert "iterations (default: 2)" in text and "--population POPULATION" in text
+    assert "candidates (default: the run's)" in text  # what leaving it unset means
 
 
 @pytest.mark.parametrize(
