@@ -23,11 +23,21 @@ setup: $(STAMP)
 bench: $(STAMP)
 	$(PY) benchmarks/push_to_goal.py --json results/push_to_goal.json --csv results/push_to_goal.csv --plots results/plots --gif results/gifs
 
-# The test suite (lint, format check, then pytest without the slow marker).
+# The test suite: lint, format check, pytest without the slow marker, then the tests marked
+# numerics (results compared with stored ones) again under other CPU kernels than this
+# machine's: ATen's default, numpy without the SIMD loops it dispatches at run time (those
+# this CPU has), OpenBLAS' Nehalem, MKL's SSE4.2 and oneDNN's SSE4.1 kernels. No x86 CPU gets
+# that mix by itself and every one can run it, so a result that depends on the CPU fails here
+# before another machine finds it (docs/experiments/2026-12-18-cross-cpu-tolerances.md).
+NUMERICS_ENV := ATEN_CPU_CAPABILITY=default OPENBLAS_CORETYPE=Nehalem MKL_ENABLE_INSTRUCTIONS=SSE4_2 \
+	ONEDNN_MAX_CPU_ISA=SSE41
+NPY_DISPATCHED := from numpy._core._multiarray_umath import __cpu_dispatch__ as d, \
+	__cpu_features__ as f; print(" ".join(x for x in d if f.get(x)))
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest
+	NPY_DISABLE_CPU_FEATURES="$$($(PY) -c '$(NPY_DISPATCHED)')" $(NUMERICS_ENV) $(PY) -m pytest -m numerics
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
