@@ -156,14 +156,15 @@ def test_posterior_in_training_prior_at_test_time():
     ctx = {"image": b["image"][0, :C], "tactile": b["tactile"][0, :C], "pose": b["pose"][0, :C]}
     m.predict(ctx, b["pose"][:, C:])
     assert calls["posterior"] == 0 and calls["prior"] == C + H - 1
-    # the posterior sees the target frames: in training mode future frames matter
+    # the posterior sees the target frames: in training mode future frames matter. Asserted on
+    # the gradient (exactly 0 where they are not used): this untrained model's images move by
+    # one ulp at most when the target frames change, and by 0 under some CPU kernels.
     m.eval()
-    g = lambda: torch.Generator().manual_seed(1)  # noqa: E731
-    b2 = {k: v.clone() for k, v in b.items()}
-    b2["image"][:, C:] = torch.rand_like(b2["image"][:, C:])
-    r1 = m.rollout(b, mode="posterior", generator=g())["image"]
-    r2 = m.rollout(b2, mode="posterior", generator=g())["image"]
-    assert not torch.equal(r1, r2)
+    for mode in ("posterior", "prior"):
+        img = b["image"].clone().requires_grad_()
+        g = torch.Generator().manual_seed(1)
+        m.rollout({**b, "image": img}, mode=mode, generator=g)["image"].sum().backward()
+        assert (img.grad[:, C:].abs().max() > 0) == (mode == "posterior"), mode
 
 
 def _ctx(b, i=0):
