@@ -29,7 +29,7 @@ __all__ = ["__version__", *_MODEL_API]
 
 def __getattr__(name: str) -> Any:
     if name in _MODEL_API:
-        from . import models
+        from . import models  # heavy: loads torch, only on first use of the model API
 
         return getattr(models, name)
     raise AttributeError(f"module 'worldmodel' has no attribute {name!r}")
