@@ -2,7 +2,7 @@
 
 Measured on rendered frames (geom segmentation of the same camera) and on projections that
 ``test_projection_matches_calibration`` ties to the env's homography: the box's pixel extent at
-the sampled starts, the marker centres of the starts and goals of 50 ``reach`` tasks, the
+the sampled starts, the marker centres of the starts and goals of 25 ``reach`` tasks, the
 fingertip and the arm's last links while they push, and the household cluster.
 """
 
@@ -18,7 +18,9 @@ from envs import scene
 from envs.tactile_push import TactilePushEnv
 from envs.tasks import sample_task
 
-N_TASKS = 50
+# 25 (was 50: sampling a reach task runs its scripted push, 0.24 s each; the 25 give the same
+# minimum box extent, 25 x 17 px, and 389 contact frames instead of 742)
+N_TASKS = 25
 # Extents (sorted: long, short side of the pixel bounding box) of the box under the framing
 # that showed the whole table (pos (0.5, 0, 1), target (0.03, 0, 0), fovy 40) at the same starts.
 OLD_MIN_EXTENT = (13, 9)
@@ -44,7 +46,7 @@ def _on_border(mask: np.ndarray) -> bool:
 
 @pytest.fixture(scope="module")
 def reach():
-    """50 reach tasks, each replayed: start extent/border of the box, and the fingertip and the
+    """N_TASKS reach tasks, each replayed: start extent/border of the box, and the fingertip and the
     flange in every contact frame (segmentation pixels of the finger, projected flange)."""
     env = TactilePushEnv("visually_identical")
     m = env.model
@@ -114,7 +116,7 @@ def test_start_and_goal_markers_in_view(reach):
 
 
 def test_fingertip_and_flange_in_view_during_contact(reach):
-    assert len(reach["finger_px"]) > 300  # contact frames of the 50 pushes
+    assert len(reach["finger_px"]) > 150  # contact frames of the 25 pushes (389)
     # the finger is seen, not only inside the frame; from +x the box hides it in a few frames
     px = np.array(reach["finger_px"])
     print(f"finger pixels in contact frames: median {np.median(px)}, hidden {np.mean(px == 0):.3f}")
