@@ -26,9 +26,11 @@ bench: $(STAMP)
 # The test suite: lint, format check, pytest without the slow marker, then the tests marked
 # numerics (results compared with stored ones) again under other CPU kernels than this
 # machine's: ATen's default, numpy without the SIMD loops it dispatches at run time (those
-# this CPU has), OpenBLAS' Nehalem, MKL's SSE4.2 and oneDNN's SSE4.1 kernels. No x86 CPU gets
-# that mix by itself and every one can run it, so a result that depends on the CPU fails here
-# before another machine finds it (docs/experiments/2026-12-18-cross-cpu-tolerances.md).
+# this CPU has), OpenBLAS' Nehalem, MKL's SSE4.2 and oneDNN's SSE4.1 kernels. No CPU with AVX2
+# picks that mix by itself and every x86-64-v2 CPU (numpy's baseline) can run it, so a result
+# that depends on the CPU fails here before another machine finds it: the old hash and
+# exact-figure tests fail under it on the Intel Xeon as they did on the AMD EPYC
+# (docs/experiments/2026-12-18-cross-cpu-tolerances.md).
 NUMERICS_ENV := ATEN_CPU_CAPABILITY=default OPENBLAS_CORETYPE=Nehalem MKL_ENABLE_INSTRUCTIONS=SSE4_2 \
 	ONEDNN_MAX_CPU_ISA=SSE41
 NPY_DISPATCHED := from numpy._core._multiarray_umath import __cpu_dispatch__ as d, \
