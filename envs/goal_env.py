@@ -182,7 +182,8 @@ class TactilePushGoalEnv(gym.Env):
     achieved_goal="marker", image_obs=False, task_pool=None, task_offset=0,
     min_pose_confidence=0.3, **env_kwargs)``: ``env_kwargs`` are ``TactilePush-v0``'s
     (``scenario``, ``object_set``, ``friction_patch``, ``max_speed``, ``success_pos_tol``,
-    ``success_yaw_tol``, ``render_mode``, ``render_size``), passed to the inner
+    ``success_yaw_tol``, ``render_mode``, ``render_size``, ``occlusion``, ``occlusion_steps``,
+    ``occlusion_p``, ``occlusion_burst``), passed to the inner
     :class:`TactilePushEnv` with its defaults and checks; the rewards use its tolerances.
     """
 

@@ -78,3 +78,14 @@ def slip_speed(
         tang = rel - np.dot(rel, n) * n
         best = max(best, float(np.linalg.norm(tang)) / dt)
     return best
+
+
+def touches(m: mujoco.MjModel, d: mujoco.MjData, geoms: set[int], body: int) -> bool:
+    """Whether a contact of the current state joins one of ``geoms`` and a geom of ``body``."""
+    for i in range(d.ncon):
+        g1, g2 = d.contact[i].geom1, d.contact[i].geom2
+        if (g1 in geoms and m.geom_bodyid[g2] == body) or (
+            g2 in geoms and m.geom_bodyid[g1] == body
+        ):
+            return True
+    return False

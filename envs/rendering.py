@@ -11,6 +11,7 @@ import numpy as np
 
 from envs import catalog as cat
 from envs import scene
+from envs.occlusion import add_plates
 
 # Process that created an EGL context. Mesa's EGL does not survive fork(): a forked child that
 # renders would hang, so it gets a clear error instead (use a "spawn"/"forkserver" context).
@@ -33,9 +34,13 @@ class CameraRenderer:
         self.cam.fixedcamid = model.camera(scene.CAMERA_NAME).id
         self._renderers: dict[int, mujoco.Renderer] = {}
 
-    def render(self, model: mujoco.MjModel, data: mujoco.MjData, size: int) -> np.ndarray:
-        """(size, size, 3) uint8 frame of ``data``."""
+    def render(
+        self, model: mujoco.MjModel, data: mujoco.MjData, size: int, plates: tuple = ()
+    ) -> np.ndarray:
+        """(size, size, 3) uint8 frame of ``data``; ``plates``: occluders drawn in front of the
+        model's geoms (``envs.occlusion.Plate``; none: the frame of the model alone)."""
         r = self._update(model, data, size)
+        add_plates(r.scene, plates)
         return r.render().copy()
 
     def segment(self, model: mujoco.MjModel, data: mujoco.MjData, size: int) -> np.ndarray:

@@ -4,7 +4,8 @@ The robot, the sensor, the gymnasium API, rewards and the planner interface live
 depends on the objects is the scenario's (``envs.scenarios``); option and action checks are in
 ``envs.options``, sampled starts in ``envs.starts``, physics read-outs in ``envs.physics``,
 rendering and the camera calibration in ``envs.rendering``, the state vector in
-``envs.sim_state`` and the batched oracle in ``envs.oracle``.
+``envs.sim_state``, the batched oracle in ``envs.oracle`` and camera occlusion in
+``envs.occlusion``.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ from gymnasium import spaces
 from core.limits import DEFAULT_LIMITS, EnvLimits
 from envs import options as opt
 from envs import panda, physics, scene, sim_state, starts
+from envs.occlusion import Occlusion, OcclusionConfig
 from envs.oracle import oracle_rollout
 from envs.rendering import CameraRenderer
 from envs.scenarios import OBJECT_SETS, SCENARIOS, ObjectHandle, Scenario
@@ -137,16 +139,21 @@ class TactilePushEnv(gym.Env):
     ``action_clipped``, ``ee_target`` (3,) (the commanded fingertip target, m: the start plus
     the integrated clipped actions, fixed height; the arm lags it and yields to contact forces,
     ``ee_pose`` is where it is), ``sim_error`` (only after an instability), ``friction_patch``
-    (visually_identical), ``objects`` (ids), ``target`` (id).
+    (visually_identical), ``objects`` (ids), ``target`` (id), ``occluded`` (the frame's occluder).
 
     ## Arguments
     ``gymnasium.make("TactilePush-v0", scenario="visually_identical", object_set="seen",
     friction_patch=None, max_speed=0.05, success_pos_tol=0.02, success_yaw_tol=10.0,
-    render_mode=None, render_size=480)``. ``friction_patch`` is the patch used when reset does
+    render_mode=None, render_size=480, occlusion="none", occlusion_steps=None, occlusion_p=None,
+    occlusion_burst=None)``. ``friction_patch`` is the patch used when reset does
     not name one (``None``: sample from ``SEEN_PATCHES`` or ``UNSEEN_PATCHES`` by
     ``object_set``). ``render_mode="rgb_array"`` makes ``render()`` return a
     ``(render_size, render_size, 3)`` frame of the same camera (``envs.video.write_video``
-    saves a list of them as GIF/MP4).
+    saves a list of them as GIF/MP4). ``occlusion``: ``"none"``, ``"after_contact"`` (a grey
+    camera-side plate hides the target's region from the first contact with it, for
+    ``occlusion_steps`` frames or to the end) or ``"dropout"`` (bursts of ``occlusion_burst``
+    frames, default 5, each starting with probability ``occlusion_p`` per frame, default 0.1);
+    visual only, ``info["occluded"]`` says which frames (``envs.occlusion``).
 
     Methods for planners: ``get_sim_state`` / ``set_sim_state`` (bit-exact), ``oracle_rollout``
     (simulated outcomes of candidate action sequences) and ``camera_calibration``.
@@ -186,6 +193,10 @@ class TactilePushEnv(gym.Env):
         success_yaw_tol: float = 10.0,
         render_mode: str | None = None,
         render_size: int = 480,
+        occlusion: str = "none",
+        occlusion_steps: int | None = None,
+        occlusion_p: float | None = None,
+        occlusion_burst: int | None = None,
     ):
         if scenario not in SCENARIOS:
             raise ValueError(f"scenario must be one of {tuple(SCENARIOS)}, got {scenario!r}")
@@ -211,6 +222,8 @@ class TactilePushEnv(gym.Env):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
         if not (isinstance(render_size, int) and 16 <= render_size <= 2048):
             raise ValueError(f"render_size must be an int in [16, 2048], got {render_size!r}")
+        occ = OcclusionConfig.from_args(occlusion, occlusion_steps, occlusion_p, occlusion_burst)
+        self.occlusion, self._occlusion = occ, Occlusion(occ)
         kwargs = {k: v for k, v in extra.items() if k in cls.constructor_options}
         self.scene: Scenario = cls(object_set, **kwargs)
         self.scene.render_size = render_size
@@ -351,19 +364,12 @@ class TactilePushEnv(gym.Env):
         """Height of the target's marker tops above the table (m)."""
         return self.scene.marker_height(self._active[0])
 
-    # ------------------------------------------------------------------ validation
-    def _parse_options(self, options) -> dict:
-        return opt.parse_reset(
-            options, self.scenario, self._reset_options, self.limits.ee_workspace, self.scene
-        )
-
-    def _check_action(self, action) -> tuple[np.ndarray, bool]:
-        return opt.check_action(action, self.action_space)
-
     # ------------------------------------------------------------------ gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        opts = self._parse_options(options)
+        opts = opt.parse_reset(
+            options, self.scenario, self._reset_options, self.limits.ee_workspace, self.scene
+        )
         rng = self.np_random
         scen = self.scene
         active = scen.begin_episode(rng, opts)
@@ -412,6 +418,7 @@ class TactilePushEnv(gym.Env):
         self._steps = 0
         self._ended = None
         mujoco.mj_forward(m, d)
+        self._occlusion.reset(self, seed)
         return self._observation(), self._info(False)
 
     def step(self, action):
@@ -422,9 +429,10 @@ class TactilePushEnv(gym.Env):
                 f"the episode ended at step {self._steps} ({self._ended}); call reset() to "
                 "start a new one"
             )
-        act, clipped = self._check_action(action)
+        act, clipped = opt.check_action(action, self.action_space)
         self._advance(act)
         self._steps += 1
+        self._occlusion.step(self)
         obs = self._observation()
         info = self._info(clipped)
         reward = info["reward_pos"] + info["reward_yaw"]
@@ -497,7 +505,7 @@ class TactilePushEnv(gym.Env):
         ee[:3] = d.site_xpos[self._tip_site]
         mujoco.mju_mat2Quat(ee[3:], d.site_xmat[self._tip_site])
         return {
-            "image": self._camera.render(self.model, self.data, IMAGE_SIZE),
+            "image": self._camera.render(self.model, self.data, IMAGE_SIZE, self._occlusion.plates),
             "tactile": self._tactile.copy(),
             "joint_pos": d.qpos[self._arm_qadr].copy(),
             "ee_pose": ee,
@@ -527,6 +535,7 @@ class TactilePushEnv(gym.Env):
             "ee_target": self._tip_target.copy(),
             "objects": list(self._active),
             "target": self._active[0],
+            "occluded": self._occlusion.occluded,
         }
         info.update(self.scene.info())
         return info
@@ -582,7 +591,7 @@ class TactilePushEnv(gym.Env):
         if self.render_mode is None:
             gym.logger.warn("render() called with render_mode=None; pass render_mode='rgb_array'")
             return None
-        return self._camera.render(self.model, self.data, self.render_size)
+        return self._camera.render(self.model, self.data, self.render_size, self._occlusion.plates)
 
     def close(self):
         self._camera.close()
