@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -24,6 +25,7 @@ from envs.collect import (
     main,
     plan_push,
 )
+from envs.occlusion import OcclusionConfig
 from worldmodel.data import EpisodeReader, PushDataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -245,6 +247,19 @@ def test_sigkill_midway_then_resume_equals_uninterrupted(tmp_path):
             ["--scenario", "household", "--preset", "control"],
             "--preset control has no sizes for scenario 'household'",
         ),
+        (
+            ["--occlusion-steps", "10"],
+            "occlusion_steps applies to occlusion='after_contact' only, got occlusion_steps=10 "
+            "with occlusion='none' (--occlusion, --occlusion-steps",
+        ),
+        (
+            ["--occlusion", "dropout", "--occlusion-p", "2"],
+            "occlusion_p must be a number in (0, 1]",
+        ),
+        (
+            ["--occlusion", "behind"],
+            "invalid choice: 'behind' (choose from 'none', 'after_contact'",
+        ),
     ],
 )
 def test_argument_errors_list_allowed_values(argv, message, capsys):
@@ -461,3 +476,70 @@ def test_mixed_workers_identical_bytes(tmp_path):
     # a rerun with another protocol is refused (the collection attributes differ)
     with pytest.raises(ValueError, match="holds a different collection"):
         collect_split("visually_identical", "train", 6, tmp_path / "w1", **{**kw, "kind": "varied"})
+
+
+# --- camera occlusion (issue 25) ------------------------------------------------------
+
+
+def test_after_contact_collection_masks_the_frames_info_said(tmp_path):
+    """Two trials with --occlusion after_contact --occlusion-steps 10: the stored mask is the
+    one a fresh env reports replaying the trial (same seed, options and actions), it starts at
+    the first contact and lasts 10 frames, and the stored images are the replay's."""
+    occ = ["--occlusion", "after_contact", "--occlusion-steps", "10"]
+    base = ["--split", "train", "--episodes", "2", "--frames", "24", "--no-progress"]
+    assert main([*base, *occ, "--out", str(tmp_path)]) == 0
+    d = tmp_path / "visually_identical" / "train"
+    spec = CollectSpec(
+        "visually_identical",
+        "train",
+        0,
+        PushProtocol(frames=24),
+        occlusion=OcclusionConfig.from_args("after_contact", 10),
+    )
+    with EpisodeReader(d / "train-00000.h5") as r:
+        kwargs = r.attrs["env_config"]["kwargs"]
+    assert kwargs == {
+        "scenario": "visually_identical",
+        "object_set": "seen",
+        "occlusion": "after_contact",
+        "occlusion_steps": 10,
+    }
+    env = gym.make(envs.ENV_ID, **kwargs).unwrapped
+    for name, e in episodes(d).items():
+        assert e["occluded"].dtype == np.bool_ and e["occluded"].shape == (24,)
+        first = int(np.argmax(e["contact"]))
+        assert e["contact"].any() and first + 10 <= 24
+        want = np.zeros(24, bool)
+        want[first : first + 10] = True
+        np.testing.assert_array_equal(e["occluded"], want)
+        options, _, seed = episode_plan(spec, int(name), e["attrs"]["attempt"])
+        obs, info = env.reset(seed=seed, options=options)
+        said, images = [info["occluded"]], [obs["image"]]
+        for a in e["action"][:-1]:
+            obs, _, _, _, info = env.step(a)
+            said.append(info["occluded"])
+            images.append(obs["image"])
+        np.testing.assert_array_equal(e["occluded"], said)
+        np.testing.assert_array_equal(e["image"], np.stack(images))
+    env.close()
+    ds = PushDataset(
+        d, context=2, horizon=22, split="all", normalizer=PushDataset(d, 2, 22).normalizer
+    )
+    for i in range(len(ds)):
+        t = ds.trials[ds.locate(i)[0]].name
+        np.testing.assert_array_equal(ds[i]["occluded"].numpy(), episodes(d)[t]["occluded"])
+
+
+def test_resume_refuses_other_occlusion_settings(tmp_path, capsys):
+    base = ["--split", "train", "--episodes", "1", "--frames", "12", "--no-progress"]
+    base += ["--out", str(tmp_path)]
+    occ = ["--occlusion", "after_contact", "--occlusion-steps", "10"]
+    assert main([*base, *occ]) == 0
+    capsys.readouterr()
+    for other in (["--occlusion", "after_contact", "--occlusion-steps", "5"], []):
+        assert main([*base, *other]) == 2
+        err = capsys.readouterr().err
+        assert "holds a different collection (env_config: on disk" in err
+        assert "'occlusion_steps': 10" in err
+    assert main([*base, *occ]) == 0  # the same settings resume (nothing left to collect)
+    assert "       1      1      0" in capsys.readouterr().out

@@ -90,6 +90,40 @@ def test_round_trip_attributes_and_reproducible_bytes(tmp_path):
             assert f["episodes/000004/image"].compression == "gzip"
 
 
+def test_occluded_mask_round_trip_and_files_without_it_read_all_false(tmp_path):
+    mask = np.zeros(T, bool)
+    mask[4:9] = True
+    old = write_file(tmp_path / "old.h5", [1])  # written without the mask, as before it existed
+    with EpisodeWriter(tmp_path / "new.h5", scenario="synthetic", split="val", seed=0) as w:
+        w.write({**synthetic_episode(2), "occluded": mask.astype(np.uint8)}, index=2)
+    with EpisodeReader(old) as r:
+        assert "occluded" not in r.read("000001")  # all keys: what the file holds
+        got = r.read("000001", ["occluded", "contact"])
+        assert got["occluded"].dtype == np.bool_ and got["occluded"].shape == (T,)
+        assert not got["occluded"].any()
+        assert r.read("000001", ["occluded"], slice(3, 7))["occluded"].shape == (4,)
+    with EpisodeReader(tmp_path / "new.h5") as r:
+        got = r.read("000002", ["occluded"])["occluded"]
+        assert got.dtype == np.bool_  # the writer casts an integer mask to the schema's bool
+        np.testing.assert_array_equal(got, mask)
+        np.testing.assert_array_equal(
+            r.read("000002", ["occluded"], slice(3, 7))["occluded"], mask[3:7]
+        )
+    with (
+        EpisodeWriter(tmp_path / "bad.h5", scenario="s", split="train") as w,
+        pytest.raises(DataFormatError, match=r"'occluded' has 11 frames but other arrays have 12"),
+    ):
+        w.write({**synthetic_episode(0), "occluded": mask[:-1]}, index=0)
+    # PushDataset items carry the window of the mask, all False from the old file
+    nz = PushDataset(old, context=2, horizon=3, val_fraction=0.0).normalizer
+    ds = PushDataset([old, tmp_path / "new.h5"], context=2, horizon=3, split="all", normalizer=nz)
+    for i in range(len(ds)):
+        ti, start = ds.locate(i)
+        want = mask[start : start + 5] if ds.trials[ti].name == "000002" else np.zeros(5, bool)
+        assert ds[i]["occluded"].dtype == torch.bool
+        np.testing.assert_array_equal(ds[i]["occluded"].numpy(), want)
+
+
 def test_writer_exception_leaves_no_file(tmp_path):
     path = tmp_path / "x.h5"
     with (

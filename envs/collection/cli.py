@@ -20,6 +20,7 @@ from envs.collection.config import (
 )
 from envs.collection.protocols import PushProtocol
 from envs.collection.runner import collect_split
+from envs.occlusion import DEFAULT_BURST, DEFAULT_P, OCCLUSION_MODES, OcclusionConfig
 from worldmodel.data.importer import main as import_main
 from worldmodel.data.inspection import main as inspect_main
 from worldmodel.data.shards import ShardSummary
@@ -93,6 +94,24 @@ class CollectConfig:
         metavar="STD",
         help="branch noise std around the trial's actions: LOW HIGH",
     )
+    occlusion: str = option(
+        "none",
+        help="camera occlusion of the env (visual only; the files get a per-frame occluded "
+        "mask): none | after_contact (from the first contact with the target) | dropout "
+        "(bursts of frames)",
+        choices=OCCLUSION_MODES,
+    )
+    occlusion_steps: int | None = option(
+        None, help="after_contact: frames hidden", unset="default: to the end of the trial"
+    )
+    occlusion_p: float | None = option(
+        None,
+        help="dropout: probability per frame that a burst starts",
+        unset=f"default: {DEFAULT_P}",
+    )
+    occlusion_burst: int | None = option(
+        None, help="dropout: frames per burst", unset=f"default: {DEFAULT_BURST}"
+    )
     progress: bool = option(True, help="progress bar")
     summary_json: Path | None = option(None, help="also write the summary table here (JSON)")
 
@@ -130,6 +149,7 @@ class CollectConfig:
         if self.repeats is not None and "edge_case" not in self.splits:
             raise ValueError("--repeats applies to --split edge_case only")
         self.protocol  # noqa: B018 - validates the push bounds now, before any work
+        self.occlusion_config  # noqa: B018 - validates the occlusion options now
         check_writable_dir(self.out, "--out")
         if self.summary_json is not None:
             check_writable(self.summary_json, "--summary-json")
@@ -154,6 +174,16 @@ class CollectConfig:
             gap=(float(self.gap[0]), float(self.gap[1])),
             speed=(float(self.speed[0]), float(self.speed[1])),
         )
+
+    @property
+    def occlusion_config(self) -> OcclusionConfig:
+        try:
+            return OcclusionConfig.from_args(
+                self.occlusion, self.occlusion_steps, self.occlusion_p, self.occlusion_burst
+            )
+        except ValueError as e:  # the env's message names its arguments: add the flags
+            flags = "--occlusion, --occlusion-steps, --occlusion-p, --occlusion-burst"
+            raise ValueError(f"{e} ({flags})") from None
 
     @property
     def branch_protocol(self) -> BranchProtocol:
@@ -193,6 +223,7 @@ def collect(cfg: CollectConfig) -> int:
                 progress=cfg.progress,
                 kind=cfg.kind,
                 branches=cfg.branch_protocol,
+                occlusion=cfg.occlusion_config,
             )
             summaries.append((split, summary))
     except RuntimeError as e:  # folder locked by another run, no valid push in max attempts

@@ -12,6 +12,7 @@ import numpy as np
 from core.patches import FRICTION_PATCHES, SEEN_PATCHES, UNSEEN_PATCHES
 from envs.collection.branches import BranchProtocol
 from envs.collection.protocols import PushProtocol, VariedProtocol
+from envs.occlusion import OcclusionConfig
 
 SCENARIO_SPLITS: dict[str, tuple[str, ...]] = {
     "visually_identical": ("train", "test_seen", "test_unseen", "edge_case"),
@@ -72,6 +73,7 @@ class CollectSpec:
     kind: str = "straight"
     varied: VariedProtocol = field(default_factory=VariedProtocol)
     branches: BranchProtocol = field(default_factory=BranchProtocol)
+    occlusion: OcclusionConfig = field(default_factory=OcclusionConfig)
 
     def __post_init__(self) -> None:
         check_scenario_split(self.scenario, self.split)
@@ -92,7 +94,10 @@ class CollectSpec:
 
     @property
     def env_kwargs(self) -> dict[str, Any]:
-        return {"scenario": self.scenario, "object_set": self.object_set}
+        """The env's constructor arguments (the occlusion's only when there is one, so the
+        env_config of an unoccluded collection is what it was before the option)."""
+        kwargs = {"scenario": self.scenario, "object_set": self.object_set}
+        return {**kwargs, **self.occlusion.env_kwargs()}
 
 
 def check_scenario_split(scenario: str, split: str) -> None:

@@ -20,7 +20,7 @@ _ENVS: dict[tuple, Any] = {}
 
 def get_env(spec: CollectSpec) -> Any:
     """One env per (process, configuration): workers build theirs after the fork."""
-    key = (os.getpid(), spec.scenario, spec.object_set)
+    key = (os.getpid(), *sorted(spec.env_kwargs.items()))
     env = _ENVS.get(key)
     if env is None:
         env = gym.make(ENV_ID, **spec.env_kwargs).unwrapped
@@ -55,11 +55,13 @@ def run_push(
     frames: int,
     branches: BranchProtocol | None = None,
     branch_rng: np.random.Generator | None = None,
+    occluded: bool = False,
 ) -> dict[str, np.ndarray]:
     """Reset with ``options`` and apply the push for frames - 1 steps: its action sequence
     ``push["_actions"]`` (T - 1, 2) when it has one, else the constant ``push["action"]``.
     With ``branches.n > 0`` also the ``branch_*`` arrays (see :class:`BranchProtocol`),
-    their noise drawn from ``branch_rng``."""
+    their noise drawn from ``branch_rng``. ``occluded``: also the per-frame ``occluded`` mask
+    (``info["occluded"]``; an env without occlusion records none, as before the option)."""
     try:
         obs, info = env.reset(seed=env_seed, options=options)
     except (RuntimeError, ValueError) as e:  # e.g. a cluster that does not fit around the push
@@ -72,6 +74,8 @@ def run_push(
         k: []
         for k in ("image", "tactile", "joint_pos", "ee_pose", "object_pose", "contact", "slip")
     }
+    if occluded:
+        rec["occluded"] = []
 
     def record(obs: dict, info: dict) -> None:
         for k in ("image", "tactile", "joint_pos", "ee_pose"):
@@ -79,6 +83,8 @@ def run_push(
         rec["object_pose"].append(info["object_poses"])
         rec["contact"].append(bool(info["contact"]))
         rec["slip"].append(bool(info["slip"]))
+        if occluded:
+            rec["occluded"].append(bool(info["occluded"]))
 
     record(obs, info)
     starts = branches.starts if branches is not None and branches.n else ()
@@ -120,7 +126,14 @@ def make_episode(spec: CollectSpec, i: int) -> tuple[dict[str, np.ndarray], dict
         branch_rng = np.random.default_rng(seed_sequence(spec.seed, spec.scenario, *key, attempt))
         try:
             arrays = run_push(
-                env, options, push, env_seed, spec.protocol.frames, spec.branches, branch_rng
+                env,
+                options,
+                push,
+                env_seed,
+                spec.protocol.frames,
+                spec.branches,
+                branch_rng,
+                occluded=spec.occlusion.mode != "none",
             )
         except EpisodeRejected as e:
             if group >= 0:  # all members of a group must share one push: never re-draw

@@ -22,6 +22,7 @@ from envs.collection.config import (
 )
 from envs.collection.episodes import EpisodeMaker
 from envs.collection.protocols import PushProtocol, VariedProtocol
+from envs.occlusion import OcclusionConfig
 from worldmodel.data.shards import ShardJob, ShardSummary, run_sharded
 
 
@@ -49,9 +50,12 @@ def collect_split(
     kind: str = "straight",
     varied: VariedProtocol | None = None,
     branches: BranchProtocol | None = None,
+    occlusion: OcclusionConfig | None = None,
 ) -> ShardSummary:
     """Collect (or resume) one split into ``out_root/<scenario>/<split>/`` with push protocol
-    ``kind`` (one of ``PUSH_KINDS``; edge_case always collects its corner repeats)."""
+    ``kind`` (one of ``PUSH_KINDS``; edge_case always collects its corner repeats) from an
+    env with camera ``occlusion`` (its settings go into env_config, so a resume with other
+    settings is refused; the files then hold the per-frame ``occluded`` mask)."""
     spec = CollectSpec(
         scenario,
         split,
@@ -60,6 +64,7 @@ def collect_split(
         kind,
         varied or VariedProtocol(),
         branches or BranchProtocol(),
+        occlusion or OcclusionConfig(),
     )
     if split == "edge_case" and episodes % len(corner_patches()):
         raise ValueError(

@@ -113,6 +113,8 @@ class PushDataset(Dataset):
         raw_tactile    (T, 4, 4, 3) float32, sensor units
         tactile_baseline (4, 4, 3) float32, the trial's first (no-contact) reading
         raw_pose       (T, 7) float32
+        occluded       (T,) bool, the frame's view of the object was hidden (camera occlusion;
+                       all False for files without the mask)
         episode, start int64 (trial number in this dataset, first frame of the window)
         group          int64, the trial's mirrored-pair group (``trial_groups``), -1: none
         + target_pose (T, 3) (x, y, yaw of the target, object 0), contact (T,) bool,
@@ -356,7 +358,7 @@ class PushDataset(Dataset):
         if hit is not None:
             cache.move_to_end(ti)
             return hit
-        keys = ["tactile", "ee_pose", "action"]
+        keys = ["tactile", "ee_pose", "action", "occluded"]
         if self.ground_truth:
             keys += list(GROUND_TRUTH)
         if self.branches:
@@ -396,6 +398,7 @@ class PushDataset(Dataset):
             "raw_tactile": torch.from_numpy(a["tactile"]),
             "tactile_baseline": torch.from_numpy(baseline),
             "raw_pose": torch.from_numpy(a["ee_pose"].astype(np.float32)),
+            "occluded": torch.from_numpy(a["occluded"]),
             "episode": torch.tensor(ti, dtype=torch.int64),
             "start": torch.tensor(start, dtype=torch.int64),
             "group": torch.tensor(self._groups[ti], dtype=torch.int64),

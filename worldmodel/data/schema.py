@@ -16,6 +16,9 @@ One HDF5 file holds one or more episodes (trials). Layout (schema version 1)::
         contact        (T,)           bool     ground truth, optional
         slip           (T,)           bool     ground truth, optional
         depth          (T, 64, 64)    uint16   optional (real-robot imports)
+        occluded       (T,)           bool     the frame's camera view of the object was hidden
+                                               (collections with ``--occlusion``), optional:
+                                               absent reads as all-False (``ABSENT_FALSE``)
 
 Optional counterfactual branches (simulated collections with ``--branches N``): from the
 simulator state of frame ``branch_start[m]`` (before that frame's action), N other action
@@ -83,8 +86,12 @@ FIELDS: dict[str, Field] = {
         Field("contact", (), np.dtype(np.bool_), False),
         Field("slip", (), np.dtype(np.bool_), False),
         Field("depth", (64, 64), np.dtype(np.uint16), False, chunk_per_frame=True),
+        Field("occluded", (), np.dtype(np.bool_), False),
     )
 }
+# Optional masks whose absence means "no frame": asked for by name, a file without one (every
+# file written before it existed) reads as all-False (storage.read_arrays).
+ABSENT_FALSE = ("occluded",)
 BRANCH_FIELDS: dict[str, tuple[tuple[int, ...], np.dtype]] = {
     "branch_start": ((), np.dtype(np.int64)),
     "branch_action": ((2,), np.dtype(np.float32)),

@@ -15,6 +15,7 @@ import numpy as np
 
 from core.io import atomic_path
 from worldmodel.data.schema import (
+    ABSENT_FALSE,
     BRANCH_FIELDS,
     EPISODES_GROUP,
     FIELDS,
@@ -269,10 +270,17 @@ def read_arrays(
     keys: Iterable[str] | None = None,
     frames: slice | None = None,
 ) -> dict[str, np.ndarray]:
-    """Read datasets of an episode group; checksum/decompression failures -> DataFormatError."""
+    """Read datasets of an episode group; checksum/decompression failures -> DataFormatError.
+
+    A mask of ``ABSENT_FALSE`` (``occluded``) asked for by name and absent from the file reads
+    as all-False (T,) (or its ``frames``); ``keys=None`` reads what the file holds."""
     name = group.name.rsplit("/", 1)[-1]
     out = {}
     for k in keys if keys is not None else list(group.keys()):
+        if k in ABSENT_FALSE and k not in group:
+            mask = np.zeros(int(group.attrs["length"]), bool)
+            out[k] = mask[frames] if frames is not None else mask
+            continue
         if k not in group:
             raise DataFormatError(path, f"missing key {k!r} (has {sorted(group.keys())})", name)
         try:
