@@ -18,6 +18,7 @@ import benchmarks.belief_accuracy as ba
 import envs  # noqa: F401  (registers the env ids)
 import worldmodel as wm
 from controller.predictors import WorldModelPredictor
+from core.cli import parse_config
 from core.limits import DEFAULT_LIMITS
 from envs.collect import PushProtocol, collect_split
 from worldmodel.checkpoint import save
@@ -173,9 +174,10 @@ def test_belief_accuracy_commanded_ablation_equals_a_model_trained_on_commanded_
     pair, tmp_path
 ):
     ck = _models(tmp_path)
-    rep = ba.main([str(pair), "--models", f"m={ck['measured']}", f"c={ck['commanded']}",
-                   "--ablation", "none", "commanded", "anaesthetised+commanded", "--horizon",
-                   "4", "--steps", "1", "4", "--every", "4", "--threads", "1"])  # fmt: skip
+    argv = [str(pair), "--models", f"m={ck['measured']}", f"c={ck['commanded']}",
+            "--ablation", "none", "commanded", "anaesthetised+commanded", "--horizon",
+            "4", "--steps", "1", "4", "--every", "4", "--threads", "1"]  # fmt: skip
+    rep = ba.run(parse_config(ba.BeliefConfig, argv))
     rows = {(r["model"], r["ablation"]): r for r in rep["rows"]}
     # a commanded model has nothing left to take away by the commanded ablations
     assert set(rows) == {("m", "none"), ("m", "commanded"), ("m", "anaesthetised+commanded"),
