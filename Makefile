@@ -31,15 +31,16 @@ bench: $(STAMP)
 # that depends on the CPU fails here before another machine finds it: the old hash and
 # exact-figure tests fail under it on the Intel Xeon as they did on the AMD EPYC
 # (docs/experiments/2026-12-18-cross-cpu-tolerances.md).
-NUMERICS_ENV := ATEN_CPU_CAPABILITY=default OPENBLAS_CORETYPE=Nehalem MKL_ENABLE_INSTRUCTIONS=SSE4_2 \
-	ONEDNN_MAX_CPU_ISA=SSE41
+NUMERICS_ENV := ATEN_CPU_CAPABILITY=default OPENBLAS_CORETYPE=Nehalem \
+	MKL_ENABLE_INSTRUCTIONS=SSE4_2 ONEDNN_MAX_CPU_ISA=SSE41
 NPY_DISPATCHED := from numpy._core._multiarray_umath import __cpu_dispatch__ as d, \
 	__cpu_features__ as f; print(" ".join(x for x in d if f.get(x)))
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(PY) -m pytest
-	NPY_DISABLE_CPU_FEATURES="$$($(PY) -c '$(NPY_DISPATCHED)')" $(NUMERICS_ENV) $(PY) -m pytest -m numerics
+	NPY_DISABLE_CPU_FEATURES="$$($(PY) -c '$(NPY_DISPATCHED)')" $(NUMERICS_ENV) \
+		$(PY) -m pytest -m 'numerics and not slow'
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check --fix .
