@@ -104,8 +104,8 @@ def test_imports_point_down_the_layers(graph):
         for i in imports
         if RANK[layer(i.target)] > RANK[layer(i.module)]
     ]
-    assert not upward, "imports against the layering " + " > ".join(reversed(LAYERS)) + ":\n" + (
-        "\n".join(upward)
+    assert not upward, (
+        "imports against the layering " + " > ".join(reversed(LAYERS)) + ":\n" + ("\n".join(upward))
     )
 
 
