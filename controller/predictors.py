@@ -17,7 +17,8 @@ every env step (world models filter a belief once per step over the whole episod
 ``memory="context"`` keep the last c observations as context).
 
 - ``OraclePredictor``: the simulator itself, ``env.unwrapped.oracle_rollout`` from the true
-  current state (the upper bound).
+  current state (the upper bound); with ``vision_only=True`` from the state it believes after
+  what the camera saw (the vision-only brackets of an occluded suite).
 - ``WorldModelPredictor``: any checkpoint through ``worldmodel.inference.Predictor``. Velocity
   candidates become future fingertip poses by integrating the commanded position
   (``dt * max_speed * u`` per step, clipped to the env's fingertip workspace, all three read
@@ -38,6 +39,7 @@ import torch
 from controller.limits import env_limits
 from core.patches import mirror_patch
 from core.pose import MarkerPoseEstimator, PoseConfig
+from envs.oracle import carry_objects, with_objects
 from worldmodel.data.commanded import pose_input_of
 from worldmodel.inference import Predictor
 
@@ -106,11 +108,22 @@ class OraclePredictor(BasePredictor):
     repeat: each planned action is held this many control steps in the rollouts (macro
     actions), so a horizon of H looks H x repeat steps ahead; predictions are returned at the
     macro steps, (K, H, ...). One-step rollouts (the safety filter's) are never repeated.
+
+    vision_only: the oracle that knows only what vision gave (the brackets of an occluded
+    suite, names ``oracle-vision`` with the blind belief, ``oracle-vision-patch`` with the
+    true one). The robot's state is proprioception (always true); the objects' state is a
+    belief: on a frame the camera saw (``info["occluded"]`` False: perfect vision) the true
+    one, and while occluded the last seen one carried forward by simulating each executed
+    action under ``belief`` from (true robot, believed objects) (``envs.oracle.
+    carry_objects``). The executed action is read from the change of ``info["ee_target"]``
+    (in float32, the precision the control loop sends), so it is exact off the workspace
+    border. Rollouts start from the true state while the belief is the truth, so with no
+    occlusion this plans bit-identically to the non-vision arm of the same belief.
     """
 
     predicts_taxels = True
 
-    def __init__(self, belief: str = "true", repeat: int = 1) -> None:
+    def __init__(self, belief: str = "true", repeat: int = 1, vision_only: bool = False) -> None:
         super().__init__()
         if belief not in ORACLE_BELIEFS:
             raise ValueError(f"belief={belief!r}; allowed: {ORACLE_BELIEFS}")
@@ -118,12 +131,28 @@ class OraclePredictor(BasePredictor):
             raise ValueError(f"repeat={repeat!r}; must be an integer >= 1")
         self.belief = belief
         self.repeat = repeat
-        self.name = "oracle" if belief == "true" else f"oracle-{belief}"
+        self.vision_only = bool(vision_only)
+        if self.vision_only:
+            tail = {"true": "-patch", "blind": ""}.get(belief, f"-{belief}")
+            self.name = f"oracle-vision{tail}"
+        else:
+            self.name = "oracle" if belief == "true" else f"oracle-{belief}"
         self._belief: dict | None = None
+        self._last: tuple[np.ndarray, np.ndarray] | None = None  # true state, ee_target
+        self.objects: np.ndarray | None = None  # (n, 13) believed objects; None: the truth
+        self._plan_state: np.ndarray | None = None  # the believed state rollouts start from
 
     def reset(self, env, obs: dict, info: dict) -> None:
         super().reset(env, obs, info)
         self._belief = None
+        self.objects = self._plan_state = self._last = None
+        if self.vision_only:
+            if "occluded" not in info or "ee_target" not in info:
+                raise ValueError(
+                    "vision_only=True needs an env whose info has 'occluded' and 'ee_target' "
+                    f"(TactilePush-v0); this one has {sorted(info)}"
+                )
+            self._remember(info)
         if self.belief == "true":
             return
         if "friction_patch" not in info:
@@ -134,6 +163,27 @@ class OraclePredictor(BasePredictor):
         patch = "none" if self.belief == "blind" else mirror_patch(info["friction_patch"])
         self._belief = {"friction_patch": patch}
 
+    def _remember(self, info: dict) -> None:
+        target = np.array(info["ee_target"], dtype=np.float64, copy=True)
+        self._last = (self.env.unwrapped.get_sim_state(), target)
+
+    def observe(self, obs: dict, info: dict) -> None:
+        super().observe(obs, info)
+        if not self.vision_only:
+            return
+        if not info["occluded"]:
+            self.objects = self._plan_state = None  # the camera sees the truth
+        else:
+            state, target = self._last
+            env, lim = self.env.unwrapped, self.limits
+            step = float(lim.dt) * float(lim.max_speed)
+            delta = np.asarray(info["ee_target"], dtype=np.float64)[:2] - target[:2]
+            action = (delta / step).astype(np.float32).astype(np.float64)
+            start = state if self.objects is None else with_objects(env, state, self.objects)
+            self.objects = carry_objects(env, start, action, self._belief)
+            self._plan_state = with_objects(env, env.get_sim_state(), self.objects)
+        self._remember(info)
+
     def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
         cand = np.asarray(
             torch.as_tensor(candidates, dtype=torch.float32).numpy(), dtype=np.float64
@@ -141,7 +191,7 @@ class OraclePredictor(BasePredictor):
         r = self.repeat if cand.shape[1] > 1 else 1
         if r > 1:
             cand = np.repeat(cand, r, axis=1)
-        out = self.env.unwrapped.oracle_rollout(cand, belief=self._belief)
+        out = self.env.unwrapped.oracle_rollout(cand, belief=self._belief, state=self._plan_state)
         if r > 1:
             out = {k: np.asarray(v)[:, r - 1 :: r] for k, v in out.items()}
         res = {k: torch.as_tensor(np.asarray(v)) for k, v in out.items()}

@@ -4,18 +4,25 @@ The IK commands of every candidate are computed first (open loop, they do not de
 physics); the physics of all candidates runs in ``mujoco.rollout`` from the env's full state,
 solver warm start included; the read-out per control step is the one of ``step`` (same
 functions in ``envs.physics``), so the results are bit-identical to stepping the env.
+
+For planners that do not see the true state (the vision-only brackets): ``state=`` rolls out
+from another ``get_sim_state`` vector, ``object_states`` / ``with_objects`` read and replace
+the active objects' free-joint state in such a vector, and ``carry_objects`` simulates one
+executed action from it (the env is restored exactly after each).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
 from mujoco import rollout
 
-from envs import physics
+from envs import physics, sim_state
 
 if TYPE_CHECKING:
     from envs.tactile_push import TactilePushEnv
@@ -35,14 +42,70 @@ def check_actions(actions) -> np.ndarray:
 
 
 def oracle_rollout(
-    env: TactilePushEnv, actions, nthread: int | None = None, belief: dict | None = None
+    env: TactilePushEnv,
+    actions,
+    nthread: int | None = None,
+    belief: dict | None = None,
+    state=None,
 ) -> dict:
     """See ``TactilePushEnv.oracle_rollout``."""
     arr = check_actions(actions)
-    if belief:
-        with env.scene.planning_belief(env.model, belief):
-            return _rollout(env, arr, nthread)
-    return _rollout(env, arr, nthread)
+    with contextlib.ExitStack() as stack:
+        if state is not None:
+            stack.enter_context(in_state(env, state))
+        if belief:
+            stack.enter_context(env.scene.planning_belief(env.model, belief))
+        return _rollout(env, arr, nthread)
+
+
+@contextlib.contextmanager
+def in_state(env: TactilePushEnv, state) -> Iterator[None]:
+    """Inside the block the env is in ``state`` (a ``get_sim_state`` vector of this episode);
+    on exit its own state is restored bit-exactly (``set_sim_state``), episode end included."""
+    saved, ended = sim_state.get_state(env), env._ended
+    sim_state.set_state(env, state)
+    try:
+        yield
+    finally:
+        sim_state.set_state(env, saved)
+        env._ended = ended
+
+
+def _free_joints(env: TactilePushEnv) -> list[tuple[int, int]]:
+    """(qpos, qvel) addresses of the active objects' free joints, target first."""
+    return [(env._obj[o].qadr, env._obj[o].dadr) for o in env._active]
+
+
+def object_states(env: TactilePushEnv) -> np.ndarray:
+    """(n_objects, 13) the active objects' free-joint state now: qpos (7), qvel (6)."""
+    d = env.data
+    return np.array([np.r_[d.qpos[q : q + 7], d.qvel[v : v + 6]] for q, v in _free_joints(env)])
+
+
+def with_objects(env: TactilePushEnv, state, objects: np.ndarray) -> np.ndarray:
+    """``state`` (a ``get_sim_state`` vector) with the active objects' free-joint state
+    replaced by ``objects`` (n_objects, 13); the env is unchanged."""
+    with in_state(env, state):
+        d = env.data
+        for (q, v), o in zip(_free_joints(env), np.asarray(objects, np.float64), strict=True):
+            d.qpos[q : q + 7], d.qvel[v : v + 6] = o[:7], o[7:]
+        mujoco.mj_forward(env.model, d)
+        return sim_state.get_state(env)
+
+
+def carry_objects(env: TactilePushEnv, state, action, belief: dict | None = None) -> np.ndarray:
+    """(n_objects, 13) the active objects' free-joint state after one control step of
+    ``action`` (2,) from ``state``, simulated like ``step`` with the hidden settings of
+    ``belief`` (after a simulator instability: their state in ``state``, the belief unchanged).
+    The env is unchanged."""
+    act = check_actions(np.asarray(action).reshape(1, 1, 2))[0, 0]
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(in_state(env, state))
+        if belief:
+            stack.enter_context(env.scene.planning_belief(env.model, belief))
+        before = object_states(env)
+        env._advance(act)
+        return before if env._sim_error is not None else object_states(env)
 
 
 def _rollout(env: TactilePushEnv, arr: np.ndarray, nthread: int | None) -> dict:

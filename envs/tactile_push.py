@@ -565,9 +565,10 @@ class TactilePushEnv(gym.Env):
         )
 
     def oracle_rollout(
-        self, actions, nthread: int | None = None, belief: dict | None = None
+        self, actions, nthread: int | None = None, belief: dict | None = None, state=None
     ) -> dict:
-        """Simulate candidate action sequences from the current true state; the env is unchanged.
+        """Simulate candidate action sequences from the current true state (or from ``state``,
+        a ``get_sim_state`` vector of this episode); the env is unchanged.
 
         actions: (K, H, 2) in [-1, 1] (clipped like ``step``). Returns ``object_pose (K, H, 3)``
         of the target, ``tactile (K, H, 4, 4, 3)``, ``ee_pose (K, H, 7)``, ``contact (K, H)``,
@@ -584,7 +585,7 @@ class TactilePushEnv(gym.Env):
             raise RuntimeError("call reset() before oracle_rollout()")
         if self._sim_error is not None:
             raise RuntimeError(f"the env is in a failed state ({self._sim_error}); reset() first")
-        return oracle_rollout(self, actions, nthread, belief)
+        return oracle_rollout(self, actions, nthread, belief, state)
 
     # ------------------------------------------------------------------ rendering
     def render(self):

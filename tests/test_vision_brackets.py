@@ -1,0 +1,137 @@
+"""Vision-only oracle brackets: the oracle that knows only what the camera saw, its object
+belief carried forward through occluded frames by the simulator (blind or true patch)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from controller import CEMConfig, MPCConfig, MPCController, run_episode
+from controller.predictors import OraclePredictor
+from envs import physics
+from envs.tactile_push import TactilePushEnv
+
+START = dict(object_pose=(0.0, 0.0, 0.0), ee_start=(-0.075, 0.02))
+PUSH = np.array([0.8, 0.0], np.float32)
+
+
+def _mpc(predictor: OraclePredictor) -> MPCController:
+    plan = CEMConfig(horizon=4, population=12, iterations=1, elites=3)
+    return MPCController(predictor, MPCConfig(planner=plan), seed=1)
+
+
+def _actions(env, predictor: OraclePredictor, patch: str, steps: int = 10) -> np.ndarray:
+    log = run_episode(
+        env,
+        _mpc(predictor),
+        seed=0,
+        options={**START, "goal": (0.06, 0.0, 0.3), "friction_patch": patch},
+        max_steps=steps,
+        stop_on_success=False,
+    )
+    return np.array([s["u"] for s in log.steps])
+
+
+@pytest.fixture(scope="module")
+def occluded_env():
+    torch.set_num_threads(1)
+    env = TactilePushEnv("visually_identical", occlusion="after_contact")
+    yield env
+    env.close()
+
+
+def test_names_and_bad_input(vi_env):
+    names = [OraclePredictor(b, vision_only=True).name for b in ("true", "blind", "mirror")]
+    assert names == ["oracle-vision-patch", "oracle-vision", "oracle-vision-mirror"]
+
+    obs, info = vi_env.reset(seed=0, options=START)
+    info.pop("occluded")
+    with pytest.raises(ValueError, match="needs an env whose info has 'occluded'"):
+        OraclePredictor("blind", vision_only=True).reset(vi_env, obs, info)
+
+
+@pytest.mark.parametrize("belief", ["true", "blind"])
+def test_without_occlusion_it_plans_like_the_oracle_bit_for_bit(vi_env, belief):
+    # Every frame is seen, so the belief is the truth and the rollouts start from the true
+    # state: the same actions as the oracle (or oracle-blind) of the same belief, bit for bit.
+    torch.set_num_threads(1)
+    ref = _actions(vi_env, OraclePredictor(belief), "corner_fl")
+    vision = _actions(vi_env, OraclePredictor(belief, vision_only=True), "corner_fl")
+    assert np.array_equal(ref, vision)
+    assert np.abs(ref).max() > 0.1  # it did move
+
+
+def _pose_errors(env, patch: str, steps: int = 14) -> tuple[list[bool], np.ndarray]:
+    """Straight push under after_contact occlusion: (occluded per step, (steps, 2 beliefs,
+    2) position (m) and |yaw| (rad) error of the blind and the true-patch belief)."""
+    obs, info = env.reset(seed=0, options={**START, "friction_patch": patch})
+    preds = [OraclePredictor("blind", vision_only=True), OraclePredictor("true", vision_only=True)]
+    for p in preds:
+        p.reset(env, obs, info)
+    occluded, errs = [], []
+    for _ in range(steps):
+        obs, _, _, _, info = env.step(PUSH)
+        for p in preds:
+            p.observe(obs, info)
+        occluded.append(info["occluded"])
+        true = info["object_pose"]
+        row = []
+        for p in preds:
+            b = true if p.objects is None else physics.pose_from_qpos(p.objects[0, :7])
+            row.append([np.linalg.norm(b[:2] - true[:2]), abs(physics.wrap(b[2] - true[2]))])
+        errs.append(row)
+    return occluded, np.array(errs)
+
+
+def test_under_occlusion_the_blind_belief_drifts_and_the_true_patch_carries_exactly(
+    occluded_env,
+):
+    # Measured (corner_fl, 0.8 push): contact and occlusion from step 7; after 8 occluded
+    # steps the blind belief is 1.5 cm and 0.26 rad off. The true-patch belief carries the
+    # last seen state through the executed actions exactly (deterministic simulator, the robot
+    # state from proprioception): error 0 to the bit, so oracle-vision-patch plans like the
+    # oracle here; the touch-relevant gap is oracle minus oracle-vision.
+    occluded, err = _pose_errors(occluded_env, "corner_fl")
+    n = sum(occluded)
+    assert occluded[-n:] == [True] * n and n >= 6
+    assert np.all(err[:-n] == 0)  # seen frames: the truth
+    blind, patch = err[-1, 0], err[-1, 1]
+    assert blind[0] > 0.008 and blind[1] > 0.15
+    assert np.all(err[-n:, 1] == 0)
+    assert err[-1, 0, 1] > err[-n + 1, 0, 1] > 0  # the blind drift grows
+    assert patch[1] == 0
+
+
+def test_under_occlusion_the_patch_bracket_plans_like_the_oracle_and_the_blind_one_does_not(
+    occluded_env,
+):
+    torch.set_num_threads(1)
+    steps = 14
+    oracle = _actions(occluded_env, OraclePredictor("true"), "corner_fl", steps)
+    patch = _actions(occluded_env, OraclePredictor("true", vision_only=True), "corner_fl", steps)
+    blind = _actions(occluded_env, OraclePredictor("blind"), "corner_fl", steps)
+    vision = _actions(occluded_env, OraclePredictor("blind", vision_only=True), "corner_fl", steps)
+    assert np.array_equal(oracle, patch)
+    # Planned from the drifted belief once the push is occluded (before: the same actions).
+    first = int(np.flatnonzero(np.any(blind != vision, axis=1))[0])
+    assert 3 <= first < steps
+
+
+def test_belief_upkeep_leaves_the_real_episode_bit_identical(occluded_env):
+    def states(track: bool) -> np.ndarray:
+        obs, info = occluded_env.reset(seed=0, options={**START, "friction_patch": "corner_bl"})
+        pred = OraclePredictor("blind", vision_only=True)
+        pred.reset(occluded_env, obs, info)
+        out = []
+        for _ in range(10):
+            if track:
+                pred.rollout(torch.zeros(2, 3, 2))
+            obs, _, _, _, info = occluded_env.step(PUSH)
+            if track:
+                pred.observe(obs, info)
+            out.append(occluded_env.get_sim_state())
+        assert info["occluded"] and (pred.objects is not None) == track
+        return np.array(out)
+
+    assert np.array_equal(states(False), states(True))
