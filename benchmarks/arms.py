@@ -13,7 +13,12 @@ from pathlib import Path
 # Information brackets: the oracle plans on a simulator copy whose hidden patch is the true one
 # ("oracle"), uniform friction ("oracle-blind") or the mirrored patch ("oracle-mirror");
 # "oracle-rs" is the oracle with random shooting (the same budget, no optimiser, no prior).
-ORACLES = ("oracle", "oracle-blind", "oracle-mirror", "oracle-rs")
+# Vision-only brackets (for --occlusion): the oracle that knows only what the camera saw, the
+# objects' state carried through occluded frames by the simulator with the blind belief
+# ("oracle-vision": the best a controller without touch could do) or the true patch
+# ("oracle-vision-patch"); without occlusion they plan like oracle-blind / oracle.
+VISION_ORACLES = {"oracle-vision": "blind", "oracle-vision-patch": "true"}
+ORACLES = ("oracle", "oracle-blind", "oracle-mirror", "oracle-rs", *VISION_ORACLES)
 # World-model MPC arms on the shipped checkpoints (checkpoints/<name>/, `make checkpoints`):
 # arm -> (checkpoint, WorldModelPredictor options, MPCConfig options). The two control arms of
 # the full run: SPOTS fed no-contact taxels (is it touch, or the belief's memory?) and SVG with

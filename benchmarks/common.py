@@ -23,6 +23,7 @@ from benchmarks.arms import (
     BUILTIN,
     MODEL_ARMS,
     ORACLES,
+    VISION_ORACLES,
     check_predictor,
     is_policy,
     label,
@@ -51,6 +52,7 @@ from controller.rl import PolicyController
 from controller.safety import SafetyConfig
 from core.cli import option
 from core.devices import resolve_device
+from envs.occlusion import OcclusionConfig
 from envs.tasks import get_suite, sample_task
 
 SCENARIOS = ("visually_identical", "household")
@@ -189,6 +191,19 @@ class BenchConfig:
         None,
         help=f"control steps per episode (default: the suite's budget; quick {QUICK_MAX_STEPS})",
     )
+    occlusion: Literal["none", "after_contact", "dropout"] = option(
+        "none",
+        help="camera occlusion of the env (envs.occlusion): none, after_contact or dropout",
+    )
+    occlusion_steps: int | None = option(
+        None, help="after_contact: occluded frames from the first contact (default: to the end)"
+    )
+    occlusion_p: float | None = option(
+        None, help="dropout: probability per frame that a burst starts (env default 0.1)"
+    )
+    occlusion_burst: int | None = option(
+        None, help="dropout: occluded frames per burst (env default 5)"
+    )
     planner: PlannerOptions = option(
         default_factory=PlannerOptions,
         help="the MPC arms' planning budget (oracle-rs: random shooting at population x "
@@ -268,7 +283,10 @@ class BenchConfig:
                     raise ValueError(
                         f"--suite {name}: a {suite.scenario} suite; --scenario {sc} cannot run it"
                     )
-        brackets = [p for p in self.predictor if p in ("oracle-blind", "oracle-mirror")]
+        self.env_kwargs()  # a bad occlusion setting is refused before any episode runs
+        brackets = [
+            p for p in self.predictor if p in ("oracle-blind", "oracle-mirror", "oracle-vision")
+        ]
         if brackets and self.scenario != ["visually_identical"]:
             raise ValueError(
                 f"--predictor {' '.join(brackets)}: information brackets plan on a copy with "
@@ -312,9 +330,20 @@ class BenchConfig:
             spec not in ORACLES, planner=rs, full=self.full, quick=self.quick
         )
 
+    def env_kwargs(self) -> dict:
+        """The env options of the run (``TactilePush-v0`` keyword arguments): the occlusion
+        settings with the env's defaults filled in, {} without occlusion (a bad combination:
+        the env's ValueError naming it)."""
+        names = ("occlusion", "occlusion_steps", "occlusion_p", "occlusion_burst")
+        return OcclusionConfig.from_args(*(getattr(self, n) for n in names)).env_kwargs()
+
     def run_config(self) -> dict:
-        """The fields that decide the episodes (JSON-ready), i.e. all but outputs/workers."""
+        """The fields that decide the episodes (JSON-ready), i.e. all but outputs/workers (the
+        occlusion fields only when set, so the cache keys of unoccluded runs stay as they were).
+        """
         skip = {"workers", "json", "csv", "plots", "gif", "cache_dir"}
+        if not self.env_kwargs():
+            skip |= {"occlusion", "occlusion_steps", "occlusion_p", "occlusion_burst"}
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 
@@ -341,10 +370,13 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
             # Random shooting stays the pure "same budget, no optimiser, no prior" baseline.
             **({"prior": None} if spec == "oracle-rs" else prior_kw),
         )
-        belief = {"oracle-blind": "blind", "oracle-mirror": "mirror"}.get(spec, "true")
-        ctrl = MPCController(
-            OraclePredictor(belief=belief, repeat=cfg.oracle_repeat), mpc, seed=seed
+        beliefs = {"oracle-blind": "blind", "oracle-mirror": "mirror", **VISION_ORACLES}
+        pred = OraclePredictor(
+            belief=beliefs.get(spec, "true"),
+            repeat=cfg.oracle_repeat,
+            vision_only=spec in VISION_ORACLES,
         )
+        ctrl = MPCController(pred, mpc, seed=seed)
         ctrl.name = spec
         return ctrl
     ckpt, pred_kw, mpc_kw = model_arm(spec)
@@ -372,18 +404,20 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
 _ENVS: dict = {}
 
 
-def get_env(scenario: str, object_set: str):
-    """One env per (scenario, object set) per process, reused across episodes."""
-    key = (scenario, object_set)
+def get_env(scenario: str, object_set: str, env_kwargs: dict | None = None):
+    """One env per (scenario, object set, env options) per process, reused across episodes.
+    env_kwargs: further ``TactilePush-v0`` options (``BenchConfig.env_kwargs()``: occlusion)."""
+    kw = dict(env_kwargs or {})
+    key = (scenario, object_set, tuple(sorted(kw.items())))
     if key not in _ENVS:
-        _ENVS[key] = gym.make("TactilePush-v0", scenario=scenario, object_set=object_set)
+        _ENVS[key] = gym.make("TactilePush-v0", scenario=scenario, object_set=object_set, **kw)
     return _ENVS[key]
 
 
 def make_tasks(scenario: str, suite: str, cfg: BenchConfig) -> list[dict]:
     """The paired episodes of a scenario and suite: seed, patch, reachable goal and step
     budget of each (``--max-steps`` overrides the suite's budget)."""
-    env = get_env(scenario, cfg.object_set)
+    env = get_env(scenario, cfg.object_set, cfg.env_kwargs())
     cycle = cfg.patch_cycle
     tasks = []
     for i in range(cfg.episodes):

@@ -132,7 +132,7 @@ def run_job(job: dict, cfg_dict: dict) -> dict:
     cfg = BenchConfig(**cfg_dict)
     # The cores are shared out among the workers (one worker: every core, as a robot would).
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // cfg.workers))
-    env = get_env(job["scenario"], cfg.object_set)
+    env = get_env(job["scenario"], cfg.object_set, cfg.env_kwargs())
     ctrl = make_controller(job["predictor"], cfg, seed=job["seed"])
     t0 = time.perf_counter()
     log = run_episode(

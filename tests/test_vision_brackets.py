@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 import torch
 
+import benchmarks.common as common
+import benchmarks.push_to_goal as ptg
 from controller import CEMConfig, MPCConfig, MPCController, run_episode
 from controller.predictors import OraclePredictor
 from envs import physics
@@ -135,3 +137,36 @@ def test_belief_upkeep_leaves_the_real_episode_bit_identical(occluded_env):
         return np.array(out)
 
     assert np.array_equal(states(False), states(True))
+
+
+def test_benchmark_arms_and_occlusion_options(capsys):
+    arms = ["--predictor", "oracle-vision", "oracle-vision-patch"]
+    cfg = ptg.parse_args([*arms, "--occlusion", "after_contact", "--occlusion-steps", "10"])
+    assert cfg.env_kwargs() == {"occlusion": "after_contact", "occlusion_steps": 10}
+    assert cfg.run_config()["occlusion"] == "after_contact"
+    preds = [common.make_controller(p, cfg, seed=0).predictor for p in cfg.predictor]
+    assert [(p.name, p.belief, p.vision_only) for p in preds] == [
+        ("oracle-vision", "blind", True),
+        ("oracle-vision-patch", "true", True),
+    ]
+    env = common.get_env("visually_identical", "unseen", cfg.env_kwargs())
+    assert env.unwrapped.occlusion.mode == "after_contact"
+    assert common.get_env("visually_identical", "unseen", {}) is not env
+    dropout = ptg.parse_args([*arms, "--occlusion", "dropout", "--occlusion-p", "0.2"])
+    assert dropout.env_kwargs() == {
+        "occlusion": "dropout",
+        "occlusion_p": 0.2,
+        "occlusion_burst": 5,
+    }
+    # the oracle brackets' planning budget, not the world models'
+    assert cfg.planner_config("oracle-vision") == cfg.planner_config("oracle")
+    # without occlusion the run config (and so the episode cache key) is as before
+    plain = ptg.parse_args(["--predictor", "oracle"])
+    assert plain.env_kwargs() == {} and "occlusion" not in plain.run_config()
+    for argv, message in [
+        (["--occlusion", "after_contact", "--occlusion-p", "0.2"], "occlusion_p applies to"),
+        (["--scenario", "household", "--predictor", "oracle-vision"], "information brackets"),
+    ]:
+        with pytest.raises(SystemExit):
+            ptg.parse_args(argv)
+        assert message in capsys.readouterr().err
