@@ -1,29 +1,50 @@
-"""Do the world models rank the planner's candidates the way the simulator does?
+"""Do the world models rank candidate action sequences the way the simulator does?
 
-    python benchmarks/ranking_accuracy.py --models svg spots spots-anaesthetised \\
-        --episodes 20 --seed 1 --json results/ranking.json
+    python benchmarks/ranking_accuracy.py --models oracle-blind svg spots \\
+        --sets planner diverse --episodes 20 --seed 1 --json results/ranking.json
 
-The open-loop tables (``belief_accuracy.py``) score a model on the collected pushes; an MPC
-only needs it to *order* the candidates it samples, in the states its own episodes reach. This
-probe measures exactly that. A driver MPC (``--driver``, default the oracle: it plans on the
-simulator, so the states are those of good pushes and no model is favoured) runs the paired
-episodes of ``--suite``. At every ``--every``-th step the candidates of its planner's first
-iteration (``--population`` sequences of ``--horizon`` actions, the distribution an MPC
-searches) are scored twice with the driver's cost (goal, approach, taxel and smoothness
-terms, set to the episode's current state):
+The acceptance test of a world model for control: an MPC only needs its model to *order* the
+candidates it compares, in the states its own episodes reach. A driver MPC (``--driver``,
+default the oracle: it plans on the simulator, so the states are those of good pushes and no
+model is favoured) runs the paired episodes of ``--suite``. At every ``--every``-th step two
+candidate sets (``--sets``) are scored twice with the driver's cost (set to the episode's
+current state):
 
-- truth: the simulator's rollout of each candidate from the env's true state (the oracle);
-- each model: its fast-mode prediction from the belief it has filtered over the episode so
-  far (every model observes every step of the driver's episode, as it would in its own MPC).
+- ``planner``: the candidates of the driver planner's first iteration (``--population``
+  sequences of ``--horizon`` actions, the distribution an MPC searches);
+- ``diverse``: a fixed set that spans what the fingertip can do: straight pushes in
+  ``--directions`` world-frame directions at each of ``--speeds`` (|u|, the action's norm in
+  units of the env's max speed), each held for the whole horizon, plus ``--macros`` macro
+  actions from a generator seeded once (``MACRO_SEED``): an action held 2 or 3 steps, then
+  turned by 30-90 deg to a random side at a random one of the speeds, and so on to the
+  horizon (push-then-turn); the first push points within 45 deg of the fingertip-to-object
+  direction at the decision, so the macros reach the box.
 
-Per decision point, per model: Spearman's rho between predicted and true costs (``cost``: the
-whole cost the model's MPC would minimise; ``goal``: only the goal terms, the part the pose
-prediction decides; a model that gives every candidate the same cost has rho 0), the regret of
-the model's choice ``(true[argmin pred] - min true) / (median true - min true)`` (0: it
-picks the best candidate, 1: a median one), the yaw-sign agreement of the predicted and true
-object turn at the horizon (candidates that turn the box by >= ``--min-yaw-deg``) and the
-object pose error at the horizon next to persistence's. Means per episode first, then over
-episodes with a 95% t interval; model A vs model B as paired per-episode differences.
+Each candidate is scored on the simulator's rollout from the env's true state (the truth) and
+on each model's fast-mode prediction from the belief it has filtered over the episode so far
+(every model observes every step of the driver's episode, as it would in its own MPC). Per
+decision point, per set and model:
+
+- ``rho_goal`` / ``rho_cost``: Spearman's rho of predicted vs true goal cost (the cost's goal
+  terms, the part the pose prediction decides) / whole cost; 0 when only the prediction is
+  constant, left out (NaN) when the truth is (before contact no candidate moves the box);
+- ``regret_goal_abs``: true goal cost of the model's pick minus the set's best true goal cost
+  (the cost's units); ``regret_goal_range``: the same over the set's true goal-cost range
+  (max - min: 0 = the best candidate, 1 = the worst); ``regret_goal`` / ``regret_cost``: over
+  (true median - true best) instead (1 = a median candidate);
+- ``spread_ratio_cm`` / ``spread_ratio_deg``: the spread of the predicted outcomes over that of
+  the true ones (position: RMS distance of the candidates' final positions from their mean,
+  cm; yaw: std of the final yaw change, deg); 1 = the model moves the box as far apart as the
+  simulator does, 0 = its predictions ignore the actions;
+- ``yaw_sign``: share of the candidates turning the box by >= ``--min-yaw-deg`` (true final
+  yaw change) whose predicted turn has the true sign;
+- the pose error at the horizon next to persistence's, and both spreads.
+
+Means over decision points with a 95% t interval (``benchmarks.stats.mean_ci``), over all
+decision points and over those with the fingertip in contact; model A vs model B as paired
+per-decision differences. Decision points of one episode are correlated, so the intervals are
+narrower than per-episode ones would be. The simulator as the model (``--models oracle``)
+scores rho 1, regret 0 and spread ratio 1 on every set: the check of the probe's plumbing.
 
 Use seeds apart from the reporting seeds (``--seed 1`` gives episodes 100000+; the benchmark
 reports ``--seed 0``). Every episode is one job (``--workers`` processes).
@@ -37,6 +58,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -54,14 +76,23 @@ from worldmodel.evaluation.belief import wrap
 PROG = "ranking_accuracy"
 
 GOAL_TERMS = ("goal_final", "goal_progress")
-METRICS = ("rho_cost", "rho_goal", "regret_cost", "regret_goal", "yaw_sign", "pos_err_cm",
-           "yaw_err_deg")  # fmt: skip
-PAIRED_COLUMNS = METRICS[:5]  # the paired table's columns (the pose errors are in the rows)
+SETS = ("planner", "diverse")
+METRICS = ("rho_goal", "regret_goal_abs", "regret_goal_range", "spread_ratio_cm",
+           "spread_ratio_deg", "yaw_sign", "rho_cost", "regret_goal", "regret_cost",
+           "pos_err_cm", "yaw_err_deg")  # fmt: skip
+PAIRED_COLUMNS = METRICS[:7]  # the paired table's columns
+MACRO_SEED = 0  # the macro actions' generator: one fixed set for every run
+MACRO_HOLDS = (2, 3)  # steps each macro action is held before it turns
+MACRO_TURN_DEG = (30.0, 90.0)  # how far a macro turns at each change (either side)
+MACRO_AIM_DEG = 45.0  # the first push within this of the fingertip-to-object direction
 
 
 def spearman(pred: np.ndarray, true: np.ndarray) -> float:
-    """Rank correlation of two cost vectors (K,); 0 when either is constant (no order)."""
-    if np.ptp(pred) == 0 or np.ptp(true) == 0:
+    """Rank correlation of two cost vectors (K,): NaN when the true costs are all equal (no
+    order to find: the decision point is left out), 0 when only the predicted ones are."""
+    if np.ptp(true) == 0:
+        return float("nan")
+    if np.ptp(pred) == 0:
         return 0.0
     return float(spearmanr(pred, true).statistic)
 
@@ -74,6 +105,50 @@ def regret(pred: np.ndarray, true: np.ndarray) -> float:
     if med - lo <= 0:
         return float("nan")
     return (float(true[int(np.argmin(pred))]) - lo) / (med - lo)
+
+
+def regret_abs(pred: np.ndarray, true: np.ndarray) -> float:
+    """True cost of the predicted best candidate minus the true best (the cost's units)."""
+    return float(true[int(np.argmin(pred))]) - float(true.min())
+
+
+def ratio(num: float, den: float) -> float:
+    """num / den; NaN when den is 0 (no true spread to compare with)."""
+    return num / den if den > 0 else float("nan")
+
+
+def straight_pushes(horizon: int, directions: int, speeds: list[float]) -> torch.Tensor:
+    """(directions * len(speeds), horizon, 2): u = s (cos a, sin a), a = 2 pi i / directions,
+    held constant; speed-major (all directions at speeds[0] first)."""
+    a = 2 * np.pi * np.arange(directions) / directions
+    u = np.concatenate([s * np.stack([np.cos(a), np.sin(a)], 1) for s in speeds])
+    return torch.as_tensor(np.repeat(u[:, None], horizon, 1), dtype=torch.float32)
+
+
+def macro_plan(horizon: int, n: int, speeds: list[float], seed: int = MACRO_SEED):
+    """The macro actions relative to an aim direction: angles (n, horizon) rad and speeds
+    (n, horizon), each action held 2 or 3 steps (one draw per macro), then turned by
+    30-90 deg to a random side at a random speed; the first angle within +-45 deg."""
+    rng = np.random.default_rng(seed)
+    angle, speed = np.zeros((n, horizon)), np.zeros((n, horizon))
+    lo, hi = np.radians(MACRO_TURN_DEG)
+    for i in range(n):
+        hold = int(rng.choice(MACRO_HOLDS))
+        a = rng.uniform(-1, 1) * np.radians(MACRO_AIM_DEG)
+        for t0 in range(0, horizon, hold):
+            if t0 > 0:
+                a += rng.choice([-1.0, 1.0]) * rng.uniform(lo, hi)
+            angle[i, t0 : t0 + hold] = a
+            speed[i, t0 : t0 + hold] = rng.choice(speeds)
+    return angle, speed
+
+
+def macros(angle: np.ndarray, speed: np.ndarray, aim: float) -> torch.Tensor:
+    """(n, H, 2) actions of a ``macro_plan`` turned to the world-frame aim direction (rad)."""
+    a = angle + aim
+    return torch.as_tensor(
+        np.stack([speed * np.cos(a), speed * np.sin(a)], -1), dtype=torch.float32
+    )
 
 
 def cost_terms(cost, preds: dict, cand) -> dict[str, np.ndarray]:
@@ -90,7 +165,7 @@ def decision_stats(
     min_yaw: float,
     truth_terms: dict | None = None,
 ) -> dict:
-    """One decision point, one model: the module docstring's metrics.
+    """One decision point, one candidate set, one model: the module docstring's metrics.
 
     cost: the driver's ``GoalCost`` (its state set for this step); cand (K, H, 2); truth,
     pred: rollout dicts with ``object_pose (K, H, 3)``; start_pose (3,) the true object pose
@@ -106,23 +181,31 @@ def decision_stats(
     s = np.asarray(start_pose, dtype=np.float64)
     t_turn, p_turn = wrap(tp[:, 2] - s[2]), wrap(pp[:, 2] - s[2])
     turned = np.abs(np.degrees(t_turn)) >= min_yaw
-    return {
-        "rho_cost": spearman(p_cost, t_cost),
-        "rho_goal": spearman(p_goal, t_goal),
-        "regret_cost": regret(p_cost, t_cost),
-        "regret_goal": regret(p_goal, t_goal),
-        "yaw_sign": float(np.mean(np.sign(p_turn[turned]) == np.sign(t_turn[turned])))
-        if turned.any()
-        else float("nan"),
-        "pos_err_cm": 100 * float(np.linalg.norm(pp[:, :2] - tp[:, :2], axis=1).mean()),
-        "yaw_err_deg": float(np.degrees(np.abs(wrap(pp[:, 2] - tp[:, 2]))).mean()),
-        "pos_still_cm": 100 * float(np.linalg.norm(tp[:, :2] - s[:2], axis=1).mean()),
-        "yaw_still_deg": float(np.degrees(np.abs(t_turn)).mean()),
+    spread = {
         # how far apart the candidates' outcomes are: the simulator's and the model's
         "spread_true_cm": 100 * _spread(tp[:, :2]),
         "spread_pred_cm": 100 * _spread(pp[:, :2]),
         "spread_true_deg": float(np.degrees(np.std(t_turn))),
         "spread_pred_deg": float(np.degrees(np.std(p_turn))),
+    }
+    goal_abs = regret_abs(p_goal, t_goal)
+    return {
+        "rho_goal": spearman(p_goal, t_goal),
+        "regret_goal_abs": goal_abs,
+        "regret_goal_range": ratio(goal_abs, float(np.ptp(t_goal))),
+        "spread_ratio_cm": ratio(spread["spread_pred_cm"], spread["spread_true_cm"]),
+        "spread_ratio_deg": ratio(spread["spread_pred_deg"], spread["spread_true_deg"]),
+        "yaw_sign": float(np.mean(np.sign(p_turn[turned]) == np.sign(t_turn[turned])))
+        if turned.any()
+        else float("nan"),
+        "rho_cost": spearman(p_cost, t_cost),
+        "regret_goal": regret(p_goal, t_goal),
+        "regret_cost": regret(p_cost, t_cost),
+        "pos_err_cm": 100 * float(np.linalg.norm(pp[:, :2] - tp[:, :2], axis=1).mean()),
+        "yaw_err_deg": float(np.degrees(np.abs(wrap(pp[:, 2] - tp[:, 2]))).mean()),
+        "pos_still_cm": 100 * float(np.linalg.norm(tp[:, :2] - s[:2], axis=1).mean()),
+        "yaw_still_deg": float(np.degrees(np.abs(t_turn)).mean()),
+        **spread,
     }
 
 
@@ -132,21 +215,39 @@ def _spread(xy: np.ndarray) -> float:
 
 
 class RankingProbe:
-    """A controller that drives with ``driver`` and, at every ``every``-th step, scores the
-    driver planner's first-iteration candidates with each model and with the simulator.
+    """A controller that drives with ``driver`` and, at every ``every``-th step from step
+    ``start`` on, scores each candidate set with each model and with the simulator.
 
     models: {name: predictor} (``controller.predictors`` objects; each observes every step).
-    The records of one episode are in ``self.records`` ({name: [decision stats]})."""
+    sets: the names of ``SETS`` to score; diverse: {"pushes": (P, H, 2) straight pushes,
+    "angle", "speed": the ``macro_plan`` (M, H)}. The records of one episode are in
+    ``self.records`` ({set: {name: [decision stats]}})."""
 
-    def __init__(self, driver, models: dict, every: int, min_yaw: float) -> None:
+    def __init__(
+        self,
+        driver,
+        models: dict,
+        every: int,
+        min_yaw: float,
+        sets=SETS,
+        diverse: dict | None = None,
+        start: int = 0,
+    ) -> None:
         self.driver, self.models, self.every, self.min_yaw = driver, models, every, min_yaw
+        self.start = start
+        self.sets, self.diverse = tuple(sets), diverse
+        if "diverse" in self.sets and diverse is None:
+            raise ValueError("sets include 'diverse' but no diverse set was given")
         self.truth = OraclePredictor("true")
         self.name = f"probe({driver.name})"
         self._inner = driver.predictor.rollout
         self._cand = None
         driver.predictor.rollout = self._recording
-        self.records: dict[str, list[dict]] = {m: [] for m in models}
+        self.records = self._empty()
         self.t = 0
+
+    def _empty(self) -> dict[str, dict[str, list[dict]]]:
+        return {s: {m: [] for m in self.models} for s in self.sets}
 
     def _recording(self, cand):
         if self._cand is None and cand.shape[0] > 1:
@@ -159,7 +260,7 @@ class RankingProbe:
         self.truth.reset(env, obs, info)
         for m in self.models.values():
             m.reset(env, obs, info)
-        self.records = {m: [] for m in self.models}
+        self.records = self._empty()
         self.t = 0
 
     def observe(self, obs: dict, info: dict) -> None:
@@ -169,20 +270,33 @@ class RankingProbe:
             m.observe(obs, info)
         self.t += 1
 
+    def candidate_sets(self, obs: dict, info: dict) -> dict[str, torch.Tensor]:
+        """{set: (K, H, 2)} at this decision; the planner set only when the driver sampled."""
+        out = {}
+        if "planner" in self.sets and self._cand is not None:
+            out["planner"] = self._cand
+        if "diverse" in self.sets:
+            d = self.diverse
+            to_box = np.asarray(info["object_pose"][:2], np.float64) - obs["ee_pose"][:2]
+            aim = float(np.arctan2(to_box[1], to_box[0]))
+            out["diverse"] = torch.cat([d["pushes"], macros(d["angle"], d["speed"], aim)])
+        return out
+
     def act(self, obs: dict, info: dict):
         self._cand = None
         u, log = self.driver.act(obs, info)
-        if self.t % self.every == 0 and self._cand is not None:
-            cand = self._cand
-            truth = self.truth.rollout(cand)  # the env is still at the state the plan was for
+        if self.t >= self.start and (self.t - self.start) % self.every == 0:
             now = np.asarray(info["object_pose"], dtype=np.float64)
             cost = self.driver.cost
-            t_terms = cost_terms(cost, truth, cand)  # one truth for every model
-            for name, m in self.models.items():
-                pred = m.rollout(cand)
-                rec = decision_stats(cost, cand, truth, pred, now, self.min_yaw, t_terms)
-                rec["contact"] = bool(self.driver.cost.in_contact)
-                self.records[name].append(rec)
+            for set_name, cand in self.candidate_sets(obs, info).items():
+                truth = self.truth.rollout(cand)  # the env is still at the state planned for
+                t_terms = cost_terms(cost, truth, cand)  # one truth for every model
+                for name, m in self.models.items():
+                    pred = m.rollout(cand)
+                    rec = decision_stats(cost, cand, truth, pred, now, self.min_yaw, t_terms)
+                    rec["contact"] = bool(cost.in_contact)
+                    rec["step"] = self.t
+                    self.records[set_name][name].append(rec)
         return u, log
 
 
@@ -191,95 +305,83 @@ STAT_KEYS = (*METRICS, "pos_still_cm", "yaw_still_deg", *SPREADS)
 SUBSETS = ("all", "contact")  # every decision point / those with the fingertip in contact
 
 
-def episode_means(recs: list[dict], subset: str) -> dict:
-    """Per-metric means of one episode's decision records (NaN-ignoring; None if empty)."""
-    recs = [r for r in recs if subset == "all" or r["contact"]]
-    out = {}
-    for k in STAT_KEYS:
-        v = np.array([r[k] for r in recs], dtype=np.float64)
-        out[k] = float(np.nanmean(v)) if np.isfinite(v).any() else None
-    out["decisions"] = len(recs)
-    return out
+def diverse_plan(horizon: int, directions: int, speeds: list[float], n_macros: int) -> dict:
+    """The diverse set's fixed parts (see ``RankingProbe``): straight pushes and macro plan."""
+    angle, speed = macro_plan(horizon, n_macros, speeds)
+    return {"pushes": straight_pushes(horizon, directions, speeds), "angle": angle, "speed": speed}
 
 
 def run_job(job: dict) -> dict:
-    """One episode (a worker process): per subset and model the metrics' episode means."""
+    """One episode (a worker process): per set and model the decision points' records."""
     cfg = BenchConfig(**job["cfg"])
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // cfg.workers))
     env = get_env("visually_identical", cfg.object_set)
     seed = job["seed"]
     driver = make_controller(job["driver"], cfg, seed=seed)
     models = {m: make_controller(m, cfg, seed=seed).predictor for m in job["models"]}
-    probe = RankingProbe(driver, models, job["every"], job["min_yaw"])
+    d = job["diverse"]
+    diverse = diverse_plan(cfg.planner.horizon, d["directions"], d["speeds"], d["macros"])
+    probe = RankingProbe(
+        driver, models, job["every"], job["min_yaw"], job["sets"], diverse, job["start"]
+    )
     t0 = time.perf_counter()
     log = run_episode(env, probe, seed=seed, options=job["task"], max_steps=job["budget"])
     return {
         "episode": job["episode"],
         "seed": seed,
-        "decisions": len(next(iter(probe.records.values()), [])),
+        "decisions": {s: len(next(iter(r.values()), [])) for s, r in probe.records.items()},
         "driver_success": bool(log.summary["success"]),
-        "subsets": {
-            sub: {m: episode_means(recs, sub) for m, recs in probe.records.items()}
-            for sub in SUBSETS
-        },
+        "records": probe.records,
         "wall_s": time.perf_counter() - t0,
     }
 
 
 def _stat(values) -> dict:
+    """Mean, 95% t interval and count of the finite values (None / NaN left out)."""
     v = np.array([np.nan if x is None else x for x in values], dtype=np.float64)
     v = v[np.isfinite(v)]
-    mean, lo, hi = mean_ci(v) if len(v) > 1 else (float("nan"),) * 3
+    mean, lo, hi = mean_ci(v)
     return {"mean": mean, "ci": [lo, hi], "n": len(v)}
 
 
-def summarise(episodes: list[dict], models: list[str], subset: str = "all") -> dict:
-    """Per model and metric the mean over episodes with its 95% interval; paired
-    per-episode differences of every model against the first (episodes where both have a
-    value)."""
-    per = [e["subsets"][subset] for e in episodes]
-    rows = {m: {k: _stat([p[m][k] for p in per]) for k in STAT_KEYS} for m in models}
+def summarise(episodes: list[dict], models: list[str], set_name: str, subset: str = "all"):
+    """Per model and metric the mean over the set's decision points (of ``subset``) with its
+    95% interval; paired per-decision differences of every model against the first."""
+    recs = {m: [r for e in episodes for r in e["records"][set_name][m]] for m in models}
+    keep = [subset == "all" or r["contact"] for r in recs[models[0]]]
+    recs = {m: [r for r, k in zip(rs, keep, strict=True) if k] for m, rs in recs.items()}
+    rows = {m: {k: _stat([r[k] for r in recs[m]]) for k in STAT_KEYS} for m in models}
     for m in models:
-        rows[m]["decisions"] = int(sum(p[m]["decisions"] for p in per))
-
-    def diff(a, b):
-        return None if a is None or b is None else a - b
-
+        rows[m]["decisions"] = len(recs[m])
     base = models[0]
     paired = {
-        f"{m} - {base}": {k: _stat([diff(p[m][k], p[base][k]) for p in per]) for k in METRICS}
+        f"{m} - {base}": {
+            k: _stat([a[k] - b[k] for a, b in zip(recs[m], recs[base], strict=True)])
+            for k in METRICS
+        }
         for m in models[1:]
     }
     return {"rows": rows, "paired": paired}
 
 
-def print_report(summary: dict, subset: str) -> None:
+def print_report(summary: dict, set_name: str, subset: str) -> None:
     def cell(x: dict, digits: int = 2) -> str:
         return f"{x['mean']:.{digits}f} [{x['ci'][0]:.{digits}f}, {x['ci'][1]:.{digits}f}]"
 
-    print(f"\n## Candidate ranking against the simulator, {subset} decision points "
-          "(per episode, 95% CI)")  # fmt: skip
-    print("| model | decisions | rho cost | rho goal | regret cost | regret goal | yaw sign | "
-          "pose err cm / deg (still) | candidates' spread cm / deg, true vs model |")  # fmt: skip
-    print("|---|---|---|---|---|---|---|---|---|")
+    print(f"\n## {set_name} candidates vs the simulator, {subset} decision points "
+          "(mean [95% CI] over decision points)")  # fmt: skip
+    print("| model | decisions | rho goal | regret goal | regret / range | spread ratio pos "
+          "| spread ratio yaw | turn sign | rho cost | true spread cm / deg |")  # fmt: skip
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for m, r in summary["rows"].items():
-        pose = (
-            f"{r['pos_err_cm']['mean']:.2f} / {r['yaw_err_deg']['mean']:.1f} "
-            f"({r['pos_still_cm']['mean']:.2f} / {r['yaw_still_deg']['mean']:.1f})"
-        )
-        spread = (
-            f"{r['spread_true_cm']['mean']:.2f} / {r['spread_true_deg']['mean']:.2f} vs "
-            f"{r['spread_pred_cm']['mean']:.2f} / {r['spread_pred_deg']['mean']:.2f}"
-        )
-        print(
-            f"| {m} | {r['decisions']} | {cell(r['rho_cost'])} | {cell(r['rho_goal'])} "
-            f"| {cell(r['regret_cost'])} "
-            f"| {cell(r['regret_goal'])} | {cell(r['yaw_sign'])} | {pose} | {spread} |"
-        )
+        cells = " | ".join(cell(r[k]) for k in PAIRED_COLUMNS)
+        spread = f"{r['spread_true_cm']['mean']:.2f} / {r['spread_true_deg']['mean']:.2f}"
+        print(f"| {m} | {r['decisions']} | {cells} | {spread} |")
     if summary["paired"]:
-        print(f"\n## Paired per-episode differences, {subset} decision points (95% CI)")
-        print("| pair | rho cost | rho goal | regret cost | regret goal | yaw sign |")
-        print("|---|---|---|---|---|---|")
+        print(f"\nPaired per-decision differences ({set_name}, {subset}, 95% CI):")
+        print("| pair | rho goal | regret goal | regret / range | spread ratio pos "
+              "| spread ratio yaw | turn sign | rho cost |")  # fmt: skip
+        print("|---|---|---|---|---|---|---|---|")
         for pair, d in summary["paired"].items():
             cells = " | ".join(cell(d[k]) for k in PAIRED_COLUMNS)
             print(f"| {pair} | {cells} |")
@@ -287,33 +389,57 @@ def print_report(summary: dict, subset: str) -> None:
 
 @dataclass
 class RankingConfig:
-    """The probe's models, driver, episodes and candidates."""
+    """The probe's models, driver, episodes and candidate sets."""
 
     models: list[str] = option(
         default_factory=lambda: ["svg", "spots", "spots-anaesthetised"],
-        help="push_to_goal --predictor specs of world models (arms or checkpoint directories); "
+        help="push_to_goal --predictor specs of world models (arms or checkpoint directories; "
+        "oracle, oracle-blind: the simulator with the true / a uniform friction belief); "
         "the first is the paired baseline",
         nargs="+",
     )
     driver: str = option("oracle", help="the MPC whose episodes are probed")
+    sets: list[Literal["planner", "diverse"]] = option(
+        default_factory=lambda: list(SETS),
+        help="candidate sets scored at each decision: the driver planner's first iteration, "
+        "and the fixed diverse set (straight pushes + macro actions)",
+        nargs="+",
+    )
+    directions: int = option(32, help="diverse set: straight-push directions")
+    speeds: list[float] = option(
+        default_factory=lambda: [0.5, 1.0],
+        help="diverse set: push speeds |u| (units of the env's max speed), in (0, 1]",
+        nargs="+",
+    )
+    macros: int = option(12, help="diverse set: macro actions (push, then turn; 0 = none)")
     suite: str = option("turn", help="task suite (envs.tasks.SUITES)")
     episodes: int = option(20, help="paired episodes")
     seed: int = option(1, help="episode seed (0 = the reporting seed)")
     every: int = option(2, help="steps between decision points")
+    start_step: int = option(0, help="first decision point (the approach moves no box)")
     planner: PlannerOptions = option(
         default_factory=lambda: PlannerOptions(population=64),
-        help="the driver's planner: the candidates scored at a decision are its first "
-        "iteration's (--population sequences of --horizon actions)",
+        help="the driver's planner: the planner set is its first iteration's candidates "
+        "(--population sequences of --horizon actions); the diverse set has its horizon",
     )
     max_steps: int | None = option(None, help="control steps per episode (default: the suite's)")
-    min_yaw_deg: float = option(2.0, help="smallest turn counted")
+    min_yaw_deg: float = option(2.0, help="smallest true turn counted for the turn sign")
     workers: int = option(min(2, os.cpu_count() or 1), help="episode worker processes")
     json: Path | None = option(None, help="write config, summary and episodes as JSON")
 
     def __post_init__(self) -> None:
-        for name in ("episodes", "every", "workers"):
+        for name in ("episodes", "every", "workers", "directions"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("macros", "start_step"):
+            if getattr(self, name) < 0:
+                flag = name.replace("_", "-")
+                raise ValueError(f"--{flag} must be >= 0, got {getattr(self, name)}")
+        bad = [s for s in self.speeds if not 0 < s <= 1]
+        if bad:
+            raise ValueError(f"--speeds must lie in (0, 1], got {bad}")
+        if len(set(self.sets)) != len(self.sets):
+            raise ValueError(f"--sets names a set twice: {self.sets}")
         k = self.planner.population
         if k is not None and k < 2:
             raise ValueError(f"--population must be >= 2 (a ranking needs two candidates), got {k}")
@@ -336,11 +462,13 @@ class RankingConfig:
 
 def run(cfg: RankingConfig) -> dict:
     """Probe the episodes; prints the tables and returns {"config", "summary", "episodes",
-    "wall_s"} (also written to --json)."""
+    "wall_s"} (also written to --json); summary[set][subset] = {"rows", "paired"}."""
     bench = cfg.bench()
     cfg_dict = {k: v for k, v in vars(bench).items() if not k.startswith("_")}
+    diverse = {"directions": cfg.directions, "speeds": cfg.speeds, "macros": cfg.macros}
     extra = {"cfg": cfg_dict, "driver": cfg.driver, "models": cfg.models, "every": cfg.every,
-             "min_yaw": cfg.min_yaw_deg}  # fmt: skip
+             "min_yaw": cfg.min_yaw_deg, "sets": cfg.sets, "diverse": diverse,
+             "start": cfg.start_step}  # fmt: skip
     jobs = [{**t, **extra} for t in make_tasks("visually_identical", cfg.suite, bench)]
     t0 = time.perf_counter()
     if cfg.workers == 1:
@@ -350,12 +478,15 @@ def run(cfg: RankingConfig) -> dict:
             episodes = list(
                 tqdm(pool.imap(run_job, jobs), total=len(jobs), desc="episodes", unit="ep")
             )
-    summary = {sub: summarise(episodes, cfg.models, sub) for sub in SUBSETS}
-    for sub in SUBSETS:
-        print_report(summary[sub], sub)
-    decisions = sum(e["decisions"] for e in episodes)
+    summary = {
+        s: {sub: summarise(episodes, cfg.models, s, sub) for sub in SUBSETS} for s in cfg.sets
+    }
+    for s in cfg.sets:
+        for sub in SUBSETS:
+            print_report(summary[s][sub], s, sub)
+    decisions = {s: sum(e["decisions"][s] for e in episodes) for s in cfg.sets}
     wall = time.perf_counter() - t0
-    print(f"\n{len(episodes)} episodes, {decisions} decision points, {wall:.0f} s")
+    print(f"\n{len(episodes)} episodes, decision points per set {decisions}, {wall:.0f} s")
     config = asdict(cfg) | {"json": None if cfg.json is None else str(cfg.json)}
     report = {"config": config, "summary": summary, "episodes": episodes, "wall_s": wall}
     if cfg.json is not None:

@@ -19,12 +19,47 @@ def test_spearman_and_regret_against_hand_computations():
     a, b = rng.normal(size=12), rng.normal(size=12)
     ranks = np.corrcoef(rankdata(a), rankdata(b))[0, 1]  # Pearson of the ranks
     assert ra.spearman(a, b) == pytest.approx(ranks, abs=1e-12)
-    assert ra.spearman(np.ones(5), b[:5]) == 0.0  # a constant cost carries no order
-    true = np.array([3.0, 1.0, 2.0, 5.0, 4.0])  # best 1, median 3
-    assert ra.regret(true, true) == 0.0
+    assert ra.spearman(np.ones(5), b[:5]) == 0.0  # a constant prediction carries no order
+    assert np.isnan(ra.spearman(b[:5], np.ones(5)))  # nothing to order: left out
+    true = np.array([3.0, 1.0, 2.0, 5.0, 4.0])  # best 1, median 3, worst 5
+    assert ra.regret(true, true) == 0.0 and ra.regret_abs(true, true) == 0.0
     assert ra.regret(np.array([0, 9, 9, 9, 9.0]), true) == pytest.approx(1.0)  # picks the 3
     assert ra.regret(np.array([9, 9, 9, 0, 9.0]), true) == pytest.approx(2.0)  # picks the 5
+    assert ra.regret_abs(np.array([9, 9, 9, 0, 9.0]), true) == 4.0  # 5 - 1, cost units
     assert np.isnan(ra.regret(true, np.ones(5)))
+    assert ra.ratio(1.0, 4.0) == 0.25 and np.isnan(ra.ratio(1.0, 0.0))
+
+
+def test_the_diverse_set_straight_pushes_and_macros():
+    H = 5
+    pushes = ra.straight_pushes(H, 32, [0.5, 1.0])
+    assert pushes.shape == (64, H, 2)
+    assert torch.equal(pushes, pushes[:, :1].expand(-1, H, -1))  # held over the horizon
+    norms = pushes[:, 0].norm(dim=1)
+    assert torch.allclose(norms[:32], torch.full((32,), 0.5))
+    assert torch.allclose(norms[32:], torch.ones(32))
+    angles = torch.atan2(pushes[32:, 0, 1], pushes[32:, 0, 0])
+    assert torch.allclose(torch.diff(torch.remainder(angles, 2 * np.pi)),
+                          torch.full((31,), 2 * np.pi / 32), atol=1e-5)  # fmt: skip
+    angle, speed = ra.macro_plan(H, 12, [0.5, 1.0])
+    again = ra.macro_plan(H, 12, [0.5, 1.0])
+    assert np.array_equal(angle, again[0]) and np.array_equal(speed, again[1])  # a fixed set
+    assert set(np.unique(speed)) <= {0.5, 1.0}
+    assert np.all(np.abs(angle[:, 0]) <= np.radians(45))
+    holds = set()
+    for a in angle:
+        change = np.flatnonzero(np.diff(a) != 0) + 1  # the steps where the macro turns
+        assert len(change) >= 1  # H = 5 with holds of 2-3: at least one turn
+        hold = int(change[0])
+        holds.add(hold)
+        assert list(change) == list(range(hold, H, hold))
+        turns = np.degrees(np.abs(np.diff(a)[change - 1]))
+        assert np.all((turns >= 30) & (turns <= 90))
+    assert holds == {2, 3}
+    u = ra.macros(angle, speed, aim=np.pi / 2)  # aimed along +y
+    assert u.shape == (12, H, 2)
+    assert torch.allclose(u.norm(dim=2), torch.as_tensor(speed, dtype=torch.float32))
+    assert torch.all(u[:, 0, 1] >= np.cos(np.radians(45)) * u[:, 0].norm(dim=1) - 1e-6)
 
 
 def _preds(yaw_end: np.ndarray, x_end: np.ndarray) -> dict:
@@ -44,6 +79,8 @@ def test_decision_stats_of_a_perfect_and_a_mirrored_prediction():
     truth = _preds(yaw, x)
     s = ra.decision_stats(cost, cand, truth, truth, np.zeros(3), min_yaw=2.0)
     assert s["rho_goal"] == pytest.approx(1.0) and s["regret_goal"] == 0.0
+    assert s["regret_goal_abs"] == 0.0 and s["regret_goal_range"] == 0.0
+    assert s["spread_ratio_cm"] == 1.0 and s["spread_ratio_deg"] == 1.0
     assert s["yaw_sign"] == 1.0 and s["pos_err_cm"] == 0.0 and s["yaw_err_deg"] == 0.0
     assert s["pos_still_cm"] == pytest.approx(100 * x.mean(), rel=1e-6)
     assert s["yaw_still_deg"] == pytest.approx(np.degrees(np.abs(yaw)).mean(), rel=1e-5)
@@ -53,31 +90,79 @@ def test_decision_stats_of_a_perfect_and_a_mirrored_prediction():
     assert s["spread_pred_cm"] == s["spread_true_cm"]
     mirrored = ra.decision_stats(cost, cand, truth, _preds(-yaw, x), np.zeros(3), min_yaw=2.0)
     assert mirrored["spread_pred_deg"] == pytest.approx(s["spread_true_deg"], rel=1e-6)
+    assert mirrored["spread_ratio_deg"] == pytest.approx(1.0, rel=1e-6)
+    assert mirrored["spread_ratio_cm"] == 1.0  # the positions are right
+    # a still prediction: no spread, the goal cost of every candidate alike (rho 0); the pick
+    # (the first candidate, x = 2 cm) is the worst, so its regret is the whole range
+    still = ra.decision_stats(cost, cand, truth, _preds(0 * yaw, 0 * x), np.zeros(3), 2.0)
+    assert still["spread_ratio_cm"] == 0.0 and still["spread_ratio_deg"] == 0.0
+    assert still["rho_goal"] == 0.0
+    t_goal = sum(v for k, v in ra.cost_terms(cost, truth, cand).items() if k in ra.GOAL_TERMS)
+    assert still["regret_goal_abs"] == pytest.approx(t_goal[0] - t_goal.min())
+    assert still["regret_goal_range"] == pytest.approx((t_goal[0] - t_goal.min()) / np.ptp(t_goal))
     assert mirrored["yaw_sign"] == 0.0  # the 1 deg turn is not counted
     assert mirrored["yaw_err_deg"] == pytest.approx(2 * np.degrees(np.abs(yaw)).mean(), rel=1e-5)
 
 
 def test_probe_on_real_episodes(tmp_path, capsys):
-    argv = ["--driver", "oracle", "--models", "oracle", "svg", "--episodes", "2", "--every", "2",
-            "--population", "8", "--max-steps", "6", "--workers", "1", "--json",
-            str(tmp_path / "r.json")]  # fmt: skip
+    # steps 22, 25, 28 of two turn episodes: the fingertip reaches the box near step 25
+    argv = ["--driver", "oracle", "--models", "oracle", "oracle-blind", "--episodes", "2",
+            "--start-step", "22", "--every", "3", "--population", "8", "--max-steps", "29",
+            "--directions", "16", "--macros", "4", "--workers", "1",
+            "--json", str(tmp_path / "r.json")]  # fmt: skip
     out = ra.run(parse_config(ra.RankingConfig, argv))
-    rows = out["summary"]["all"]["rows"]
-    assert rows["oracle"]["decisions"] == rows["svg"]["decisions"] == 2 * 3  # steps 0, 2, 4
-    # the simulator as a "model" is the truth: perfect order, no regret, no pose error
-    assert rows["oracle"]["rho_cost"]["mean"] == pytest.approx(1.0)
-    assert rows["oracle"]["regret_cost"]["mean"] == 0.0
-    assert rows["oracle"]["pos_err_cm"]["mean"] == 0.0
-    assert rows["oracle"]["spread_pred_cm"]["mean"] == rows["oracle"]["spread_true_cm"]["mean"]
-    assert -1.0 <= rows["svg"]["rho_cost"]["mean"] <= 1.0
-    assert rows["svg"]["pos_err_cm"]["mean"] > 0
-    paired = out["summary"]["all"]["paired"]["svg - oracle"]
-    assert paired["rho_cost"]["mean"] == pytest.approx(
-        rows["svg"]["rho_cost"]["mean"] - 1.0, abs=1e-9
-    )
+    for set_name in ra.SETS:
+        rows = out["summary"][set_name]["all"]["rows"]
+        assert rows["oracle"]["decisions"] == rows["oracle-blind"]["decisions"] == 2 * 3
+        assert out["summary"][set_name]["contact"]["rows"]["oracle"]["decisions"] >= 1
+        # the simulator as a "model" is the truth: perfect order, no regret, the same spread
+        ora = rows["oracle"]
+        assert ora["rho_goal"]["n"] >= 4  # decision points where the box moves
+        assert ora["rho_goal"]["mean"] == pytest.approx(1.0)
+        assert ora["rho_goal"]["ci"] == pytest.approx([1.0, 1.0])
+        assert ora["regret_goal_abs"]["mean"] == 0.0 and ora["regret_goal_range"]["mean"] == 0.0
+        assert ora["spread_ratio_cm"]["mean"] == pytest.approx(1.0)
+        assert ora["spread_ratio_deg"]["mean"] == pytest.approx(1.0)
+        assert ora["yaw_sign"]["mean"] == 1.0 and ora["pos_err_cm"]["mean"] == 0.0
+        # the blind simulator (uniform friction) does not know the patch: it orders worse
+        blind = rows["oracle-blind"]
+        assert blind["rho_goal"]["mean"] < 0.95 and blind["pos_err_cm"]["mean"] > 0
+        paired = out["summary"][set_name]["all"]["paired"]["oracle-blind - oracle"]
+        assert paired["rho_goal"]["mean"] == pytest.approx(blind["rho_goal"]["mean"] - 1.0)
+    ep = out["episodes"][0]
+    assert ep["decisions"] == {"planner": 3, "diverse": 3}
+    assert [r["step"] for r in ep["records"]["diverse"]["oracle"]] == [22, 25, 28]
     saved = json.loads((tmp_path / "r.json").read_text())
-    assert saved["summary"]["all"]["rows"]["svg"]["decisions"] == 6
-    assert "Candidate ranking against the simulator" in capsys.readouterr().out
+    assert saved["summary"]["diverse"]["all"]["rows"]["oracle-blind"]["decisions"] == 6
+    printed = capsys.readouterr().out
+    assert "diverse candidates vs the simulator, contact decision points" in printed
+    assert "planner candidates vs the simulator, all decision points" in printed
+
+
+def test_a_world_model_on_the_diverse_set():
+    # one episode's first steps (no box motion yet): bounded figures from the model's rollouts
+    argv = ["--models", "svg", "--sets", "diverse", "--episodes", "1", "--max-steps", "4",
+            "--population", "8", "--directions", "8", "--macros", "2",
+            "--workers", "1"]  # fmt: skip
+    out = ra.run(parse_config(ra.RankingConfig, argv))
+    rec = out["episodes"][0]["records"]["diverse"]["svg"]
+    assert [r["step"] for r in rec] == [0, 2]
+    assert all(r["pos_err_cm"] > 0 and r["spread_pred_cm"] >= 0 for r in rec)
+    assert list(out["summary"]) == ["diverse"]
+
+
+def test_the_probe_scores_only_the_sets_asked_for():
+    cfg = parse_config(ra.RankingConfig, ["--models", "oracle", "--sets", "diverse"])
+    assert cfg.sets == ["diverse"] and (cfg.directions, cfg.speeds, cfg.macros) == (
+        32,
+        [0.5, 1.0],
+        12,
+    )
+    plan = ra.diverse_plan(5, cfg.directions, cfg.speeds, cfg.macros)
+    assert plan["pushes"].shape == (64, 5, 2) and plan["angle"].shape == (12, 5)
+    driver = ra.make_controller(cfg.driver, cfg.bench(), seed=0)
+    with pytest.raises(ValueError, match="no diverse set"):
+        ra.RankingProbe(driver, {}, 1, 2.0, ["diverse"])
 
 
 @pytest.mark.parametrize(
@@ -88,6 +173,12 @@ def test_probe_on_real_episodes(tmp_path, capsys):
             "--population must be >= 2 (a ranking needs two candidates), got 1",
         ),
         (["--every", "0"], "--every must be >= 1, got 0"),
+        (["--directions", "0"], "--directions must be >= 1, got 0"),
+        (["--macros", "-1"], "--macros must be >= 0, got -1"),
+        (["--start-step", "-2"], "--start-step must be >= 0, got -2"),
+        (["--speeds", "0.5", "1.5"], "--speeds must lie in (0, 1], got [1.5]"),
+        (["--sets", "diverse", "diverse"], "--sets names a set twice"),
+        (["--sets", "bogus"], "bogus"),
         (["--models", "nonsense"], "nonsense"),
     ],
 )
