@@ -97,7 +97,8 @@ ORACLE_BELIEFS = ("true", "blind", "mirror")
 
 
 class OraclePredictor(BasePredictor):
-    """Batched simulator rollouts from the env's true current state.
+    """Batched simulator rollouts from the env's true current state (``vision_only``: from
+    the state it believes after what the camera saw).
 
     belief: what the planning copy assumes about the hidden friction patch (the information
     brackets of the benchmark): ``"true"`` the episode's patch (the oracle), ``"blind"``

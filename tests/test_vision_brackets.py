@@ -53,6 +53,21 @@ def test_names_and_bad_input(vi_env):
         OraclePredictor("blind", vision_only=True).reset(vi_env, obs, info)
 
 
+def test_rollout_from_a_given_state_equals_the_rollout_taken_in_it(vi_env):
+    vi_env.reset(seed=0, options={**START, "friction_patch": "corner_br"})
+    push = np.tile(PUSH.astype(np.float64), (2, 6, 1))
+    then = vi_env.get_sim_state()
+    ref = vi_env.oracle_rollout(push, belief={"friction_patch": "none"})
+    for _ in range(9):
+        vi_env.step(PUSH)
+    now = vi_env.get_sim_state()
+    got = vi_env.oracle_rollout(push, belief={"friction_patch": "none"}, state=then)
+    assert np.array_equal(vi_env.get_sim_state(), now)  # the env is restored exactly
+    for k in ref:
+        assert np.array_equal(ref[k], got[k]), k
+    assert not np.array_equal(vi_env.oracle_rollout(push)["object_pose"], got["object_pose"])
+
+
 @pytest.mark.parametrize("belief", ["true", "blind"])
 def test_without_occlusion_it_plans_like_the_oracle_bit_for_bit(vi_env, belief):
     # Every frame is seen, so the belief is the truth and the rollouts start from the true
