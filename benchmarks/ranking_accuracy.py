@@ -6,9 +6,9 @@
 The acceptance test of a world model for control: an MPC only needs its model to *order* the
 candidates it compares, in the states its own episodes reach. A driver MPC (``--driver``,
 default the oracle: it plans on the simulator, so the states are those of good pushes and no
-model is favoured) runs the paired episodes of ``--suite``. At every ``--every``-th step two
-candidate sets (``--sets``) are scored twice with the driver's cost (set to the episode's
-current state):
+model is favoured) runs the paired episodes of ``--suite``. At every ``--every``-th step
+(from ``--start-step`` on) two candidate sets (``--sets``) are scored twice with the driver's
+cost (set to the episode's current state):
 
 - ``planner``: the candidates of the driver planner's first iteration (``--population``
   sequences of ``--horizon`` actions, the distribution an MPC searches);
