@@ -125,8 +125,16 @@ def test_probe_on_real_episodes(tmp_path, capsys):
         assert ora["spread_ratio_deg"]["mean"] == pytest.approx(1.0)
         assert ora["yaw_sign"]["mean"] == 1.0 and ora["pos_err_cm"]["mean"] == 0.0
         # the blind simulator (uniform friction) does not know the patch: it orders worse
+        # (here rho 0.60 and regret 0.20 of the range on the planner's close candidates; rho
+        # 0.95 and a position spread ratio of 1.07 on the diverse set)
         blind = rows["oracle-blind"]
-        assert blind["rho_goal"]["mean"] < 0.95 and blind["pos_err_cm"]["mean"] > 0
+        assert blind["pos_err_cm"]["mean"] > 0
+        if set_name == "planner":
+            assert blind["rho_goal"]["mean"] < 0.85
+            assert blind["regret_goal_range"]["mean"] > 0.05
+        else:
+            assert blind["rho_goal"]["mean"] < 0.99
+            assert abs(blind["spread_ratio_cm"]["mean"] - 1) > 0.03
         paired = out["summary"][set_name]["all"]["paired"]["oracle-blind - oracle"]
         assert paired["rho_goal"]["mean"] == pytest.approx(blind["rho_goal"]["mean"] - 1.0)
     ep = out["episodes"][0]
