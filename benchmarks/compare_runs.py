@@ -25,7 +25,7 @@ import numpy as np
 from scipy.stats import ttest_rel
 
 from benchmarks.stats import mcnemar, wilson_interval
-from core.cli import UsageError, option, parse_config, run_cli
+from core.cli import UsageError, cli_main, option
 from core.io import atomic_write, check_writable
 
 PROG = "compare_runs"
@@ -140,32 +140,30 @@ def print_table(rows: list[dict], names: list[str]) -> None:
         )
 
 
+def run(cfg: CompareConfig) -> list[dict]:
+    """Pair the two runs, print the table (and write ``--json``); returns the rows."""
+    if cfg.json is not None:
+        try:
+            check_writable(cfg.json, "--json")
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+    a, b = _load(cfg.a), _load(cfg.b)
+    rows = compare(a, b, cfg.predictor)
+    print_table(rows, cfg.names)
+    if cfg.json is not None:
+        out = {
+            "a": {"path": str(cfg.a), "name": cfg.names[0], "config": a.get("config")},
+            "b": {"path": str(cfg.b), "name": cfg.names[1], "config": b.get("config")},
+            "rows": rows,
+        }
+        with atomic_write(cfg.json) as f:
+            json.dump(out, f, indent=1)
+        print(f"wrote {cfg.json}")
+    return rows
+
+
 def main(argv: list[str] | None = None) -> int:
-    try:
-        cfg = parse_config(CompareConfig, argv, prog=PROG, description=__doc__)
-    except SystemExit as e:
-        return int(e.code or 0)
-
-    def body() -> None:
-        if cfg.json is not None:
-            try:
-                check_writable(cfg.json, "--json")
-            except ValueError as e:
-                raise UsageError(str(e)) from None
-        a, b = _load(cfg.a), _load(cfg.b)
-        rows = compare(a, b, cfg.predictor)
-        print_table(rows, cfg.names)
-        if cfg.json is not None:
-            out = {
-                "a": {"path": str(cfg.a), "name": cfg.names[0], "config": a.get("config")},
-                "b": {"path": str(cfg.b), "name": cfg.names[1], "config": b.get("config")},
-                "rows": rows,
-            }
-            with atomic_write(cfg.json) as f:
-                json.dump(out, f, indent=1)
-            print(f"wrote {cfg.json}")
-
-    return run_cli(body, PROG, resumable=False)
+    return cli_main(CompareConfig, run, argv, prog=PROG, description=__doc__, resumable=False)
 
 
 if __name__ == "__main__":
