@@ -1,0 +1,238 @@
+"""Counterfactual branch data for pose-space dynamics heads (issue 24's ladder and recipe).
+
+    python benchmarks/dynamics_data.py --out data/dynamics/r0 --episodes 60 --seed 5
+
+A driver runs push episodes on training tasks (``--suite turn``, the seen patches, data seeds
+apart from the benchmark's 0 and the tuning 1). At every ``--every``-th step the state is
+recorded (``controller.dynamics.StateTracker.raw()``: fingertip, true and marker-estimated
+object pose, taxels, last action, patch, the beliefs of ``--beliefs`` world models) and
+``--branches`` action sequences of ``--horizon`` steps are rolled out on the simulator from
+the true state (the episode itself continues unchanged):
+
+- straight pushes in ``--directions`` world directions at speeds 0.5 and 1.0, held;
+- 8 pushes aimed at the object (within +-45 deg of the fingertip-to-object direction);
+- the rest: the driver's current action plus held Gaussian noise (std 0.1-0.8, held 1-3 steps,
+  as ``envs.collection.branches``), the neighbourhood a sampling planner searches.
+
+Drivers (``--driver``): ``heuristic`` (the scripted pusher with exploration noise: per episode a
+std in [0, ``--noise``], each draw held 3 steps) or any MPC arm of ``push_to_goal.py`` (e.g. a
+head's ``head:DIR``: on-policy aggregation, the states the model's own MPC visits), also with
+the exploration noise. One ``episode-NNNNN.npz`` per episode (written atomically; a rerun skips
+the episodes already there, so an interrupted collection resumes; ``manifest.json`` refuses a
+rerun with other settings).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from benchmarks.arms import model_arm
+from benchmarks.common import BenchConfig, get_env, make_controller
+from benchmarks.provenance import code_version
+from controller import run_episode
+from controller.base import Controller
+from controller.baselines import HeuristicController
+from controller.dynamics import StateTracker
+from controller.predictors import WorldModelPredictor
+from core.cli import UsageError, cli_main, option
+from core.io import atomic_path, write_json
+from core.patches import SEEN_PATCHES
+from envs.tasks import sample_task
+
+PROG = "dynamics_data"
+AIMED = 8  # branches aimed at the object
+SPEEDS = (0.5, 1.0)
+
+
+@dataclass
+class DynamicsDataConfig:
+    """Where to write, which episodes, which driver, which branches."""
+
+    out: Path = option(help="output folder (episode-NNNNN.npz + manifest.json)")
+    episodes: int = option(60, help="episodes to collect")
+    seed: int = option(5, help="data seed: episode seeds seed*100000 + i (0, 1 are reserved)")
+    suite: str = option("turn", help="task suite (envs.tasks.SUITES)")
+    patches: list[str] = option(
+        default_factory=lambda: list(SEEN_PATCHES),
+        nargs="+",
+        help="friction patches cycled over the episodes (never the unseen corners)",
+    )
+    object_set: Literal["seen", "unseen"] = option("seen", help="object set")
+    driver: str = option("heuristic", help="heuristic, or an MPC arm of push_to_goal.py")
+    noise: float = option(0.4, help="exploration noise: per episode std drawn in [0, noise]")
+    every: int = option(2, help="record and branch every N steps")
+    branches: int = option(64, help="action sequences per recorded state")
+    directions: int = option(12, help="straight-push directions (x 2 speeds)")
+    horizon: int = option(10, help="steps per branch")
+    beliefs: list[str] = option(
+        default_factory=lambda: ["svg", "spots"],
+        nargs="*",
+        help="world-model arms (or checkpoint dirs) whose belief is recorded",
+    )
+    workers: int = option(min(2, os.cpu_count() or 1), help="episode worker processes")
+
+    def __post_init__(self) -> None:
+        if self.seed in (0, 1):
+            raise ValueError(f"--seed {self.seed}: 0 reports and 1 tunes; use another data seed")
+        for name in ("episodes", "every", "branches", "directions", "horizon", "workers"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if self.branches < 2 * self.directions + AIMED:
+            raise ValueError(
+                f"--branches {self.branches}: needs >= 2 x --directions + {AIMED} = "
+                f"{2 * self.directions + AIMED}"
+            )
+        bad = [p for p in self.patches if p not in SEEN_PATCHES]
+        if bad:
+            raise ValueError(f"--patches {bad}: training data uses only {list(SEEN_PATCHES)}")
+        if not 0 <= self.noise <= 2:
+            raise ValueError(f"--noise {self.noise}: allowed [0, 2]")
+
+    def manifest(self) -> dict:
+        d = asdict(self)
+        for k in ("out", "workers", "episodes"):
+            d.pop(k)
+        return d
+
+
+def branch_set(rng, cfg: DynamicsDataConfig, u: np.ndarray, aim: float) -> np.ndarray:
+    """(branches, horizon, 2) float32 candidate sequences (see the module docstring)."""
+    h = cfg.horizon
+    ang = 2 * np.pi * np.arange(cfg.directions) / cfg.directions
+    dirs = np.stack([np.cos(ang), np.sin(ang)], -1)
+    straight = [s * d for s in SPEEDS for d in dirs]
+    aimed_ang = aim + rng.uniform(-np.pi / 4, np.pi / 4, AIMED)
+    aimed = list(np.stack([np.cos(aimed_ang), np.sin(aimed_ang)], -1))
+    seqs = [np.repeat(v[None], h, 0) for v in (*straight, *aimed)]
+    for _ in range(cfg.branches - len(seqs)):
+        std, hold = rng.uniform(0.1, 0.8), int(rng.integers(1, 4))
+        knots = rng.standard_normal((-(-h // hold), 2)).repeat(hold, 0)[:h]
+        seqs.append(u[None] + std * knots)
+    return np.clip(np.stack(seqs), -1, 1).astype(np.float32)
+
+
+class BranchRecorder(Controller):
+    """Drives with ``driver`` plus held exploration noise; records states and branches."""
+
+    def __init__(self, driver, tracker: StateTracker, cfg: DynamicsDataConfig, seed: int):
+        self.driver, self.tracker, self.cfg = driver, tracker, cfg
+        self.rng = np.random.default_rng(seed)
+        self.name = f"branches({driver.name})"
+
+    def reset(self, env, obs, info):
+        self.env = env
+        self.driver.reset(env, obs, info)
+        self.tracker.reset(env, obs, info)
+        self.std = self.rng.uniform(0, self.cfg.noise)
+        self.t, self.eps = 0, np.zeros(2)
+        self.rows: list[dict] = []
+
+    def observe(self, obs, info):
+        self.driver.observe(obs, info)
+        self.tracker.observe(obs, info)
+        self.t += 1
+
+    def act(self, obs, info):
+        u, log = self.driver.act(obs, info)
+        if self.t % 3 == 0:
+            self.eps = self.rng.standard_normal(2) * self.std
+        u = np.clip(np.asarray(u, np.float64) + self.eps, -1, 1)
+        if self.t % self.cfg.every == 0:
+            to_box = np.asarray(info["object_pose"][:2]) - np.asarray(obs["ee_pose"][:2])
+            cand = branch_set(self.rng, self.cfg, u, float(np.arctan2(to_box[1], to_box[0])))
+            out = self.env.unwrapped.oracle_rollout(cand.astype(np.float64))
+            self.rows.append({
+                **self.tracker.raw(),
+                "step": self.t,
+                "actions": cand,
+                "outcome": np.asarray(out["object_pose"], np.float32),
+                "contact": np.asarray(out["contact"], bool),
+            })  # fmt: skip
+        return u, log
+
+
+def _bench(cfg: DynamicsDataConfig) -> BenchConfig:
+    return BenchConfig(predictor=[cfg.driver] if cfg.driver != "heuristic" else ["heuristic"],
+                       object_set=cfg.object_set, workers=1)  # fmt: skip
+
+
+def run_job(job: dict) -> dict:
+    cfg = DynamicsDataConfig(**job["cfg"])
+    torch.set_num_threads(1)
+    env = get_env("visually_identical", cfg.object_set)
+    seed = job["seed"]
+    if cfg.driver == "heuristic":
+        driver = HeuristicController()
+    else:
+        driver = make_controller(cfg.driver, _bench(cfg), seed=seed)
+    wms = {}
+    for b in cfg.beliefs:
+        ckpt, kw, _ = model_arm(b)
+        wms[Path(b).name] = WorldModelPredictor(ckpt, mode="fast", taxel_jacobian=False, **kw)
+    rec = BranchRecorder(driver, StateTracker(wms), cfg, seed)
+    t0 = time.perf_counter()
+    task = sample_task(env, cfg.suite, seed, friction_patch=job["patch"])
+    log = run_episode(env, rec, seed=seed, options=dict(task.options), max_steps=task.budget)
+    rows = rec.rows
+    arrays = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
+    arrays["goal"] = np.asarray(task.options["goal"], np.float64)
+    arrays["success"] = np.array(bool(log.summary["success"]))
+    arrays["seed"] = np.array(seed)
+    with atomic_path(job["path"]) as tmp:
+        np.savez_compressed(tmp, **arrays)
+    return {"episode": job["episode"], "states": len(rows), "wall_s": time.perf_counter() - t0,
+            "success": bool(log.summary["success"])}  # fmt: skip
+
+
+def run(cfg: DynamicsDataConfig) -> dict:
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    manifest = {"config": cfg.manifest(), "code_version": code_version()}
+    mpath = out / "manifest.json"
+    if mpath.exists():
+        old = json.loads(mpath.read_text())
+        if old["config"] != manifest["config"]:
+            raise UsageError(f"{out}: collected with other settings ({mpath}); use another --out")
+    else:
+        write_json(mpath, manifest)
+    jobs = []
+    for i in range(cfg.episodes):
+        path = out / f"episode-{i:05d}.npz"
+        if path.exists():
+            continue
+        jobs.append({"cfg": asdict(cfg) | {"out": str(cfg.out)}, "episode": i,
+                     "seed": cfg.seed * 100_000 + i, "patch": cfg.patches[i % len(cfg.patches)],
+                     "path": str(path)})  # fmt: skip
+    print(f"{len(jobs)} of {cfg.episodes} episodes to collect into {out}")
+    results = []
+    if cfg.workers > 1 and len(jobs) > 1:
+        with mp.get_context("spawn").Pool(cfg.workers) as pool:
+            for r in tqdm(pool.imap_unordered(run_job, jobs), total=len(jobs), desc=PROG):
+                results.append(r)
+    else:
+        for job in tqdm(jobs, desc=PROG):
+            results.append(run_job(job))
+    states = sum(r["states"] for r in results)
+    succ = sum(r["success"] for r in results)
+    print(f"collected {len(results)} episodes, {states} states "
+          f"({succ} driver successes) into {out}")  # fmt: skip
+    return {"episodes": results, "states": states}
+
+
+def main(argv: list[str] | None = None) -> int:
+    return cli_main(DynamicsDataConfig, run, argv, prog=PROG, description=__doc__)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,273 @@
+"""Pose-space dynamics heads as predictors: the state features they read, the ladder's rungs,
+and :class:`DynamicsPredictor`.
+
+A head (``worldmodel.models.dynamics.PoseDynamics``) maps a feature vector of the current
+state and a candidate action sequence to the object's pose change. What the features hold is
+the question of issue 24's ladder: each **rung** (``RUNGS``) is a set of feature **blocks**
+over the same data, from privileged simulator state to what a deployed robot has.
+
+Blocks (all built from the raw state :class:`StateTracker` keeps, world frame):
+
+- ``rel_true`` (4): true object position minus fingertip, rotated into the frame; cos, sin of
+  the true yaw in the frame (privileged);
+- ``rel_vision`` (5): the same from the marker estimate of the last confident frame, and the
+  frames since it (/10);
+- ``taxels`` (48): observed taxels minus the episode's first (no-contact) reading, N;
+- ``prev_action`` (2): the last executed action, rotated into the frame (action units);
+- ``frame`` (2): cos, sin of the frame's angle (the taxels are in the fingertip's fixed frame);
+- ``patch`` (10): one-hot of the true hidden friction patch (privileged: the oracle's knowledge);
+- ``belief:<arm>`` (D): a world model's belief after filtering the episode so far: its last
+  frame embedding, its frame predictor's and tactile pipeline's LSTM outputs, its last taxels.
+
+Frame: with ``frame="object"`` (default) inputs, actions and outputs are rotated by minus the
+anchor's yaw (pushing is equivariant to rotations about the vertical), so the head never has to
+learn the same push at every box orientation. The **anchor** (the pose the predicted change is
+added to) is the true pose for rungs with ``rel_true``, else the marker estimate, the pose the
+MPC's cost starts from.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from controller.limits import env_limits
+from controller.predictors import BasePredictor, WorldModelPredictor
+from core.patches import FRICTION_PATCHES
+from core.pose import MarkerPoseEstimator, PoseConfig
+from worldmodel.models.dynamics import load_dynamics
+
+BLOCK_DIMS = {"rel_true": 4, "rel_vision": 5, "taxels": 48, "prev_action": 2, "frame": 2,
+              "patch": len(FRICTION_PATCHES)}  # fmt: skip
+BELIEF = "belief:"
+# The ladder (issue 24, item 2): rung -> feature blocks. "true-patch" and "true" are what a
+# learned model can reach with privileged state; "<model>-belief" reads only a world model's
+# belief (does the belief hold the relative pose?); "<model>" adds the marker pose estimate (the
+# deployable recipe); "vision" has no world model at all (the trivial baseline of the recipe).
+RUNGS: dict[str, tuple[str, ...]] = {
+    "true-patch": ("rel_true", "taxels", "prev_action", "frame", "patch"),
+    "true": ("rel_true", "taxels", "prev_action", "frame"),
+    "vision": ("rel_vision", "prev_action", "frame"),
+    "vision-taxels": ("rel_vision", "taxels", "prev_action", "frame"),
+    "spots-belief": ("belief:spots", "prev_action"),
+    "svg-belief": ("belief:svg", "prev_action"),
+    "spots": ("belief:spots", "rel_vision", "taxels", "prev_action", "frame"),
+    "svg": ("belief:svg", "rel_vision", "prev_action", "frame"),
+}
+RUNG_FRAME = {"spots-belief": "world", "svg-belief": "world"}  # no pose input: no frame
+
+
+def belief_vector(state: dict) -> np.ndarray:
+    """(D,) float32 summary of a world model's belief (``BeliefAPI`` state, batch 1): the
+    last frame embedding ``h``, the outputs of every frame-predictor and tactile-pipeline LSTM
+    layer, the last normalised taxels; whichever the model has."""
+    parts = []
+    if "h" in state:
+        parts.append(state["h"].reshape(-1))
+    for key in ("pred", "actp"):
+        for h, _c in state.get(key, []):
+            parts.append(h.reshape(-1))
+    if "tactile" in state:
+        parts.append(state["tactile"].reshape(-1))
+    if not parts:
+        raise ValueError(f"belief state has none of h / pred / actp / tactile: {sorted(state)}")
+    return torch.cat([p.float().cpu() for p in parts]).numpy()
+
+
+def rotate(xy: np.ndarray, angle: float) -> np.ndarray:
+    """Rotate (..., 2) vectors by ``angle`` rad (counter-clockwise)."""
+    c, s = np.cos(angle), np.sin(angle)
+    x, y = xy[..., 0], xy[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y], -1)
+
+
+def anchor_key(blocks: tuple[str, ...]) -> str:
+    """Which pose a rung's predictions start from: "obj_true" with ``rel_true``, else the
+    vision estimate "obj_vision"."""
+    return "obj_true" if "rel_true" in blocks else "obj_vision"
+
+
+def frame_angle(raw: dict, blocks: tuple[str, ...], frame: str) -> float:
+    """The rotation of a rung's frame: the anchor's yaw ("object"), 0 ("world")."""
+    return float(raw[anchor_key(blocks)][2]) if frame == "object" else 0.0
+
+
+def build_features(raw: dict, blocks: tuple[str, ...], frame: str) -> np.ndarray:
+    """(F,) float32 features of one raw state (``StateTracker.raw()`` or a data file's row)
+    for ``blocks`` in ``frame``."""
+    th = frame_angle(raw, blocks, frame)
+    out = []
+    for b in blocks:
+        if b in ("rel_true", "rel_vision"):
+            pose = np.asarray(raw["obj_true" if b == "rel_true" else "obj_vision"], np.float64)
+            rel = rotate(pose[:2] - np.asarray(raw["ee_xy"], np.float64), -th)
+            v = [*rel, np.cos(pose[2] - th), np.sin(pose[2] - th)]
+            if b == "rel_vision":
+                v.append(float(raw["vision_stale"]) / 10.0)
+            out.append(np.asarray(v))
+        elif b == "taxels":
+            out.append(np.asarray(raw["taxels"], np.float64).reshape(-1))
+        elif b == "prev_action":
+            out.append(rotate(np.asarray(raw["prev_action"], np.float64), -th))
+        elif b == "frame":
+            out.append(np.array([np.cos(th), np.sin(th)]))
+        elif b == "patch":
+            out.append(np.asarray(raw["patch"], np.float64))
+        elif b.startswith(BELIEF):
+            key = f"belief_{b[len(BELIEF) :]}"
+            if key not in raw:
+                raise ValueError(f"block {b!r} needs raw[{key!r}]; this state has {sorted(raw)}")
+            out.append(np.asarray(raw[key], np.float64))
+        else:
+            raise ValueError(f"unknown feature block {b!r}; allowed: {sorted(BLOCK_DIMS)} or "
+                             f"{BELIEF}<world-model arm>")  # fmt: skip
+    return np.concatenate(out).astype(np.float32)
+
+
+def feature_names(blocks: tuple[str, ...], raw: dict) -> tuple[str, ...]:
+    """One name per feature of ``build_features`` (``block[i]``)."""
+    names = []
+    for b in blocks:
+        n = BLOCK_DIMS.get(b)
+        if n is None:
+            n = len(raw[f"belief_{b[len(BELIEF) :]}"])
+        names += [f"{b}[{i}]" for i in range(n)]
+    return tuple(names)
+
+
+class StateTracker:
+    """The raw state a head's features are built from, kept over an episode.
+
+    world_models: {arm name: WorldModelPredictor} whose beliefs are recorded (each filters
+    every observation). Call ``reset(env, obs, info)`` then ``observe(obs, info)`` after every
+    step, like a predictor; ``raw()`` is the current state as a dict of arrays (world frame):
+    ``ee_xy`` (2,), ``obj_true`` (3,) (from ``info``), ``obj_vision`` (3,) and
+    ``vision_stale`` (frames since a confident marker estimate), ``taxels`` (4, 4, 3) minus the
+    first reading, ``prev_action`` (2,) (from the change of ``info["ee_target"]``), ``patch``
+    (10,) one-hot (zeros without a hidden patch), ``belief_<arm>`` (D,)."""
+
+    def __init__(self, world_models: dict[str, WorldModelPredictor] | None = None,
+                 min_confidence: float = 0.3) -> None:  # fmt: skip
+        self.world_models = dict(world_models or {})
+        self.min_confidence = min_confidence
+        self._raw: dict[str, Any] = {}
+
+    def reset(self, env, obs: dict, info: dict) -> None:
+        self.env, self.limits = env, env_limits(env)
+        self.estimator = MarkerPoseEstimator(env.unwrapped.camera_calibration(), PoseConfig())
+        for wm in self.world_models.values():
+            wm.reset(env, obs, info)
+        self._first_taxels = np.array(obs["tactile"], dtype=np.float64, copy=True)
+        self._target = np.array(info["ee_target"], dtype=np.float64, copy=True)[:2]
+        self._vision = None
+        self._stale = 0
+        self._update(obs, info, np.zeros(2))
+
+    def observe(self, obs: dict, info: dict) -> None:
+        for wm in self.world_models.values():
+            wm.observe(obs, info)
+        target = np.asarray(info["ee_target"], dtype=np.float64)[:2]
+        step = float(self.limits.dt) * float(self.limits.max_speed)
+        action = (target - self._target) / step
+        self._target = target.copy()
+        self._update(obs, info, action)
+
+    def _update(self, obs: dict, info: dict, action: np.ndarray) -> None:
+        est = self.estimator(torch.from_numpy(np.ascontiguousarray(obs["image"])))
+        if float(est["confidence"]) >= self.min_confidence or self._vision is None:
+            self._vision = est["pose"].double().numpy()
+            self._stale = 0
+        else:
+            self._stale += 1
+        patch = np.zeros(len(FRICTION_PATCHES))
+        if info.get("friction_patch") in FRICTION_PATCHES:
+            patch[list(FRICTION_PATCHES).index(info["friction_patch"])] = 1.0
+        raw = {
+            "ee_xy": np.asarray(obs["ee_pose"], np.float64)[:2].copy(),
+            "obj_true": np.asarray(info["object_pose"], np.float64).copy(),
+            "obj_vision": self._vision.copy(),
+            "vision_stale": float(self._stale),
+            "taxels": np.asarray(obs["tactile"], np.float64) - self._first_taxels,
+            "prev_action": np.asarray(action, np.float64),
+            "patch": patch,
+        }
+        for name, wm in self.world_models.items():
+            raw[f"belief_{name}"] = belief_vector(wm.model.state)
+        self._raw = raw
+
+    def raw(self) -> dict[str, Any]:
+        return dict(self._raw)
+
+
+class DynamicsPredictor(BasePredictor):
+    """A trained head as a predictor: ``rollout(candidates (K, H, 2))`` -> ``object_pose``
+    (K, H, 3) (the anchor plus the predicted change, members' mean), ``pose_std`` (K, H, 3)
+    (the members' disagreement), ``ee_xy`` (K, H, 2). No taxels (the cost's slip terms and the
+    filter's slip rows are off, as for SVG).
+
+    head: a directory written by ``benchmarks/train_dynamics.py`` (its config.json names the
+    blocks, the frame and, for belief blocks, the world-model checkpoints it read).
+    world_models: {arm: checkpoint directory} overriding those recorded; anaesthetised: the
+    world models and the taxel block see the first (no-contact) taxels at every step."""
+
+    def __init__(self, head: str | Path, world_models: dict[str, str] | None = None,
+                 anaesthetised: bool = False, device: str = "cpu") -> None:  # fmt: skip
+        super().__init__()
+        self.head, meta = load_dynamics(head)
+        cfg = self.head.config
+        self.blocks, self.frame = tuple(cfg.blocks), cfg.frame
+        if not self.blocks:
+            raise ValueError(f"{head}: its config names no feature blocks")
+        recorded = dict(meta.get("extra", {}).get("world_models", {}))
+        recorded.update(world_models or {})
+        wms = {}
+        for b in self.blocks:
+            if b.startswith(BELIEF):
+                arm = b[len(BELIEF) :]
+                if arm not in recorded:
+                    raise ValueError(f"{head}: block {b!r} but no checkpoint recorded for {arm!r}")
+                wms[arm] = WorldModelPredictor(
+                    recorded[arm], mode="fast", anaesthetised=anaesthetised, device=device,
+                    taxel_jacobian=False,
+                )  # fmt: skip
+        self.anaesthetised = bool(anaesthetised)
+        self.tracker = StateTracker(wms)
+        self.name = f"head:{Path(head).name}" + ("-anaesthetised" if anaesthetised else "")
+
+    def reset(self, env, obs: dict, info: dict) -> None:
+        super().reset(env, obs, info)
+        self.tracker.reset(env, obs, info)
+        self._no_touch = obs["tactile"] if self.anaesthetised else None
+
+    def observe(self, obs: dict, info: dict) -> None:
+        super().observe(obs, info)
+        if self._no_touch is not None:
+            obs = {**obs, "tactile": self._no_touch}
+        self.tracker.observe(obs, info)
+
+    def features(self) -> tuple[np.ndarray, float, np.ndarray]:
+        """(F,) features, frame angle and (3,) anchor pose of the current state."""
+        raw = self.tracker.raw()
+        f = build_features(raw, self.blocks, self.frame)
+        if f.shape[0] != self.head.config.feature_dim:
+            raise ValueError(f"features have {f.shape[0]} dims; the head reads "
+                             f"{self.head.config.feature_dim}")  # fmt: skip
+        return f, frame_angle(raw, self.blocks, self.frame), raw[anchor_key(self.blocks)]
+
+    def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
+        f, th, anchor = self.features()
+        cand = torch.as_tensor(candidates, dtype=torch.float32).clamp(-1, 1)
+        acts = torch.as_tensor(rotate(cand.double().numpy(), -th), dtype=torch.float32)
+        mean, std = self.head.predict(torch.from_numpy(f)[None], acts)
+        d = mean.double().numpy()
+        xy = rotate(d[..., :2], th) + anchor[:2]
+        yaw = np.arctan2(np.sin(anchor[2] + d[..., 2]), np.cos(anchor[2] + d[..., 2]))
+        pose = np.concatenate([xy, yaw[..., None]], -1)
+        return {
+            "object_pose": torch.as_tensor(pose, dtype=torch.float32),
+            "pose_std": std,
+            "ee_xy": self.ee_xy(candidates),
+        }
