@@ -40,6 +40,11 @@ ANAESTHETISED = "+anaesthetised"
 # RL policies (controller.rl): --predictor rl:<name> is checkpoints/rl/<name>/, or any folder
 # with policy.json + policy.safetensors.
 RL_PREFIX = "rl:"
+# Pose-space dynamics heads (controller.dynamics): --predictor head:DIR is MPC on the head in
+# DIR (benchmarks/train_dynamics.py), optionally DIR+anaesthetised; HEAD_ARMS are the shipped
+# ones (checkpoints/heads/<name>/).
+HEAD_PREFIX = "head:"
+HEAD_ARMS: dict[str, str] = {}
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 RL_DIR = CHECKPOINTS / "rl"
 
@@ -47,6 +52,21 @@ RL_DIR = CHECKPOINTS / "rl"
 def is_policy(spec: str) -> bool:
     """An RL policy spec (rl:<name> or a policy directory), not a world-model checkpoint."""
     return spec.startswith(RL_PREFIX) or (Path(spec) / "policy.json").is_file()
+
+
+def is_head(spec: str) -> bool:
+    """A dynamics-head spec (head:DIR[+anaesthetised] or a shipped head arm)."""
+    return spec.startswith(HEAD_PREFIX) or spec in HEAD_ARMS
+
+
+def head_arm(spec: str) -> tuple[Path, bool]:
+    """(head directory, anaesthetised) of a head spec."""
+    if spec in HEAD_ARMS:
+        return CHECKPOINTS / "heads" / HEAD_ARMS[spec], False
+    body = spec[len(HEAD_PREFIX) :]
+    if body.endswith(ANAESTHETISED):
+        return Path(body[: -len(ANAESTHETISED)]), True
+    return Path(body), False
 
 
 def plans(spec: str) -> bool:
@@ -71,6 +91,14 @@ def check_predictor(spec: str, policy_only: bool = False) -> str:
             f"policy {spec!r}: no policy.json + policy.safetensors in {d} (shipped: "
             f"{', '.join(RL_PREFIX + n for n in shipped) or 'none'}; or a policy directory)"
         )
+    if is_head(spec):
+        d, _ = head_arm(spec)
+        if not (d / "config.json").is_file() or not (d / "model.safetensors").is_file():
+            raise ValueError(
+                f"--predictor {spec}: no config.json + model.safetensors in {d} (a head folder "
+                "written by benchmarks/train_dynamics.py)"
+            )
+        return spec
     if spec in MODEL_ARMS:
         ckpt = arm_checkpoint(spec)
         if not (ckpt / "config.json").is_file():
@@ -112,6 +140,9 @@ def model_arm(spec: str) -> tuple[Path, dict, dict]:
 
 def label(spec: str) -> str:
     """Short display name: built-ins as they are, checkpoints as parent/name ("spots/best")."""
-    if spec in BUILTIN or spec.startswith(RL_PREFIX):
+    if spec in BUILTIN or spec.startswith(RL_PREFIX) or spec in HEAD_ARMS:
         return spec
+    if spec.startswith(HEAD_PREFIX):
+        d, anaesthetised = head_arm(spec)
+        return f"{HEAD_PREFIX}{'/'.join(d.parts[-2:])}" + (ANAESTHETISED if anaesthetised else "")
     return "/".join(Path(spec).parts[-2:])

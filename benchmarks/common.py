@@ -25,6 +25,8 @@ from benchmarks.arms import (
     ORACLES,
     VISION_ORACLES,
     check_predictor,
+    head_arm,
+    is_head,
     is_policy,
     label,
     model_arm,
@@ -39,6 +41,7 @@ from controller import (
     RandomController,
 )
 from controller.costs import CostConfig
+from controller.dynamics import DynamicsPredictor
 from controller.planner_configs import (
     PLANNER_CONFIGS,
     PLANNERS,
@@ -54,6 +57,7 @@ from core.cli import option
 from core.devices import resolve_device
 from envs.occlusion import OcclusionConfig
 from envs.tasks import get_suite, sample_task
+from worldmodel.models.dynamics import read_dynamics_meta
 
 SCENARIOS = ("visually_identical", "household")
 # The default suite of each scenario: where the information brackets leave room (see
@@ -99,11 +103,14 @@ class PlannerOptions:
         f"models and full, quick {DEFAULT_POPULATION['quick']}",
     )
     iterations: int = option(2, help="planner iterations per step")
+    action_repeat: int = option(
+        1, help="the planner's sampled perturbations held this many steps (macro actions)"
+    )
 
     def __post_init__(self) -> None:
         if self.name not in PLANNER_CONFIGS:
             raise ValueError(f"--planner {self.name!r}: allowed are {', '.join(PLANNERS)}")
-        for name in ("horizon", "iterations"):
+        for name in ("horizon", "iterations", "action_repeat"):
             v = getattr(self, name)
             if v < 1:
                 raise ValueError(f"--{name} must be >= 1, got {v}")
@@ -118,23 +125,28 @@ class PlannerOptions:
         return DEFAULT_POPULATION["model" if model or full else "oracle"]
 
     def config(
-        self, model: bool, *, planner: str | None = None, full: bool = False, quick: bool = False
+        self,
+        model: bool,
+        *,
+        planner: str | None = None,
+        full: bool = False,
+        quick: bool = False,
+        horizon: int | None = None,
     ) -> PlannerConfig:
         """The typed planner config of an arm (``population_for``); planner: another planner
-        than ``name`` (the oracle-rs arm's random shooting). Raises ValueError (the config's
-        own checks) for a population that planner cannot run."""
+        than ``name`` (the oracle-rs arm's random shooting); horizon: the arm's own (a
+        dynamics head plans its trained horizon) instead of ``--horizon``. Raises ValueError
+        (the config's own checks) for a population that planner cannot run."""
         name = planner or self.name
         k = self.population_for(model, full, quick)
+        h = horizon or self.horizon
+        common = {"horizon": h, "action_repeat": self.action_repeat}
         if name == "random_shooting":
-            return RandomShootingConfig(horizon=self.horizon, population=k * self.iterations)
+            return RandomShootingConfig(**common, population=k * self.iterations)
         if name == "cem":
-            return CEMConfig(
-                horizon=self.horizon,
-                population=k,
-                elites=cem_elites(k),
-                iterations=self.iterations,
-            )
-        return MPPIConfig(horizon=self.horizon, population=k, iterations=self.iterations)
+            return CEMConfig(**common, population=k, elites=cem_elites(k),
+                             iterations=self.iterations)  # fmt: skip
+        return MPPIConfig(**common, population=k, iterations=self.iterations)
 
 
 # ---------------------------------------------------------------------------------- config
@@ -326,8 +338,10 @@ class BenchConfig:
         """The typed planner config of an MPC arm: the oracle brackets at the oracles' budget
         (random shooting for oracle-rs), world models at the models' (``PlannerOptions``)."""
         rs = "random_shooting" if spec == "oracle-rs" else None
+        horizon = read_dynamics_meta(head_arm(spec)[0])["config"]["horizon"] if is_head(
+            spec) else None  # fmt: skip
         return self.planner.config(
-            spec not in ORACLES, planner=rs, full=self.full, quick=self.quick
+            spec not in ORACLES, planner=rs, full=self.full, quick=self.quick, horizon=horizon
         )
 
     def env_kwargs(self) -> dict:
@@ -378,6 +392,14 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         )
         ctrl = MPCController(pred, mpc, seed=seed)
         ctrl.name = spec
+        return ctrl
+    if is_head(spec):
+        head, anaesthetised = head_arm(spec)
+        pred = DynamicsPredictor(head, anaesthetised=anaesthetised, device=cfg.device)
+        pred.name = label(spec)
+        ctrl = MPCController(pred, MPCConfig(planner=cfg.planner_config(spec), **prior_kw),
+                             seed=seed)  # fmt: skip
+        ctrl.name = pred.name
         return ctrl
     ckpt, pred_kw, mpc_kw = model_arm(spec)
     pred = WorldModelPredictor(

@@ -69,6 +69,7 @@ class DynamicsDataConfig:
         help="friction patches cycled over the episodes (never the unseen corners)",
     )
     object_set: Literal["seen", "unseen"] = option("seen", help="object set")
+    max_steps: int | None = option(None, help="control steps per episode (default: the suite's)")
     driver: str = option("heuristic", help="heuristic, or an MPC arm of push_to_goal.py")
     noise: float = option(0.4, help="exploration noise: per episode std drawn in [0, noise]")
     every: int = option(2, help="record and branch every N steps")
@@ -85,8 +86,9 @@ class DynamicsDataConfig:
     def __post_init__(self) -> None:
         if self.seed in (0, 1):
             raise ValueError(f"--seed {self.seed}: 0 reports and 1 tunes; use another data seed")
-        for name in ("episodes", "every", "branches", "directions", "horizon", "workers"):
-            if getattr(self, name) < 1:
+        for name in ("episodes", "every", "branches", "directions", "horizon", "workers",
+                     "max_steps"):  # fmt: skip
+            if getattr(self, name) is not None and getattr(self, name) < 1:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
         if self.branches < 2 * self.directions + AIMED:
             raise ValueError(
@@ -183,7 +185,8 @@ def run_job(job: dict) -> dict:
     rec = BranchRecorder(driver, StateTracker(wms), cfg, seed)
     t0 = time.perf_counter()
     task = sample_task(env, cfg.suite, seed, friction_patch=job["patch"])
-    log = run_episode(env, rec, seed=seed, options=dict(task.options), max_steps=task.budget)
+    steps = cfg.max_steps or task.budget
+    log = run_episode(env, rec, seed=seed, options=dict(task.options), max_steps=steps)
     rows = rec.rows
     arrays = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
     arrays["goal"] = np.asarray(task.options["goal"], np.float64)

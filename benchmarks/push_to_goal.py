@@ -35,11 +35,21 @@ import torch
 from PIL import Image, ImageDraw
 from tqdm import tqdm
 
-from benchmarks.arms import BUILTIN, MODEL_ARMS, arm_checkpoint, is_policy, label, policy_dir
+from benchmarks.arms import (
+    BUILTIN,
+    MODEL_ARMS,
+    arm_checkpoint,
+    head_arm,
+    is_head,
+    is_policy,
+    label,
+    policy_dir,
+)
 from benchmarks.common import BenchConfig, get_env, group_name, make_controller, make_tasks
 from benchmarks.provenance import code_key, code_version, machine_info
 from benchmarks.stats import paired_tests, summarise
 from controller import run_episode
+from controller.dynamics import DynamicsPredictor
 from controller.predictors import WorldModelPredictor
 from controller.rl import PolicyError, load_policy, policy_files
 from core.cli import UsageError, cli_main, parse_config
@@ -53,6 +63,7 @@ from core.io import (
 )
 from envs.video import write_video  # writes to a temporary name, then moves it into place
 from worldmodel.checkpoint import CheckpointError, read_meta
+from worldmodel.models.dynamics import read_dynamics_meta
 
 PROG = "push_to_goal"
 __all__ = ["BenchConfig", "main", "parse_args", "run"]
@@ -90,6 +101,13 @@ def preflight(cfg: BenchConfig) -> dict:
             idents[spec] = policy_files(policy_dir(spec))
             continue
         if spec in BUILTIN and spec not in MODEL_ARMS:
+            continue
+        if is_head(spec):
+            try:  # loads the head (sha256 checked) and the world models its blocks read
+                DynamicsPredictor(head_arm(spec)[0], device=cfg.device)
+            except (ValueError, RuntimeError) as e:
+                raise UsageError(f"head {spec}: {e}") from None
+            idents[spec] = read_dynamics_meta(head_arm(spec)[0])["files"]
             continue
         ckpt = arm_checkpoint(spec)
         try:

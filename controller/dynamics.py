@@ -261,7 +261,13 @@ class DynamicsPredictor(BasePredictor):
         f, th, anchor = self.features()
         cand = torch.as_tensor(candidates, dtype=torch.float32).clamp(-1, 1)
         acts = torch.as_tensor(rotate(cand.double().numpy(), -th), dtype=torch.float32)
-        mean, std = self.head.predict(torch.from_numpy(f)[None], acts)
+        h = self.head.config.horizon
+        if acts.shape[1] != h:
+            raise ValueError(
+                f"{self.name} predicts exactly {h} steps (its trained horizon); the "
+                f"planner gave {acts.shape[1]} (set the planner's horizon to {h})"
+            )
+        mean, std = self.head.predict(torch.from_numpy(f), acts)
         d = mean.double().numpy()
         xy = rotate(d[..., :2], th) + anchor[:2]
         yaw = np.arctan2(np.sin(anchor[2] + d[..., 2]), np.cos(anchor[2] + d[..., 2]))

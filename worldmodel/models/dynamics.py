@@ -11,12 +11,15 @@ future observation: the outcome cannot leak through a posterior.
 
 Architecture (per ensemble member, PETS-style disagreement between members)::
 
-    features (B, F) -> standardise -> MLP (layers x hidden, SiLU) -> GRU initial state (hidden)
-    actions (B, T, A) -> GRU (hidden) -> Linear -> per-step increments (B, T, 3) -> cumsum
+    features (S, F) -> standardise -> encoder MLP (layers x hidden, SiLU) -> e (S, hidden)
+    cat(e, actions (S, K, T*A)) -> decoder MLP (layers x hidden) -> increments (S, K, T, 3)
+    -> cumulative sum over T
 
-The GRU makes the prediction at step t depend only on actions 0..t, so one head serves any
-lookahead up to the trained ``horizon`` (and longer, extrapolating). Targets are standardised
-per channel (x, y in m, yaw in rad) with the training set's per-step-increment scale.
+The state is encoded once and shared by its K candidates (the planner's case, and training's:
+K branches per state), so a head costs about one small MLP per candidate. It reads the whole
+sequence of exactly ``horizon`` actions (a planner plans that many steps; ``rollout`` refuses
+another length). Targets are standardised per channel (x, y in m, yaw in rad) by the RMS of
+the training set's per-step increments.
 
 ``save_dynamics`` / ``load_dynamics``: a directory with config.json (config, feature names,
 provenance, sha256 of the weights) + model.safetensors (weights and the normalisation buffers);
@@ -85,27 +88,34 @@ class DynamicsConfig:
         return d
 
 
+def _mlp(dims: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for a, b in itertools.pairwise(dims):
+        layers += [nn.Linear(a, b), nn.SiLU()]
+    return nn.Sequential(*layers[:-1])  # no activation after the last layer
+
+
 class _Member(nn.Module):
     def __init__(self, c: DynamicsConfig) -> None:
         super().__init__()
-        dims = [c.feature_dim] + [c.hidden] * c.layers
-        mlp: list[nn.Module] = []
-        for a, b in itertools.pairwise(dims):
-            mlp += [nn.Linear(a, b), nn.SiLU()]
-        self.encoder = nn.Sequential(*mlp)
-        self.gru = nn.GRU(c.action_dim, c.hidden, batch_first=True)
-        self.out = nn.Linear(c.hidden, 3)
+        self.horizon = c.horizon
+        self.encoder = _mlp([c.feature_dim] + [c.hidden] * c.layers)
+        self.decoder = _mlp([c.hidden + c.horizon * c.action_dim] + [c.hidden] * c.layers
+                            + [c.horizon * 3])  # fmt: skip
 
     def forward(self, f: Tensor, a: Tensor) -> Tensor:
-        h0 = torch.tanh(self.encoder(f))[None]  # (1, B, hidden)
-        y, _ = self.gru(a, h0)
-        return self.out(y)  # (B, T, 3) standardised increments
+        """f (S, F) standardised, a (S, K, T, A) -> standardised increments (S, K, T, 3)."""
+        s, k, t = a.shape[:3]
+        e = torch.nn.functional.silu(self.encoder(f))[:, None].expand(s, k, -1)
+        y = self.decoder(torch.cat([e, a.reshape(s, k, -1)], -1))
+        return y.reshape(s, k, t, 3)
 
 
 class PoseDynamics(nn.Module):
-    """An ensemble of ``members`` heads; ``forward(features (B, F), actions (B, T, A))`` ->
-    cumulative pose change ``(members, B, T, 3)`` (x m, y m, yaw rad, in the frame the
-    features were built in). ``predict`` returns the members' mean (B, T, 3) and std."""
+    """An ensemble of ``members`` heads; ``forward(features (S, F), actions (S, K, T, A))`` ->
+    cumulative pose change ``(members, S, K, T, 3)`` (x m, y m, yaw rad, in the frame the
+    features were built in; T = ``config.horizon``). ``predict(features (F,), actions (K, T,
+    A))`` returns the members' mean (K, T, 3) and std for one state's candidates."""
 
     def __init__(self, config: DynamicsConfig) -> None:
         super().__init__()
@@ -116,8 +126,8 @@ class PoseDynamics(nn.Module):
         self.register_buffer("target_scale", torch.ones(3))
 
     def set_normalisation(self, features: Tensor, increments: Tensor) -> None:
-        """Standardise inputs with the training features (N, F); scale outputs by the RMS of
-        the per-step increments (N, T, 3) (floored, so a constant channel stays finite)."""
+        """Standardise inputs with the training features (S, F); scale outputs by the RMS of
+        the per-step increments (..., 3) (floored, so a constant channel stays finite)."""
         self.feature_mean.copy_(features.mean(0))
         self.feature_std.copy_(features.std(0).clamp_min(1e-6))
         rms = increments.reshape(-1, 3).pow(2).mean(0).sqrt()
@@ -126,29 +136,32 @@ class PoseDynamics(nn.Module):
     def _check(self, features: Tensor, actions: Tensor) -> None:
         c = self.config
         if features.ndim != 2 or features.shape[1] != c.feature_dim:
-            raise ValueError(f"features must be (B, {c.feature_dim}); got {tuple(features.shape)}")
-        ok = actions.ndim == 3 and actions.shape[2] == c.action_dim
-        if not ok or features.shape[0] not in (1, actions.shape[0]):
+            raise ValueError(f"features must be (S, {c.feature_dim}); got {tuple(features.shape)}")
+        want = (features.shape[0], actions.shape[1] if actions.ndim == 4 else -1, c.horizon,
+                c.action_dim)  # fmt: skip
+        if actions.ndim != 4 or tuple(actions.shape) != want:
             raise ValueError(
-                f"actions must be (B, T, {c.action_dim}) with B = {features.shape[0]} (or "
-                f"features of batch 1 shared by every row); got {tuple(actions.shape)}"
+                f"actions must be (S={want[0]}, K, T={c.horizon}, A={c.action_dim}) (the head "
+                f"reads exactly its trained horizon); got {tuple(actions.shape)}"
             )
+
+    def standardise(self, features: Tensor) -> Tensor:
+        return (features - self.feature_mean) / self.feature_std
 
     def forward(self, features: Tensor, actions: Tensor) -> Tensor:
         self._check(features, actions)
-        if features.shape[0] == 1 and actions.shape[0] > 1:
-            features = features.expand(actions.shape[0], -1)
-        f = (features - self.feature_mean) / self.feature_std
-        out = torch.stack([m(f, actions) for m in self.members])  # (M, B, T, 3)
-        return torch.cumsum(out * self.target_scale, dim=2)
+        f = self.standardise(features)
+        out = torch.stack([m(f, actions) for m in self.members])  # (M, S, K, T, 3)
+        return torch.cumsum(out * self.target_scale, dim=3)
 
     @torch.no_grad()
     def predict(self, features: Tensor, actions: Tensor) -> tuple[Tensor, Tensor]:
-        """Members' mean and std of the cumulative pose change, each (B, T, 3)."""
+        """One state's features (F,) and candidates (K, T, A) -> the members' mean and std
+        of the cumulative pose change, each (K, T, 3)."""
         was = self.training
         self.eval()
         try:
-            y = self(features, actions)
+            y = self(features.reshape(1, -1), actions[None])[:, 0]
         finally:
             self.train(was)
         return y.mean(0), y.std(0, unbiased=False)
@@ -156,13 +169,13 @@ class PoseDynamics(nn.Module):
 
 @dataclass(frozen=True)
 class FitConfig:
-    """Training of a head: Adam at ``lr`` for ``epochs`` over minibatches of ``batch`` rows;
-    each member sees its own bootstrap resample of the training states (all branches of a
-    state go together, so validation states are unseen states); ``val_fraction`` of the
-    states are held out and reported."""
+    """Training of a head: Adam at ``lr`` for ``epochs`` over minibatches of about ``batch``
+    rows (whole states: rows = states x branches); each member sees its own bootstrap resample
+    of the training states (all branches of a state go together, so validation states are
+    unseen states); ``val_fraction`` of the states are held out and reported."""
 
-    epochs: int = 30
-    batch: int = 512
+    epochs: int = 20
+    batch: int = 4096
     lr: float = 1e-3
     weight_decay: float = 1e-5
     val_fraction: float = 0.15
@@ -180,13 +193,13 @@ class FitConfig:
 
 
 def _loss(model: PoseDynamics, member: int, f: Tensor, a: Tensor, y: Tensor) -> Tensor:
-    """MSE of the standardised per-step increments and of the standardised cumulative
-    change (the second weights the end of the lookahead, where the cost reads)."""
-    fn = (f - model.feature_mean) / model.feature_std
-    inc = model.members[member](fn, a)
-    d = torch.diff(y, dim=1, prepend=torch.zeros_like(y[:, :1])) / model.target_scale
-    cum = torch.cumsum(inc, 1)
-    return (inc - d).pow(2).mean() + (cum - torch.cumsum(d, 1)).pow(2).mean() / y.shape[1]
+    """MSE of the standardised per-step increments and of the standardised cumulative change
+    (the second weights the end of the lookahead, where the cost reads). f (S, F), a (S, K, T,
+    A), y (S, K, T, 3) cumulative targets."""
+    inc = model.members[member](model.standardise(f), a)
+    d = torch.diff(y, dim=2, prepend=torch.zeros_like(y[:, :, :1])) / model.target_scale
+    err_cum = torch.cumsum(inc - d, 2)
+    return (inc - d).pow(2).mean() + err_cum.pow(2).mean() / y.shape[2]
 
 
 def fit_dynamics(
@@ -200,9 +213,10 @@ def fit_dynamics(
     """Train a head on S states with K branches each.
 
     features (S, F); actions (S, K, T, A); targets (S, K, T, 3) cumulative pose change after
-    each step. Returns the model (eval mode) and the per-epoch history (train / val MSE of the
-    cumulative change at the last step, in the targets' units). progress: an optional callable
-    ``progress(epoch, row)`` (a tqdm hook)."""
+    each step. The held-out states are the first ``round(val_fraction * S)`` of
+    ``torch.randperm(S)`` under ``fit.seed``. Returns the model (eval mode) and the per-epoch
+    history (train / val mean squared error of the final change, x, y and yaw summed, in the
+    targets' units). progress: an optional callable ``progress(epoch, row)`` (a tqdm hook)."""
     f = torch.as_tensor(np.asarray(features), dtype=torch.float32)
     a = torch.as_tensor(np.asarray(actions), dtype=torch.float32)
     y = torch.as_tensor(np.asarray(targets), dtype=torch.float32)
@@ -212,50 +226,48 @@ def fit_dynamics(
             f"features (S, {config.feature_dim}) and actions (S, K, T, A) must share S; got "
             f"{tuple(f.shape)} and {tuple(a.shape)}"
         )
-    if y.shape != (*a.shape[:3], 3):
-        raise ValueError(f"targets must be {(*a.shape[:3], 3)}; got {tuple(y.shape)}")
+    if a.shape[2] != config.horizon or y.shape != (*a.shape[:3], 3):
+        raise ValueError(
+            f"actions (S, K, T={config.horizon}, A) and targets (S, K, T, 3) expected; got "
+            f"{tuple(a.shape)} and {tuple(y.shape)}"
+        )
     if s < 2:
         raise ValueError(f"need at least 2 states to fit a head, got {s}")
-    g = torch.Generator().manual_seed(fit.seed)
     torch.manual_seed(fit.seed)
+    g = torch.Generator().manual_seed(fit.seed)
     perm = torch.randperm(s, generator=g)
     n_val = round(fit.val_fraction * s)
     val, train = perm[:n_val], perm[n_val:]
-    k = a.shape[1]
     model = PoseDynamics(config)
     inc = torch.diff(y[train], dim=2, prepend=torch.zeros_like(y[train][:, :, :1]))
-    model.set_normalisation(f[train], inc.reshape(-1, *inc.shape[2:]))
+    model.set_normalisation(f[train], inc)
     opt = torch.optim.Adam(model.parameters(), lr=fit.lr, weight_decay=fit.weight_decay)
     boots = [train[torch.randint(len(train), (len(train),), generator=g)] for _ in model.members]
-
-    def rows(states: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        ff = f[states][:, None].expand(-1, k, -1).reshape(-1, f.shape[1])
-        return ff, a[states].reshape(-1, *a.shape[2:]), y[states].reshape(-1, *y.shape[2:])
+    per_batch = max(1, fit.batch // a.shape[1])  # states per minibatch
 
     def final_mse(states: Tensor) -> float:
         if len(states) == 0:
             return float("nan")
-        ff, aa, yy = rows(states)
-        mean, _ = model.predict(ff, aa)
-        return float((mean[:, -1] - yy[:, -1]).pow(2).sum(-1).mean())
+        with torch.no_grad():
+            mean = model(f[states], a[states]).mean(0)
+        return float((mean[:, :, -1] - y[states][:, :, -1]).pow(2).sum(-1).mean())
 
     history = []
-    model.train()
     for epoch in range(fit.epochs):
+        model.train()
         for m, boot in enumerate(boots):
             order = boot[torch.randperm(len(boot), generator=g)]
-            states_per_batch = max(1, fit.batch // k)
-            for i in range(0, len(order), states_per_batch):
-                ff, aa, yy = rows(order[i : i + states_per_batch])
-                loss = _loss(model, m, ff, aa, yy)
+            for i in range(0, len(order), per_batch):
+                idx = order[i : i + per_batch]
+                loss = _loss(model, m, f[idx], a[idx], y[idx])
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
+        model.eval()
         row = {"epoch": epoch + 1, "train_mse": final_mse(train), "val_mse": final_mse(val)}
         history.append(row)
         if progress is not None:
             progress(epoch, row)
-    model.eval()
     return model, history
 
 

@@ -1,0 +1,245 @@
+"""Pose-space dynamics heads (issue 24): the ensemble, its training on a linear system, its
+checkpoint, the state features and rungs, the predictor, the branch data and the training
+script, and the head as a benchmark arm."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from benchmarks import dynamics_data, train_dynamics
+from benchmarks.arms import check_predictor, label
+from benchmarks.common import BenchConfig, make_controller
+from controller import run_episode
+from controller.dynamics import (
+    BLOCK_DIMS,
+    RUNGS,
+    DynamicsPredictor,
+    build_features,
+    rotate,
+)
+from envs.tasks import sample_task
+from worldmodel.models.dynamics import (
+    DynamicsConfig,
+    FitConfig,
+    PoseDynamics,
+    fit_dynamics,
+    load_dynamics,
+    save_dynamics,
+)
+
+T = 4
+
+
+def cfg(**kw) -> DynamicsConfig:
+    base = dict(feature_names=("a", "b", "c"), horizon=T, hidden=32, members=3)
+    return DynamicsConfig(**(base | kw))
+
+
+def linear_system(s: int = 120, k: int = 16, seed: int = 0):
+    """Pose change = cumsum(gain(f) * a): x, y follow the action scaled by feature 0 (0.5 to
+    1.5), yaw turns with feature 1 times the lateral action. The head must learn how the
+    action's effect depends on the state."""
+    rng = np.random.default_rng(seed)
+    f = rng.uniform(-1, 1, (s, 3)).astype(np.float32)
+    a = rng.uniform(-1, 1, (s, k, T, 2)).astype(np.float32)
+    gain = (1.0 + 0.5 * f[:, 0])[:, None, None, None] * 0.01
+    step = np.concatenate([gain * a, 0.05 * f[:, 1, None, None, None] * a[..., 1:]], -1)
+    return f, a, np.cumsum(step, axis=2).astype(np.float32)
+
+
+def test_head_shapes_and_the_horizon_it_refuses():
+    m = PoseDynamics(cfg())
+    y = m(torch.zeros(5, 3), torch.zeros(5, 7, T, 2))
+    assert y.shape == (3, 5, 7, T, 3)
+    mean, std = m.predict(torch.zeros(3), torch.zeros(9, T, 2))
+    assert mean.shape == std.shape == (9, T, 3)
+    with pytest.raises(ValueError, match=r"T=4.*got \(1, 9, 5, 2\)"):
+        m.predict(torch.zeros(3), torch.zeros(9, 5, 2))
+    with pytest.raises(ValueError, match=r"features must be \(S, 3\)"):
+        m(torch.zeros(5, 4), torch.zeros(5, 7, T, 2))
+    with pytest.raises(ValueError, match="members=0"):
+        cfg(members=0)
+    with pytest.raises(ValueError, match="frame='body'"):
+        cfg(frame="body")
+
+
+def test_fit_learns_a_state_dependent_linear_system_and_is_seeded():
+    f, a, y = linear_system()
+    fit = FitConfig(epochs=40, batch=256, lr=3e-3, seed=3)
+    model, hist = fit_dynamics(cfg(), f, a, y, fit)
+    still = float((y[:, :, -1] ** 2).sum(-1).mean())
+    # Held-out states: far better than "stands still" (measured about 0.01 of it).
+    assert hist[-1]["val_mse"] < 0.05 * still
+    assert hist[-1]["train_mse"] < hist[0]["train_mse"]
+    # The action's effect grows with feature 0 as the system's does.
+    acts = torch.tensor(a[0, :1])
+    lo, _ = model.predict(torch.tensor([-1.0, 0.0, 0.0]), acts)
+    hi, _ = model.predict(torch.tensor([1.0, 0.0, 0.0]), acts)
+    true_lo, true_hi = 0.5 * np.abs(y[0, 0, -1, :2]).sum(), 1.5 * np.abs(y[0, 0, -1, :2]).sum()
+    assert float(hi[0, -1, :2].abs().sum()) > float(lo[0, -1, :2].abs().sum())
+    assert true_hi > true_lo
+    again, hist2 = fit_dynamics(cfg(), f, a, y, fit)
+    assert hist2 == hist  # the same seed on the same machine: bit for bit
+    for p, q in zip(model.state_dict().values(), again.state_dict().values(), strict=True):
+        assert torch.equal(p, q)
+
+
+def test_fit_refuses_mismatched_arrays():
+    f, a, y = linear_system(s=4, k=2)
+    with pytest.raises(ValueError, match="must share S"):
+        fit_dynamics(cfg(), f[:3], a, y)
+    with pytest.raises(ValueError, match=r"targets \(S, K, T, 3\) expected"):
+        fit_dynamics(cfg(), f, a, y[..., :2])
+
+
+def test_checkpoint_round_trip_and_refusals(tmp_path):
+    f, a, y = linear_system(s=20, k=4)
+    model, _ = fit_dynamics(cfg(), f, a, y, FitConfig(epochs=2, seed=0))
+    d = save_dynamics(tmp_path / "head", model, {"rung": "x"})
+    back, meta = load_dynamics(d)
+    assert meta["extra"] == {"rung": "x"} and back.config == model.config
+    x = (torch.tensor(f[0]), torch.tensor(a[0]))
+    assert torch.equal(model.predict(*x)[0], back.predict(*x)[0])
+    save_dynamics(d, model, {"rung": "y"})  # overwriting swaps the folder in whole
+    assert load_dynamics(d)[1]["extra"] == {"rung": "y"}
+    w = d / "model.safetensors"
+    w.write_bytes(w.read_bytes()[:-10])
+    with pytest.raises(ValueError, match="sha256 differs"):
+        load_dynamics(d)
+    with pytest.raises(ValueError, match="not a dynamics-head directory"):
+        load_dynamics(tmp_path / "nothing")
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "config.json").write_text(json.dumps({"format": "other"}))
+    with pytest.raises(ValueError, match="format 'other'"):
+        load_dynamics(tmp_path / "bad")
+
+
+def raw_state(rng) -> dict:
+    return {
+        "ee_xy": rng.normal(size=2) * 0.05,
+        "obj_true": np.array([*rng.normal(size=2) * 0.05, rng.uniform(-3, 3)]),
+        "obj_vision": np.array([*rng.normal(size=2) * 0.05, rng.uniform(-3, 3)]),
+        "vision_stale": 2.0,
+        "taxels": rng.normal(size=(4, 4, 3)),
+        "prev_action": rng.uniform(-1, 1, 2),
+        "patch": np.eye(10)[3],
+        "belief_spots": rng.normal(size=7),
+    }
+
+
+def turned(raw: dict, phi: float) -> dict:
+    """The same scene rotated by phi about the table's origin."""
+    out = dict(raw)
+    out["ee_xy"] = rotate(raw["ee_xy"], phi)
+    for k in ("obj_true", "obj_vision"):
+        out[k] = np.array([*rotate(raw[k][:2], phi), raw[k][2] + phi])
+    out["prev_action"] = rotate(raw["prev_action"], phi)
+    return out
+
+
+def test_features_have_the_documented_sizes_and_are_rotation_invariant_in_the_object_frame():
+    raw = raw_state(np.random.default_rng(0))
+    for rung, blocks in RUNGS.items():
+        if any(b.startswith("belief:svg") for b in blocks):
+            continue
+        f = build_features(raw, blocks, "object")
+        dims = sum(BLOCK_DIMS.get(b, 7) for b in blocks)
+        assert f.shape == (dims,), rung
+    blocks = ("rel_true", "rel_vision", "prev_action")  # the geometric blocks
+    f0 = build_features(raw, blocks, "object")
+    f1 = build_features(turned(raw, 0.7), blocks, "object")
+    np.testing.assert_allclose(f0, f1, atol=1e-6)
+    # In the world frame the same scene turned reads differently.
+    assert not np.allclose(build_features(raw, blocks, "world"),
+                           build_features(turned(raw, 0.7), blocks, "world"))  # fmt: skip
+    with pytest.raises(ValueError, match="unknown feature block 'nope'"):
+        build_features(raw, ("nope",), "object")
+    with pytest.raises(ValueError, match="needs raw\\['belief_svg'\\]"):
+        build_features(raw, ("belief:svg",), "object")
+
+
+def zero_head(tmp_path, blocks=("rel_true", "prev_action", "frame"), offset=(0.0, 0.0, 0.0)):
+    """A head whose output is a constant increment ``offset`` per step (decoder zeroed)."""
+    names = tuple(f"{b}[{i}]" for b in blocks for i in range(BLOCK_DIMS[b]))
+    model = PoseDynamics(cfg(feature_names=names, horizon=5, blocks=blocks, members=2))
+    with torch.no_grad():
+        for m in model.members:
+            last = m.decoder[-1]
+            last.weight.zero_()
+            last.bias.copy_(torch.tensor(offset).repeat(5))
+    return save_dynamics(tmp_path / "zero", model, {"rung": "test"})
+
+
+def test_predictor_adds_the_change_to_the_anchor_in_the_objects_frame(vi_env, tmp_path):
+    head = zero_head(tmp_path, offset=(0.01, 0.0, 0.02))  # 1 cm along the box's x per step
+    pred = DynamicsPredictor(head)
+    task = sample_task(vi_env, "turn", 7, friction_patch="center")
+    obs, info = vi_env.reset(seed=7, options=dict(task.options))
+    pred.reset(vi_env, obs, info)
+    out = pred.rollout(torch.zeros(3, 5, 2))
+    pose = np.asarray(info["object_pose"])
+    assert out["object_pose"].shape == (3, 5, 3) and out["ee_xy"].shape == (3, 5, 2)
+    steps = np.arange(1, 6)[:, None]
+    expect_xy = pose[:2] + 0.01 * steps * np.array([np.cos(pose[2]), np.sin(pose[2])])
+    np.testing.assert_allclose(out["object_pose"][0, :, :2].numpy(), expect_xy, atol=1e-6)
+    yaw = np.arctan2(np.sin(pose[2] + 0.02 * steps[:, 0]), np.cos(pose[2] + 0.02 * steps[:, 0]))
+    np.testing.assert_allclose(out["object_pose"][0, :, 2].numpy(), yaw, atol=1e-6)
+    assert float(out["pose_std"].abs().max()) == 0.0  # identical members agree
+    with pytest.raises(ValueError, match="predicts exactly 5 steps"):
+        pred.rollout(torch.zeros(3, 4, 2))
+
+
+@pytest.fixture(scope="module")
+def branch_data(tmp_path_factory):
+    out = tmp_path_factory.mktemp("branches") / "d"
+    argv = ["--out", str(out), "--episodes", "2", "--max-steps", "6", "--every", "2",
+            "--branches", "32", "--directions", "12", "--horizon", "5", "--beliefs",
+            "--workers", "1"]  # fmt: skip
+    assert dynamics_data.main(argv) == 0
+    return out, argv
+
+
+def test_branch_data_files_resume_and_refuse_other_settings(branch_data, capsys):
+    out, argv = branch_data
+    with np.load(out / "episode-00000.npz") as d:
+        assert d["actions"].shape == (3, 32, 5, 2)  # steps 0, 2, 4 of 6
+        assert d["outcome"].shape == (3, 32, 5, 3) and d["contact"].shape == (3, 32, 5)
+        assert d["taxels"].shape == (3, 4, 4, 3) and d["goal"].shape == (3,)
+        np.testing.assert_array_equal(d["step"], [0, 2, 4])
+        # The first 24 branches are the straight pushes (2 speeds x 12 directions), held.
+        assert np.allclose(np.linalg.norm(d["actions"][:, :12], axis=-1), 0.5, atol=1e-6)
+        assert np.allclose(d["actions"][:, :24, 0], d["actions"][:, :24, -1])
+    capsys.readouterr()
+    assert dynamics_data.main(argv) == 0  # a rerun skips what is there
+    assert "0 of 2 episodes to collect" in capsys.readouterr().out
+    assert dynamics_data.main([*argv[:-2], "--noise", "0.1", "--workers", "1"]) == 2
+    assert "collected with other settings" in capsys.readouterr().err
+    assert dynamics_data.main(["--out", str(out), "--seed", "0"]) == 2
+    assert dynamics_data.main(["--out", str(out), "--patches", "corner_fl"]) == 2
+
+
+def test_train_script_writes_loadable_heads_that_run_as_a_benchmark_arm(branch_data, tmp_path,
+                                                                        vi_env):  # fmt: skip
+    out, _ = branch_data
+    res = train_dynamics.run(train_dynamics.TrainDynamicsConfig(
+        data=[out], rungs=["true", "vision"], out=tmp_path / "heads", horizon=5, members=2,
+        hidden=16, epochs=2, threads=1, val_fraction=0.34,
+    ))  # fmt: skip
+    assert [r["rung"] for r in res["rows"]] == ["true", "vision"]
+    head, meta = load_dynamics(tmp_path / "heads" / "true")
+    assert meta["extra"]["rung"] == "true" and len(meta["extra"]["data"]) == 2
+    assert head.config.blocks == RUNGS["true"] and head.config.horizon == 5
+    spec = f"head:{tmp_path / 'heads' / 'vision'}"
+    assert check_predictor(spec) == spec and label(spec) == "head:heads/vision"
+    bench = BenchConfig(predictor=[spec], workers=1)
+    ctrl = make_controller(spec, bench, seed=0)
+    assert ctrl.planner.config.horizon == 5  # the head's horizon, not --horizon
+    task = sample_task(vi_env, "turn", 3, friction_patch="center")
+    log = run_episode(vi_env, ctrl, seed=3, options=dict(task.options), max_steps=3)
+    assert len(log.steps) == 3 and np.isfinite(log.steps[0]["cost"])
+    with pytest.raises(ValueError, match=r"no config\.json"):
+        check_predictor(f"head:{tmp_path}")
