@@ -237,7 +237,8 @@ class BenchConfig:
     mode: Literal["exact", "fast"] = option(
         "fast",
         help="planning mode of checkpoints: fast (latent rollout, the pose-change readout on the "
-        "observed pose; real time) or exact (decoded images, pose from the markers)",
+        "observed pose; real time) or exact (a diagnostic: decoded images, pose from the "
+        "markers, which the blurred predictions do not show)",
     )
     samples: int = option(1, help="latent samples per candidate (checkpoints)")
     device: str = option("cpu", help="torch device of checkpoint predictors (cpu, cuda:0, ...)")

@@ -48,6 +48,7 @@ from controller.predictors import WorldModelPredictor
 from core.cli import UsageError, cli_main, option
 from core.io import atomic_path, write_json
 from core.patches import SEEN_PATCHES
+from envs.occlusion import OcclusionConfig
 from envs.tasks import sample_task
 
 PROG = "dynamics_data"
@@ -70,6 +71,12 @@ class DynamicsDataConfig:
     )
     object_set: Literal["seen", "unseen"] = option("seen", help="object set")
     max_steps: int | None = option(None, help="control steps per episode (default: the suite's)")
+    occlusion: Literal["none", "after_contact", "dropout"] = option(
+        "none", help="camera occlusion of the env (envs.occlusion), as push_to_goal.py's"
+    )
+    occlusion_steps: int | None = option(
+        None, help="after_contact: occluded frames from the first contact (default: to the end)"
+    )
     driver: str = option("heuristic", help="heuristic, or an MPC arm of push_to_goal.py")
     noise: float = option(0.4, help="exploration noise: per episode std drawn in [0, noise]")
     every: int = option(2, help="record and branch every N steps")
@@ -100,12 +107,19 @@ class DynamicsDataConfig:
             raise ValueError(f"--patches {bad}: training data uses only {list(SEEN_PATCHES)}")
         if not 0 <= self.noise <= 2:
             raise ValueError(f"--noise {self.noise}: allowed [0, 2]")
+        self.env_kwargs()  # a bad occlusion setting is refused here
+
+    def env_kwargs(self) -> dict:
+        """``TactilePush-v0`` options of the episodes ({} without occlusion)."""
+        return OcclusionConfig.from_args(self.occlusion, self.occlusion_steps).env_kwargs()
 
     def manifest(self) -> dict:
+        """The settings a resumed collection must share (options left at None / "none" are
+        left out, so folders collected before an option existed still resume)."""
         d = asdict(self)
         for k in ("out", "workers", "episodes"):
             d.pop(k)
-        return d
+        return {k: v for k, v in d.items() if v is not None and v != "none"}
 
 
 def branch_set(rng, cfg: DynamicsDataConfig, u: np.ndarray, aim: float) -> np.ndarray:
@@ -165,14 +179,14 @@ class BranchRecorder(Controller):
 
 
 def _bench(cfg: DynamicsDataConfig) -> BenchConfig:
-    return BenchConfig(predictor=[cfg.driver] if cfg.driver != "heuristic" else ["heuristic"],
-                       object_set=cfg.object_set, workers=1)  # fmt: skip
+    return BenchConfig(predictor=[cfg.driver], object_set=cfg.object_set, workers=1,
+                       occlusion=cfg.occlusion, occlusion_steps=cfg.occlusion_steps)  # fmt: skip
 
 
 def run_job(job: dict) -> dict:
     cfg = DynamicsDataConfig(**job["cfg"])
     torch.set_num_threads(1)
-    env = get_env("visually_identical", cfg.object_set)
+    env = get_env("visually_identical", cfg.object_set, cfg.env_kwargs())
     seed = job["seed"]
     if cfg.driver == "heuristic":
         driver = HeuristicController()

@@ -206,9 +206,12 @@ class WorldModelPredictor(BasePredictor):
     """A world-model checkpoint as a predictor.
 
     checkpoint: a directory (config.json + model.safetensors + normaliser) or an already built
-    ``worldmodel.inference.Predictor``. mode: "exact" (decode images; the cost reads the pose
-    from the markers) or "fast" (latent rollout, pose from the model's readout; needs a trained
-    readout). n_samples: latent samples (common to all candidates; their predictions are
+    ``worldmodel.inference.Predictor``. mode: "fast" (latent rollout, pose from the model's
+    readout; needs a trained readout; the planning mode) or "exact" (decode images; the cost
+    reads the pose from the markers). Exact mode is a diagnostic of the decoded scenes, not a
+    way to plan: the marker estimator finds no markers in the blurred predicted frames
+    (confidence 0.02), so its pose is the fallback and MPC on it scored 0 of 10 on ``turn``.
+    n_samples: latent samples (common to all candidates; their predictions are
     averaged). seed: seeds the prior's samples at every call (deterministic planning).
     device: torch device the checkpoint is loaded on (ignored for an already built Predictor).
     memory: "episode" (a belief filtered once per env step over the whole episode, the
@@ -235,7 +238,7 @@ class WorldModelPredictor(BasePredictor):
     def __init__(
         self,
         checkpoint,
-        mode: str = "exact",
+        mode: str = "fast",
         n_samples: int = 1,
         seed: int = 0,
         device: str = "cpu",
