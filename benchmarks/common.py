@@ -240,6 +240,11 @@ class BenchConfig:
         "observed pose; real time) or exact (a diagnostic: decoded images, pose from the "
         "markers, which the blurred predictions do not show)",
     )
+    approach_weight: float = option(
+        1.0,
+        help="weight of the cost's model-independent approach shaping (controller.costs; 0 = "
+        "the goal and taxel terms alone decide)",
+    )
     samples: int = option(1, help="latent samples per candidate (checkpoints)")
     device: str = option("cpu", help="torch device of checkpoint predictors (cpu, cuda:0, ...)")
     workers: int = option(min(2, os.cpu_count() or 1), help="episode worker processes")
@@ -272,6 +277,8 @@ class BenchConfig:
             self.episodes = EPISODES["quick" if self.quick else "full" if self.full else "default"]
         if self.max_steps is None and self.quick:
             self.max_steps = QUICK_MAX_STEPS
+        if not self.approach_weight >= 0:
+            raise ValueError(f"--approach-weight must be >= 0, got {self.approach_weight}")
         for name in ("episodes", "workers", "max_steps", "samples", "oracle_repeat"):
             v = getattr(self, name)
             if v is not None and v < 1:
@@ -359,6 +366,8 @@ class BenchConfig:
         skip = {"workers", "json", "csv", "plots", "gif", "cache_dir"}
         if not self.env_kwargs():
             skip |= {"occlusion", "occlusion_steps", "occlusion_p", "occlusion_burst"}
+        if self.approach_weight == 1.0:  # the default: cache keys as before the option
+            skip.add("approach_weight")
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 
@@ -368,9 +377,12 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     limits (speed, dt, workspace, calibrated taxel limits) when the controller is reset.
     predictor: an already loaded ``worldmodel.inference.Predictor`` for a checkpoint spec."""
     prior = None if cfg.prior == "none" else cfg.prior
-    prior_kw = {"prior": prior}
+    shared_kw: dict = {"prior": prior}  # MPCConfig options of every MPC arm
+    cost_kw = {} if cfg.approach_weight == 1.0 else {"approach_weight": cfg.approach_weight}
+    if cost_kw:
+        shared_kw["cost"] = CostConfig(**cost_kw)
     if prior == "policy":
-        prior_kw["prior_policy"] = str(policy_dir(cfg.prior_policy))
+        shared_kw["prior_policy"] = str(policy_dir(cfg.prior_policy))
     if is_policy(spec):
         return PolicyController(policy_dir(spec), name=label(spec))
     if spec == "heuristic":
@@ -383,7 +395,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         mpc = MPCConfig(
             planner=cfg.planner_config(spec),
             # Random shooting stays the pure "same budget, no optimiser, no prior" baseline.
-            **({"prior": None} if spec == "oracle-rs" else prior_kw),
+            **({"prior": None} if spec == "oracle-rs" else shared_kw),
         )
         beliefs = {"oracle-blind": "blind", "oracle-mirror": "mirror", **VISION_ORACLES}
         pred = OraclePredictor(
@@ -398,7 +410,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         head, anaesthetised = head_arm(spec)
         pred = DynamicsPredictor(head, anaesthetised=anaesthetised, device=cfg.device)
         pred.name = label(spec)
-        ctrl = MPCController(pred, MPCConfig(planner=cfg.planner_config(spec), **prior_kw),
+        ctrl = MPCController(pred, MPCConfig(planner=cfg.planner_config(spec), **shared_kw),
                              seed=seed)  # fmt: skip
         ctrl.name = pred.name
         return ctrl
@@ -415,9 +427,11 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         pred.name = spec if spec in MODEL_ARMS else f"{label(spec)}-{cfg.mode}"
     mpc_kw = dict(mpc_kw)
     if not mpc_kw.pop("taxel_terms", True):
-        mpc_kw["cost"] = CostConfig(slip_weight=0.0, contact_weight=0.0, force_weight=0.0)
+        mpc_kw["cost"] = CostConfig(slip_weight=0.0, contact_weight=0.0, force_weight=0.0,
+                                    **cost_kw)  # fmt: skip
+        shared_kw.pop("cost", None)
         mpc_kw["safety"] = SafetyConfig(slip_constraints=False)
-    mpc = MPCConfig(planner=cfg.planner_config(spec), **prior_kw, **mpc_kw)
+    mpc = MPCConfig(planner=cfg.planner_config(spec), **shared_kw, **mpc_kw)
     ctrl = MPCController(pred, mpc, seed=seed)
     ctrl.name = pred.name
     return ctrl

@@ -38,7 +38,11 @@ decision point, per set and model:
   simulator does, 0 = its predictions ignore the actions;
 - ``yaw_sign``: share of the candidates turning the box by >= ``--min-yaw-deg`` (true final
   yaw change) whose predicted turn has the true sign;
-- the pose error at the horizon next to persistence's, and both spreads.
+- the pose error at the horizon next to persistence's, and both spreads;
+- ``goal_share``: the goal terms' share of the whole cost's rank variance on the truth
+  (Spearman's rho of true goal terms vs true whole cost, squared, 0 for a negative rho; 1 =
+  the model-independent
+  terms of the cost never reorder what the goal terms decide), the same for every model.
 
 Means over decision points with a 95% t interval (``benchmarks.stats.mean_ci``), over all
 decision points and over those with the fingertip in contact; model A vs model B as paired
@@ -189,7 +193,12 @@ def decision_stats(
         "spread_pred_deg": float(np.degrees(np.std(p_turn))),
     }
     goal_abs = regret_abs(p_goal, t_goal)
+    share = spearman(t_goal, t_cost)
     return {
+        # the goal terms' share of the true cost's rank variance (rho^2 of goal vs whole cost
+        # on the truth, 0 when the whole cost orders against the goal): 1 = the shaping terms
+        # never reorder what the goal terms decide
+        "goal_share": max(share, 0.0) ** 2 if np.isfinite(share) else float("nan"),
         "rho_goal": spearman(p_goal, t_goal),
         "regret_goal_abs": goal_abs,
         "regret_goal_range": ratio(goal_abs, float(np.ptp(t_goal))),
@@ -301,7 +310,7 @@ class RankingProbe:
 
 
 SPREADS = ("spread_true_cm", "spread_pred_cm", "spread_true_deg", "spread_pred_deg")
-STAT_KEYS = (*METRICS, "pos_still_cm", "yaw_still_deg", *SPREADS)
+STAT_KEYS = (*METRICS, "pos_still_cm", "yaw_still_deg", *SPREADS, "goal_share")
 SUBSETS = ("all", "contact")  # every decision point / those with the fingertip in contact
 
 
@@ -377,6 +386,9 @@ def print_report(summary: dict, set_name: str, subset: str) -> None:
         cells = " | ".join(cell(r[k]) for k in PAIRED_COLUMNS)
         spread = f"{r['spread_true_cm']['mean']:.2f} / {r['spread_true_deg']['mean']:.2f}"
         print(f"| {m} | {r['decisions']} | {cells} | {spread} |")
+    share = next(iter(summary["rows"].values()))["goal_share"]
+    print(f"\nThe goal terms' share of the true cost's rank variance (rho^2, goal vs whole "
+          f"cost on the simulator's outcomes): {cell(share)}")  # fmt: skip
     if summary["paired"]:
         print(f"\nPaired per-decision differences ({set_name}, {subset}, 95% CI):")
         print("| pair | rho goal | regret goal | regret / range | spread ratio pos "

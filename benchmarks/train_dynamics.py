@@ -24,6 +24,7 @@ sha256, the world-model checkpoints of belief blocks, fit settings, history, com
 
 from __future__ import annotations
 
+import json
 import sys
 import time
 from dataclasses import asdict, dataclass
@@ -245,10 +246,9 @@ def run(cfg: TrainDynamicsConfig) -> dict:
             f"{r['rmse_deg']:>9.2f}{r['still_deg']:>7.2f}{r['rho']:>7.2f}"
             f"{r['spread_ratio_cm']:>9.2f}{r['spread_ratio_deg']:>10.2f}{r['train_s']:>9.0f}"
         )
-    result = {"config": {k: str(v) if isinstance(v, Path) else v for k, v in asdict(cfg).items()},
-              "states": s, "rows": rows}  # fmt: skip
+    result = {"config": asdict(cfg), "states": s, "rows": rows}
     if cfg.json is not None:
-        write_json(cfg.json, result)
+        write_json(cfg.json, json.loads(json.dumps(result, default=str)))
         print(f"wrote {cfg.json}")
     return result
 

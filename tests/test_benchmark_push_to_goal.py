@@ -549,3 +549,15 @@ def test_oracle_repeat_reaches_the_brackets():
     assert ctrl.predictor.repeat == 3 and ctrl.predictor.belief == "blind"
     with pytest.raises(ValueError, match="--oracle-repeat must be >= 1, got 0"):
         common.BenchConfig(oracle_repeat=0)
+
+
+def test_approach_weight_reaches_every_mpc_arm_and_keeps_default_cache_keys():
+    BenchConfig, make_controller = common.BenchConfig, common.make_controller
+    base = BenchConfig(predictor=["oracle", "heuristic"])
+    off = BenchConfig(predictor=["oracle", "heuristic"], approach_weight=0.0)
+    assert "approach_weight" not in base.run_config()  # the default keys runs as before
+    assert off.run_config()["approach_weight"] == 0.0
+    assert make_controller("oracle", off, seed=0).config.cost.approach_weight == 0.0
+    assert make_controller("oracle", base, seed=0).config.cost.approach_weight == 1.0
+    with pytest.raises(ValueError, match="--approach-weight must be >= 0, got -1"):
+        BenchConfig(predictor=["oracle"], approach_weight=-1.0)

@@ -101,6 +101,15 @@ def test_decision_stats_of_a_perfect_and_a_mirrored_prediction():
     assert still["regret_goal_abs"] == pytest.approx(t_goal[0] - t_goal.min())
     assert still["regret_goal_range"] == pytest.approx((t_goal[0] - t_goal.min()) / np.ptp(t_goal))
     assert mirrored["yaw_sign"] == 0.0  # the 1 deg turn is not counted
+    # in contact with still candidates only the goal terms vary: they carry the whole ranking
+    assert s["goal_share"] == 1.0
+    # the smoothness term (0.02 x sum of squared action changes) outweighs the goal terms
+    # and orders the candidates exactly against them: the goal terms carry nothing
+    t_goal = sum(v for k, v in ra.cost_terms(cost, truth, cand).items() if k in ra.GOAL_TERMS)
+    jerk = torch.zeros(4, 3, 2)
+    jerk[:, 1, 0] = torch.as_tensor(50.0 * (t_goal.max() - t_goal) + 1.0).sqrt()
+    rev = ra.decision_stats(cost, jerk, truth, truth, np.zeros(3), min_yaw=2.0)
+    assert rev["goal_share"] == 0.0 and rev["rho_cost"] == pytest.approx(1.0)
     assert mirrored["yaw_err_deg"] == pytest.approx(2 * np.degrees(np.abs(yaw)).mean(), rel=1e-5)
 
 

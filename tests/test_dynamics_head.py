@@ -227,9 +227,10 @@ def test_train_script_writes_loadable_heads_that_run_as_a_benchmark_arm(branch_d
     out, _ = branch_data
     res = train_dynamics.run(train_dynamics.TrainDynamicsConfig(
         data=[out], rungs=["true", "vision"], out=tmp_path / "heads", horizon=5, members=2,
-        hidden=16, epochs=2, threads=1, val_fraction=0.34,
+        hidden=16, epochs=2, threads=1, val_fraction=0.34, json=tmp_path / "r.json",
     ))  # fmt: skip
     assert [r["rung"] for r in res["rows"]] == ["true", "vision"]
+    assert json.loads((tmp_path / "r.json").read_text())["rows"][1]["rung"] == "vision"
     head, meta = load_dynamics(tmp_path / "heads" / "true")
     assert meta["extra"]["rung"] == "true" and len(meta["extra"]["data"]) == 2
     assert head.config.blocks == RUNGS["true"] and head.config.horizon == 5
