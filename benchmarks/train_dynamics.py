@@ -19,7 +19,9 @@ head:DIR``, the acceptance test):
   positions (RMS distance from their mean) / yaw changes (std), per state, median.
 
 Each head is written to ``--out/<rung>/`` (config.json with provenance: data files and their
-sha256, the world-model checkpoints of belief blocks, fit settings, history, commit, time).
+sha256, the world-model checkpoints of belief blocks, fit settings, history, commit, time;
+``history.csv``; ``reproduce.npz``: 8 held-out states' inputs and the head's outputs, which a
+loaded head must reproduce).
 """
 
 from __future__ import annotations
@@ -47,10 +49,12 @@ from controller.dynamics import (
     rotate,
 )
 from core.cli import UsageError, cli_main, option
-from core.io import check_writable, sha256_file, write_csv, write_json
+from core.io import atomic_path, check_writable, sha256_file, write_csv, write_json
 from worldmodel.models.dynamics import DynamicsConfig, FitConfig, fit_dynamics, save_dynamics
 
 PROG = "train_dynamics"
+REPRODUCE_FILE = "reproduce.npz"  # held-out inputs and the head's outputs, for its reproduce test
+REPRODUCE_STATES = 8
 RAW_KEYS = ("ee_xy", "obj_true", "obj_vision", "vision_stale", "taxels", "prev_action", "patch")
 
 
@@ -188,6 +192,19 @@ def offline_scores(model, arr: dict, data: dict, states: np.ndarray) -> dict[str
     }
 
 
+def write_reproduce(path: Path, model, arr: dict, states: np.ndarray) -> None:
+    """Held-out states' features (n, F), actions (n, K, T, 2), true targets and the head's
+    predicted mean (n, K, T, 3), written atomically: a loaded head must reproduce them."""
+    pred = np.stack([
+        model.predict(torch.from_numpy(arr["features"][i]), torch.from_numpy(arr["actions"][i]))[0]
+        .numpy() for i in states
+    ])  # fmt: skip
+    with atomic_path(path) as tmp:
+        np.savez_compressed(tmp, states=states, features=arr["features"][states],
+                            actions=arr["actions"][states], targets=arr["targets"][states],
+                            predicted=pred)  # fmt: skip
+
+
 def run(cfg: TrainDynamicsConfig) -> dict:
     if cfg.json is not None:
         check_writable(cfg.json, "--json")
@@ -236,6 +253,7 @@ def run(cfg: TrainDynamicsConfig) -> dict:
         }
         out = save_dynamics(cfg.out / rung, model, extra)
         write_csv(out / "history.csv", history)
+        write_reproduce(out / REPRODUCE_FILE, model, arr, val[:REPRODUCE_STATES])
         rows.append({"rung": rung, "features": len(arr["names"]), **scores, "train_s": wall})
         print(f"wrote {out}")
     print(f"\n{'rung':<14}{'F':>5}{'rmse cm':>9}{'still':>7}{'rmse deg':>9}{'still':>7}"

@@ -234,6 +234,10 @@ def test_train_script_writes_loadable_heads_that_run_as_a_benchmark_arm(branch_d
     head, meta = load_dynamics(tmp_path / "heads" / "true")
     assert meta["extra"]["rung"] == "true" and len(meta["extra"]["data"]) == 2
     assert head.config.blocks == RUNGS["true"] and head.config.horizon == 5
+    with np.load(tmp_path / "heads" / "true" / "reproduce.npz") as r:
+        assert r["features"].shape[0] == len(r["states"]) >= 1
+        again = head.predict(torch.from_numpy(r["features"][0]), torch.from_numpy(r["actions"][0]))
+        np.testing.assert_array_equal(again[0].numpy(), r["predicted"][0])
     spec = f"head:{tmp_path / 'heads' / 'vision'}"
     assert check_predictor(spec) == spec and label(spec) == "head:heads/vision"
     bench = BenchConfig(predictor=[spec], workers=1)
