@@ -38,7 +38,7 @@ import torch
 from tqdm import tqdm
 
 from benchmarks.arms import model_arm
-from benchmarks.common import BenchConfig, get_env, make_controller
+from benchmarks.common import BenchConfig, PlannerOptions, get_env, make_controller
 from benchmarks.provenance import code_version
 from controller import run_episode
 from controller.base import Controller
@@ -79,6 +79,9 @@ class DynamicsDataConfig:
     )
     driver: str = option("heuristic", help="heuristic, or an MPC arm of push_to_goal.py")
     noise: float = option(0.4, help="exploration noise: per episode std drawn in [0, noise]")
+    driver_repeat: int = option(
+        2, help="an MPC driver's planner: perturbations held this many steps (--action-repeat)"
+    )
     every: int = option(2, help="record and branch every N steps")
     branches: int = option(64, help="action sequences per recorded state")
     directions: int = option(12, help="straight-push directions (x 2 speeds)")
@@ -119,6 +122,8 @@ class DynamicsDataConfig:
         d = asdict(self)
         for k in ("out", "workers", "episodes"):
             d.pop(k)
+        if self.driver == "heuristic":
+            d.pop("driver_repeat")  # no planner
         return {k: v for k, v in d.items() if v is not None and v != "none"}
 
 
@@ -180,7 +185,8 @@ class BranchRecorder(Controller):
 
 def _bench(cfg: DynamicsDataConfig) -> BenchConfig:
     return BenchConfig(predictor=[cfg.driver], object_set=cfg.object_set, workers=1,
-                       occlusion=cfg.occlusion, occlusion_steps=cfg.occlusion_steps)  # fmt: skip
+                       occlusion=cfg.occlusion, occlusion_steps=cfg.occlusion_steps,
+                       planner=PlannerOptions(action_repeat=cfg.driver_repeat))  # fmt: skip
 
 
 def run_job(job: dict) -> dict:

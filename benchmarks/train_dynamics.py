@@ -113,7 +113,8 @@ def load_branch_data(folders: list[Path]) -> tuple[dict[str, np.ndarray], list[d
 
 
 def rung_arrays(data: dict, rung: str, horizon: int) -> dict[str, np.ndarray]:
-    """Features (S, F), actions (S, K, T, 2) and targets (S, K, T, 3) in the rung's frame."""
+    """Features (S, F), actions (S, K, T, 2) and targets (S, K, T, 3) in the rung's frame:
+    the branches' poses after each step minus the rung's anchor (``anchor_key``)."""
     blocks, frame = RUNGS[rung], RUNG_FRAME.get(rung, "object")
     if data["actions"].shape[2] < horizon:
         raise UsageError(f"--horizon {horizon}: the data's branches have "
@@ -127,7 +128,10 @@ def rung_arrays(data: dict, rung: str, horizon: int) -> dict[str, np.ndarray]:
         ths.append(th)
         a = data["actions"][i, :, :horizon].astype(np.float64)
         acts.append(rotate(a, -th))
-        d = data["outcome"][i, :, :horizon].astype(np.float64) - data["obj_true"][i]
+        # Relative to the rung's anchor (the pose a prediction is added to): the true pose,
+        # or the last confident marker estimate, which under occlusion lags the truth, so a
+        # head must then also predict the unseen motion since (from its belief and taxels).
+        d = data["outcome"][i, :, :horizon].astype(np.float64) - raw[anchor_key(blocks)]
         d[..., 2] = np.arctan2(np.sin(d[..., 2]), np.cos(d[..., 2]))
         d[..., :2] = rotate(d[..., :2], -th)
         targ.append(d)
@@ -171,7 +175,7 @@ def offline_scores(model, arr: dict, data: dict, states: np.ndarray) -> dict[str
         if np.std(true[:, 2]) > 0:
             r_deg.append(np.std(pred[:, 2]) / np.std(true[:, 2]))
         th = arr["theta"][i]
-        obj = data["obj_true"][i].astype(np.float64)
+        obj = np.asarray(data[anchor_key(arr["blocks"])][i], np.float64)
 
         def world(d: np.ndarray, obj=obj, th=th) -> np.ndarray:
             return np.concatenate([obj[:2] + rotate(d[:, :2], th), obj[2:] + d[:, 2:]], 1)
