@@ -60,6 +60,9 @@ from envs.tasks import get_suite, sample_task
 from worldmodel.models.dynamics import read_dynamics_meta
 
 SCENARIOS = ("visually_identical", "household")
+# Dynamics heads plan their 10-step lookahead with perturbations held 2 steps (the oracle's
+# macro actions measured 0.85 vs 0.80 at r = 2 on tuning seeds; the heads were tuned so).
+HEAD_ACTION_REPEAT = 2
 # The default suite of each scenario: where the information brackets leave room (see
 # docs/bracket-study.md) for the box; short reachable pushes for household clusters.
 DEFAULT_SUITE = {"visually_identical": "turn", "household": "reach"}
@@ -103,8 +106,10 @@ class PlannerOptions:
         f"models and full, quick {DEFAULT_POPULATION['quick']}",
     )
     iterations: int = option(2, help="planner iterations per step")
-    action_repeat: int = option(
-        1, help="the planner's sampled perturbations held this many steps (macro actions)"
+    action_repeat: int | None = option(
+        None,
+        help="the planner's sampled perturbations held this many steps (macro actions)",
+        unset=f"default {HEAD_ACTION_REPEAT} for dynamics heads, 1 for the others",
     )
 
     def __post_init__(self) -> None:
@@ -112,7 +117,7 @@ class PlannerOptions:
             raise ValueError(f"--planner {self.name!r}: allowed are {', '.join(PLANNERS)}")
         for name in ("horizon", "iterations", "action_repeat"):
             v = getattr(self, name)
-            if v < 1:
+            if v is not None and v < 1:
                 raise ValueError(f"--{name} must be >= 1, got {v}")
 
     def population_for(self, model: bool, full: bool = False, quick: bool = False) -> int:
@@ -132,15 +137,17 @@ class PlannerOptions:
         full: bool = False,
         quick: bool = False,
         horizon: int | None = None,
+        action_repeat: int = 1,
     ) -> PlannerConfig:
         """The typed planner config of an arm (``population_for``); planner: another planner
         than ``name`` (the oracle-rs arm's random shooting); horizon: the arm's own (a
-        dynamics head plans its trained horizon) instead of ``--horizon``. Raises ValueError
-        (the config's own checks) for a population that planner cannot run."""
+        dynamics head plans its trained horizon) instead of ``--horizon``; action_repeat: the
+        arm's default when ``--action-repeat`` is not given. Raises ValueError (the config's
+        own checks) for a population that planner cannot run."""
         name = planner or self.name
         k = self.population_for(model, full, quick)
         h = horizon or self.horizon
-        common = {"horizon": h, "action_repeat": self.action_repeat}
+        common = {"horizon": h, "action_repeat": self.action_repeat or action_repeat}
         if name == "random_shooting":
             return RandomShootingConfig(**common, population=k * self.iterations)
         if name == "cem":
@@ -346,11 +353,12 @@ class BenchConfig:
         """The typed planner config of an MPC arm: the oracle brackets at the oracles' budget
         (random shooting for oracle-rs), world models at the models' (``PlannerOptions``)."""
         rs = "random_shooting" if spec == "oracle-rs" else None
-        horizon = read_dynamics_meta(head_arm(spec)[0])["config"]["horizon"] if is_head(
-            spec) else None  # fmt: skip
+        head = is_head(spec)
+        horizon = read_dynamics_meta(head_arm(spec)[0])["config"]["horizon"] if head else None
         return self.planner.config(
-            spec not in ORACLES, planner=rs, full=self.full, quick=self.quick, horizon=horizon
-        )
+            spec not in ORACLES, planner=rs, full=self.full, quick=self.quick, horizon=horizon,
+            action_repeat=HEAD_ACTION_REPEAT if head else 1,
+        )  # fmt: skip
 
     def env_kwargs(self) -> dict:
         """The env options of the run (``TactilePush-v0`` keyword arguments): the occlusion

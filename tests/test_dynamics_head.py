@@ -243,6 +243,8 @@ def test_train_script_writes_loadable_heads_that_run_as_a_benchmark_arm(branch_d
     bench = BenchConfig(predictor=[spec], workers=1)
     ctrl = make_controller(spec, bench, seed=0)
     assert ctrl.planner.config.horizon == 5  # the head's horizon, not --horizon
+    assert ctrl.planner.config.action_repeat == 2  # a head's default macro actions
+    assert make_controller("oracle", bench, seed=0).planner.config.action_repeat == 1
     task = sample_task(vi_env, "turn", 3, friction_patch="center")
     log = run_episode(vi_env, ctrl, seed=3, options=dict(task.options), max_steps=3)
     assert len(log.steps) == 3 and np.isfinite(log.steps[0]["cost"])
