@@ -19,21 +19,32 @@ from pathlib import Path
 # ("oracle-vision-patch"); without occlusion they plan like oracle-blind / oracle.
 VISION_ORACLES = {"oracle-vision": "blind", "oracle-vision-patch": "true"}
 ORACLES = ("oracle", "oracle-blind", "oracle-mirror", "oracle-rs", *VISION_ORACLES)
-# World-model MPC arms on the shipped checkpoints (checkpoints/<name>/, `make checkpoints`):
-# arm -> (checkpoint, WorldModelPredictor options, MPCConfig options). The two control arms of
-# the full run: SPOTS fed no-contact taxels (is it touch, or the belief's memory?) and SVG with
-# a reactive slip guard on the observed taxels (touch as feedback rather than prediction).
+# MPC arms on the shipped world models (issue 24): each world model's belief read by a
+# pose-space dynamics head (checkpoints/heads/<name>/, benchmarks/train_dynamics.py), the
+# recipe that controls. arm -> (head folder, anaesthetised, MPCConfig options). The control
+# arms: SPOTS' head fed no-contact taxels (is it touch, or the belief's memory?), SVG's head
+# with a reactive slip guard on the observed taxels (touch as feedback), and `vision`: the same
+# head on the marker pose alone (no world model, no touch: the recipe's trivial baseline).
+HEAD_ARMS: dict[str, tuple[str, bool, dict]] = {
+    "svg": ("svg", False, {}),
+    "spots": ("spots", False, {}),
+    "spots-anaesthetised": ("spots", True, {}),
+    "svg-slip-guard": ("svg", False, {"slip_guard": True}),
+    "vision": ("vision", False, {}),
+}
+# The world models' own latent rollouts as predictors (checkpoints/<name>/, `make
+# checkpoints`; the MPC arms until issue 24, whose actions barely change the prediction):
+# arm -> (checkpoint, WorldModelPredictor options, MPCConfig options).
 MODEL_ARMS: dict[str, tuple[str, dict, dict]] = {
-    "svg": ("svg", {}, {}),
-    "spots": ("spots", {}, {}),
-    "spots-anaesthetised": ("spots", {"anaesthetised": True}, {}),
-    "svg-slip-guard": ("svg", {}, {"slip_guard": True}),
+    "svg-latent": ("svg", {}, {}),
+    "spots-latent": ("spots", {}, {}),
+    "spots-latent-anaesthetised": ("spots", {"anaesthetised": True}, {}),
     # diagnostic: SPOTS' belief and pose readout with the taxel terms left out of the cost and
     # the filter (is touch helping through the dynamics, or through the slip costs?)
     "spots-no-touch-cost": ("spots", {}, {"taxel_terms": False}),
 }
 BASELINES = ("heuristic", "random", "idle")
-BUILTIN = (*ORACLES, *BASELINES, *MODEL_ARMS)
+BUILTIN = (*ORACLES, *BASELINES, *HEAD_ARMS, *MODEL_ARMS)
 # A checkpoint directory with this suffix is that model anaesthetised (the control arm of any
 # checkpoint, e.g. a tuning run's: runs/x/best+anaesthetised).
 ANAESTHETISED = "+anaesthetised"
@@ -41,10 +52,8 @@ ANAESTHETISED = "+anaesthetised"
 # with policy.json + policy.safetensors.
 RL_PREFIX = "rl:"
 # Pose-space dynamics heads (controller.dynamics): --predictor head:DIR is MPC on the head in
-# DIR (benchmarks/train_dynamics.py), optionally DIR+anaesthetised; HEAD_ARMS are the shipped
-# ones (checkpoints/heads/<name>/).
+# DIR (benchmarks/train_dynamics.py), optionally DIR+anaesthetised; HEAD_ARMS are the shipped.
 HEAD_PREFIX = "head:"
-HEAD_ARMS: dict[str, str] = {}
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 RL_DIR = CHECKPOINTS / "rl"
 
@@ -59,14 +68,15 @@ def is_head(spec: str) -> bool:
     return spec.startswith(HEAD_PREFIX) or spec in HEAD_ARMS
 
 
-def head_arm(spec: str) -> tuple[Path, bool]:
-    """(head directory, anaesthetised) of a head spec."""
+def head_arm(spec: str) -> tuple[Path, bool, dict]:
+    """(head directory, anaesthetised, MPCConfig options) of a head spec."""
     if spec in HEAD_ARMS:
-        return CHECKPOINTS / "heads" / HEAD_ARMS[spec], False
+        name, anaesthetised, mpc_kw = HEAD_ARMS[spec]
+        return CHECKPOINTS / "heads" / name, anaesthetised, dict(mpc_kw)
     body = spec[len(HEAD_PREFIX) :]
     if body.endswith(ANAESTHETISED):
-        return Path(body[: -len(ANAESTHETISED)]), True
-    return Path(body), False
+        return Path(body[: -len(ANAESTHETISED)]), True, {}
+    return Path(body), False, {}
 
 
 def plans(spec: str) -> bool:
@@ -92,7 +102,7 @@ def check_predictor(spec: str, policy_only: bool = False) -> str:
             f"{', '.join(RL_PREFIX + n for n in shipped) or 'none'}; or a policy directory)"
         )
     if is_head(spec):
-        d, _ = head_arm(spec)
+        d = head_arm(spec)[0]
         if not (d / "config.json").is_file() or not (d / "model.safetensors").is_file():
             raise ValueError(
                 f"--predictor {spec}: no config.json + model.safetensors in {d} (a head folder "
@@ -121,6 +131,13 @@ def check_predictor(spec: str, policy_only: bool = False) -> str:
     )
 
 
+def world_model_dir(name: str) -> Path:
+    """A world model named by a dynamics head's belief block: a shipped one
+    (``checkpoints/<name>/``) or a checkpoint directory."""
+    shipped = CHECKPOINTS / name
+    return shipped if (shipped / "config.json").is_file() else Path(name)
+
+
 def arm_checkpoint(spec: str) -> Path:
     """The checkpoint directory of a world-model spec: a shipped arm's (``MODEL_ARMS``) or the
     directory itself (without an ``+anaesthetised`` suffix)."""
@@ -143,6 +160,6 @@ def label(spec: str) -> str:
     if spec in BUILTIN or spec.startswith(RL_PREFIX) or spec in HEAD_ARMS:
         return spec
     if spec.startswith(HEAD_PREFIX):
-        d, anaesthetised = head_arm(spec)
+        d, anaesthetised, _ = head_arm(spec)
         return f"{HEAD_PREFIX}{'/'.join(d.parts[-2:])}" + (ANAESTHETISED if anaesthetised else "")
     return "/".join(Path(spec).parts[-2:])

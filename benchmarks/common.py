@@ -32,6 +32,7 @@ from benchmarks.arms import (
     model_arm,
     plans,
     policy_dir,
+    world_model_dir,
 )
 from controller import (
     HeuristicController,
@@ -71,7 +72,7 @@ DEFAULT_PREDICTORS = ["oracle", "oracle-blind", "heuristic", "random", "idle", "
 RL_BASELINES = ["rl:tqc", "rl:sac", "rl:ppo"]
 FULL_PREDICTORS = [
     "oracle", "oracle-blind", "oracle-mirror", "heuristic", "random", "idle",
-    "svg", "spots", "spots-anaesthetised", "svg-slip-guard", *RL_BASELINES,
+    "vision", "svg", "spots", "spots-anaesthetised", "svg-slip-guard", *RL_BASELINES,
 ]  # fmt: skip
 # Episodes per scenario and suite: the default run, the reporting run (--full) and the smoke
 # run (--quick, which also stops every episode after QUICK_MAX_STEPS control steps).
@@ -380,6 +381,12 @@ class BenchConfig:
 
 
 # ------------------------------------------------------------------------------ controllers
+def head_world_models(head: Path) -> dict[str, Path]:
+    """The checkpoints of the world models a head's belief blocks name (``world_model_dir``)."""
+    recorded = read_dynamics_meta(head).get("extra", {}).get("world_models", {})
+    return {name: world_model_dir(name) for name in recorded}
+
+
 def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     """A controller for a --predictor value. The safety filter and the cost take the env's
     limits (speed, dt, workspace, calibrated taxel limits) when the controller is reset.
@@ -415,11 +422,11 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         ctrl.name = spec
         return ctrl
     if is_head(spec):
-        head, anaesthetised = head_arm(spec)
-        pred = DynamicsPredictor(head, anaesthetised=anaesthetised, device=cfg.device)
+        head, anaesthetised, head_kw = head_arm(spec)
+        pred = DynamicsPredictor(head, head_world_models(head), anaesthetised, cfg.device)
         pred.name = label(spec)
-        ctrl = MPCController(pred, MPCConfig(planner=cfg.planner_config(spec), **shared_kw),
-                             seed=seed)  # fmt: skip
+        mpc = MPCConfig(planner=cfg.planner_config(spec), **shared_kw, **head_kw)
+        ctrl = MPCController(pred, mpc, seed=seed)
         ctrl.name = pred.name
         return ctrl
     ckpt, pred_kw, mpc_kw = model_arm(spec)

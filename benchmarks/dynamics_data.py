@@ -37,7 +37,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from benchmarks.arms import model_arm
+from benchmarks.arms import world_model_dir
 from benchmarks.common import BenchConfig, PlannerOptions, get_env, make_controller
 from benchmarks.provenance import code_version
 from controller import run_episode
@@ -89,7 +89,8 @@ class DynamicsDataConfig:
     beliefs: list[str] = option(
         default_factory=lambda: ["svg", "spots"],
         nargs="*",
-        help="world-model arms (or checkpoint dirs) whose belief is recorded",
+        help="world models whose belief is recorded: shipped names (checkpoints/<name>) or "
+        "checkpoint directories",
     )
     workers: int = option(min(2, os.cpu_count() or 1), help="episode worker processes")
 
@@ -200,8 +201,8 @@ def run_job(job: dict) -> dict:
         driver = make_controller(cfg.driver, _bench(cfg), seed=seed)
     wms = {}
     for b in cfg.beliefs:
-        ckpt, kw, _ = model_arm(b)
-        wms[Path(b).name] = WorldModelPredictor(ckpt, mode="fast", taxel_jacobian=False, **kw)
+        wms[Path(b).name] = WorldModelPredictor(world_model_dir(b), mode="fast",
+                                                taxel_jacobian=False)  # fmt: skip
     rec = BranchRecorder(driver, StateTracker(wms), cfg, seed)
     t0 = time.perf_counter()
     task = sample_task(env, cfg.suite, seed, friction_patch=job["patch"])

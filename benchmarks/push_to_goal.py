@@ -45,7 +45,14 @@ from benchmarks.arms import (
     label,
     policy_dir,
 )
-from benchmarks.common import BenchConfig, get_env, group_name, make_controller, make_tasks
+from benchmarks.common import (
+    BenchConfig,
+    get_env,
+    group_name,
+    head_world_models,
+    make_controller,
+    make_tasks,
+)
 from benchmarks.provenance import code_key, code_version, machine_info
 from benchmarks.stats import paired_tests, summarise
 from controller import run_episode
@@ -100,14 +107,15 @@ def preflight(cfg: BenchConfig) -> dict:
                 raise UsageError(str(e)) from None
             idents[spec] = policy_files(policy_dir(spec))
             continue
-        if spec in BUILTIN and spec not in MODEL_ARMS:
-            continue
         if is_head(spec):
             try:  # loads the head (sha256 checked) and the world models its blocks read
-                DynamicsPredictor(head_arm(spec)[0], device=cfg.device)
+                head = head_arm(spec)[0]
+                DynamicsPredictor(head, head_world_models(head), device=cfg.device)
             except (ValueError, RuntimeError) as e:
                 raise UsageError(f"head {spec}: {e}") from None
             idents[spec] = read_dynamics_meta(head_arm(spec)[0])["files"]
+            continue
+        if spec in BUILTIN and spec not in MODEL_ARMS:
             continue
         ckpt = arm_checkpoint(spec)
         try:

@@ -16,12 +16,15 @@ head:DIR``, the acceptance test):
   goal (p / 2 cm + 0.5 q / 10 deg, the sum form of the cost's goal term), over the states whose
   branches move the box (true final spread >= 0.1 cm), averaged;
 - ``spread_ratio_cm`` / ``spread_ratio_deg``: predicted over true spread of the branches' final
-  positions (RMS distance from their mean) / yaw changes (std), per state, median.
+  positions (RMS distance from their mean) / yaw changes (std), per state, median;
+- ``occluded``: the same over the held-out states whose last confident marker estimate is
+  older than the frame (data collected with ``--occlusion``): the pose error at step 10 from
+  the last pose the camera saw, next to "the box stands still there".
 
 Each head is written to ``--out/<rung>/`` (config.json with provenance: data files and their
 sha256, the world-model checkpoints of belief blocks, fit settings, history, commit, time;
-``history.csv``; ``reproduce.npz``: 8 held-out states' inputs and the head's outputs, which a
-loaded head must reproduce).
+``history.csv``; ``reproduce.npz``: the first 8 held-out states in which some branch moves the
+box >= 1 mm, their inputs and the head's outputs, which a loaded head must reproduce).
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ import torch
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
-from benchmarks.arms import model_arm
+from benchmarks.arms import world_model_dir
 from benchmarks.provenance import code_version, machine_info
 from controller.dynamics import (
     BELIEF,
@@ -50,6 +53,7 @@ from controller.dynamics import (
 )
 from core.cli import UsageError, cli_main, option
 from core.io import atomic_path, check_writable, sha256_file, write_csv, write_json
+from worldmodel.checkpoint import read_meta
 from worldmodel.models.dynamics import DynamicsConfig, FitConfig, fit_dynamics, save_dynamics
 
 PROG = "train_dynamics"
@@ -193,6 +197,7 @@ def offline_scores(model, arr: dict, data: dict, states: np.ndarray) -> dict[str
         "spread_ratio_cm": float(np.median(r_cm)) if r_cm else float("nan"),
         "spread_ratio_deg": float(np.median(r_deg)) if r_deg else float("nan"),
         "moving_states": len(rhos),
+        "states": len(states),
     }
 
 
@@ -238,10 +243,15 @@ def run(cfg: TrainDynamicsConfig) -> dict:
         bar.close()
         wall = time.perf_counter() - t0
         scores = offline_scores(model, arr, data, val)
+        stale = val[data["vision_stale"][val] > 0]  # held-out states the camera did not see
+        if len(stale):
+            scores["occluded"] = offline_scores(model, arr, data, stale)
         wms = {}
         for b in arr["blocks"]:
             if b.startswith(BELIEF):
-                wms[b[len(BELIEF) :]] = str(model_arm(b[len(BELIEF) :])[0])
+                name = b[len(BELIEF) :]
+                ident = read_meta(world_model_dir(name))["checkpoint_id"]
+                wms[name] = {"checkpoint": name, "checkpoint_id": ident}
         extra = {
             "rung": rung,
             "world_models": wms,
@@ -257,7 +267,8 @@ def run(cfg: TrainDynamicsConfig) -> dict:
         }
         out = save_dynamics(cfg.out / rung, model, extra)
         write_csv(out / "history.csv", history)
-        write_reproduce(out / REPRODUCE_FILE, model, arr, val[:REPRODUCE_STATES])
+        moving = [i for i in val if np.abs(arr["targets"][i][:, -1, :2]).max() >= 1e-3]
+        write_reproduce(out / REPRODUCE_FILE, model, arr, np.asarray(moving[:REPRODUCE_STATES]))
         rows.append({"rung": rung, "features": len(arr["names"]), **scores, "train_s": wall})
         print(f"wrote {out}")
     print(f"\n{'rung':<14}{'F':>5}{'rmse cm':>9}{'still':>7}{'rmse deg':>9}{'still':>7}"
@@ -268,6 +279,11 @@ def run(cfg: TrainDynamicsConfig) -> dict:
             f"{r['rmse_deg']:>9.2f}{r['still_deg']:>7.2f}{r['rho']:>7.2f}"
             f"{r['spread_ratio_cm']:>9.2f}{r['spread_ratio_deg']:>10.2f}{r['train_s']:>9.0f}"
         )
+    for r in (r for r in rows if "occluded" in r):
+        o = r["occluded"]
+        print(f"{r['rung']}, {o['states']} occluded held-out states: {o['rmse_cm']:.2f} cm "
+              f"(still {o['still_cm']:.2f}), {o['rmse_deg']:.2f} deg (still "
+              f"{o['still_deg']:.2f}), rho {o['rho']:.2f}")  # fmt: skip
     result = {"config": asdict(cfg), "states": s, "rows": rows}
     if cfg.json is not None:
         write_json(cfg.json, json.loads(json.dumps(result, default=str)))

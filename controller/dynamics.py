@@ -209,11 +209,13 @@ class DynamicsPredictor(BasePredictor):
     filter's slip rows are off, as for SVG).
 
     head: a directory written by ``benchmarks/train_dynamics.py`` (its config.json names the
-    blocks, the frame and, for belief blocks, the world-model checkpoints it read).
-    world_models: {arm: checkpoint directory} overriding those recorded; anaesthetised: the
-    world models and the taxel block see the first (no-contact) taxels at every step."""
+    blocks, the frame and, for belief blocks, the world models it read: a name and the
+    ``checkpoint_id`` of the checkpoint the head was trained on). world_models: {name:
+    checkpoint directory} for those names (default: the recorded name as a directory); a
+    checkpoint of another id is refused. anaesthetised: the world models and the taxel block
+    see the first (no-contact) taxels at every step."""
 
-    def __init__(self, head: str | Path, world_models: dict[str, str] | None = None,
+    def __init__(self, head: str | Path, world_models: dict[str, str | Path] | None = None,
                  anaesthetised: bool = False, device: str = "cpu") -> None:  # fmt: skip
         super().__init__()
         self.head, meta = load_dynamics(head)
@@ -222,17 +224,23 @@ class DynamicsPredictor(BasePredictor):
         if not self.blocks:
             raise ValueError(f"{head}: its config names no feature blocks")
         recorded = dict(meta.get("extra", {}).get("world_models", {}))
-        recorded.update(world_models or {})
+        given = dict(world_models or {})
         wms = {}
         for b in self.blocks:
             if b.startswith(BELIEF):
                 arm = b[len(BELIEF) :]
                 if arm not in recorded:
-                    raise ValueError(f"{head}: block {b!r} but no checkpoint recorded for {arm!r}")
-                wms[arm] = WorldModelPredictor(
-                    recorded[arm], mode="fast", anaesthetised=anaesthetised, device=device,
-                    taxel_jacobian=False,
-                )  # fmt: skip
+                    raise ValueError(f"{head}: block {b!r} but no world model recorded for {arm!r}")
+                ckpt = Path(given.get(arm, recorded[arm]["checkpoint"]))
+                wm = WorldModelPredictor(ckpt, mode="fast", anaesthetised=anaesthetised,
+                                         device=device, taxel_jacobian=False)  # fmt: skip
+                ident = wm.model.meta.get("checkpoint_id")
+                if ident != recorded[arm]["checkpoint_id"]:
+                    raise ValueError(
+                        f"{head} was trained on the belief of world model {arm!r} with "
+                        f"checkpoint_id {recorded[arm]['checkpoint_id']}; {ckpt} is {ident}"
+                    )
+                wms[arm] = wm
         self.anaesthetised = bool(anaesthetised)
         self.tracker = StateTracker(wms)
         self.name = f"head:{Path(head).name}" + ("-anaesthetised" if anaesthetised else "")

@@ -124,36 +124,72 @@ def test_anaesthetised_predictor_sees_the_first_reading_at_every_step(spots_ckpt
     assert not torch.allclose(a, c)  # touch changes the plain model's prediction
 
 
+def _head(directory, blocks, world_models=None, belief_dims=None):
+    """A tiny untrained head over ``blocks`` (belief blocks of ``belief_dims`` features)."""
+    from controller.dynamics import BLOCK_DIMS
+    from worldmodel.models.dynamics import DynamicsConfig, PoseDynamics, save_dynamics
+
+    dims = {**BLOCK_DIMS, **(belief_dims or {})}
+    names = tuple(f"{b}[{i}]" for b in blocks for i in range(dims[b]))
+    model = PoseDynamics(DynamicsConfig(names, horizon=4, hidden=8, members=2, blocks=blocks))
+    return save_dynamics(directory, model, {"world_models": world_models or {}})
+
+
 def test_push_to_goal_default_runs_svg_and_spots_arms(tmp_path, monkeypatch, spots_ckpt):
     import shutil
 
     import benchmarks.arms as arms
     import benchmarks.common as bc
+    from controller.dynamics import DynamicsPredictor, belief_vector
+    from worldmodel.checkpoint import read_meta
 
     monkeypatch.setattr(arms, "CHECKPOINTS", tmp_path)
-    with pytest.raises(ValueError, match=r"spots: its shipped checkpoint .* is missing"):
+    with pytest.raises(ValueError, match=r"spots: no config\.json \+ model\.safetensors in"):
         arms.check_predictor("spots")
+    with pytest.raises(ValueError, match=r"spots-latent: its shipped checkpoint .* is missing"):
+        arms.check_predictor("spots-latent")
     shutil.copytree(spots_ckpt, tmp_path / "spots")
     shutil.copytree(spots_ckpt, tmp_path / "svg")  # stands in for SVG: only the wiring counts
+    wm = WorldModelPredictor(tmp_path / "spots", mode="fast")
+    wm.reset(_Env(), _obs(_taxels()), {})
+    dim = len(belief_vector(wm.model.state))
+    ident = read_meta(tmp_path / "spots")["checkpoint_id"]
+    for name in ("svg", "spots"):
+        blocks = (f"belief:{name}", "rel_vision", "prev_action", "frame")
+        rec = {name: {"checkpoint": name, "checkpoint_id": ident}}
+        _head(tmp_path / "heads" / name, blocks, rec, {f"belief:{name}": dim})
+    _head(tmp_path / "heads" / "vision", ("rel_vision", "prev_action", "frame"))
     assert bc.BenchConfig().predictor == [
         "oracle", "oracle-blind", "heuristic", "random", "idle", "svg", "spots",
     ]  # fmt: skip
     assert bc.BenchConfig().mode == "fast"
     full = bc.BenchConfig(full=True).predictor
-    assert {"spots-anaesthetised", "svg-slip-guard"} <= set(full)
+    assert {"vision", "spots-anaesthetised", "svg-slip-guard"} <= set(full)
     cfg = bc.BenchConfig(predictor=["spots-anaesthetised", "svg-slip-guard"])
     numb = bc.make_controller("spots-anaesthetised", cfg, seed=0)
     guard = bc.make_controller("svg-slip-guard", cfg, seed=0)
+    plain = bc.make_controller("spots", cfg, seed=0)
+    for ctrl in (numb, guard, plain):  # the shipped MPC arms are the heads on the beliefs
+        assert isinstance(ctrl.predictor, DynamicsPredictor)
+        assert ctrl.planner.config.horizon == 4 and ctrl.planner.config.action_repeat == 2
     assert numb.name == "spots-anaesthetised" and numb.predictor.anaesthetised
     assert not numb.config.slip_guard
     assert guard.name == "svg-slip-guard" and guard.config.slip_guard
-    assert not guard.predictor.anaesthetised and guard.predictor.mode == "fast"
-    plain = bc.make_controller("spots", cfg, seed=0)
+    assert not guard.predictor.anaesthetised
+    assert set(plain.predictor.tracker.world_models) == {"spots"}
+    assert not bc.make_controller("vision", cfg, seed=0).predictor.tracker.world_models
+    latent = bc.make_controller("spots-latent", cfg, seed=0)
+    assert isinstance(latent.predictor, WorldModelPredictor) and latent.predictor.mode == "fast"
     no_touch = bc.make_controller("spots-no-touch-cost", cfg, seed=0)
-    assert plain.config.cost.slip_weight > 0 and plain.config.safety.slip_constraints
+    assert latent.config.cost.slip_weight > 0 and latent.config.safety.slip_constraints
     c = no_touch.config
     assert (c.cost.slip_weight, c.cost.contact_weight, c.cost.force_weight) == (0, 0, 0)
     assert not c.safety.slip_constraints and not no_touch.predictor.anaesthetised
+    # a head trained on another checkpoint of the world model is refused
+    rec = {"spots": {"checkpoint": "spots", "checkpoint_id": "0" * 32}}
+    _head(tmp_path / "heads" / "spots", ("belief:spots",), rec, {"belief:spots": dim})
+    with pytest.raises(ValueError, match="was trained on the belief of world model 'spots'"):
+        bc.make_controller("spots", cfg, seed=0)
 
 
 def test_any_checkpoint_directory_gets_an_anaesthetised_arm(spots_ckpt, tmp_path):
