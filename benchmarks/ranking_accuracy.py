@@ -69,6 +69,7 @@ import torch
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
+from benchmarks.arms import is_head
 from benchmarks.common import BenchConfig, PlannerOptions, get_env, make_controller, make_tasks
 from benchmarks.stats import mean_ci
 from controller import run_episode
@@ -430,7 +431,7 @@ class RankingConfig:
     every: int = option(2, help="steps between decision points")
     start_step: int = option(0, help="first decision point (the approach moves no box)")
     planner: PlannerOptions = option(
-        default_factory=lambda: PlannerOptions(population=64),
+        default_factory=lambda: PlannerOptions(horizon=10, population=64, action_repeat=2),
         help="the driver's planner: the planner set is its first iteration's candidates "
         "(--population sequences of --horizon actions); the diverse set has its horizon",
     )
@@ -455,7 +456,13 @@ class RankingConfig:
         k = self.planner.population
         if k is not None and k < 2:
             raise ValueError(f"--population must be >= 2 (a ranking needs two candidates), got {k}")
-        self.bench()  # the specs, the suite and the planner check themselves
+        bench = self.bench()  # the specs, the suite and the planner check themselves
+        for m in self.models:  # a head scores candidates of exactly its trained lookahead
+            if is_head(m):
+                h = bench.planner_config(m).horizon
+                if h != self.planner.horizon:
+                    raise ValueError(f"--horizon {self.planner.horizon}: head arm {m} predicts "
+                                     f"exactly {h} steps; give --horizon {h}")  # fmt: skip
         if self.json is not None:
             check_writable(self.json, "--json")
 

@@ -24,7 +24,8 @@ head:DIR``, the acceptance test):
 Each head is written to ``--out/<rung>/`` (config.json with provenance: data files and their
 sha256, the world-model checkpoints of belief blocks, fit settings, history, commit, time;
 ``history.csv``; ``reproduce.npz``: the first 8 held-out states in which some branch moves the
-box >= 1 mm, their inputs and the head's outputs, which a loaded head must reproduce).
+box >= 1 mm (any held-out states if none does), their inputs and the head's outputs, which a
+loaded head must reproduce).
 """
 
 from __future__ import annotations
@@ -268,7 +269,8 @@ def run(cfg: TrainDynamicsConfig) -> dict:
         out = save_dynamics(cfg.out / rung, model, extra)
         write_csv(out / "history.csv", history)
         moving = [i for i in val if np.abs(arr["targets"][i][:, -1, :2]).max() >= 1e-3]
-        write_reproduce(out / REPRODUCE_FILE, model, arr, np.asarray(moving[:REPRODUCE_STATES]))
+        keep = np.asarray((moving or list(val) or [0])[:REPRODUCE_STATES])
+        write_reproduce(out / REPRODUCE_FILE, model, arr, keep)
         rows.append({"rung": rung, "features": len(arr["names"]), **scores, "train_s": wall})
         print(f"wrote {out}")
     print(f"\n{'rung':<14}{'F':>5}{'rmse cm':>9}{'still':>7}{'rmse deg':>9}{'still':>7}"

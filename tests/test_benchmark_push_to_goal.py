@@ -163,7 +163,11 @@ def _cem(population: int, elites: int, iterations: int = 2) -> CEMConfig:
 def test_bench_config_builds_the_planner_configs_of_each_arm(argv, oracle, model, oracle_rs):
     cfg = ptg.parse_args(["--predictor", "oracle", "oracle-rs", "heuristic", *argv])
     assert cfg.planner_config("oracle") == cfg.planner_config("oracle-blind") == oracle
-    assert cfg.planner_config("svg") == cfg.planner_config("runs/x/best") == model
+    assert cfg.planner_config("svg-latent") == cfg.planner_config("runs/x/best") == model
+    # a head arm plans its trained horizon (10) with perturbations held 2 steps, whatever
+    # --horizon says; the budget is the world models'
+    head = dataclasses.replace(model, horizon=10, action_repeat=2)
+    assert cfg.planner_config("svg") == cfg.planner_config("spots") == head
     assert cfg.planner_config("oracle-rs") == oracle_rs
     ctrl = common.make_controller("oracle", cfg, seed=3)  # what the controller plans with
     assert ctrl.planner.config == dataclasses.replace(oracle, seed=3)

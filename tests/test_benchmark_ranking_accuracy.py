@@ -158,11 +158,11 @@ def test_probe_on_real_episodes(tmp_path, capsys):
 
 def test_a_world_model_on_the_diverse_set():
     # one episode's first steps (no box motion yet): bounded figures from the model's rollouts
-    argv = ["--models", "svg", "--sets", "diverse", "--episodes", "1", "--max-steps", "4",
+    argv = ["--models", "svg-latent", "--sets", "diverse", "--episodes", "1", "--max-steps", "4",
             "--population", "8", "--directions", "8", "--macros", "2",
             "--workers", "1"]  # fmt: skip
     out = ra.run(parse_config(ra.RankingConfig, argv))
-    rec = out["episodes"][0]["records"]["diverse"]["svg"]
+    rec = out["episodes"][0]["records"]["diverse"]["svg-latent"]
     assert [r["step"] for r in rec] == [0, 2]
     assert all(r["pos_err_cm"] > 0 and r["spread_pred_cm"] >= 0 for r in rec)
     assert list(out["summary"]) == ["diverse"]
@@ -197,6 +197,7 @@ def test_the_probe_scores_only_the_sets_asked_for():
         (["--sets", "diverse", "diverse"], "--sets names a set twice"),
         (["--sets", "bogus"], "bogus"),
         (["--models", "nonsense"], "nonsense"),
+        (["--models", "spots", "--horizon", "5"], "--horizon 5: head arm spots predicts"),
     ],
 )
 def test_bad_arguments_are_refused(argv, message, capsys):
@@ -209,7 +210,9 @@ def test_bad_arguments_are_refused(argv, message, capsys):
 def test_the_driver_plans_with_the_shared_planner_options():
     cfg = parse_config(ra.RankingConfig, ["--models", "oracle", "--population", "12"])
     bench = cfg.bench()
-    assert bench.planner == ra.PlannerOptions(population=12)  # cem, horizon 5, 2 iterations
+    # cem, 2 iterations, the heads' lookahead: 10 steps, perturbations held 2
+    assert bench.planner == ra.PlannerOptions(horizon=10, population=12, action_repeat=2)
     driver = ra.make_controller(cfg.driver, bench, seed=0)
     assert (driver.planner.config.population, driver.planner.config.elites) == (12, 2)
+    assert (driver.planner.config.horizon, driver.planner.config.action_repeat) == (10, 2)
     assert parse_config(ra.RankingConfig, ["--models", "oracle"]).planner.population == 64
