@@ -231,6 +231,11 @@ class DynamicsPredictor(BasePredictor):
                 arm = b[len(BELIEF) :]
                 if arm not in recorded:
                     raise ValueError(f"{head}: block {b!r} but no world model recorded for {arm!r}")
+                if not isinstance(recorded[arm], dict) or "checkpoint_id" not in recorded[arm]:
+                    raise ValueError(
+                        f"{head}: its record of world model {arm!r} has no checkpoint_id "
+                        "(written by an older train_dynamics); retrain the head"
+                    )
                 ckpt = Path(given.get(arm, recorded[arm]["checkpoint"]))
                 wm = WorldModelPredictor(ckpt, mode="fast", anaesthetised=anaesthetised,
                                          device=device, taxel_jacobian=False)  # fmt: skip

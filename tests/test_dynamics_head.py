@@ -250,3 +250,14 @@ def test_train_script_writes_loadable_heads_that_run_as_a_benchmark_arm(branch_d
     assert len(log.steps) == 3 and np.isfinite(log.steps[0]["cost"])
     with pytest.raises(ValueError, match=r"no config\.json"):
         check_predictor(f"head:{tmp_path}")
+
+
+def test_a_head_without_its_world_models_identity_is_refused(tmp_path):
+    names = tuple(f"belief:spots[{i}]" for i in range(3))
+    model = PoseDynamics(cfg(feature_names=names, blocks=("belief:spots",), members=2))
+    d = save_dynamics(tmp_path / "old", model, {"world_models": {"spots": "checkpoints/spots"}})
+    with pytest.raises(ValueError, match=r"has no checkpoint_id .* retrain the head"):
+        DynamicsPredictor(d)
+    d = save_dynamics(tmp_path / "none", model, {})
+    with pytest.raises(ValueError, match="no world model recorded for 'spots'"):
+        DynamicsPredictor(d)
