@@ -50,6 +50,7 @@ from controller.dynamics import (
     anchor_key,
     build_features,
     feature_names,
+    frame_angle,
     rotate,
 )
 from core.cli import UsageError, cli_main, option
@@ -129,7 +130,7 @@ def rung_arrays(data: dict, rung: str, horizon: int) -> dict[str, np.ndarray]:
     for i in range(s):
         raw = {k: data[k][i] for k in data if k in RAW_KEYS or k.startswith("belief_")}
         feats.append(build_features(raw, blocks, frame))
-        th = float(raw[anchor_key(blocks)][2]) if frame == "object" else 0.0
+        th = frame_angle(raw, blocks, frame)
         ths.append(th)
         a = data["actions"][i, :, :horizon].astype(np.float64)
         acts.append(rotate(a, -th))

@@ -79,9 +79,7 @@ def test_fit_learns_a_state_dependent_linear_system_and_is_seeded():
     acts = torch.tensor(a[0, :1])
     lo, _ = model.predict(torch.tensor([-1.0, 0.0, 0.0]), acts)
     hi, _ = model.predict(torch.tensor([1.0, 0.0, 0.0]), acts)
-    true_lo, true_hi = 0.5 * np.abs(y[0, 0, -1, :2]).sum(), 1.5 * np.abs(y[0, 0, -1, :2]).sum()
     assert float(hi[0, -1, :2].abs().sum()) > float(lo[0, -1, :2].abs().sum())
-    assert true_hi > true_lo
     again, hist2 = fit_dynamics(cfg(), f, a, y, fit)
     assert hist2 == hist  # the same seed on the same machine: bit for bit
     for p, q in zip(model.state_dict().values(), again.state_dict().values(), strict=True):
