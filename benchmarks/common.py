@@ -11,6 +11,7 @@ code version and machine of a run are ``benchmarks.provenance``.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -253,6 +254,14 @@ class BenchConfig:
         help="weight of the cost's model-independent approach shaping (controller.costs; 0 = "
         "the goal and taxel terms alone decide)",
     )
+    pessimism: float = option(
+        0.0,
+        metavar="KAPPA",
+        help="weight of the cost's ensemble-disagreement penalty (controller.costs, "
+        "CostConfig.pessimism): KAPPA x the goal terms' weighting of the dynamics head's "
+        "member std, |std xy| / pos_scale + std yaw / yaw_scale (0 = off; predictors without "
+        "an ensemble are unaffected)",
+    )
     samples: int = option(1, help="latent samples per candidate (checkpoints)")
     device: str = option("cpu", help="torch device of checkpoint predictors (cpu, cuda:0, ...)")
     workers: int = option(min(2, os.cpu_count() or 1), help="episode worker processes")
@@ -287,6 +296,8 @@ class BenchConfig:
             self.max_steps = QUICK_MAX_STEPS
         if not self.approach_weight >= 0:
             raise ValueError(f"--approach-weight must be >= 0, got {self.approach_weight}")
+        if not (math.isfinite(self.pessimism) and self.pessimism >= 0):
+            raise ValueError(f"--pessimism must be a finite number >= 0, got {self.pessimism}")
         for name in ("episodes", "workers", "max_steps", "samples", "oracle_repeat"):
             v = getattr(self, name)
             if v is not None and v < 1:
@@ -377,6 +388,8 @@ class BenchConfig:
             skip |= {"occlusion", "occlusion_steps", "occlusion_p", "occlusion_burst"}
         if self.approach_weight == 1.0:  # the default: cache keys as before the option
             skip.add("approach_weight")
+        if self.pessimism == 0.0:  # the default: cache keys as before the option
+            skip.add("pessimism")
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 
@@ -394,6 +407,8 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     prior = None if cfg.prior == "none" else cfg.prior
     shared_kw: dict = {"prior": prior}  # MPCConfig options of every MPC arm
     cost_kw = {} if cfg.approach_weight == 1.0 else {"approach_weight": cfg.approach_weight}
+    if cfg.pessimism != 0.0:
+        cost_kw["pessimism"] = cfg.pessimism
     if cost_kw:
         shared_kw["cost"] = CostConfig(**cost_kw)
     if prior == "policy":

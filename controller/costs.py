@@ -6,7 +6,9 @@ Predictions are a dict with leading dimensions (K, H) (K candidates, H steps), a
   is read from ``image`` by the marker pose estimator, which also gives ``pose_confidence``);
 - ``image`` (K, H, 64, 64, 3) 0-255 or (K, H, 3, 64, 64) [0, 1];
 - ``tactile`` (K, H, 4, 4, 3) N (normal, shear x, shear y);
-- ``ee_xy`` (K, H, 2) fingertip positions (m) after each step (``ee_pose`` (K, H, 7) works too).
+- ``ee_xy`` (K, H, 2) fingertip positions (m) after each step (``ee_pose`` (K, H, 7) works too);
+- ``pose_std`` (K, H, 3) an ensemble's disagreement about ``object_pose`` (the members' std of
+  x m, y m, yaw rad; ``controller.dynamics.DynamicsPredictor`` gives it), for the pessimism term.
 
 ``GoalCost(config, estimator)`` holds the state of one control step (goal, current object pose,
 current contact, previous action) set by ``set_state``; calling it returns (K,) costs, and
@@ -57,6 +59,13 @@ class CostConfig:
       g'_t = g_t + (1 - w_t) relu(g'_{t-1} - g_t), g'_{-1} = g of the current pose. A step
       whose markers vanish (confidence <= conf_low) keeps the last trusted error: it cannot buy
       goal progress. Poses given without confidence (the oracle) are trusted.
+    pessimism * (final_weight * s_{H-1} + progress_weight * mean_t s_t), the ensemble's
+      disagreement as an uncertainty penalty (as in PETS / MBPO), with s_t = |(std x_t,
+      std y_t)| / pos_scale + std yaw_t / yaw_scale from ``pose_std`` (:func:`disagreement`):
+      the goal terms' weighting of g_t applied to s_t, i.e. the goal terms of g_t + pessimism
+      s_t, so pessimism = 1 counts one std like one tolerance unit of goal error. 0 (default),
+      or predictions without ``pose_std`` (the oracle, the latent world models): no term (not
+      in ``terms``; the cost is bit for bit the one without the option).
     approach_weight * (distance from the final fingertip position to the push segment, from a
       contact target to the point standoff metres behind it along the push direction d (goal
       minus object, bent towards the fingertip's side near the goal), less a tolerance cone of
@@ -107,6 +116,7 @@ class CostConfig:
     shape: float = 0.25
     final_weight: float = 1.0
     progress_weight: float = 0.5
+    pessimism: float = 0.0
     conf_low: float = 0.3
     conf_high: float = 0.7
     approach_weight: float = 1.0
@@ -198,6 +208,19 @@ def pessimistic(
         ref = g[:, t] + (1 - w[:, t]) * torch.relu(ref - g[:, t])
         out.append(ref)
     return torch.stack(out, 1)
+
+
+def disagreement(pose_std: torch.Tensor, cfg: CostConfig) -> torch.Tensor:
+    """pose_std (K, H, 3) members' std of x m, y m, yaw rad -> (K, H) s_t in tolerance units:
+    |(std x, std y)| / pos_scale + std yaw / yaw_scale (the goal errors' scales, so a std
+    weighs like the same error; the norm of the xy std is the RMS of the members' spread about
+    their mean position, the same in the world and the head's rotated frame)."""
+    s = torch.as_tensor(pose_std, dtype=torch.float32)
+    if s.ndim != 3 or s.shape[-1] != 3:
+        raise ValueError(f"pose_std must be (K, H, 3) (x, y, yaw), got {tuple(s.shape)}")
+    if bool((s < 0).any()):
+        raise ValueError(f"pose_std must be >= 0 (a std), got a minimum of {float(s.min())}")
+    return s[..., :2].norm(dim=-1) / cfg.pos_scale + s[..., 2] / cfg.yaw_scale
 
 
 def turn_offset(yaw_err: torch.Tensor, cfg: CostConfig) -> torch.Tensor:
@@ -387,6 +410,18 @@ class GoalCost:
             ).mean(1)
         else:
             out["confidence"] = torch.zeros(k)
+        std = preds.get("pose_std")
+        # Only while on and given: a row of zeros would change torch's summation order in
+        # __call__, and the cost would no longer be bit-identical to the cost without the term.
+        if std is not None and c.pessimism > 0:
+            s = disagreement(std, c)
+            if s.shape != g.shape:
+                raise ValueError(
+                    f"pose_std gives (K, H) = {tuple(s.shape)}; object_pose gives {tuple(g.shape)}"
+                )
+            out["pessimism"] = c.pessimism * (
+                c.final_weight * s[:, -1] + c.progress_weight * s.mean(1)
+            )
         return out
 
     def __call__(self, preds: dict, candidates: torch.Tensor) -> torch.Tensor:
