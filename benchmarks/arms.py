@@ -1,13 +1,15 @@
 """The benchmarks' arms: what a ``--predictor`` value names, checked before any episode runs.
 
 A spec is a built-in arm (``BUILTIN``: the oracle brackets, the baselines and the world-model
-arms on the shipped checkpoints), a checkpoint directory (optionally ``DIR+anaesthetised``),
-``rl:<name>`` (a shipped policy in ``checkpoints/rl/``) or a policy directory. The controller
+arms on the shipped checkpoints), a checkpoint directory, ``head:DIR`` (a dynamics head),
+``rl:<name>`` (a shipped policy in ``checkpoints/rl/``) or a policy directory; the last four
+optionally followed by ``+anaesthetised`` (the same arm with touch taken away). The controller
 of each is built by ``benchmarks.common.make_controller``.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 # Information brackets: the oracle plans on a simulator copy whose hidden patch is the true one
@@ -45,11 +47,16 @@ MODEL_ARMS: dict[str, tuple[str, dict, dict]] = {
 }
 BASELINES = ("heuristic", "random", "idle")
 BUILTIN = (*ORACLES, *BASELINES, *HEAD_ARMS, *MODEL_ARMS)
-# A checkpoint directory with this suffix is that model anaesthetised (the control arm of any
-# checkpoint, e.g. a tuning run's: runs/x/best+anaesthetised).
+# The one arm suffix, "taxels zeroed": a checkpoint directory or head with it is that model
+# anaesthetised (fed the episode's first, no-contact reading: the control arm of any
+# checkpoint, e.g. a tuning run's runs/x/best+anaesthetised), a policy with it is the policy
+# fed zeros for its 48 taxel inputs (controller.rl.PolicyController(anaesthetised=True)). In
+# TactilePush-v0 the no-contact reading is 0 N, so both ablations feed the same values.
 ANAESTHETISED = "+anaesthetised"
+SUFFIXES = (ANAESTHETISED,)
 # RL policies (controller.rl): --predictor rl:<name> is checkpoints/rl/<name>/, or any folder
-# with policy.json + policy.safetensors.
+# with policy.json + policy.safetensors; rl:<name>+anaesthetised / DIR+anaesthetised is the
+# policy with its taxels zeroed (does it use touch?).
 RL_PREFIX = "rl:"
 # Pose-space dynamics heads (controller.dynamics): --predictor head:DIR is MPC on the head in
 # DIR (benchmarks/train_dynamics.py), optionally DIR+anaesthetised; HEAD_ARMS are the shipped.
@@ -58,9 +65,35 @@ CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
 RL_DIR = CHECKPOINTS / "rl"
 
 
+def split_suffix(spec: str) -> tuple[str, bool]:
+    """(spec without its ``+anaesthetised`` suffix, whether it had one)."""
+    if spec.endswith(ANAESTHETISED):
+        return spec[: -len(ANAESTHETISED)], True
+    return spec, False
+
+
+def check_suffix(spec: str, names_arm: Callable[[str], bool]) -> None:
+    """ValueError listing ``SUFFIXES`` when ``spec`` is an arm (``names_arm(base)``, base: the
+    part before the last "+") followed by another suffix. A "+" inside the folder name of an
+    existing arm (``names_arm(spec)``) is no suffix."""
+    base, plus, suffix = spec.rpartition("+")
+    if plus and plus + suffix not in SUFFIXES and not names_arm(spec) and names_arm(base):
+        raise ValueError(
+            f"arm {spec!r}: unknown suffix {plus + suffix!r} after {base!r}; allowed: "
+            f"{', '.join(SUFFIXES)} (the arm with its taxels zeroed)"
+        )
+
+
+def _has_policy(d: Path) -> bool:
+    return (d / "policy.json").is_file() and (d / "policy.safetensors").is_file()
+
+
 def is_policy(spec: str) -> bool:
-    """An RL policy spec (rl:<name> or a policy directory), not a world-model checkpoint."""
-    return spec.startswith(RL_PREFIX) or (Path(spec) / "policy.json").is_file()
+    """An RL policy spec (rl:<name> or a policy directory, with or without a suffix), not a
+    world-model checkpoint."""
+    return spec.startswith(RL_PREFIX) or any(
+        (Path(s) / "policy.json").is_file() for s in (spec, spec.rpartition("+")[0]) if s
+    )
 
 
 def is_head(spec: str) -> bool:
@@ -73,10 +106,8 @@ def head_arm(spec: str) -> tuple[Path, bool, dict]:
     if spec in HEAD_ARMS:
         name, anaesthetised, mpc_kw = HEAD_ARMS[spec]
         return CHECKPOINTS / "heads" / name, anaesthetised, dict(mpc_kw)
-    body = spec[len(HEAD_PREFIX) :]
-    if body.endswith(ANAESTHETISED):
-        return Path(body[: -len(ANAESTHETISED)]), True, {}
-    return Path(body), False, {}
+    body, anaesthetised = split_suffix(spec[len(HEAD_PREFIX) :])
+    return Path(body), anaesthetised, {}
 
 
 def plans(spec: str) -> bool:
@@ -84,26 +115,52 @@ def plans(spec: str) -> bool:
     return spec not in BASELINES and not is_policy(spec)
 
 
+def policy_arm(spec: str) -> tuple[Path, bool]:
+    """(policy directory, anaesthetised) of a policy spec: ``rl:<name>`` (checkpoints/rl/) or
+    a directory, optionally followed by ``+anaesthetised`` (the policy fed zeros for its
+    taxels: ``PolicyController(dir, anaesthetised=True)``)."""
+    body, anaesthetised = split_suffix(spec)
+    d = RL_DIR / body[len(RL_PREFIX) :] if body.startswith(RL_PREFIX) else Path(body)
+    return d, anaesthetised
+
+
 def policy_dir(spec: str) -> Path:
-    """The directory of a policy spec."""
-    return RL_DIR / spec[len(RL_PREFIX) :] if spec.startswith(RL_PREFIX) else Path(spec)
+    """The directory of a policy spec (its weights and config, suffix or not)."""
+    return policy_arm(spec)[0]
+
+
+def _head_dir_ok(spec: str) -> bool:
+    d = head_arm(spec)[0]
+    return (d / "config.json").is_file() and (d / "model.safetensors").is_file()
 
 
 def check_predictor(spec: str, policy_only: bool = False) -> str:
     """A --predictor value: a built-in name, a checkpoint directory, rl:<name> (a policy in
-    checkpoints/rl/) or a policy directory (else ValueError)."""
+    checkpoints/rl/) or a policy directory, the last two optionally ``+anaesthetised`` (else
+    ValueError). policy_only: a --prior-policy value (a policy as trained, no suffix)."""
     if is_policy(spec) or policy_only:
-        d = policy_dir(spec)
-        if (d / "policy.json").is_file() and (d / "policy.safetensors").is_file():
-            return spec if spec.startswith(RL_PREFIX) else str(d)
+        if not policy_only:
+            check_suffix(spec, lambda s: _has_policy(policy_dir(s)))
+        d, anaesthetised = policy_arm(spec)
+        if anaesthetised and policy_only:
+            raise ValueError(
+                f"policy {spec!r}: {ANAESTHETISED} is a --predictor arm; a prior policy runs "
+                f"as trained on the predictor's taxels (allowed: rl:<name> or a policy directory)"
+            )
+        if _has_policy(d):
+            if spec.startswith(RL_PREFIX):
+                return spec
+            return str(d) + (ANAESTHETISED if anaesthetised else "")
         shipped = sorted(p.parent.name for p in RL_DIR.glob("*/policy.json"))
         raise ValueError(
             f"policy {spec!r}: no policy.json + policy.safetensors in {d} (shipped: "
-            f"{', '.join(RL_PREFIX + n for n in shipped) or 'none'}; or a policy directory)"
+            f"{', '.join(RL_PREFIX + n for n in shipped) or 'none'}; or a policy directory"
+            f"{'' if policy_only else ', optionally followed by ' + ANAESTHETISED})"
         )
     if is_head(spec):
+        check_suffix(spec, _head_dir_ok)
         d = head_arm(spec)[0]
-        if not (d / "config.json").is_file() or not (d / "model.safetensors").is_file():
+        if not _head_dir_ok(spec):
             raise ValueError(
                 f"--predictor {spec}: no config.json + model.safetensors in {d} (a head folder "
                 "written by benchmarks/train_dynamics.py)"
@@ -119,12 +176,11 @@ def check_predictor(spec: str, policy_only: bool = False) -> str:
         return spec
     if spec in BUILTIN:
         return spec
-    base, suffix = (
-        (spec[: -len(ANAESTHETISED)], ANAESTHETISED) if spec.endswith(ANAESTHETISED) else (spec, "")
-    )
+    check_suffix(spec, lambda s: (Path(split_suffix(s)[0]) / "config.json").is_file())
+    base, anaesthetised = split_suffix(spec)
     p = Path(base)
     if p.is_dir() and (p / "config.json").exists():
-        return str(p) + suffix
+        return str(p) + (ANAESTHETISED if anaesthetised else "")
     raise ValueError(
         f"--predictor {spec!r}: not one of {', '.join(BUILTIN)} and not a checkpoint directory "
         f"(a folder with config.json + model.safetensors, optionally followed by {ANAESTHETISED})"
@@ -150,9 +206,8 @@ def model_arm(spec: str) -> tuple[Path, dict, dict]:
     if spec in MODEL_ARMS:
         name, pred_kw, mpc_kw = MODEL_ARMS[spec]
         return CHECKPOINTS / name, dict(pred_kw), dict(mpc_kw)
-    if spec.endswith(ANAESTHETISED):
-        return Path(spec[: -len(ANAESTHETISED)]), {"anaesthetised": True}, {}
-    return Path(spec), {}, {}
+    body, anaesthetised = split_suffix(spec)
+    return Path(body), ({"anaesthetised": True} if anaesthetised else {}), {}
 
 
 def label(spec: str) -> str:

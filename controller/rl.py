@@ -13,6 +13,7 @@
   builds the goal env's observation from the plain env's observation with the builder the
   policy config names (``envs.goal_env:GoalObservation``: resolved at run time, like a gym
   entry point, so the controller package has no import of ``envs``).
+  ``anaesthetised=True``: the same policy with its touch taken away (every taxel reads 0 N).
 - ``PolicyPrior``: the policy rolled out through the MPC's predictor, the planner's prior
   sequence (``MPCConfig(prior="policy", prior_policy=DIR)``, TD-MPC2-style seeding).
 - ``MPCPolicy(controller, env)``: any controller as an SB3-style policy
@@ -333,17 +334,33 @@ def policy_files(path: str | Path) -> dict[str, str]:
 # ------------------------------------------------------------------------------ controllers
 class PolicyController(Controller):
     """A loaded policy on ``TactilePush-v0`` (the benchmark's env): each step the policy's
-    observation is built from the env's observation and info, then the actor acts."""
+    observation is built from the env's observation and info, then the actor acts.
 
-    def __init__(self, policy: RLPolicy | str | Path, name: str | None = None) -> None:
+    anaesthetised: the touch ablation (does the policy use its taxels?). The env's taxel
+    reading ``obs["tactile"]`` (4, 4, 3), N, is replaced by zeros before the observation
+    builder sees it, so the 48 taxel slots of the policy's ``observation`` are 0 and every
+    other input (fingertip, joints, the marker pose from the image) is the intact policy's.
+    Zero is what a dead sensor reads and what ``TactilePush-v0`` reports out of contact (the
+    episode's first reading, as the world-model arms' ``+anaesthetised`` feed). The zeros are
+    raw readings: the exported actor takes the raw observation (``policy.json`` holds no
+    VecNormalize-like statistics), and a policy that normalised its input would have to
+    normalise these zeros like any reading, not be handed a normalised 0 (the mean reading).
+    """
+
+    def __init__(
+        self, policy: RLPolicy | str | Path, name: str | None = None, anaesthetised: bool = False
+    ) -> None:
         self.policy = policy if isinstance(policy, RLPolicy) else load_policy(policy)
-        self.name = name or self.policy.name
+        self.anaesthetised = bool(anaesthetised)
+        self.name = name or self.policy.name + ("+anaesthetised" if anaesthetised else "")
 
     def reset(self, env, obs: dict, info: dict) -> None:
         self.observer = self.policy.observer(env)
 
     def act(self, obs: dict, info: dict) -> tuple[np.ndarray, dict]:
         t0 = time.perf_counter()
+        if self.anaesthetised:
+            obs = {**obs, "tactile": np.zeros_like(obs["tactile"])}
         o = self.observer(obs, info)
         u = self.policy.act(o)
         log = {
