@@ -262,6 +262,12 @@ class BenchConfig:
         "member std, |std xy| / pos_scale + std yaw / yaw_scale (0 = off; predictors without "
         "an ensemble are unaffected)",
     )
+    success_rule: Literal["reached", "final"] = option(
+        "reached",
+        help="episode success (controller.loop.SUCCESS_RULES): reached = within the goal "
+        "tolerances at any step (the episode ends there); final = after the whole budget, so "
+        "the controller must stop the object at the goal itself",
+    )
     samples: int = option(1, help="latent samples per candidate (checkpoints)")
     device: str = option("cpu", help="torch device of checkpoint predictors (cpu, cuda:0, ...)")
     workers: int = option(min(2, os.cpu_count() or 1), help="episode worker processes")
@@ -390,6 +396,8 @@ class BenchConfig:
             skip.add("approach_weight")
         if self.pessimism == 0.0:  # the default: cache keys as before the option
             skip.add("pessimism")
+        if self.success_rule == "reached":  # the default: cache keys as before the option
+            skip.add("success_rule")
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 

@@ -163,7 +163,7 @@ def run_job(job: dict, cfg_dict: dict) -> dict:
     t0 = time.perf_counter()
     log = run_episode(
         env, ctrl, seed=job["seed"], options=job["task"], max_steps=job["budget"],
-        record=job["record"],
+        record=job["record"], success_rule=cfg.success_rule,
     )  # fmt: skip
     keys = ("scenario", "suite", "predictor", "episode", "seed", "patch", "budget")
     rec = {k: job[k] for k in keys}

@@ -11,7 +11,14 @@ import numpy as np
 from controller.base import Controller
 from controller.limits import env_limits
 
-__all__ = ["EpisodeLog", "run_episode"]
+__all__ = ["SUCCESS_RULES", "EpisodeLog", "run_episode"]
+
+# "reached": success once the object is within the goal tolerances at any step (the episode
+# then ends: the env's report tells the controller it is done). "final": the episode runs its
+# whole budget and success is judged on the last step only, so a controller must know where
+# the object is to stop it there (as Fetch/robosuite report success at the last step). Under
+# occlusion only "final" asks a controller for what the camera no longer gives.
+SUCCESS_RULES = ("reached", "final")
 
 
 @dataclass
@@ -45,6 +52,7 @@ def run_episode(
     stop_on_success: bool = True,
     record: bool = False,
     progress=None,
+    success_rule: str = "reached",
 ) -> EpisodeLog:
     """Run one closed-loop episode and return its log.
 
@@ -52,10 +60,17 @@ def run_episode(
     max_steps: cap on control steps (default: the env's time limit, 80). stop_on_success: end
     as soon as the env reports success (success = reached the goal within the episode).
     record: keep the observation images (64x64) as frames. progress: optional callable(step).
+    success_rule: ``"reached"`` (success = within the tolerances at any step; ends the episode
+    when ``stop_on_success``) or ``"final"`` (the whole budget runs, success = within the
+    tolerances after the last step; ``reached`` in the summary still says whether it ever was).
     Per step the log records the observation summary, the planned and executed (filtered)
     action, the predicted vs observed taxels and object pose of the next step, cost terms,
     planning time and the env's info.
     """
+    if success_rule not in SUCCESS_RULES:
+        raise ValueError(f"success_rule={success_rule!r}; allowed: {SUCCESS_RULES}")
+    if success_rule == "final":
+        stop_on_success = False
     limits = env_limits(env)
     obs, info = env.reset(seed=seed, options=options)
     controller.reset(env, obs, info)
@@ -99,8 +114,10 @@ def run_episode(
                 step["sim_error"] = info["sim_error"]
             break
     plan_ms = np.array([s["plan_ms"] for s in log.steps]) if log.steps else np.zeros(1)
+    reached = first_success is not None
     log.summary = {
-        "success": first_success is not None,
+        "success": bool(info.get("is_success")) if success_rule == "final" else reached,
+        "reached": reached,
         "first_success_step": first_success,
         "steps": len(log.steps),
         "pos_err_m": float(info["pos_err"]),

@@ -565,3 +565,19 @@ def test_approach_weight_reaches_every_mpc_arm_and_keeps_default_cache_keys():
     assert make_controller("oracle", base, seed=0).config.cost.approach_weight == 1.0
     with pytest.raises(ValueError, match="--approach-weight must be >= 0, got -1"):
         BenchConfig(predictor=["oracle"], approach_weight=-1.0)
+
+
+def test_success_rule_reaches_the_loop_and_keeps_default_cache_keys():
+    BenchConfig = common.BenchConfig
+    base = BenchConfig(predictor=["heuristic"])
+    final = BenchConfig(predictor=["heuristic"], success_rule="final", max_steps=6)
+    assert "success_rule" not in base.run_config()  # the default keys runs as before
+    assert final.run_config()["success_rule"] == "final"
+    assert ptg.parse_args(["--success-rule", "final"]).success_rule == "final"
+    # Under "final" every episode runs its whole budget and records whether it ever reached.
+    (job,) = [j for j in common.make_tasks("visually_identical", "reach", final)[:1]]
+    job = {**job, "scenario": "visually_identical", "predictor": "heuristic", "record": False}
+    rec = ptg.run_job(job, dict(final.__dict__))
+    assert rec["steps"] == 6 and rec["reached"] is False and rec["success"] is False
+    with pytest.raises(SystemExit):
+        ptg.parse_args(["--success-rule", "end"])

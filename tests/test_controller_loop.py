@@ -177,3 +177,27 @@ def test_contact_losses_count_pushes_broken_off(env, task):
     # measured pattern: touching from step 5, released by the pull-back, touching again at 12
     assert any(contact[:7]) and not any(contact[7:11]) and all(contact[12:])
     assert log.summary["contact_losses"] == 1
+
+
+def test_success_rule_final_runs_the_budget_and_judges_the_last_step(env, task):
+    # Under "reached" the episode ends at the first step within the tolerances; under "final"
+    # it runs all 40 steps and is judged on the last one (the same first-success step is still
+    # reported). The heuristic stops pushing once the box is within its own tolerance.
+    reached = run_episode(env, HeuristicController(), seed=0, options=task, max_steps=40)
+    final = run_episode(
+        env, HeuristicController(), seed=0, options=task, max_steps=40, success_rule="final"
+    )
+    assert reached.summary["success"] and reached.summary["reached"]
+    first = reached.summary["first_success_step"]
+    assert reached.summary["steps"] == first < 40
+    assert final.summary["steps"] == 40
+    assert final.summary["reached"] and final.summary["first_success_step"] == first
+    last = final.steps[-1]
+    within = (
+        last["pos_err"] <= env.unwrapped.success_pos_tol
+        and np.degrees(last["yaw_err"]) <= env.unwrapped.success_yaw_tol
+    )
+    assert final.summary["success"] == within
+    assert final.summary["pos_err_m"] == pytest.approx(last["pos_err"])
+    with pytest.raises(ValueError, match=r"success_rule='end'; allowed: \('reached', 'final'\)"):
+        run_episode(env, HeuristicController(), seed=0, options=task, success_rule="end")
