@@ -32,6 +32,7 @@ from benchmarks.arms import (
     label,
     model_arm,
     plans,
+    policy_arm,
     policy_dir,
     world_model_dir,
 )
@@ -422,7 +423,8 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     if prior == "policy":
         shared_kw["prior_policy"] = str(policy_dir(cfg.prior_policy))
     if is_policy(spec):
-        return PolicyController(policy_dir(spec), name=label(spec))
+        d, anaesthetised = policy_arm(spec)
+        return PolicyController(d, name=label(spec), anaesthetised=anaesthetised)
     if spec == "heuristic":
         return HeuristicController()
     if spec == "random":
