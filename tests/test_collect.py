@@ -25,7 +25,7 @@ from envs.collect import (
     main,
     plan_push,
 )
-from envs.occlusion import OcclusionConfig
+from envs.occlusion import DROPOUT_STREAM, OcclusionConfig
 from worldmodel.data import EpisodeReader, PushDataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -530,13 +530,87 @@ def test_after_contact_collection_masks_the_frames_info_said(tmp_path):
         np.testing.assert_array_equal(ds[i]["occluded"].numpy(), episodes(d)[t]["occluded"])
 
 
+def dropout_schedule(seed: int, frames: int, p: float, burst: int) -> np.ndarray:
+    """The dropout mask of an env reset with ``seed``, rebuilt from the rule of
+    ``envs.occlusion`` (one draw per frame from the seed's own stream; a frame no burst covers
+    starts one of ``burst`` frames when its draw is below p) without the env."""
+    rng = np.random.default_rng([seed, DROPOUT_STREAM])
+    left, mask = 0, np.zeros(frames, bool)
+    for t in range(frames):
+        left = max(left - 1, 0)
+        u = rng.random()
+        if left == 0 and u < p:
+            left = burst
+        mask[t] = left > 0
+    return mask
+
+
+def test_dropout_collection_masks_the_seeded_bursts(tmp_path):
+    """Two trials with --occlusion dropout --occlusion-p 0.2 --occlusion-burst 3: each stored
+    mask is the burst schedule of its env seed, frame for frame (so the counts match too)."""
+    occ = ["--occlusion", "dropout", "--occlusion-p", "0.2", "--occlusion-burst", "3"]
+    base = ["--split", "train", "--episodes", "2", "--frames", "24", "--no-progress"]
+    assert main([*base, *occ, "--out", str(tmp_path)]) == 0
+    d = tmp_path / "visually_identical" / "train"
+    with EpisodeReader(d / "train-00000.h5") as r:
+        kwargs = r.attrs["env_config"]["kwargs"]
+    assert kwargs == {
+        "scenario": "visually_identical",
+        "object_set": "seen",
+        "occlusion": "dropout",
+        "occlusion_p": 0.2,
+        "occlusion_burst": 3,
+    }
+    eps = episodes(d)
+    assert len(eps) == 2
+    for e in eps.values():
+        want = dropout_schedule(int(e["attrs"]["seed"]), 24, 0.2, 3)
+        assert e["occluded"].dtype == np.bool_ and e["occluded"].shape == (24,)
+        assert 0 < int(want.sum()) < 24  # some frames hidden, some seen
+        assert int(e["occluded"].sum()) == int(want.sum())
+        np.testing.assert_array_equal(e["occluded"], want)
+
+
+def test_occluded_copy_is_the_clean_collection_but_for_images_and_loads_beside_it(tmp_path):
+    """The same command with and without --occlusion after_contact: every array but the images
+    is identical, the images differ on the occluded frames only, and both collections load
+    into one PushDataset with the copies of a push on one side of the split."""
+    base = ["--split", "train", "--episodes", "2", "--frames", "16", "--no-progress"]
+    occ = ["--occlusion", "after_contact", "--occlusion-steps", "4"]
+    assert main([*base, "--out", str(tmp_path / "clean")]) == 0
+    assert main([*base, *occ, "--out", str(tmp_path / "occ")]) == 0
+    dirs = [tmp_path / root / "visually_identical" / "train" for root in ("clean", "occ")]
+    clean, hidden = episodes(dirs[0]), episodes(dirs[1])
+    assert sorted(clean) == sorted(hidden) == ["000000", "000001"]
+    for name, e in clean.items():
+        h = hidden[name]
+        assert "occluded" not in e and int(h["occluded"].sum()) == 4
+        assert sorted(set(h) - {"occluded"}) == sorted(e)
+        assert h["attrs"] == e["attrs"]  # the same push, seed, patch and contact frames
+        for k in e:
+            if k not in ("image", "attrs"):
+                np.testing.assert_array_equal(h[k], e[k], err_msg=k)
+        differs = (h["image"] != e["image"]).reshape(16, -1).any(-1)
+        np.testing.assert_array_equal(differs, h["occluded"])
+    kw = dict(context=2, horizon=3, val_fraction=0.5)
+    val = PushDataset(dirs, split="val", **kw).trial_keys
+    suffix = "@occlusion=after_contact,occlusion_steps=4"
+    assert len(val) == 2 and {k.removesuffix(suffix) for k in val} == set(
+        PushDataset(dirs[0], split="val", **kw).trial_keys
+    )
+
+
 def test_resume_refuses_other_occlusion_settings(tmp_path, capsys):
     base = ["--split", "train", "--episodes", "1", "--frames", "12", "--no-progress"]
     base += ["--out", str(tmp_path)]
     occ = ["--occlusion", "after_contact", "--occlusion-steps", "10"]
     assert main([*base, *occ]) == 0
     capsys.readouterr()
-    for other in (["--occlusion", "after_contact", "--occlusion-steps", "5"], []):
+    others = (
+        ["--occlusion", "after_contact", "--occlusion-steps", "5"],
+        ["--occlusion", "dropout"],
+    )
+    for other in (*others, []):
         assert main([*base, *other]) == 2
         err = capsys.readouterr().err
         assert "holds a different collection (env_config: on disk" in err

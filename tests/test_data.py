@@ -6,6 +6,7 @@ import hashlib
 import json
 import subprocess
 import sys
+import warnings
 from pathlib import Path
 
 import h5py
@@ -114,14 +115,38 @@ def test_occluded_mask_round_trip_and_files_without_it_read_all_false(tmp_path):
         pytest.raises(DataFormatError, match=r"'occluded' has 11 frames but other arrays have 12"),
     ):
         w.write({**synthetic_episode(0), "occluded": mask[:-1]}, index=0)
-    # PushDataset items carry the window of the mask, all False from the old file
-    nz = PushDataset(old, context=2, horizon=3, val_fraction=0.0).normalizer
-    ds = PushDataset([old, tmp_path / "new.h5"], context=2, horizon=3, split="all", normalizer=nz)
-    for i in range(len(ds)):
-        ti, start = ds.locate(i)
-        want = mask[start : start + 5] if ds.trials[ti].name == "000002" else np.zeros(5, bool)
-        assert ds[i]["occluded"].dtype == torch.bool
-        np.testing.assert_array_equal(ds[i]["occluded"].numpy(), want)
+    # PushDataset items carry the window of the mask, all False from the old file, silently
+    # (a warning per item of an old collection would bury the log)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        nz = PushDataset(old, context=2, horizon=3, val_fraction=0.0).normalizer
+        paths = [old, tmp_path / "new.h5"]
+        ds = PushDataset(paths, context=2, horizon=3, split="all", normalizer=nz)
+        for i in range(len(ds)):
+            ti, start = ds.locate(i)
+            want = mask[start : start + 5] if ds.trials[ti].name == "000002" else np.zeros(5, bool)
+            assert ds[i]["occluded"].dtype == torch.bool
+            np.testing.assert_array_equal(ds[i]["occluded"].numpy(), want)
+        batch = next(iter(DataLoader(ds, batch_size=len(ds), shuffle=False)))
+    assert batch["occluded"].shape == (len(ds), 5) and batch["occluded"].dtype == torch.bool
+    # 8 windows of the new trial overlap its 5 hidden frames by 1, 2, 3, 4, 5, 4, 3, 2 frames
+    assert int(batch["occluded"].sum()) == 24
+
+
+def test_inspect_reports_the_occluded_fraction_old_files_counting_as_unoccluded(tmp_path, capsys):
+    mask = np.zeros(T, bool)
+    mask[2:5] = True
+    write_file(tmp_path / "d" / "old.h5", [0, 1])  # no mask: 24 frames, none occluded
+    with EpisodeWriter(tmp_path / "d" / "new.h5", scenario="synthetic", split="train") as w:
+        w.write({**synthetic_episode(2), "occluded": mask}, index=2)
+    out = tmp_path / "r.json"
+    assert inspect_main([str(tmp_path / "d"), "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["occluded_fraction"] == pytest.approx(3 / 36)
+    assert "camera occluded in 8.3% of frames" in capsys.readouterr().out
+    # a collection without the mask reports no fraction (it was not recorded)
+    assert inspect_main([str(tmp_path / "d" / "old.h5"), "--json", str(out)]) == 0
+    assert "occluded_fraction" not in json.loads(out.read_text())
+    assert "camera occluded" not in capsys.readouterr().out
 
 
 def test_writer_exception_leaves_no_file(tmp_path):
@@ -386,6 +411,41 @@ def test_ablations(two_files):
     blind = occlude(batch)
     assert torch.all(blind["image"] == 0.5) and torch.equal(blind["tactile"], batch["tactile"])
     assert float(batch["image"].std()) > 0.1
+    # every frame hidden, every frame marked; the batch's own mask is untouched
+    assert blind["occluded"].dtype == torch.bool and blind["occluded"].shape == (3, 5)
+    assert bool(blind["occluded"].all()) and not bool(batch["occluded"].any())
+
+
+def test_occlude_marks_exactly_the_frames_it_hides(two_files):
+    ds = PushDataset(two_files, context=2, horizon=3)
+    batch = next(iter(DataLoader(ds, batch_size=3, shuffle=False)))
+    data_mask = torch.zeros(3, 5, dtype=torch.bool)
+    data_mask[0, 1] = True  # a frame the collection's camera occlusion hid
+    batch["occluded"] = data_mask
+    hide = torch.zeros(3, 5, dtype=torch.bool)
+    hide[:, 3:] = True
+    hide[2, 0] = True
+    out = occlude(batch, hide)
+    grey = (out["image"] == 0.5).flatten(2).all(-1)  # (B, T): the frame is uniform grey
+    assert torch.equal(grey, hide)
+    assert torch.equal(out["image"][~hide], batch["image"][~hide])
+    assert torch.equal(out["occluded"], hide | data_mask)
+    assert int(out["occluded"].sum()) == 3 * 2 + 1 + 1
+    assert not bool(batch["occluded"][:, 3:].any())  # the input batch is unchanged
+    # a (T,) mask hides those frames of every window; a batch without a mask gets one
+    del batch["occluded"]
+    last = torch.tensor([False, False, False, False, True])
+    out = occlude(batch, last)
+    assert torch.equal(out["occluded"], last.expand(3, 5))
+    assert torch.equal((out["image"] == 0.5).flatten(2).all(-1), last.expand(3, 5))
+    out["occluded"][0, 0] = True  # the returned mask is the caller's own, not a view
+    assert not bool(last[0])
+    with pytest.raises(
+        ValueError, match=r"frames must be a bool tensor \(\.\.\., T\), got a torch.float32"
+    ):
+        occlude(batch, torch.ones(3, 5))
+    with pytest.raises(ValueError, match=r"frames of shape \(4,\) do not broadcast .* \(3, 5\)"):
+        occlude(batch, torch.ones(4, dtype=torch.bool))
 
 
 def test_data_package_needs_no_simulator():

@@ -7,6 +7,7 @@ from collections import OrderedDict
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -33,10 +34,13 @@ BRANCH_KEYS = ("branch_start", "branch_ee_pose", "branch_object_pose", "branch_t
 
 @dataclass(frozen=True)
 class Trial:
-    """One episode of one file: ``key`` is unique across files (scenario/split/name);
-    ``group`` names its mirrored-pair group across files (scenario/split/number), "" for
-    none (trials of one group are the same push under mirrored patches); ``patch`` is the
-    trial's hidden friction patch, "" when the file does not record one."""
+    """One episode of one file: ``key`` is unique across files (scenario/split/name, plus
+    ``@`` and the camera occlusion of a collection made with one, :func:`occlusion_tag`);
+    ``base`` is the key without that tag: the clean and occluded copies of one push share it
+    and are split together. ``group`` names its mirrored-pair group across files
+    (scenario/split/number, tagged like the key), "" for none (trials of one group are the
+    same push under mirrored patches); ``patch`` is the trial's hidden friction patch, ""
+    when the file does not record one."""
 
     file: int
     name: str
@@ -44,6 +48,22 @@ class Trial:
     key: str
     group: str = ""
     patch: str = ""  # the hidden friction patch (simulated data), "" when not recorded
+    base: str = ""  # key without the occlusion tag ("": the key itself)
+
+    @property
+    def unit(self) -> str:
+        """What the train / validation split assigns: the push, whatever the camera saw."""
+        return self.base or self.key
+
+
+def occlusion_tag(env_config: dict[str, Any]) -> str:
+    """The camera occlusion a collection was made with, from its ``env_config`` (the env's
+    ``occlusion*`` constructor arguments, e.g. ``occlusion=after_contact,occlusion_steps=10``);
+    "" without one, so the keys of unoccluded collections stay what they were."""
+    kwargs = env_config.get("kwargs") if isinstance(env_config, dict) else None
+    if not isinstance(kwargs, dict) or kwargs.get("occlusion", "none") == "none":
+        return ""
+    return ",".join(f"{k}={kwargs[k]}" for k in sorted(kwargs) if k.startswith("occlusion"))
 
 
 def index_trials(paths: str | Path | Iterable[str | Path]) -> tuple[list[Path], list[Trial]]:
@@ -53,26 +73,32 @@ def index_trials(paths: str | Path | Iterable[str | Path]) -> tuple[list[Path], 
     seen: dict[str, Path] = {}
     for fi, path in enumerate(files):
         with EpisodeReader(path) as r:
+            where = f"{r.attrs['scenario']}/{r.attrs['split']}"
+            tag = occlusion_tag(r.attrs.get("env_config", {}))
+            suffix = f"@{tag}" if tag else ""
             for name, length in zip(r.names, r.lengths, strict=True):
-                key = f"{r.attrs['scenario']}/{r.attrs['split']}/{name}"
+                key = f"{where}/{name}{suffix}"
                 if key in seen:
                     raise DataFormatError(
                         path, f"trial {key!r} also in {seen[key]}; a trial must appear once", name
                     )
                 seen[key] = path
                 g = int(r.episode_attr(name, "group", -1))
-                group = f"{r.attrs['scenario']}/{r.attrs['split']}/{g}" if g >= 0 else ""
+                group = f"{where}/{g}{suffix}" if g >= 0 else ""
                 patch = str(r.episode_attr(name, "friction_patch", ""))
-                trials.append(Trial(fi, name, length, key, group, patch))
+                base = f"{where}/{name}" if tag else ""
+                trials.append(Trial(fi, name, length, key, group, patch, base))
     return files, trials
 
 
 def split_trials(trials: list[Trial], split: str, val_fraction: float, seed: int) -> list[Trial]:
     """Seeded split by trial: a trial's windows are all in train or all in val.
 
-    The permutation is over trial keys sorted by name, so it does not depend on the order
-    the paths were given in; round(val_fraction * n) trials (at least one when n >= 2 and
-    val_fraction > 0) go to val.
+    The permutation is over the trials' units (``Trial.unit``: the key, without the
+    occlusion tag, so a push's clean and occluded copies go to the same side) sorted by
+    name, so it does not depend on the order the paths were given in; round(val_fraction *
+    n) of the n units (at least one when n >= 2 and val_fraction > 0) go to val. Without
+    occluded collections the units are the keys, one per trial.
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
@@ -80,13 +106,13 @@ def split_trials(trials: list[Trial], split: str, val_fraction: float, seed: int
         raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
     if split == "all":
         return list(trials)
-    ordered = sorted(trials, key=lambda t: t.key)
-    n_val = round(val_fraction * len(ordered))
-    if val_fraction > 0 and len(ordered) >= 2:
+    units = sorted({t.unit for t in trials})
+    n_val = round(val_fraction * len(units))
+    if val_fraction > 0 and len(units) >= 2:
         n_val = max(n_val, 1)
-    perm = np.random.default_rng(seed).permutation(len(ordered))
-    val_idx = set(perm[:n_val].tolist())
-    chosen = [t for i, t in enumerate(ordered) if (i in val_idx) == (split == "val")]
+    perm = np.random.default_rng(seed).permutation(len(units))
+    val_units = {units[i] for i in perm[:n_val].tolist()}
+    chosen = [t for t in trials if (t.unit in val_units) == (split == "val")]
     return sorted(chosen, key=lambda t: (t.file, t.name))
 
 

@@ -66,6 +66,7 @@ def inspect_dataset(
     tac_peak = np.zeros(3)
     tac_n = 0
     contact = slip = gt_frames = 0
+    occluded: int | None = None  # occluded frames; None: no file holds the mask
     step_changes: list[np.ndarray] = []
     protocols: Counter[str] = Counter()
     samples: list[tuple[str, dict[str, np.ndarray]]] = []
@@ -92,6 +93,8 @@ def inspect_dataset(
                     contact += int(arrays["contact"].sum())
                     slip += int(arrays["slip"].sum()) if "slip" in arrays else 0
                     gt_frames += len(arrays["contact"])
+                if "occluded" in arrays:
+                    occluded = (occluded or 0) + int(arrays["occluded"].sum())
                 steps = np.diff(arrays["ee_pose"][:, :2].astype(np.float64), axis=0)
                 step_changes.append(np.linalg.norm(np.diff(steps, axis=0), axis=1))
                 if attrs.get("protocol"):
@@ -139,6 +142,8 @@ def inspect_dataset(
     if gt_frames:
         report["contact_fraction"] = contact / gt_frames
         report["slip_fraction"] = slip / gt_frames
+    if occluded is not None:  # files without the mask count as all-False (schema.ABSENT_FALSE)
+        report["occluded_fraction"] = occluded / report["frames"]
     if patches:
         report["friction_patches"] = dict(sorted(patches.items()))
     if objects:
@@ -216,6 +221,8 @@ def format_report(report: dict[str, Any]) -> str:
             f"contact in {100 * report['contact_fraction']:.1f}% of frames, slip in "
             f"{100 * report['slip_fraction']:.1f}%"
         )
+    if "occluded_fraction" in report:
+        lines.append(f"camera occluded in {100 * report['occluded_fraction']:.1f}% of frames")
     if "fingertip_step_change" in report:
         f = report["fingertip_step_change"]
         lines.append(
