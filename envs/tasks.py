@@ -285,3 +285,20 @@ register_suite(
         description="turning pushes at full speed, budget 1.0x the push: slip limits bind",
     )
 )
+# Longer turning pushes for the occluded suites (issue 25): the camera hidden from the first
+# contact leaves 60-80 steps of the push unseen, so a controller without touch must carry the
+# box's pose through a larger turn than on `turn` (the occlusion design study,
+# docs/experiments/2026-12-24-occluded-suite-design.md).
+register_suite(
+    SuiteConfig(
+        name="turn-long",
+        scenario="visually_identical",
+        push_steps=(60, 80),
+        max_distance=0.15,
+        min_yaw_change=60.0,
+        budget=None,
+        budget_factor=1.3,
+        max_tries=300,
+        description="longer pushes that turn the box >= 60 deg within 15 cm; budget 1.3x the push",
+    )
+)

@@ -98,3 +98,10 @@ def test_household_tasks_whose_cluster_does_not_fit_are_resampled(hh_env):
         t = sample_task(hh_env, "reach", seed)
         _, info = hh_env.reset(seed=t.seed, options=dict(t.options))
         assert list(info["objects"]) == list(t.options["objects"])
+
+
+def test_turn_long_suite_meets_its_bounds(vi_env):
+    # The occluded suites' candidate: 60-80 step pushes turning >= 60 deg within 15 cm.
+    t = sample_task(vi_env, "turn-long", 100_000, friction_patch="corner_fl")
+    assert 60 <= t.push_steps <= 80 and abs(t.yaw_change) >= 60.0
+    assert 0.03 <= t.distance <= 0.15 and t.budget == math.ceil(1.3 * t.push_steps)
