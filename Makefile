@@ -79,5 +79,14 @@ rl-baselines: $(STAMP)
 	wait $$pid && test $$rc -eq 0
 	$(PY) benchmarks/train_rl.py --algo ppo --steps 200000 --learning-rate 3e-4 --seed 0 --out $(RL)/ppo --ship checkpoints/rl/ppo > $(RL)/ppo.log 2>&1
 
+# The household experiment (issue 26, docs/worldmodel.md#household): household data (2,000
+# training trials, the paper's 250 + 250 seen / unseen test clusters), the seven predictors at
+# the small preset (SVG and SPOTS over 3 seeds) two at a time with one thread each, the paper's
+# evaluation with paired intervals (results/household/), then checkpoints/household/svg, spots,
+# actp. Every step skips what is done: after an interruption, `make household` again resumes.
+.PHONY: household
+household: $(STAMP)
+	$(PY) benchmarks/household.py all
+
 clean:
 	rm -rf $(VENV) results .pytest_cache

@@ -3,6 +3,11 @@
     make checkpoints                                          # collect, train, then this step
     python -m benchmarks.ship_checkpoints --runs runs/ship --out checkpoints [--names ...]
 
+The command line ships the box set (``BOX``: ``checkpoints/svg``, ``spots``, ``actp``);
+``benchmarks/household.py ship`` calls :func:`ship` with its own :class:`ShippedSet`
+(``checkpoints/household/``). A set names the command that makes it, its training data's
+collection commands and its reproduce set.
+
 For every name, ``RUNS/<name>/best`` (config.json + model.safetensors, normaliser inside the
 config) is copied to ``OUT/<name>/``, and ``OUT/<name>/provenance.json`` records where it comes
 from: the command, the training command, the commit and the time it was trained at, the
@@ -28,6 +33,7 @@ import platform
 import shutil
 import sys
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,16 +58,81 @@ REPRODUCE = [
 TOLERANCE = {"rel": 0.02, "abs": 1e-4}  # per figure: |got - recorded| <= abs + rel * |recorded|
 STEPS = (1, 5, 10)
 COMMAND = "make checkpoints"
+# What a shipped folder holds, and the size budget of a set (the box set's: <= 20 MB in all).
+FILES = ("config.json", "history.csv", "model.safetensors", "provenance.json")
+BUDGET_BYTES = 20 * 2**20
 
-__all__ = ["COMMAND", "NAMES", "REPRODUCE", "TOLERANCE", "collect_reproduce_set", "figures"]
+
+@dataclass(frozen=True)
+class ShippedSet:
+    """One set of shipped checkpoints: how it is made and on what its figures are checked.
+
+    command: the command that makes the set (provenance ``command``); collect: the training
+    data's collection commands; reproduce: the ``python -m envs.collect`` arguments of the
+    reproduce set (they must name ``--scenario`` and ``--split``); trained: how the runs
+    shared the machine (appended to provenance ``machine``); budget_bytes: the set's size
+    budget.
+    """
+
+    command: str
+    collect: tuple[str, ...]
+    reproduce: tuple[str, ...]
+    trained: str
+    budget_bytes: int = BUDGET_BYTES
+
+    def __post_init__(self) -> None:
+        for flag in ("--scenario", "--split"):
+            if flag not in self.reproduce[:-1]:
+                raise ValueError(f"reproduce arguments {list(self.reproduce)} lack {flag} VALUE")
+
+    def _arg(self, flag: str) -> str:
+        return self.reproduce[self.reproduce.index(flag) + 1]
+
+    def reproduce_dir(self, out: Path) -> Path:
+        """Where ``collect_reproduce_set(out, self)`` puts the trials: OUT/<scenario>/<split>."""
+        return out / self._arg("--scenario") / self._arg("--split")
+
+    @property
+    def reproduce_command(self) -> str:
+        """The reproduce set's collection command, as provenance records it."""
+        return "python -m envs.collect " + " ".join(self.reproduce) + " --out DIR"
 
 
-def collect_reproduce_set(out: Path) -> Path:
-    """Collect the reproduce set into ``out`` (resumes; the same trials on every machine)."""
-    rc = collect_main([*REPRODUCE, "--out", str(out), "--no-progress"])
+# The box set: checkpoints/svg, spots, actp (`make checkpoints`).
+BOX = ShippedSet(
+    command=COMMAND,
+    collect=(
+        "python -m envs.collect --scenario visually_identical --split train "
+        "--preset control --workers 2 --seed 0 --out runs/ship/data",
+    ),
+    reproduce=tuple(REPRODUCE),
+    trained="SVG and SPOTS trained side by side",
+)
+
+__all__ = [
+    "BOX",
+    "BUDGET_BYTES",
+    "COMMAND",
+    "FILES",
+    "NAMES",
+    "REPRODUCE",
+    "TOLERANCE",
+    "ShippedSet",
+    "collect_reproduce_set",
+    "figures",
+    "folder_problems",
+    "ship",
+    "shipped_problems",
+]
+
+
+def collect_reproduce_set(out: Path, shipped: ShippedSet = BOX) -> Path:
+    """Collect the set's reproduce set into ``out`` (resumes; the same trials on every
+    machine); returns its folder."""
+    rc = collect_main([*shipped.reproduce, "--out", str(out), "--no-progress"])
     if rc != 0:
         raise RuntimeError(f"collecting the reproduce set failed (exit {rc})")
-    return out / "visually_identical" / "test_unseen"
+    return shipped.reproduce_dir(out)
 
 
 def figures(checkpoint_dir: Path, data: Path, threads: int = 2) -> dict[str, float]:
@@ -107,7 +178,9 @@ def training_command(run: dict[str, Any]) -> str:
     return " ".join(parts)
 
 
-def provenance(name: str, run_dir: Path, repro: dict[str, float]) -> dict[str, Any]:
+def provenance(
+    name: str, run_dir: Path, repro: dict[str, float], shipped: ShippedSet = BOX
+) -> dict[str, Any]:
     meta = json.loads((run_dir / "best" / "config.json").read_text())
     extra = meta["extra"]
     hist = json.loads((run_dir / "history.json").read_text())
@@ -118,7 +191,7 @@ def provenance(name: str, run_dir: Path, repro: dict[str, float]) -> dict[str, A
         "name": name,
         "model": meta["model"],
         "parameters": extra.get("parameters"),
-        "command": COMMAND,
+        "command": shipped.command,
         "training_command": training_command(run),
         "git_commit": extra.get("git_commit"),
         "trained_until": dt.datetime.fromtimestamp(
@@ -126,13 +199,10 @@ def provenance(name: str, run_dir: Path, repro: dict[str, float]) -> dict[str, A
         ).isoformat(timespec="seconds"),
         "packaged": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
         "machine": f"{platform.machine()}, {os.cpu_count()} CPU cores, torch threads "
-        f"{run['threads']} (SVG and SPOTS trained side by side)",
+        f"{run['threads']} ({shipped.trained})",
         "torch": meta.get("torch_version"),
         "data": {
-            "collect": [
-                "python -m envs.collect --scenario visually_identical --split train "
-                "--preset control --workers 2 --seed 0 --out runs/ship/data"
-            ],
+            "collect": list(shipped.collect),
             "data_seed": data["data_seed"],
             "trials": {"train": extra["n_train_windows"], "val": extra["n_val_windows"]},
             "files": data["files"],
@@ -145,7 +215,7 @@ def provenance(name: str, run_dir: Path, repro: dict[str, float]) -> dict[str, A
         },
         "validation": extra["val"],
         "reproduce": {
-            "collect": "python -m envs.collect " + " ".join(REPRODUCE) + " --out DIR",
+            "collect": shipped.reproduce_command,
             "figures": repro,
             "tolerance": TOLERANCE,
         },
@@ -165,17 +235,26 @@ def _replace_dir(src: Path, dst: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
-def ship(runs: Path, out: Path, names: list[str], threads: int = 2) -> dict[str, Any]:
+def ship(
+    runs: Path,
+    out: Path,
+    names: Sequence[str],
+    threads: int = 2,
+    shipped: ShippedSet = BOX,
+    train_hint: str = "make checkpoint-runs",
+) -> dict[str, Any]:
+    """Package ``RUNS/<name>/best`` as ``OUT/<name>/`` for every name (see the module doc);
+    returns each name's provenance. train_hint: the command a missing run asks for."""
     missing = [n for n in names if not (runs / n / "best" / "config.json").is_file()]
     if missing:
-        raise UsageError(f"no trained run for {missing} in {runs} (run `make checkpoint-runs`)")
-    shipped = {}
+        raise UsageError(f"no trained run for {missing} in {runs} (run `{train_hint}`)")
+    done = {}
     with tempfile.TemporaryDirectory() as tmp:
-        data = collect_reproduce_set(Path(tmp))
+        data = collect_reproduce_set(Path(tmp), shipped)
         for name in names:
             src = runs / name / "best"
             repro = figures(src, data, threads)
-            prov = provenance(name, runs / name, repro)
+            prov = provenance(name, runs / name, repro, shipped)
             out.mkdir(parents=True, exist_ok=True)
             part = Path(tempfile.mkdtemp(prefix=f".{name}.", dir=out))
             try:  # the folder appears whole or not at all
@@ -186,9 +265,65 @@ def ship(runs: Path, out: Path, names: list[str], threads: int = 2) -> dict[str,
                 _replace_dir(part, out / name)
             finally:
                 shutil.rmtree(part, ignore_errors=True)
-            shipped[name] = prov
+            done[name] = prov
             print(f"{name}: {json.dumps(repro, indent=None)}")
-    return shipped
+    return done
+
+
+def folder_problems(root: Path, names: Sequence[str], shipped: ShippedSet = BOX) -> list[str]:
+    """What is wrong with the shipped folders ``ROOT/<name>``: files other than ``FILES``, a
+    total size over the set's budget. Empty when complete."""
+    problems, total = [], 0
+    for name in names:
+        d = root / name
+        held = sorted(p.name for p in d.iterdir()) if d.is_dir() else []
+        if held != sorted(FILES):
+            problems.append(f"{d}: holds {held}, expected {sorted(FILES)}")
+        total += sum(p.stat().st_size for p in d.iterdir() if p.is_file()) if held else 0
+    if total > shipped.budget_bytes:
+        problems.append(f"{root}: {total} bytes in all, over the budget of {shipped.budget_bytes}")
+    return problems
+
+
+def shipped_problems(
+    d: Path, name: str, data: Path, shipped: ShippedSet = BOX, threads: int = 1
+) -> list[str]:
+    """Every way the shipped checkpoint ``d`` fails its provenance: it loads (config checksum,
+    weights' sha256) as model ``name``, its files' recorded sha256 hold, the provenance is
+    complete (commands, commit, data seed 0, training time) and names the set's reproduce
+    command and ``TOLERANCE``, it predicts the pose change (and images, but for ACTP), and its
+    figures on the reproduce set ``data`` are its recorded ones within ``TOLERANCE``. Empty
+    when it reproduces."""
+    prov = json.loads((d / "provenance.json").read_text())
+    model, _, meta = checkpoint.load(d)  # raises CheckpointError on a damaged checkpoint
+    problems = []
+    if not meta["model"] == prov["model"] == name:
+        problems.append(f"model: checkpoint {meta['model']!r}, provenance {prov['model']!r}")
+    problems += [
+        f"{f}: sha256 differs from provenance"
+        for f, digest in prov["files"].items()
+        if sha256_file(d / f) != digest
+    ]
+    keys = ("command", "training_command", "git_commit", "trained_until", "data")
+    problems += [f"provenance {k!r} is empty" for k in keys if not prov.get(k)]
+    if prov["data"]["data_seed"] != 0 or not prov["training"]["seconds"] > 0:
+        problems.append(f"data seed {prov['data']['data_seed']}, {prov['training']} trained")
+    if prov["reproduce"]["tolerance"] != TOLERANCE:
+        problems.append(f"tolerance {prov['reproduce']['tolerance']}, not {TOLERANCE}")
+    if prov["reproduce"]["collect"] != shipped.reproduce_command:
+        problems.append(f"reproduce set {prov['reproduce']['collect']!r}, not this set's")
+    if name != "actp" and not model.predicts_images:
+        problems.append("predicts no images")
+    if not model.predicts_pose_change:
+        problems.append("predicts no pose change")
+    got = figures(d, data, threads=threads)
+    want = prov["reproduce"]["figures"]
+    if set(got) != set(want):
+        problems.append(f"figures {sorted(got)}, recorded {sorted(want)}")
+    bad = {k: (got[k], v) for k, v in want.items() if k in got and not within_tolerance(got[k], v)}
+    if bad:
+        problems.append(f"figures off their recorded values (got, recorded): {bad}")
+    return problems
 
 
 @dataclass

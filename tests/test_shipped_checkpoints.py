@@ -1,39 +1,32 @@
 """The shipped world-model checkpoints (checkpoints/svg, spots, actp): each loads with its
 integrity checks, carries its provenance, and reproduces its recorded figures on the reproduce
 set collected afresh (``benchmarks.ship_checkpoints.REPRODUCE``) within
-``benchmarks.ship_checkpoints.TOLERANCE``."""
+``benchmarks.ship_checkpoints.TOLERANCE``. The checks are ``folder_problems`` and
+``shipped_problems``, which tests/test_household_pipeline.py applies to checkpoints/household."""
 
-import json
 from pathlib import Path
 
 import pytest
 
 from benchmarks.ship_checkpoints import (
+    BOX,
     NAMES,
-    TOLERANCE,
     collect_reproduce_set,
-    figures,
-    within_tolerance,
+    folder_problems,
+    shipped_problems,
 )
-from core.io import sha256_file
-from worldmodel import checkpoint
 
 ROOT = Path(__file__).resolve().parents[1] / "checkpoints"
 
 
 @pytest.fixture(scope="module")
 def reproduce_set(tmp_path_factory):
-    return collect_reproduce_set(tmp_path_factory.mktemp("reproduce"))
+    return collect_reproduce_set(tmp_path_factory.mktemp("reproduce"), BOX)
 
 
 def test_checkpoints_are_small_and_complete():
-    total = 0
-    for name in NAMES:
-        d = ROOT / name
-        files = sorted(p.name for p in d.iterdir())
-        assert files == ["config.json", "history.csv", "model.safetensors", "provenance.json"]
-        total += sum(p.stat().st_size for p in d.iterdir())
-    assert total <= 20 * 2**20  # the issue's budget: <= 20 MB in all
+    assert BOX.budget_bytes == 20 * 2**20  # the issue's budget: <= 20 MB in all
+    assert folder_problems(ROOT, NAMES, BOX) == []
 
 
 # TOLERANCE (2 % + 1e-4 per figure) is the shipped provenance's own. Measured across CPU
@@ -45,21 +38,4 @@ def test_checkpoints_are_small_and_complete():
 @pytest.mark.numerics
 @pytest.mark.parametrize("name", NAMES)
 def test_shipped_checkpoint_reproduces_its_recorded_figures(name, reproduce_set):
-    d = ROOT / name
-    prov = json.loads((d / "provenance.json").read_text())
-    model, _, meta = checkpoint.load(d)  # verifies the config checksum and weights' sha256
-    assert meta["model"] == prov["model"] == name
-    for f, digest in prov["files"].items():
-        assert sha256_file(d / f) == digest
-    for key in ("command", "training_command", "git_commit", "trained_until", "data"):
-        assert prov[key], key
-    assert prov["data"]["data_seed"] == 0 and prov["training"]["seconds"] > 0
-    assert prov["reproduce"]["tolerance"] == TOLERANCE
-    if name != "actp":
-        assert model.predicts_images
-    assert model.predicts_pose_change
-    got = figures(d, reproduce_set, threads=1)
-    want = prov["reproduce"]["figures"]
-    assert set(got) == set(want)
-    bad = {k: (got[k], v) for k, v in want.items() if not within_tolerance(got[k], v)}
-    assert not bad, f"{name}: figures off their recorded values (got, recorded): {bad}"
+    assert shipped_problems(ROOT / name, name, reproduce_set, BOX) == []
