@@ -23,6 +23,7 @@ BAD = {
     "benchmarks.belief_accuracy": (["d.h5", "--models", "a=b", "--horizon", "-7"], "-7"),
     "benchmarks.bracket_study": (["--tasks", "-7"], "-7"),
     "benchmarks.compare_runs": (["nowhere-7.json", "b.json"], "nowhere-7.json"),
+    "benchmarks.household": (["all", "--epochs", "-7"], "-7"),
     "benchmarks.occlusion_tracking": (["--episodes", "-7"], "-7"),
     "benchmarks.data_speed": (["--workers", "-7"], "-7"),
     "benchmarks.dynamics_data": (["--out", "o", "--episodes", "-7"], "-7"),
