@@ -77,6 +77,11 @@ class DynamicsDataConfig:
     occlusion_steps: int | None = option(
         None, help="after_contact: occluded frames from the first contact (default: to the end)"
     )
+    success_rule: Literal["reached", "final"] = option(
+        "reached",
+        help="episode end (controller.loop.SUCCESS_RULES): reached = at the first success; "
+        "final = the whole budget, so states past the goal (and long occlusions) are recorded",
+    )
     driver: str = option("heuristic", help="heuristic, or an MPC arm of push_to_goal.py")
     noise: float = option(0.4, help="exploration noise: per episode std drawn in [0, noise]")
     driver_repeat: int = option(
@@ -125,6 +130,8 @@ class DynamicsDataConfig:
             d.pop(k)
         if self.driver == "heuristic":
             d.pop("driver_repeat")  # no planner
+        if self.success_rule == "reached":
+            d.pop("success_rule")  # the default: folders collected before the option resume
         return {k: v for k, v in d.items() if v is not None and v != "none"}
 
 
@@ -207,7 +214,10 @@ def run_job(job: dict) -> dict:
     t0 = time.perf_counter()
     task = sample_task(env, cfg.suite, seed, friction_patch=job["patch"])
     steps = cfg.max_steps or task.budget
-    log = run_episode(env, rec, seed=seed, options=dict(task.options), max_steps=steps)
+    log = run_episode(
+        env, rec, seed=seed, options=dict(task.options), max_steps=steps,
+        success_rule=cfg.success_rule,
+    )  # fmt: skip
     rows = rec.rows
     arrays = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
     arrays["goal"] = np.asarray(task.options["goal"], np.float64)

@@ -218,6 +218,12 @@ def test_branch_data_files_resume_and_refuse_other_settings(branch_data, capsys)
     assert "collected with other settings" in capsys.readouterr().err
     assert dynamics_data.main(["--out", str(out), "--seed", "0"]) == 2
     assert dynamics_data.main(["--out", str(out), "--patches", "corner_fl"]) == 2
+    # Another episode end is another collection; the default keeps older manifests' keys.
+    assert dynamics_data.main([*argv[:-2], "--success-rule", "final", "--workers", "1"]) == 2
+    assert "collected with other settings" in capsys.readouterr().err
+    cfg = dynamics_data.DynamicsDataConfig(out=out, success_rule="final")
+    assert cfg.manifest()["success_rule"] == "final"
+    assert "success_rule" not in dynamics_data.DynamicsDataConfig(out=out).manifest()
 
 
 def test_train_script_writes_loadable_heads_that_run_as_a_benchmark_arm(branch_data, tmp_path,
