@@ -206,9 +206,9 @@ def print_tables(summary: dict, paired: dict | None = None) -> None:
     for group, rows in summary.items():
         print(f"\n## {group}")
         head = (
-            f"{'predictor':<22} {'n':>3} {'success (95% CI)':>22} {'pos err cm':>10} "
-            f"{'yaw err deg':>11} {'slip/ep':>8} {'c.loss/ep':>9} {'plan ms med/p95':>16} "
-            f"{'filter/ep':>9} {'fallb/ep':>8}"
+            f"{'predictor':<22} {'n':>3} {'success (95% CI)':>22} {'reached':>7} "
+            f"{'pos err cm':>10} {'yaw err deg':>11} {'slip/ep':>8} {'c.loss/ep':>9} "
+            f"{'plan ms med/p95':>16} {'filter/ep':>9} {'fallb/ep':>8}"
         )
         print(head)
         print("-" * len(head))
@@ -217,7 +217,8 @@ def print_tables(summary: dict, paired: dict | None = None) -> None:
             succ = f"{s['success_rate']:.2f} [{lo:.2f}, {hi:.2f}]"
             plan = f"{s['plan_ms_median']:.1f}/{s['plan_ms_p95']:.1f}"
             print(
-                f"{label(name):<22} {s['episodes']:>3} {succ:>22} {s['pos_err_cm']:>10.2f} "
+                f"{label(name):<22} {s['episodes']:>3} {succ:>22} {s['reached_rate']:>7.2f} "
+                f"{s['pos_err_cm']:>10.2f} "
                 f"{s['yaw_err_deg']:>11.1f} {s['slip_per_episode']:>8.2f} "
                 f"{s['contact_losses_per_episode']:>9.2f} {plan:>16} "
                 f"{s['filter_interventions']:>9.2f} {s['filter_fallbacks']:>8.2f}"

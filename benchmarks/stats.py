@@ -53,6 +53,11 @@ def summarise(episodes: list[dict]) -> dict:
         "episodes": n,
         "success_rate": k / n if n else float("nan"),
         "success_ci": list(wilson_interval(k, n)),
+        # Ever within the tolerances (differs from success under --success-rule final;
+        # records from before the field count their success).
+        "reached_rate": sum(bool(e.get("reached", e["success"])) for e in episodes) / n
+        if n
+        else float("nan"),
         "pos_err_cm": pos[0],
         "pos_err_cm_ci": [pos[1], pos[2]],
         "yaw_err_deg": yaw[0],

@@ -324,7 +324,7 @@ def test_run_writes_json_csv_plot_gif_and_resumes(tmp_path, capsys, monkeypatch)
     s = data["summary"]["visually_identical/reach"]
     assert set(s) == {"heuristic", "random"}
     for key in (
-        "success_rate", "success_ci", "pos_err_cm", "pos_err_cm_ci", "yaw_err_deg",
+        "success_rate", "success_ci", "reached_rate", "pos_err_cm", "pos_err_cm_ci", "yaw_err_deg",
         "yaw_err_deg_ci", "slip_per_episode", "plan_ms_median", "plan_ms_p95",
         "filter_interventions",
     ):  # fmt: skip
@@ -581,3 +581,16 @@ def test_success_rule_reaches_the_loop_and_keeps_default_cache_keys():
     assert rec["steps"] == 6 and rec["reached"] is False and rec["success"] is False
     with pytest.raises(SystemExit):
         ptg.parse_args(["--success-rule", "end"])
+
+
+def test_summary_reached_rate_counts_episodes_ever_within_the_tolerances():
+    base = {"pos_err_m": 0.01, "yaw_err_deg": 1.0, "slip_events": 0, "filter_fallbacks": 0,
+            "filter_interventions": 0, "steps": 5, "plan_ms": [1.0]}  # fmt: skip
+    eps = [
+        {**base, "success": True, "reached": True},
+        {**base, "success": False, "reached": True},  # reached, then pushed off (final rule)
+        {**base, "success": False, "reached": False},
+        {**base, "success": True},  # a record from before the field: its success
+    ]
+    s = bstats.summarise(eps)
+    assert s["success_rate"] == 0.5 and s["reached_rate"] == 0.75
