@@ -263,6 +263,12 @@ class BenchConfig:
         "member std, |std xy| / pos_scale + std yaw / yaw_scale (0 = off; predictors without "
         "an ensemble are unaffected)",
     )
+    occluded_pose: Literal["predictor", "camera"] = option(
+        "predictor",
+        help="the MPC cost's current object pose while the camera cannot see it "
+        "(MPCConfig.occluded_pose): the predictor's own estimate, or the last confident camera "
+        "pose (the behaviour before 2026-12-24)",
+    )
     success_rule: Literal["reached", "final"] = option(
         "reached",
         help="episode success (controller.loop.SUCCESS_RULES): reached = within the goal "
@@ -399,6 +405,8 @@ class BenchConfig:
             skip.add("pessimism")
         if self.success_rule == "reached":  # the default: cache keys as before the option
             skip.add("success_rule")
+        if self.occluded_pose == "predictor":  # the default (code changes key the cache anyway)
+            skip.add("occluded_pose")
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 
@@ -414,7 +422,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     limits (speed, dt, workspace, calibrated taxel limits) when the controller is reset.
     predictor: an already loaded ``worldmodel.inference.Predictor`` for a checkpoint spec."""
     prior = None if cfg.prior == "none" else cfg.prior
-    shared_kw: dict = {"prior": prior}  # MPCConfig options of every MPC arm
+    shared_kw: dict = {"prior": prior, "occluded_pose": cfg.occluded_pose}  # every MPC arm's
     cost_kw = {} if cfg.approach_weight == 1.0 else {"approach_weight": cfg.approach_weight}
     if cfg.pessimism != 0.0:
         cost_kw["pessimism"] = cfg.pessimism
@@ -435,7 +443,11 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         mpc = MPCConfig(
             planner=cfg.planner_config(spec),
             # Random shooting stays the pure "same budget, no optimiser, no prior" baseline.
-            **({"prior": None} if spec == "oracle-rs" else shared_kw),
+            **(
+                {"prior": None, "occluded_pose": cfg.occluded_pose}
+                if spec == "oracle-rs"
+                else shared_kw
+            ),
         )
         beliefs = {"oracle-blind": "blind", "oracle-mirror": "mirror", **VISION_ORACLES}
         pred = OraclePredictor(

@@ -270,6 +270,13 @@ class DynamicsPredictor(BasePredictor):
                              f"{self.head.config.feature_dim}")  # fmt: skip
         return f, frame_angle(raw, self.blocks, self.frame), raw[anchor_key(self.blocks)]
 
+    def current_pose(self) -> np.ndarray | None:
+        """The head's pose one step ahead with the fingertip held still (a quasi-static box
+        does not move unpushed): under occlusion the anchor is the last seen pose, so this is
+        the head's estimate of where the box went since (its members' mean)."""
+        still = torch.zeros(1, self.head.config.horizon, 2)
+        return self.rollout(still)["object_pose"][0, 0].double().numpy()
+
     def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
         f, th, anchor = self.features()
         cand = torch.as_tensor(candidates, dtype=torch.float32).clamp(-1, 1)

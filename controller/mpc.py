@@ -46,6 +46,8 @@ from controller.safety import (
 )
 from core.pose import PoseConfig
 
+OCCLUDED_POSE = ("predictor", "camera")
+
 
 @dataclass
 class MPCConfig:
@@ -55,7 +57,10 @@ class MPCConfig:
     cost, safety, pose: the configs of those parts.
     use_filter: pass the first action through the QP filter. fd_eps: finite-difference step
     (action units) of the taxel Jacobian. min_pose_confidence: below this, the image pose
-    estimate of the current state is ignored and the last confident one kept.
+    estimate of the current state is ignored. occluded_pose: what the cost reads then,
+    "predictor" (its own estimate, ``current_pose()``, where it has one, else the last
+    confident camera pose) or "camera" (always the last confident camera pose; the behaviour
+    before 2026-12-24, kept to measure the difference).
     prior: "heuristic" (seed the planner with the scripted push heuristic's action and add the
     cost's prior term), "policy" (seed it with a trained RL policy's plan rolled out through
     the predictor, ``controller.rl.PolicyPrior``; prior_policy: the exported policy directory)
@@ -76,6 +81,7 @@ class MPCConfig:
     use_filter: bool = True
     fd_eps: float = 0.1
     min_pose_confidence: float = 0.3
+    occluded_pose: str = "predictor"
     prior: str | None = None
     prior_config: HeuristicConfig | None = None
     prior_policy: str | None = None
@@ -106,6 +112,10 @@ class MPCConfig:
         if not 0 <= self.min_pose_confidence <= 1:
             raise ValueError(
                 f"min_pose_confidence must be in [0, 1], got {self.min_pose_confidence}"
+            )
+        if self.occluded_pose not in OCCLUDED_POSE:
+            raise ValueError(
+                f"occluded_pose must be one of {OCCLUDED_POSE}, got {self.occluded_pose!r}"
             )
 
 
@@ -143,6 +153,15 @@ class MPCController(Controller):
         c = self.config
         t0 = time.perf_counter()
         obj = self.tracker.update(obs)
+        # The camera cannot see the object (occluded, or its markers lost): the cost's current
+        # pose is the predictor's own estimate where it has one (the oracle's true or carried
+        # state, a dynamics head's belief), not the last confident marker pose, which goes stale.
+        pose_source = "camera"
+        if self.tracker.confidence < c.min_pose_confidence and c.occluded_pose == "predictor":
+            own_fn = getattr(self.predictor, "current_pose", None)  # predictors not derived
+            own = own_fn() if own_fn is not None else None  # from BasePredictor have none
+            if own is not None:
+                obj, pose_source = np.asarray(own, dtype=np.float64), "predictor"
         normal = float(np.asarray(obs["tactile"])[..., 0].sum())
         in_contact = normal > self.limits.contact_threshold
         u_prior = prior_seq = None
@@ -220,6 +239,7 @@ class MPCController(Controller):
             "cost_terms": terms,
             "pose_estimate": obj.tolist(),
             "pose_confidence": self.tracker.confidence,
+            "pose_source": pose_source,
             "predicted": pred_first,
             "u_prior": None if u_prior is None else np.asarray(u_prior).tolist(),
         }

@@ -40,6 +40,7 @@ from controller.limits import env_limits
 from core.patches import mirror_patch
 from core.pose import MarkerPoseEstimator, PoseConfig
 from envs.oracle import carry_objects, with_objects
+from envs.physics import pose_from_qpos
 from worldmodel.data.commanded import pose_input_of
 from worldmodel.inference import Predictor
 
@@ -91,6 +92,13 @@ class BasePredictor:
 
     def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
         raise NotImplementedError
+
+    def current_pose(self) -> np.ndarray | None:
+        """The predictor's own estimate of the target object's pose now, (3,) x, y, yaw, for
+        the steps the camera cannot see it (the MPC asks only when the marker confidence is
+        below ``min_pose_confidence``); None: no estimate of its own (the controller keeps the
+        last confident camera pose)."""
+        return None
 
 
 ORACLE_BELIEFS = ("true", "blind", "mirror")
@@ -147,6 +155,7 @@ class OraclePredictor(BasePredictor):
         super().reset(env, obs, info)
         self._belief = None
         self.objects = self._plan_state = self._last = None
+        self._true_pose = np.asarray(info["object_pose"], dtype=np.float64)
         if self.vision_only:
             if "occluded" not in info or "ee_target" not in info:
                 raise ValueError(
@@ -164,12 +173,22 @@ class OraclePredictor(BasePredictor):
         patch = "none" if self.belief == "blind" else mirror_patch(info["friction_patch"])
         self._belief = {"friction_patch": patch}
 
+    def current_pose(self) -> np.ndarray | None:
+        """The true pose (the oracle knows the state); ``vision_only``: the last seen one
+        carried through the executed actions while the camera is hidden (None when it sees)."""
+        if not self.vision_only:
+            return self._true_pose.copy()
+        if self.objects is None:
+            return None
+        return pose_from_qpos(np.asarray(self.objects[0][:7], dtype=np.float64))
+
     def _remember(self, info: dict) -> None:
         target = np.array(info["ee_target"], dtype=np.float64, copy=True)
         self._last = (self.env.unwrapped.get_sim_state(), target)
 
     def observe(self, obs: dict, info: dict) -> None:
         super().observe(obs, info)
+        self._true_pose = np.asarray(info["object_pose"], dtype=np.float64)
         if not self.vision_only:
             return
         if not info["occluded"]:

@@ -187,6 +187,9 @@ def test_predictor_adds_the_change_to_the_anchor_in_the_objects_frame(vi_env, tm
     yaw = np.arctan2(np.sin(pose[2] + 0.02 * steps[:, 0]), np.cos(pose[2] + 0.02 * steps[:, 0]))
     np.testing.assert_allclose(out["object_pose"][0, :, 2].numpy(), yaw, atol=1e-6)
     assert float(out["pose_std"].abs().max()) == 0.0  # identical members agree
+    # Its own current-pose estimate: one step ahead with the fingertip held still.
+    np.testing.assert_allclose(pred.current_pose()[:2], expect_xy[0], atol=1e-6)
+    np.testing.assert_allclose(pred.current_pose()[2], yaw[0], atol=1e-6)
     with pytest.raises(ValueError, match="predicts exactly 5 steps"):
         pred.rollout(torch.zeros(3, 4, 2))
 

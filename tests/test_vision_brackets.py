@@ -185,3 +185,48 @@ def test_benchmark_arms_and_occlusion_options(capsys):
         with pytest.raises(SystemExit):
             ptg.parse_args(argv)
         assert message in capsys.readouterr().err
+
+
+def test_under_occlusion_the_cost_reads_the_predictors_own_current_pose(occluded_env):
+    # The camera's last confident pose goes stale once the push is hidden; the MPC's cost then
+    # reads the predictor's estimate: the oracle's truth, the brackets' carried state (the true
+    # patch carries exactly, the blind one drifts). Seen frames: the camera's pose.
+    opts = {**START, "goal": (0.06, 0.0, 0.3), "friction_patch": "corner_fl"}
+    for pred in (OraclePredictor("true"), OraclePredictor("true", vision_only=True),
+                 OraclePredictor("blind", vision_only=True)):  # fmt: skip
+        log = run_episode(occluded_env, _mpc(pred), seed=0, options=opts, max_steps=22,
+                          stop_on_success=False)  # fmt: skip
+        truth = [np.asarray(opts["object_pose"])] + [
+            np.asarray(s["object_pose"]) for s in log.steps
+        ]
+        hidden = [s["pose_confidence"] < 0.3 for s in log.steps]
+        assert 4 <= sum(hidden) < len(hidden)
+        for t, s in enumerate(log.steps):
+            assert s["pose_source"] == ("predictor" if hidden[t] else "camera")
+            err = np.abs(np.asarray(s["pose_estimate"]) - truth[t])[:2].max()
+            if hidden[t] and pred.belief == "true":
+                assert err < 1e-9  # the truth, or the true patch carried exactly
+        if pred.belief == "blind":
+            last = np.abs(np.asarray(log.steps[-1]["pose_estimate"]) - truth[-2])
+            assert last[:2].max() > 1e-4  # the blind carry drifts from the truth
+    seen = OraclePredictor("blind", vision_only=True)
+    obs, info = occluded_env.reset(seed=0, options=opts)
+    seen.reset(occluded_env, obs, info)
+    assert seen.current_pose() is None  # sees: no estimate of its own
+
+
+def test_occluded_pose_camera_keeps_the_stale_camera_pose(occluded_env):
+    opts = {**START, "goal": (0.06, 0.0, 0.3), "friction_patch": "corner_fl"}
+    plan = CEMConfig(horizon=4, population=12, iterations=1, elites=3)
+    ctrl = MPCController(OraclePredictor("true"), MPCConfig(planner=plan, occluded_pose="camera"))
+    log = run_episode(occluded_env, ctrl, seed=0, options=opts, max_steps=22,
+                      stop_on_success=False)  # fmt: skip
+    hidden = [s for s in log.steps if s["pose_confidence"] < 0.3]
+    assert hidden and all(s["pose_source"] == "camera" for s in hidden)
+    assert len({tuple(s["pose_estimate"]) for s in hidden}) == 1  # the last confident one
+    with pytest.raises(ValueError, match=r"occluded_pose must be one of \('predictor', 'camera'\)"):
+        MPCConfig(occluded_pose="belief")
+    cfg = common.BenchConfig(predictor=["oracle"], occluded_pose="camera")
+    assert "occluded_pose" in cfg.run_config()
+    assert "occluded_pose" not in common.BenchConfig(predictor=["oracle"]).run_config()
+    assert common.make_controller("oracle", cfg, seed=0).config.occluded_pose == "camera"
