@@ -147,12 +147,16 @@ class StateTracker:
     ``ee_xy`` (2,), ``obj_true`` (3,) (from ``info``), ``obj_vision`` (3,) and
     ``vision_stale`` (frames since a confident marker estimate), ``taxels`` (4, 4, 3) minus the
     first reading, ``prev_action`` (2,) (from the change of ``info["ee_target"]``), ``patch``
-    (10,) one-hot (zeros without a hidden patch), ``belief_<arm>`` (D,)."""
+    (10,) one-hot (zeros without a hidden patch), ``belief_<arm>`` (D,). hold_beliefs: on a
+    frame without a confident marker estimate (occluded) the world models are not fed the
+    frame: their beliefs stay those of the last seen one (the occluder was never in their
+    training data); False: they filter every frame."""
 
     def __init__(self, world_models: dict[str, WorldModelPredictor] | None = None,
-                 min_confidence: float = 0.3) -> None:  # fmt: skip
+                 min_confidence: float = 0.3, hold_beliefs: bool = False) -> None:  # fmt: skip
         self.world_models = dict(world_models or {})
         self.min_confidence = min_confidence
+        self.hold_beliefs = bool(hold_beliefs)
         self._raw: dict[str, Any] = {}
 
     def reset(self, env, obs: dict, info: dict) -> None:
@@ -167,16 +171,20 @@ class StateTracker:
         self._update(obs, info, np.zeros(2))
 
     def observe(self, obs: dict, info: dict) -> None:
-        for wm in self.world_models.values():
-            wm.observe(obs, info)
+        est = self.estimator(torch.from_numpy(np.ascontiguousarray(obs["image"])))
+        seen = float(est["confidence"]) >= self.min_confidence
+        if seen or not self.hold_beliefs:
+            for wm in self.world_models.values():
+                wm.observe(obs, info)
         target = np.asarray(info["ee_target"], dtype=np.float64)[:2]
         step = float(self.limits.dt) * float(self.limits.max_speed)
         action = (target - self._target) / step
         self._target = target.copy()
-        self._update(obs, info, action)
+        self._update(obs, info, action, est)
 
-    def _update(self, obs: dict, info: dict, action: np.ndarray) -> None:
-        est = self.estimator(torch.from_numpy(np.ascontiguousarray(obs["image"])))
+    def _update(self, obs: dict, info: dict, action: np.ndarray, est: dict | None = None) -> None:
+        if est is None:
+            est = self.estimator(torch.from_numpy(np.ascontiguousarray(obs["image"])))
         if float(est["confidence"]) >= self.min_confidence or self._vision is None:
             self._vision = est["pose"].double().numpy()
             self._stale = 0
@@ -201,6 +209,15 @@ class StateTracker:
     def raw(self) -> dict[str, Any]:
         return dict(self._raw)
 
+    def set_vision(self, pose: np.ndarray) -> None:
+        """Take ``pose`` (3,) as the current vision estimate, as if seen now (a predictor that
+        carries its own estimate through occluded frames); the next unconfident frame keeps
+        it."""
+        self._vision = np.asarray(pose, np.float64).copy()
+        self._stale = 0
+        self._raw["obj_vision"] = self._vision.copy()
+        self._raw["vision_stale"] = 0.0
+
 
 class DynamicsPredictor(BasePredictor):
     """A trained head as a predictor: ``rollout(candidates (K, H, 2))`` -> ``object_pose``
@@ -213,11 +230,20 @@ class DynamicsPredictor(BasePredictor):
     ``checkpoint_id`` of the checkpoint the head was trained on). world_models: {name:
     checkpoint directory} for those names (default: the recorded name as a directory); a
     checkpoint of another id is refused. anaesthetised: the world models and the taxel block
-    see the first (no-contact) taxels at every step."""
+    see the first (no-contact) taxels at every step. carry: while the camera cannot see the
+    object, the vision pose the features read is the head's own one-step prediction from the
+    previous state with the executed action (a learned analogue of the vision-only bracket's
+    simulator carry), so the features stay those of a seen state, and the world models' beliefs
+    are held at the last seen frame (``StateTracker(hold_beliefs=True)``); False: the last
+    confident marker pose, as stale as the occlusion is long (the head's training targets
+    cover that too, for occlusions as long as its data's), and beliefs filtered on the
+    occluder's frames."""
 
     def __init__(self, head: str | Path, world_models: dict[str, str | Path] | None = None,
-                 anaesthetised: bool = False, device: str = "cpu") -> None:  # fmt: skip
+                 anaesthetised: bool = False, device: str = "cpu",
+                 carry: bool = True) -> None:  # fmt: skip
         super().__init__()
+        self.carry = bool(carry)
         self.head, meta = load_dynamics(head)
         cfg = self.head.config
         self.blocks, self.frame = tuple(cfg.blocks), cfg.frame
@@ -247,7 +273,7 @@ class DynamicsPredictor(BasePredictor):
                     )
                 wms[arm] = wm
         self.anaesthetised = bool(anaesthetised)
-        self.tracker = StateTracker(wms)
+        self.tracker = StateTracker(wms, hold_beliefs=self.carry)
         self.name = f"head:{Path(head).name}" + ("-anaesthetised" if anaesthetised else "")
 
     def reset(self, env, obs: dict, info: dict) -> None:
@@ -259,26 +285,28 @@ class DynamicsPredictor(BasePredictor):
         super().observe(obs, info)
         if self._no_touch is not None:
             obs = {**obs, "tactile": self._no_touch}
+        before = self.tracker.raw()
         self.tracker.observe(obs, info)
+        now = self.tracker.raw()
+        if self.carry and now["vision_stale"] > 0 and "obj_vision" in before:
+            held = np.broadcast_to(now["prev_action"], (1, self.head.config.horizon, 2))
+            step = self._predict(before, torch.as_tensor(np.array(held), dtype=torch.float32))
+            self.tracker.set_vision(step[0][0, 0])
 
-    def features(self) -> tuple[np.ndarray, float, np.ndarray]:
-        """(F,) features, frame angle and (3,) anchor pose of the current state."""
-        raw = self.tracker.raw()
+    def features(self, raw: dict | None = None) -> tuple[np.ndarray, float, np.ndarray]:
+        """(F,) features, frame angle and (3,) anchor pose of the current state (or of
+        ``raw``, a ``StateTracker.raw()``)."""
+        raw = self.tracker.raw() if raw is None else raw
         f = build_features(raw, self.blocks, self.frame)
         if f.shape[0] != self.head.config.feature_dim:
             raise ValueError(f"features have {f.shape[0]} dims; the head reads "
                              f"{self.head.config.feature_dim}")  # fmt: skip
         return f, frame_angle(raw, self.blocks, self.frame), raw[anchor_key(self.blocks)]
 
-    def current_pose(self) -> np.ndarray | None:
-        """The head's pose one step ahead with the fingertip held still (a quasi-static box
-        does not move unpushed): under occlusion the anchor is the last seen pose, so this is
-        the head's estimate of where the box went since (its members' mean)."""
-        still = torch.zeros(1, self.head.config.horizon, 2)
-        return self.rollout(still)["object_pose"][0, 0].double().numpy()
-
-    def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
-        f, th, anchor = self.features()
+    def _predict(self, raw: dict, candidates: torch.Tensor) -> tuple[np.ndarray, torch.Tensor]:
+        """(K, H, 3) world-frame poses (members' mean) and (K, H, 3) member std of
+        ``candidates`` (K, H, 2) from the state ``raw``."""
+        f, th, anchor = self.features(raw)
         cand = torch.as_tensor(candidates, dtype=torch.float32).clamp(-1, 1)
         acts = torch.as_tensor(rotate(cand.double().numpy(), -th), dtype=torch.float32)
         h = self.head.config.horizon
@@ -291,7 +319,17 @@ class DynamicsPredictor(BasePredictor):
         d = mean.double().numpy()
         xy = rotate(d[..., :2], th) + anchor[:2]
         yaw = np.arctan2(np.sin(anchor[2] + d[..., 2]), np.cos(anchor[2] + d[..., 2]))
-        pose = np.concatenate([xy, yaw[..., None]], -1)
+        return np.concatenate([xy, yaw[..., None]], -1), std
+
+    def current_pose(self) -> np.ndarray | None:
+        """The head's pose one step ahead with the fingertip held still (a quasi-static box
+        does not move unpushed), members' mean: under occlusion its estimate of where the box
+        is now (from its own carried pose with ``carry``, else from the last seen one)."""
+        still = torch.zeros(1, self.head.config.horizon, 2)
+        return self.rollout(still)["object_pose"][0, 0].double().numpy()
+
+    def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
+        pose, std = self._predict(self.tracker.raw(), candidates)
         return {
             "object_pose": torch.as_tensor(pose, dtype=torch.float32),
             "pose_std": std,

@@ -21,6 +21,7 @@ from controller.dynamics import (
     build_features,
     rotate,
 )
+from envs.tactile_push import TactilePushEnv
 from envs.tasks import sample_task
 from worldmodel.models.dynamics import (
     DynamicsConfig,
@@ -268,3 +269,57 @@ def test_a_head_without_its_world_models_identity_is_refused(tmp_path):
     d = save_dynamics(tmp_path / "none", model, {})
     with pytest.raises(ValueError, match="no world model recorded for 'spots'"):
         DynamicsPredictor(d)
+
+
+class _CountingWorldModel:
+    """Stands in for a WorldModelPredictor: counts the frames it is fed."""
+
+    def __init__(self):
+        self.fed = 0
+        self.model = type("M", (), {"state": {"h": torch.zeros(1, 4)}})()
+
+    def reset(self, env, obs, info):
+        self.fed = 1
+
+    def observe(self, obs, info):
+        self.fed += 1
+
+
+def test_carry_moves_the_vision_pose_by_the_heads_own_step_under_occlusion(tmp_path):
+    env = TactilePushEnv("visually_identical", occlusion="after_contact")
+    blocks = ("rel_vision", "prev_action", "frame")
+    head = zero_head(tmp_path, blocks=blocks, offset=(0.01, 0.0, 0.0))  # 1 cm / step
+    opts = {"object_pose": (0.0, 0.0, 0.0), "ee_start": (-0.075, 0.02), "friction_patch": "none"}
+    push = np.array([0.8, 0.0], np.float32)
+    poses = {}
+    for carry in (True, False):
+        pred = DynamicsPredictor(head, carry=carry)
+        obs, info = env.reset(seed=0, options=opts)
+        pred.reset(env, obs, info)
+        wm = _CountingWorldModel()
+        pred.tracker.world_models = {"fake": wm}  # counts what a belief would be fed
+        pred.tracker.hold_beliefs = carry
+        seen, hidden, row = None, 0, []
+        for _ in range(14):
+            obs, _, _, _, info = env.step(push)
+            pred.observe(obs, info)
+            raw = pred.tracker.raw()
+            if info["occluded"]:
+                hidden += 1
+            else:
+                seen = raw["obj_vision"].copy()
+            row.append((raw["obj_vision"].copy(), raw["vision_stale"]))
+        assert hidden >= 4
+        poses[carry] = (seen, row, hidden, wm.fed)
+    seen, row, hidden, fed = poses[True]
+    # Carried: every hidden step adds the head's 1 cm along the box's x (yaw 0: world +x),
+    # and the features read it as a seen pose.
+    xs = [p[0] for p, _ in row[-hidden:]]
+    np.testing.assert_allclose(np.diff([seen[0], *xs]), 0.01, atol=1e-6)
+    assert all(stale == 0 for _, stale in row)
+    assert fed == 14 - hidden  # beliefs held on the hidden frames (reset's frame not counted)
+    seen, row, hidden, fed = poses[False]
+    assert all(np.array_equal(p, seen) for p, _ in row[-hidden:])  # the stale marker pose
+    assert [s for _, s in row[-hidden:]] == list(range(1, hidden + 1))
+    assert fed == 14
+    env.close()
