@@ -4,7 +4,9 @@
 The run config (``BenchConfig``; the push-to-goal CLI is generated from it) with its planning
 budget (``PlannerOptions``: the option group every closed-loop script shares, and the one place
 the benchmark's planner defaults live), the controller of each ``--predictor`` value
-(``make_controller``) and the paired episodes of a scenario (``make_tasks``). What a
+(``make_controller``), the env options and success rule of a suite's episodes
+(``suite_run_settings``: the suite's own unless the command line sets them) and the paired
+episodes of a scenario and suite (``make_tasks``). What a
 ``--predictor`` value names is ``benchmarks.arms``; the statistics are ``benchmarks.stats``; the
 code version and machine of a run are ``benchmarks.provenance``.
 """
@@ -15,7 +17,7 @@ import math
 import os
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import gymnasium as gym
 
@@ -59,16 +61,20 @@ from controller.safety import SafetyConfig
 from core.cli import option
 from core.devices import resolve_device
 from envs.occlusion import OcclusionConfig
-from envs.tasks import get_suite, sample_task
+from envs.tasks import SUCCESS_RULES, SuiteConfig, get_suite, sample_task
 from worldmodel.models.dynamics import read_dynamics_meta
 
 SCENARIOS = ("visually_identical", "household")
 # Dynamics heads plan their 10-step lookahead with perturbations held 2 steps (the oracle's
 # macro actions measured 0.85 vs 0.80 at r = 2 on tuning seeds; the heads were tuned so).
 HEAD_ACTION_REPEAT = 2
-# The default suite of each scenario: where the information brackets leave room (see
-# docs/bracket-study.md) for the box; short reachable pushes for household clusters.
-DEFAULT_SUITE = {"visually_identical": "turn", "household": "reach"}
+# The default suites of each scenario: for the box, `turn`, where the information brackets
+# leave room (docs/experiments/2026-12-15-bracket-study.md), and its occluded twin
+# `turn-occluded` (the same tasks, the camera hidden from the first contact, judged at the last
+# step: issue 25); short reachable pushes for household clusters.
+DEFAULT_SUITE = {"visually_identical": ("turn", "turn-occluded"), "household": ("reach",)}
+# BenchConfig's occlusion options, in OcclusionConfig.from_args' order.
+OCCLUSION_FIELDS = ("occlusion", "occlusion_steps", "occlusion_p", "occlusion_burst")
 DEFAULT_PREDICTORS = ["oracle", "oracle-blind", "heuristic", "random", "idle", "svg", "spots"]
 # The full run adds the shipped RL baselines (issue 11) on the same paired episodes.
 RL_BASELINES = ["rl:tqc", "rl:sac", "rl:ppo"]
@@ -187,8 +193,9 @@ class BenchConfig:
     )
     suite: list[str] | None = option(
         None,
-        help="task suites (envs.tasks.SUITES; each gives goals and a step budget); default: "
-        "turn for visually_identical, reach for household",
+        help="task suites (envs.tasks.SUITES; each gives goals, a step budget, and its "
+        "occlusion and success rule); default: turn and turn-occluded for visually_identical, "
+        "reach for household",
         nargs="+",
     )
     object_set: Literal["seen", "unseen"] = option("unseen", help="object set")
@@ -213,9 +220,11 @@ class BenchConfig:
         None,
         help=f"control steps per episode (default: the suite's budget; quick {QUICK_MAX_STEPS})",
     )
-    occlusion: Literal["none", "after_contact", "dropout"] = option(
-        "none",
-        help="camera occlusion of the env (envs.occlusion): none, after_contact or dropout",
+    occlusion: Literal["none", "after_contact", "dropout"] | None = option(
+        None,
+        help="camera occlusion of the env (envs.occlusion): none, after_contact or dropout; "
+        "replaces each suite's own",
+        unset="default: the suite's, none but for turn-occluded's after_contact",
     )
     occlusion_steps: int | None = option(
         None, help="after_contact: occluded frames from the first contact (default: to the end)"
@@ -269,11 +278,12 @@ class BenchConfig:
         "(MPCConfig.occluded_pose): the predictor's own estimate, or the last confident camera "
         "pose (the behaviour before 2026-12-24)",
     )
-    success_rule: Literal["reached", "final"] = option(
-        "reached",
-        help="episode success (controller.loop.SUCCESS_RULES): reached = within the goal "
+    success_rule: Literal["reached", "final"] | None = option(
+        None,
+        help="episode success (envs.tasks.SUCCESS_RULES): reached = within the goal "
         "tolerances at any step (the episode ends there); final = after the whole budget, so "
-        "the controller must stop the object at the goal itself",
+        "the controller must stop the object at the goal itself; replaces each suite's own",
+        unset="default: the suite's, reached but for turn-occluded's final",
     )
     samples: int = option(1, help="latent samples per candidate (checkpoints)")
     device: str = option("cpu", help="torch device of checkpoint predictors (cpu, cuda:0, ...)")
@@ -335,7 +345,7 @@ class BenchConfig:
                     raise ValueError(
                         f"--suite {name}: a {suite.scenario} suite; --scenario {sc} cannot run it"
                     )
-        self.env_kwargs()  # a bad occlusion setting is refused before any episode runs
+                self.suite_settings(name)  # a bad occlusion setting: refused before any episode
         brackets = [
             p for p in self.predictor if p in ("oracle-blind", "oracle-mirror", "oracle-vision")
         ]
@@ -353,8 +363,18 @@ class BenchConfig:
         resolve_device(self.device)  # one message for every CLI of the project
 
     def suites_for(self, scenario: str) -> list[str]:
-        """The suites run on ``scenario`` (``--suite``, or the scenario's default suite)."""
-        return list(self.suite) if self.suite is not None else [DEFAULT_SUITE[scenario]]
+        """The suites run on ``scenario`` (``--suite``, or the scenario's default suites)."""
+        return list(self.suite) if self.suite is not None else list(DEFAULT_SUITE[scenario])
+
+    def suites(self) -> list[str]:
+        """Every suite of the run, once each, in the order of the (scenario, suite) groups."""
+        return list(dict.fromkeys(su for sc in self.scenario for su in self.suites_for(sc)))
+
+    def suite_settings(self, suite: str) -> SuiteRunSettings:
+        """The env options and success rule of ``suite``'s episodes in this run
+        (``suite_run_settings`` with this config's occlusion options and rule)."""
+        given = {n: getattr(self, n) for n in OCCLUSION_FIELDS}
+        return suite_run_settings(suite, **given, success_rule=self.success_rule)
 
     @property
     def patch_cycle(self) -> list[str]:
@@ -385,29 +405,103 @@ class BenchConfig:
             action_repeat=HEAD_ACTION_REPEAT if head else 1,
         )  # fmt: skip
 
-    def env_kwargs(self) -> dict:
-        """The env options of the run (``TactilePush-v0`` keyword arguments): the occlusion
-        settings with the env's defaults filled in, {} without occlusion (a bad combination:
-        the env's ValueError naming it)."""
-        names = ("occlusion", "occlusion_steps", "occlusion_p", "occlusion_burst")
-        return OcclusionConfig.from_args(*(getattr(self, n) for n in names)).env_kwargs()
+    def env_kwargs(self, suite: str | None = None) -> dict:
+        """The env options (``TactilePush-v0`` keyword arguments: the occlusion, with the
+        env's defaults filled in; {} without) of ``suite``'s episodes; None: of every suite of
+        the run, which must agree (ValueError naming them otherwise)."""
+        if suite is not None:
+            return self.suite_settings(suite).env_kwargs
+        kw = {su: self.suite_settings(su).env_kwargs for su in self.suites()}
+        first = next(iter(kw.values()))
+        if any(k != first for k in kw.values()):
+            raise ValueError(
+                f"the suites {', '.join(kw)} run with different env options ({kw}); "
+                "ask for one suite's: env_kwargs(suite)"
+            )
+        return first
 
     def run_config(self) -> dict:
-        """The fields that decide the episodes (JSON-ready), i.e. all but outputs/workers (the
-        occlusion fields only when set, so the cache keys of unoccluded runs stay as they were).
-        """
+        """The fields that decide the episodes (JSON-ready), i.e. all but outputs/workers.
+
+        The occlusion fields and the success rule only when they change what some suite of
+        the run would do by itself (the suite, in the config, decides the rest), so the cache
+        keys of runs from before the options, and of runs that leave them to the suites, stay
+        as they were."""
         skip = {"workers", "json", "csv", "plots", "gif", "cache_dir"}
-        if not self.env_kwargs():
-            skip |= {"occlusion", "occlusion_steps", "occlusion_p", "occlusion_burst"}
+        suites = {su: get_suite(su) for su in self.suites()}
+        runs = {su: self.suite_settings(su) for su in suites}
+        if all(runs[su].env_kwargs == s.env_kwargs() for su, s in suites.items()):
+            skip.update(OCCLUSION_FIELDS)
+        if all(runs[su].success_rule == s.success_rule for su, s in suites.items()):
+            skip.add("success_rule")
         if self.approach_weight == 1.0:  # the default: cache keys as before the option
             skip.add("approach_weight")
         if self.pessimism == 0.0:  # the default: cache keys as before the option
             skip.add("pessimism")
-        if self.success_rule == "reached":  # the default: cache keys as before the option
-            skip.add("success_rule")
         if self.occluded_pose == "predictor":  # the default (code changes key the cache anyway)
             skip.add("occluded_pose")
         return {k: v for k, v in asdict(self).items() if k not in skip}
+
+
+class SuiteRunSettings(NamedTuple):
+    """How a suite's episodes run: ``env_kwargs`` (the ``TactilePush-v0`` options: its
+    occlusion, {} for none), ``success_rule`` (``envs.tasks.SUCCESS_RULES``) and
+    ``override``: one line saying which of the suite's own settings the command line replaced
+    (None when it replaced none)."""
+
+    env_kwargs: dict
+    success_rule: str
+    override: str | None
+
+
+def suite_run_settings(
+    suite: str | SuiteConfig,
+    occlusion: str | None = None,
+    occlusion_steps: int | None = None,
+    occlusion_p: float | None = None,
+    occlusion_burst: int | None = None,
+    success_rule: str | None = None,
+) -> SuiteRunSettings:
+    """The env options and success rule of ``suite``'s episodes: the suite's own
+    (``SuiteConfig.occlusion``, ``occlusion_steps``, ``success_rule``) unless the command line
+    sets them (None = not set).
+
+    Any occlusion option given replaces the suite's occlusion as a whole, the mode falling back
+    to the suite's when only ``occlusion_steps`` / ``_p`` / ``_burst`` are given (``--suite
+    turn-occluded --occlusion-steps 10``: after_contact for 10 frames). A bad combination: the
+    env's ValueError naming it. ``override`` names what replaced a suite's non-default setting
+    (an occlusion other than none, a rule other than reached), for the caller to print."""
+    s = get_suite(suite)
+    given = (occlusion, occlusion_steps, occlusion_p, occlusion_burst)
+    own = s.env_kwargs()
+    if all(v is None for v in given):
+        kwargs = own
+    else:
+        mode = s.occlusion if occlusion is None else occlusion
+        try:
+            kwargs = OcclusionConfig.from_args(mode, *given[1:]).env_kwargs()
+        except ValueError as e:
+            if occlusion is not None:
+                raise
+            raise ValueError(f"{e} (occlusion {mode!r} is suite {s.name}'s)") from None
+    rule = s.success_rule if success_rule is None else success_rule
+    if rule not in SUCCESS_RULES:
+        raise ValueError(f"success_rule={rule!r}; allowed: {SUCCESS_RULES}")
+    notes = []
+    if s.occlusion != "none" and kwargs != own:
+        notes.append(f"occlusion {_occlusion_text(kwargs)} replaces the suite's "
+                     f"{_occlusion_text(own)}")  # fmt: skip
+    if s.success_rule != "reached" and rule != s.success_rule:
+        notes.append(f"success rule {rule} replaces the suite's {s.success_rule}")
+    override = f"suite {s.name}: the command line's {'; its '.join(notes)}" if notes else None
+    return SuiteRunSettings(kwargs, rule, override)
+
+
+def _occlusion_text(env_kwargs: dict) -> str:
+    """'none', 'after_contact (occlusion_steps=None)', ...: env options in one phrase."""
+    params = ", ".join(f"{k}={v}" for k, v in env_kwargs.items() if k != "occlusion")
+    mode = env_kwargs.get("occlusion", "none")
+    return f"{mode} ({params})" if params else mode
 
 
 # ------------------------------------------------------------------------------ controllers
@@ -495,7 +589,8 @@ _ENVS: dict = {}
 
 def get_env(scenario: str, object_set: str, env_kwargs: dict | None = None):
     """One env per (scenario, object set, env options) per process, reused across episodes.
-    env_kwargs: further ``TactilePush-v0`` options (``BenchConfig.env_kwargs()``: occlusion)."""
+    env_kwargs: further ``TactilePush-v0`` options (a suite's occlusion: ``suite_run_settings``).
+    """
     kw = dict(env_kwargs or {})
     key = (scenario, object_set, tuple(sorted(kw.items())))
     if key not in _ENVS:
@@ -505,8 +600,12 @@ def get_env(scenario: str, object_set: str, env_kwargs: dict | None = None):
 
 def make_tasks(scenario: str, suite: str, cfg: BenchConfig) -> list[dict]:
     """The paired episodes of a scenario and suite: seed, patch, reachable goal and step
-    budget of each (``--max-steps`` overrides the suite's budget)."""
-    env = get_env(scenario, cfg.object_set, cfg.env_kwargs())
+    budget of each (``--max-steps`` overrides the suite's budget), and the env options and
+    success rule they run with (``cfg.suite_settings``: the workers read them from the job).
+    """
+    settings = cfg.suite_settings(suite)
+    # the episodes' own env: sampling ignores the occlusion (visual only), one env per group
+    env = get_env(scenario, cfg.object_set, settings.env_kwargs)
     cycle = cfg.patch_cycle
     tasks = []
     for i in range(cfg.episodes):
@@ -523,6 +622,8 @@ def make_tasks(scenario: str, suite: str, cfg: BenchConfig) -> list[dict]:
                 "budget": cfg.max_steps or task.budget,
                 "yaw_change": task.yaw_change,
                 "distance": task.distance,
+                "env_kwargs": dict(settings.env_kwargs),
+                "success_rule": settings.success_rule,
             }
         )
     return tasks

@@ -19,7 +19,9 @@ std in [0, ``--noise``], each draw held 3 steps) or any MPC arm of ``push_to_goa
 head's ``head:DIR``: on-policy aggregation, the states the model's own MPC visits), also with
 the exploration noise. One ``episode-NNNNN.npz`` per episode (written atomically; a rerun skips
 the episodes already there, so an interrupted collection resumes; ``manifest.json`` refuses a
-rerun with other settings).
+rerun with other settings). The episodes run with the suite's camera occlusion and success rule
+(``--suite turn-occluded``: hidden from the first contact, the whole budget) unless
+``--occlusion`` / ``--occlusion-steps`` / ``--success-rule`` replace them.
 """
 
 from __future__ import annotations
@@ -38,7 +40,14 @@ import torch
 from tqdm import tqdm
 
 from benchmarks.arms import world_model_dir
-from benchmarks.common import BenchConfig, PlannerOptions, get_env, make_controller
+from benchmarks.common import (
+    BenchConfig,
+    PlannerOptions,
+    SuiteRunSettings,
+    get_env,
+    make_controller,
+    suite_run_settings,
+)
 from benchmarks.provenance import code_version
 from controller import run_episode
 from controller.base import Controller
@@ -48,7 +57,6 @@ from controller.predictors import WorldModelPredictor
 from core.cli import UsageError, cli_main, option
 from core.io import atomic_path, write_json
 from core.patches import SEEN_PATCHES
-from envs.occlusion import OcclusionConfig
 from envs.tasks import sample_task
 
 PROG = "dynamics_data"
@@ -63,7 +71,9 @@ class DynamicsDataConfig:
     out: Path = option(help="output folder (episode-NNNNN.npz + manifest.json)")
     episodes: int = option(60, help="episodes to collect")
     seed: int = option(5, help="data seed: episode seeds seed*100000 + i (0, 1 are reserved)")
-    suite: str = option("turn", help="task suite (envs.tasks.SUITES)")
+    suite: str = option(
+        "turn", help="task suite (envs.tasks.SUITES), run with its occlusion and success rule"
+    )
     patches: list[str] = option(
         default_factory=lambda: list(SEEN_PATCHES),
         nargs="+",
@@ -71,16 +81,21 @@ class DynamicsDataConfig:
     )
     object_set: Literal["seen", "unseen"] = option("seen", help="object set")
     max_steps: int | None = option(None, help="control steps per episode (default: the suite's)")
-    occlusion: Literal["none", "after_contact", "dropout"] = option(
-        "none", help="camera occlusion of the env (envs.occlusion), as push_to_goal.py's"
+    occlusion: Literal["none", "after_contact", "dropout"] | None = option(
+        None,
+        help="camera occlusion of the env (envs.occlusion), as push_to_goal.py's: replaces the "
+        "suite's",
+        unset="default: the suite's",
     )
     occlusion_steps: int | None = option(
         None, help="after_contact: occluded frames from the first contact (default: to the end)"
     )
-    success_rule: Literal["reached", "final"] = option(
-        "reached",
-        help="episode end (controller.loop.SUCCESS_RULES): reached = at the first success; "
-        "final = the whole budget, so states past the goal (and long occlusions) are recorded",
+    success_rule: Literal["reached", "final"] | None = option(
+        None,
+        help="episode end (envs.tasks.SUCCESS_RULES): reached = at the first success; "
+        "final = the whole budget, so states past the goal (and long occlusions) are recorded; "
+        "replaces the suite's",
+        unset="default: the suite's",
     )
     driver: str = option("heuristic", help="heuristic, or an MPC arm of push_to_goal.py")
     noise: float = option(0.4, help="exploration noise: per episode std drawn in [0, noise]")
@@ -116,21 +131,27 @@ class DynamicsDataConfig:
             raise ValueError(f"--patches {bad}: training data uses only {list(SEEN_PATCHES)}")
         if not 0 <= self.noise <= 2:
             raise ValueError(f"--noise {self.noise}: allowed [0, 2]")
-        self.env_kwargs()  # a bad occlusion setting is refused here
+        self.settings()  # an unknown suite or a bad occlusion setting is refused here
 
-    def env_kwargs(self) -> dict:
-        """``TactilePush-v0`` options of the episodes ({} without occlusion)."""
-        return OcclusionConfig.from_args(self.occlusion, self.occlusion_steps).env_kwargs()
+    def settings(self) -> SuiteRunSettings:
+        """The env options and success rule of the episodes: the suite's, or the options'."""
+        return suite_run_settings(self.suite, self.occlusion, self.occlusion_steps,
+                                  success_rule=self.success_rule)  # fmt: skip
 
     def manifest(self) -> dict:
-        """The settings a resumed collection must share (options left at None / "none" are
-        left out, so folders collected before an option existed still resume)."""
+        """The settings a resumed collection must share: the occlusion and rule the episodes
+        run with (the suite's or the options'); settings at None / "none" / "reached" are left
+        out, so folders collected before an option existed still resume."""
         d = asdict(self)
         for k in ("out", "workers", "episodes"):
             d.pop(k)
         if self.driver == "heuristic":
             d.pop("driver_repeat")  # no planner
-        if self.success_rule == "reached":
+        run = self.settings()
+        d["occlusion"] = run.env_kwargs.get("occlusion", "none")
+        d["occlusion_steps"] = run.env_kwargs.get("occlusion_steps")
+        d["success_rule"] = run.success_rule
+        if d["success_rule"] == "reached":
             d.pop("success_rule")  # the default: folders collected before the option resume
         return {k: v for k, v in d.items() if v is not None and v != "none"}
 
@@ -193,14 +214,16 @@ class BranchRecorder(Controller):
 
 def _bench(cfg: DynamicsDataConfig) -> BenchConfig:
     return BenchConfig(predictor=[cfg.driver], object_set=cfg.object_set, workers=1,
-                       occlusion=cfg.occlusion, occlusion_steps=cfg.occlusion_steps,
+                       suite=[cfg.suite], occlusion=cfg.occlusion,
+                       occlusion_steps=cfg.occlusion_steps, success_rule=cfg.success_rule,
                        planner=PlannerOptions(action_repeat=cfg.driver_repeat))  # fmt: skip
 
 
 def run_job(job: dict) -> dict:
     cfg = DynamicsDataConfig(**job["cfg"])
     torch.set_num_threads(1)
-    env = get_env("visually_identical", cfg.object_set, cfg.env_kwargs())
+    run = cfg.settings()
+    env = get_env("visually_identical", cfg.object_set, run.env_kwargs)
     seed = job["seed"]
     if cfg.driver == "heuristic":
         driver = HeuristicController()
@@ -216,7 +239,7 @@ def run_job(job: dict) -> dict:
     steps = cfg.max_steps or task.budget
     log = run_episode(
         env, rec, seed=seed, options=dict(task.options), max_steps=steps,
-        success_rule=cfg.success_rule,
+        success_rule=run.success_rule,
     )  # fmt: skip
     rows = rec.rows
     arrays = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
@@ -230,6 +253,9 @@ def run_job(job: dict) -> dict:
 
 
 def run(cfg: DynamicsDataConfig) -> dict:
+    override = cfg.settings().override
+    if override:
+        print(override)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     manifest = {"config": cfg.manifest(), "code_version": code_version()}

@@ -4,8 +4,11 @@
         --json results/occlusion_tracking.json --csv results/occlusion_tracking.csv
 
 Issue 25, item 5. A driver (``--driver``: any ``push_to_goal.py`` arm, default the SPOTS head
-MPC) runs the paired episodes of ``--suite`` with the camera occluded (``--occlusion
-after_contact``: from the first contact to the end, or ``--occlusion-steps`` frames). Beside it,
+MPC) runs the paired episodes of ``--suite`` with the camera occluded: the suite's occlusion
+(``turn-occluded``: from the first contact to the end) or, for a suite without one,
+``after_contact`` (from the first contact to the end, or ``--occlusion-steps`` frames);
+``--occlusion`` replaces either. The episodes end by the suite's success rule unless
+``--success-rule`` replaces it. Beside it,
 passively (fed the same observations, never acting), run the vision-only brackets
 (``OraclePredictor(vision_only=True)``) and every head of ``--heads`` (``DynamicsPredictor``,
 its ``StateTracker`` and world-model beliefs filtered over the whole episode). At every
@@ -59,6 +62,7 @@ from controller.predictors import OraclePredictor
 from core.cli import cli_main, option
 from core.io import check_writable, write_csv, write_json
 from envs import physics
+from envs.tasks import get_suite
 from worldmodel.models.dynamics import read_dynamics_meta
 
 PROG = "occlusion_tracking"
@@ -224,20 +228,25 @@ class TrackingConfig:
         nargs="*",
         help=f"dynamics heads scored: {', '.join(HEAD_ARMS)} or head:DIR[+anaesthetised]",
     )
-    suite: str = option("turn", help="task suite (envs.tasks.SUITES)")
+    suite: str = option(
+        "turn", help="task suite (envs.tasks.SUITES), run with its occlusion and success rule"
+    )
     episodes: int = option(10, help="paired episodes")
     seed: int = option(1, help="episode seed (0: the reporting seed)")
     max_steps: int | None = option(None, help="control steps per episode (default: the suite's)")
-    occlusion: Literal["after_contact", "dropout"] = option(
-        "after_contact", help="camera occlusion of the env (envs.occlusion)"
+    occlusion: Literal["after_contact", "dropout"] | None = option(
+        None,
+        help="camera occlusion of the env (envs.occlusion): replaces the suite's",
+        unset="default: the suite's; after_contact for a suite without one",
     )
     occlusion_steps: int | None = option(
         None, help="after_contact: occluded frames from the first contact (default: to the end)"
     )
-    success_rule: Literal["reached", "final"] = option(
-        "reached",
+    success_rule: Literal["reached", "final"] | None = option(
+        None,
         help="the driver's episodes end at the first success (reached) or run the whole "
-        "budget (final), as push_to_goal.py's",
+        "budget (final), as push_to_goal.py's: replaces the suite's",
+        unset="default: the suite's",
     )
     horizon: int = option(10, help="steps ahead scored (every head's trained lookahead)")
     bootstrap: int = option(2000, help="bootstrap resamples of the episodes (>= 100)")
@@ -273,14 +282,18 @@ class TrackingConfig:
                 check_writable(path, what)
 
     def bench(self) -> BenchConfig:
-        """The benchmark config the driver and the heads are built from."""
+        """The benchmark config the driver and the heads are built from (its suite settings
+        are the episodes': ``bench().suite_settings(suite)``)."""
+        occlusion = self.occlusion
+        if occlusion is None and get_suite(self.suite).occlusion == "none":
+            occlusion = "after_contact"  # the probe measures under occlusion, so one is needed
         return BenchConfig(
             predictor=[self.driver, *self.heads],
             suite=[self.suite],
             episodes=self.episodes,
             seed=self.seed,
             max_steps=self.max_steps,
-            occlusion=self.occlusion,
+            occlusion=occlusion,
             occlusion_steps=self.occlusion_steps,
             success_rule=self.success_rule,
             workers=self.workers,
@@ -295,14 +308,14 @@ def run_job(job: dict) -> dict:
     """One episode (a worker process): its decision points and counts."""
     cfg = BenchConfig(**job["cfg"])
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // cfg.workers))
-    env = get_env("visually_identical", cfg.object_set, cfg.env_kwargs())
+    env = get_env("visually_identical", cfg.object_set, job["env_kwargs"])  # make_tasks'
     seed = job["seed"]
     driver = make_controller(job["driver"], cfg, seed=seed)
     heads = {row: make_controller(spec, cfg, seed=seed).predictor for row, spec in job["heads"]}
     probe = TrackingProbe(driver, heads, job["horizon"])
     t0 = time.perf_counter()
     log = run_episode(env, probe, seed=seed, options=job["task"], max_steps=job["budget"],
-                      success_rule=cfg.success_rule)  # fmt: skip
+                      success_rule=job["success_rule"])  # fmt: skip
     return {
         "episode": job["episode"],
         "seed": seed,
@@ -386,6 +399,9 @@ def run(cfg: TrackingConfig) -> dict:
         print(f"{PROG}: note: --seed 0 is the reporting seed: measure with it, choose nothing "
               "on it (tuning: --seed 1)", file=sys.stderr)  # fmt: skip
     bench = cfg.bench()
+    settings = bench.suite_settings(cfg.suite)
+    if settings.override:
+        print(settings.override)
     cfg_dict = {k: v for k, v in vars(bench).items() if not k.startswith("_")}
     # the specs as the benchmark resolved them (checkpoint paths normalised), driver first
     driver, *specs = bench.predictor
@@ -405,7 +421,9 @@ def run(cfg: TrackingConfig) -> dict:
     wall = time.perf_counter() - t0
     report = {
         "config": asdict(cfg) | {k: None if v is None else str(v)
-                                 for k, v in (("json", cfg.json), ("csv", cfg.csv))},
+                                 for k, v in (("json", cfg.json), ("csv", cfg.csv))}
+        | {"suite_settings": {"env_kwargs": settings.env_kwargs,
+                              "success_rule": settings.success_rule}},
         "rows": rows,
         "summary": summary,
         "occluded_steps": sum(e["occluded_steps"] for e in episodes),

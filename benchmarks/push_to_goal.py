@@ -5,9 +5,13 @@
     python -m benchmarks.push_to_goal --quick --json out.json --csv out.csv --plots p --gif g
 
 Every predictor faces the same episodes (initial state, friction patch, goal): goals are made
-reachable by simulating a scripted push from the start (``envs.tasks.sample_task``, ``reach``).
-An episode succeeds when the env reports success (position within 2 cm and yaw within 10 deg)
-within the time limit; it then ends.
+reachable by simulating a scripted push from the start (``envs.tasks.sample_task``). The
+default suites of the box are ``turn`` and ``turn-occluded`` (the same tasks, the camera hidden
+from the first contact to the end). An episode succeeds when the env reports success (position
+within 2 cm and yaw within 10 deg): under the suite's success rule ``reached`` at any step
+within the time limit (it then ends), under ``final`` at the last step of the whole budget.
+Each suite brings its occlusion and rule; ``--occlusion*`` and ``--success-rule`` replace them
+(with one printed line where they replace a suite's own non-default setting).
 
 Before the first episode every output path is checked writable and every checkpoint is loaded
 (integrity checked); a problem is one line naming the path, exit status 2. Every finished
@@ -158,14 +162,16 @@ def run_job(job: dict, cfg_dict: dict) -> dict:
     cfg = BenchConfig(**cfg_dict)
     # The cores are shared out among the workers (one worker: every core, as a robot would).
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // cfg.workers))
-    env = get_env(job["scenario"], cfg.object_set, cfg.env_kwargs())
+    # the suite's env options and rule, resolved once in the main process (make_tasks)
+    env = get_env(job["scenario"], cfg.object_set, job["env_kwargs"])
     ctrl = make_controller(job["predictor"], cfg, seed=job["seed"])
     t0 = time.perf_counter()
     log = run_episode(
         env, ctrl, seed=job["seed"], options=job["task"], max_steps=job["budget"],
-        record=job["record"], success_rule=cfg.success_rule,
+        record=job["record"], success_rule=job["success_rule"],
     )  # fmt: skip
-    keys = ("scenario", "suite", "predictor", "episode", "seed", "patch", "budget")
+    keys = ("scenario", "suite", "predictor", "episode", "seed", "patch", "budget", "env_kwargs",
+            "success_rule")  # fmt: skip
     rec = {k: job[k] for k in keys}
     rec["task_yaw_change_deg"] = job["yaw_change"]
     rec["task_distance_m"] = job["distance"]
@@ -314,6 +320,10 @@ def run(cfg: BenchConfig) -> dict:
     t0 = time.perf_counter()
     jobs = []
     groups = [(sc, su) for sc in cfg.scenario for su in cfg.suites_for(sc)]
+    settings = {su: cfg.suite_settings(su) for su in cfg.suites()}
+    for s in settings.values():
+        if s.override:
+            print(s.override)
     for sc, su in groups:
         for t in make_tasks(sc, su, cfg):
             for p in cfg.predictor:
@@ -396,6 +406,12 @@ def run(cfg: BenchConfig) -> dict:
     print(f"\n{len(recs)} episodes in {time.perf_counter() - t0:.0f} s (seed {cfg.seed})")
     episodes_out = [{k: v for k, v in r.items() if k != "plan_ms"} for r in recs]
     config = cfg.run_config() | {"code_version": version, "cache": str(cache)}
+    # what each group ran with (the suite's settings, or the command line's replacing them)
+    config["suite_settings"] = {
+        group_name(sc, su): {"env_kwargs": settings[su].env_kwargs,
+                             "success_rule": settings[su].success_rule}
+        for sc, su in groups
+    }  # fmt: skip
     config["machine"] = machine_info()  # the plan times' hardware
     result = {"config": config, "summary": summary, "paired": paired, "episodes": episodes_out}
     if cfg.json is not None:
@@ -404,7 +420,7 @@ def run(cfg: BenchConfig) -> dict:
     if cfg.csv is not None:
         cols = [c for c in episodes_out[0] if c not in ("goal", "start")] + ["goal", "start"]
         rows = [
-            {c: json.dumps(r[c]) if isinstance(r.get(c), list) else r.get(c) for c in cols}
+            {c: json.dumps(r[c]) if isinstance(r.get(c), list | dict) else r.get(c) for c in cols}
             for r in episodes_out
         ]
         write_csv(cfg.csv, rows, fieldnames=cols)

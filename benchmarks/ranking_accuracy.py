@@ -6,7 +6,9 @@
 The acceptance test of a world model for control: an MPC only needs its model to *order* the
 candidates it compares, in the states its own episodes reach. A driver MPC (``--driver``,
 default the oracle: it plans on the simulator, so the states are those of good pushes and no
-model is favoured) runs the paired episodes of ``--suite``. At every ``--every``-th step
+model is favoured) runs the paired episodes of ``--suite``, with the suite's camera occlusion
+and success rule (``turn-occluded``: the camera hidden from the first contact, the whole budget
+run; every model then filters occluded frames). At every ``--every``-th step
 (from ``--start-step`` on) two candidate sets (``--sets``) are scored twice with the driver's
 cost (set to the episode's current state):
 
@@ -325,7 +327,7 @@ def run_job(job: dict) -> dict:
     """One episode (a worker process): per set and model the decision points' records."""
     cfg = BenchConfig(**job["cfg"])
     torch.set_num_threads(max(1, (os.cpu_count() or 1) // cfg.workers))
-    env = get_env("visually_identical", cfg.object_set)
+    env = get_env("visually_identical", cfg.object_set, job["env_kwargs"])  # the suite's
     seed = job["seed"]
     driver = make_controller(job["driver"], cfg, seed=seed)
     models = {m: make_controller(m, cfg, seed=seed).predictor for m in job["models"]}
@@ -335,7 +337,8 @@ def run_job(job: dict) -> dict:
         driver, models, job["every"], job["min_yaw"], job["sets"], diverse, job["start"]
     )
     t0 = time.perf_counter()
-    log = run_episode(env, probe, seed=seed, options=job["task"], max_steps=job["budget"])
+    log = run_episode(env, probe, seed=seed, options=job["task"], max_steps=job["budget"],
+                      success_rule=job["success_rule"])  # fmt: skip
     return {
         "episode": job["episode"],
         "seed": seed,
@@ -425,7 +428,9 @@ class RankingConfig:
         nargs="+",
     )
     macros: int = option(12, help="diverse set: macro actions (push, then turn; 0 = none)")
-    suite: str = option("turn", help="task suite (envs.tasks.SUITES)")
+    suite: str = option(
+        "turn", help="task suite (envs.tasks.SUITES), run with its occlusion and success rule"
+    )
     episodes: int = option(20, help="paired episodes")
     seed: int = option(1, help="episode seed (0 = the reporting seed)")
     every: int = option(2, help="steps between decision points")
@@ -507,6 +512,8 @@ def run(cfg: RankingConfig) -> dict:
     wall = time.perf_counter() - t0
     print(f"\n{len(episodes)} episodes, decision points per set {decisions}, {wall:.0f} s")
     config = asdict(cfg) | {"json": None if cfg.json is None else str(cfg.json)}
+    s = bench.suite_settings(cfg.suite)
+    config["suite_settings"] = {"env_kwargs": s.env_kwargs, "success_rule": s.success_rule}
     report = {"config": config, "summary": summary, "episodes": episodes, "wall_s": wall}
     if cfg.json is not None:
         write_json(cfg.json, report)

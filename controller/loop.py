@@ -10,15 +10,9 @@ import numpy as np
 
 from controller.base import Controller
 from controller.limits import env_limits
+from envs.tasks import SUCCESS_RULES  # "reached" / "final": a task suite carries its rule
 
 __all__ = ["SUCCESS_RULES", "EpisodeLog", "run_episode"]
-
-# "reached": success once the object is within the goal tolerances at any step (the episode
-# then ends: the env's report tells the controller it is done). "final": the episode runs its
-# whole budget and success is judged on the last step only, so a controller must know where
-# the object is to stop it there (as Fetch/robosuite report success at the last step). Under
-# occlusion only "final" asks a controller for what the camera no longer gives.
-SUCCESS_RULES = ("reached", "final")
 
 
 @dataclass

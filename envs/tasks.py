@@ -12,6 +12,12 @@ training and evaluation tasks come from one distribution.
     task = sample_task(env, "reach", seed=0, friction_patch="corner_fl")
     obs, info = env.reset(options=task.options)      # then at most task.budget steps
 
+A suite may also fix how its episodes are watched and judged: its camera occlusion
+(``occlusion``, ``occlusion_steps``: the env's options, ``envs.occlusion``) and its success rule
+(``success_rule``, one of ``SUCCESS_RULES``). Sampling ignores both (occlusion is visual only),
+so ``turn-occluded`` has exactly ``turn``'s tasks; the benchmarks build the env and run the
+episodes with them (``benchmarks.common.suite_run_settings``).
+
 Suites are registered by name (``SUITES``, ``register_suite``); ``docs/envs.md`` tabulates them.
 """
 
@@ -19,13 +25,32 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
-__all__ = ["SUITES", "SuiteConfig", "Task", "get_suite", "register_suite", "sample_task"]
+from envs.occlusion import OcclusionConfig
+
+__all__ = [
+    "SUCCESS_RULES",
+    "SUITES",
+    "SuiteConfig",
+    "Task",
+    "get_suite",
+    "register_suite",
+    "sample_task",
+]
+
+# How an episode is judged (``controller.loop.run_episode(success_rule=)``; defined here, the
+# lowest layer that names it, because a suite carries its rule). "reached": success once the
+# object is within the goal tolerances at any step (the episode then ends: the env's report
+# tells the controller it is done). "final": the episode runs its whole budget and success is
+# judged on the last step only, so a controller must know where the object is to stop it there
+# (as Fetch/robosuite report success at the last step). Under occlusion only "final" asks a
+# controller for what the camera no longer gives.
+SUCCESS_RULES = ("reached", "final")
 
 
 @dataclass(frozen=True)
@@ -45,7 +70,13 @@ class SuiteConfig:
     | ``budget`` | steps | step budget of a task (None: from ``budget_factor``) |
     | ``budget_factor`` | 1 | budget = ceil(factor x push steps) when ``budget`` is None |
     | ``max_tries`` | | rejection-sampling attempts before giving up |
+    | ``occlusion`` | | camera occlusion of its episodes (``envs.occlusion.OCCLUSION_MODES``) |
+    | ``occlusion_steps`` | frames | after_contact: frames hidden (None: to the episode's end) |
+    | ``success_rule`` | | how its episodes are judged (``SUCCESS_RULES``) |
     | ``description`` | | one line for the docs and ``--help`` |
+
+    The last three do not change the tasks (``sample_task`` ignores them): they are how the
+    benchmarks run the episodes (``env_kwargs()``, ``success_rule``).
     """
 
     name: str
@@ -59,6 +90,9 @@ class SuiteConfig:
     budget: int | None = 80
     budget_factor: float = 2.0
     max_tries: int = 20
+    occlusion: str = "none"
+    occlusion_steps: int | None = None
+    success_rule: str = "reached"
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -82,6 +116,13 @@ class SuiteConfig:
             raise ValueError(f"budget_factor={self.budget_factor!r}; must be >= 1")
         if self.max_tries < 1:
             raise ValueError(f"max_tries={self.max_tries!r}; must be >= 1")
+        self.env_kwargs()  # a bad occlusion: envs.occlusion's ValueError naming the value
+        if self.success_rule not in SUCCESS_RULES:
+            raise ValueError(f"success_rule={self.success_rule!r}; allowed: {SUCCESS_RULES}")
+
+    def env_kwargs(self) -> dict:
+        """The ``TactilePush-v0`` options of the suite's episodes: its occlusion ({} for none)."""
+        return OcclusionConfig.from_args(self.occlusion, self.occlusion_steps).env_kwargs()
 
 
 @dataclass(frozen=True)
@@ -300,5 +341,21 @@ register_suite(
         budget_factor=1.3,
         max_tries=300,
         description="longer pushes that turn the box >= 60 deg within 15 cm; budget 1.3x the push",
+    )
+)
+# The occluded suite of issue 25: `turn`'s tasks (the same distribution, so the same tasks for
+# the same seeds and patches) with the camera hidden from the first contact to the end, judged
+# at the last step: a controller must carry the box's pose through the unseen push and stop it
+# at the goal itself (the design study, docs/experiments/2026-12-24-occluded-suite-design.md:
+# oracle 0.80, vision-only bracket 0.70, the shipped heads 0.05-0.15 on 20 tuning episodes).
+register_suite(
+    replace(
+        SUITES["turn"],
+        name="turn-occluded",
+        occlusion="after_contact",
+        occlusion_steps=None,
+        success_rule="final",
+        description="turn, with the camera hidden from the first contact to the end; "
+        "success judged at the last step",
     )
 )

@@ -1,6 +1,7 @@
 """push_to_goal benchmark: statistics, refusals before any episode, output, pairing, cache and
 resume (interruption, failed final write, code version), running as a script from anywhere."""
 
+import csv
 import dataclasses
 import json
 import os
@@ -525,12 +526,17 @@ def test_goal_ghost_outline_frames_the_object_and_is_drawn(vi_env, tmp_path):
     assert 100 < changed.sum() < 5000  # a thin outline, not a filled box
 
 
-def test_default_run_is_the_turn_suite_with_its_brackets():
+def test_default_run_is_the_turn_suites_with_their_brackets():
     cfg = common.BenchConfig()
-    assert cfg.suites_for("visually_identical") == ["turn"] and cfg.scenario == [
-        "visually_identical"
-    ]
+    assert cfg.scenario == ["visually_identical"]
+    assert cfg.suites_for("visually_identical") == cfg.suites() == ["turn", "turn-occluded"]
     assert cfg.suites_for("household") == ["reach"]
+    # each suite with its own occlusion and rule; the reporting run has both suites too
+    assert cfg.suite_settings("turn") == ({}, "reached", None)
+    occluded = {"occlusion": "after_contact", "occlusion_steps": None}
+    assert cfg.suite_settings("turn-occluded") == (occluded, "final", None)
+    assert common.BenchConfig(full=True).suites() == ["turn", "turn-occluded"]
+    assert ptg.parse_args(["--suite", "turn"]).suites() == ["turn"]
     assert cfg.predictor == [
         "oracle", "oracle-blind", "heuristic", "random", "idle", "svg", "spots",
     ]  # fmt: skip
@@ -594,3 +600,187 @@ def test_summary_reached_rate_counts_episodes_ever_within_the_tolerances():
     ]
     s = bstats.summarise(eps)
     assert s["success_rate"] == 0.5 and s["reached_rate"] == 0.75
+
+
+# BenchConfig(predictor=["heuristic"]).run_config() as the code gave it before the suites
+# carried their occlusion and rule (recorded at da080d3): the cache keys of the runs that leave
+# the occlusion and rule to the suites stay what they were.
+DEFAULT_RUN_CONFIG = {
+    "predictor": ["heuristic"], "scenario": ["visually_identical"], "patches": None,
+    "suite": None, "object_set": "unseen", "episodes": 10, "seed": 0, "quick": False,
+    "full": False, "max_steps": None,
+    "planner": {"name": "cem", "horizon": 5, "population": None, "iterations": 2,
+                "action_repeat": None},
+    "oracle_repeat": 1, "prior": "none", "prior_policy": None, "mode": "fast", "samples": 1,
+    "device": "cpu",
+}  # fmt: skip
+
+
+def test_run_configs_and_cache_keys_of_runs_without_the_new_suite_are_unchanged():
+    assert common.BenchConfig(predictor=["heuristic"]).run_config() == DEFAULT_RUN_CONFIG
+    turn = ptg.parse_args(["--predictor", "heuristic", "--suite", "turn"]).run_config()
+    assert turn == {**DEFAULT_RUN_CONFIG, "suite": ["turn"]}  # today's run, as before
+    # the command line's settings key the cache as they did (recorded at da080d3 too) ...
+    occ = ["--suite", "turn", "--occlusion", "after_contact", "--success-rule", "final"]
+    rc = ptg.parse_args(["--predictor", "heuristic", *occ]).run_config()
+    assert {k: rc[k] for k in (*common.OCCLUSION_FIELDS, "success_rule")} == {
+        "occlusion": "after_contact", "occlusion_steps": None, "occlusion_p": None,
+        "occlusion_burst": None, "success_rule": "final",
+    }  # fmt: skip
+    # ... the explicit defaults of a suite without occlusion as well (left out)
+    explicit = ["--suite", "turn", "--occlusion", "none", "--success-rule", "reached"]
+    assert ptg.parse_args(["--predictor", "heuristic", *explicit]).run_config() == turn
+
+    def key(*argv):
+        return ptg.cache_key(ptg.parse_args(["--predictor", "heuristic", *argv]), {}, "git:abc")
+
+    # the suite's own settings given again: the same episodes, the same key; any other
+    # setting on the occluded suite: another key
+    plain = key("--suite", "turn-occluded")
+    assert plain == key("--suite", "turn-occluded", "--occlusion", "after_contact",
+                        "--success-rule", "final")  # fmt: skip
+    assert plain != key("--suite", "turn")
+    assert len({plain, key("--suite", "turn-occluded", "--occlusion", "none"),
+                key("--suite", "turn-occluded", "--success-rule", "reached"),
+                key("--suite", "turn-occluded", "--occlusion-steps", "10")}) == 4  # fmt: skip
+
+
+def test_suite_run_settings_take_the_suites_unless_the_command_line_sets_them():
+    srs = common.suite_run_settings
+    hidden = {"occlusion": "after_contact", "occlusion_steps": None}
+    assert srs("turn-occluded") == (hidden, "final", None)
+    assert srs("turn-occluded", "after_contact", success_rule="final").override is None
+    # only the frames given: the suite's mode for 10 frames
+    ten = srs("turn-occluded", occlusion_steps=10)
+    assert ten.env_kwargs == {"occlusion": "after_contact", "occlusion_steps": 10}
+    assert ten.override == (
+        "suite turn-occluded: the command line's occlusion after_contact (occlusion_steps=10) "
+        "replaces the suite's after_contact (occlusion_steps=None)"
+    )
+    both = srs("turn-occluded", "none", success_rule="reached")
+    assert both == ({}, "reached", (
+        "suite turn-occluded: the command line's occlusion none replaces the suite's "
+        "after_contact (occlusion_steps=None); its success rule reached replaces the suite's final"
+    ))  # fmt: skip
+    # a suite that leaves the camera on: settings on top of it are no override to report
+    assert srs("turn", "dropout", success_rule="final") == (
+        {"occlusion": "dropout", "occlusion_p": 0.1, "occlusion_burst": 5}, "final", None,
+    )  # fmt: skip
+    with pytest.raises(ValueError, match=r"occlusion_steps applies to occlusion='after_contact' "
+                       r"only, got occlusion_steps=10 with occlusion='none' \(occlusion 'none' is "
+                       r"suite turn's\)"):  # fmt: skip
+        srs("turn", occlusion_steps=10)
+    with pytest.raises(ValueError, match=r"success_rule='end'; allowed: \('reached', 'final'\)"):
+        srs("turn", success_rule="end")
+    # a run's suites that disagree on the env options have no one env_kwargs()
+    cfg = common.BenchConfig(predictor=["heuristic"])
+    assert cfg.env_kwargs("turn") == {} and cfg.env_kwargs("turn-occluded") == hidden
+    with pytest.raises(ValueError, match="the suites turn, turn-occluded run with different env"):
+        cfg.env_kwargs()
+
+
+def _spy_episodes(monkeypatch, module):
+    """Wrap ``module.run_episode``: records per episode its keyword arguments and, per step,
+    (info["occluded"], info["contact"], the frame's pixel std)."""
+    real, seen = module.run_episode, []
+
+    def spy(env, ctrl, **kw):
+        steps = []
+        seen.append({"env": env, "kw": kw, "steps": steps})
+        observe = ctrl.observe
+
+        def observing(obs, info):
+            steps.append((bool(info["occluded"]), bool(info["contact"]),
+                          float(np.asarray(obs["image"]).std())))  # fmt: skip
+            return observe(obs, info)
+
+        ctrl.observe = observing
+        return real(env, ctrl, **kw)
+
+    monkeypatch.setattr(module, "run_episode", spy)
+    return seen
+
+
+def test_the_occluded_suite_hides_the_camera_after_contact_and_judges_the_last_step(
+    tmp_path, capsys, monkeypatch
+):
+    seen = _spy_episodes(monkeypatch, ptg)
+    # --seed 7: the heuristic's first contact on this task is at step 13 of 18
+    argv = ["--suite", "turn-occluded", "--episodes", "1", "--max-steps", "18", "--predictor",
+            "heuristic", "--seed", "7", "--workers", "1", "--json", str(tmp_path / "r.json"),
+            "--csv", str(tmp_path / "r.csv"), "--cache-dir", str(tmp_path / "cache")]  # fmt: skip
+    ptg.run(ptg.parse_args(argv))
+    assert "the command line" not in capsys.readouterr().out  # the suite's own settings
+    data = json.loads((tmp_path / "r.json").read_text())
+    hidden = {"occlusion": "after_contact", "occlusion_steps": None}
+    assert data["config"]["suite_settings"] == {
+        "visually_identical/turn-occluded": {"env_kwargs": hidden, "success_rule": "final"}
+    }
+    (ep,) = data["episodes"]
+    assert (ep["suite"], ep["env_kwargs"], ep["success_rule"]) == ("turn-occluded", hidden, "final")
+    assert ep["steps"] == 18 and not ep["reached"]
+    with (tmp_path / "r.csv").open() as f:
+        (row,) = csv.DictReader(f)
+    assert json.loads(row["env_kwargs"]) == hidden and row["success_rule"] == "final"
+    (run,) = seen
+    assert run["kw"]["success_rule"] == "final" and run["env"].unwrapped.occlusion.mode == (
+        "after_contact"
+    )
+    occluded, contact, spread = zip(*run["steps"], strict=True)
+    first = contact.index(True)
+    assert first == 13 and len(occluded) == 18
+    # seen up to the first contact, hidden from its frame to the end: one grey plate
+    assert occluded == (False,) * first + (True,) * (18 - first)
+    assert min(spread[:first]) > 40 and max(spread[first:]) == 0.0
+
+
+def test_the_command_line_replaces_a_suites_settings_with_one_printed_line(tmp_path, capsys):
+    argv = ["--suite", "turn-occluded", "--occlusion", "none", "--success-rule", "reached",
+            "--episodes", "1", "--max-steps", "2", "--predictor", "heuristic", "--workers", "1",
+            "--json", str(tmp_path / "r.json"), "--cache-dir", str(tmp_path / "cache")]  # fmt: skip
+    cfg = ptg.parse_args(argv)
+    ptg.run(cfg)
+    out = capsys.readouterr().out
+    line = ("suite turn-occluded: the command line's occlusion none replaces the suite's "
+            "after_contact (occlusion_steps=None); its success rule reached replaces the "
+            "suite's final")  # fmt: skip
+    assert out.count(line) == 1, out
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert data["config"]["suite_settings"]["visually_identical/turn-occluded"] == {
+        "env_kwargs": {}, "success_rule": "reached",
+    }  # fmt: skip
+    assert (data["config"]["occlusion"], data["config"]["success_rule"]) == ("none", "reached")
+    ep = data["episodes"][0]
+    assert (ep["env_kwargs"], ep["success_rule"], ep["steps"]) == ({}, "reached", 2)
+
+
+def test_the_default_suites_are_two_groups_in_tables_json_plots_gifs_and_pairing(tmp_path, capsys):
+    argv = ["--predictor", "heuristic", "random", "--episodes", "1", "--max-steps", "2",
+            "--workers", "1", "--json", str(tmp_path / "r.json"), "--plots", str(tmp_path / "p"),
+            "--gif", str(tmp_path / "g"), "--cache-dir", str(tmp_path / "cache")]  # fmt: skip
+    res = ptg.run(ptg.parse_args(argv))
+    out = capsys.readouterr().out
+    groups = ["visually_identical/turn", "visually_identical/turn-occluded"]
+    assert [g for g in groups if f"## {g}" in out] == groups
+    assert list(res["summary"]) == list(res["paired"]) == groups
+    for g in groups:
+        assert set(res["summary"][g]) == {"heuristic", "random"}
+        assert res["paired"][g]["heuristic vs random"]["n"] == 1  # paired within the group
+    eps = res["episodes"]
+    assert [(e["suite"], e["predictor"]) for e in eps] == [
+        ("turn", "heuristic"), ("turn", "random"),
+        ("turn-occluded", "heuristic"), ("turn-occluded", "random"),
+    ]  # fmt: skip
+    # the same task in both groups, run with each suite's own settings
+    assert eps[0]["goal"] == eps[2]["goal"] and eps[0]["start"] == eps[2]["start"]
+    assert [(e["env_kwargs"].get("occlusion"), e["success_rule"]) for e in eps] == [
+        (None, "reached"), (None, "reached"),
+        ("after_contact", "final"), ("after_contact", "final"),
+    ]  # fmt: skip
+    gifs = {p.name for p in (tmp_path / "g").iterdir()}
+    assert gifs == {f"visually_identical__{su}__{p}.gif" for su in ("turn", "turn-occluded")
+                    for p in ("heuristic", "random")}  # fmt: skip
+    from PIL import Image
+
+    with Image.open(tmp_path / "p" / "push_to_goal.png") as png:  # one row of panels per group
+        assert png.size[1] == round(3.6 * len(groups) * 110)

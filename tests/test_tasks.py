@@ -7,7 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from envs.tasks import SUITES, SuiteConfig, get_suite, register_suite, sample_task
+from envs.tactile_push import TactilePushEnv
+from envs.tasks import (
+    SUCCESS_RULES,
+    SUITES,
+    SuiteConfig,
+    get_suite,
+    register_suite,
+    sample_task,
+)
 
 
 def test_reach_suite_is_registered_and_unknown_names_list_the_known():
@@ -27,6 +35,21 @@ def test_reach_suite_is_registered_and_unknown_names_list_the_known():
         ({"min_yaw_change": 200.0}, r"min_yaw_change=200.0; allowed: \[0, 180\)"),
         ({"budget": 0}, "budget=0; must be >= 1"),
         ({"budget": None, "budget_factor": 0.5}, "budget_factor=0.5; must be >= 1"),
+        (
+            {"occlusion": "sometimes"},
+            r"occlusion must be one of \('none', 'after_contact', "
+            r"'dropout'\), got 'sometimes'",
+        ),
+        (
+            {"occlusion_steps": 5},
+            "occlusion_steps applies to occlusion='after_contact' only, "
+            "got occlusion_steps=5 with occlusion='none'",
+        ),
+        (
+            {"occlusion": "after_contact", "occlusion_steps": 0},
+            "occlusion_steps must be an integer >= 1 or None",
+        ),
+        ({"success_rule": "end"}, r"success_rule='end'; allowed: \('reached', 'final'\)"),
     ],
 )
 def test_suite_config_refuses_bad_values(kwargs, message):
@@ -105,3 +128,46 @@ def test_turn_long_suite_meets_its_bounds(vi_env):
     t = sample_task(vi_env, "turn-long", 100_000, friction_patch="corner_fl")
     assert 60 <= t.push_steps <= 80 and abs(t.yaw_change) >= 60.0
     assert 0.03 <= t.distance <= 0.15 and t.budget == math.ceil(1.3 * t.push_steps)
+
+
+def test_a_suite_carries_its_occlusion_and_success_rule():
+    # one tuple of rules for the suites and the closed loop
+    from controller import loop
+
+    assert loop.SUCCESS_RULES is SUCCESS_RULES == ("reached", "final")
+    plain = SUITES["turn"]
+    assert (plain.occlusion, plain.occlusion_steps, plain.success_rule) == ("none", None, "reached")
+    assert plain.env_kwargs() == {}
+    some = SuiteConfig("some", occlusion="after_contact", occlusion_steps=4)
+    assert some.env_kwargs() == {"occlusion": "after_contact", "occlusion_steps": 4}
+    assert SuiteConfig("drop", occlusion="dropout").env_kwargs() == {
+        "occlusion": "dropout", "occlusion_p": 0.1, "occlusion_burst": 5,
+    }  # fmt: skip
+
+
+def test_turn_occluded_is_turn_hidden_after_contact_and_judged_at_the_end(vi_env):
+    occ = get_suite("turn-occluded")
+    assert occ.env_kwargs() == {"occlusion": "after_contact", "occlusion_steps": None}
+    assert occ.success_rule == "final"
+    assert occ.description == (
+        "turn, with the camera hidden from the first contact to the end; success judged at "
+        "the last step"
+    )
+    # the same distribution: every sampling field is turn's
+    same = ("scenario", "push_steps", "speed", "max_lateral", "min_travel", "max_distance",
+            "min_yaw_change", "budget", "budget_factor", "max_tries")  # fmt: skip
+    assert {f: getattr(occ, f) for f in same} == {f: getattr(SUITES["turn"], f) for f in same}
+    # ... so the same tasks for the same seed and patch, sampled on the occluded env too
+    # (occlusion is visual only; sample_task reads no suite name)
+    occluded = TactilePushEnv("visually_identical", **occ.env_kwargs())
+    try:
+        for seed, patch in ((0, "corner_fl"), (1, "corner_br")):
+            a = sample_task(vi_env, "turn", seed, friction_patch=patch)
+            b = sample_task(occluded, "turn-occluded", seed, friction_patch=patch)
+            assert (a.suite, b.suite) == ("turn", "turn-occluded")
+            assert dict(a.options) == dict(b.options) and a.options["friction_patch"] == patch
+            assert (a.budget, a.push_steps, a.distance, a.yaw_change, dict(a.meta)) == (
+                b.budget, b.push_steps, b.distance, b.yaw_change, dict(b.meta),
+            )  # fmt: skip
+    finally:
+        occluded.close()

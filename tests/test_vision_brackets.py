@@ -175,9 +175,12 @@ def test_benchmark_arms_and_occlusion_options(capsys):
     }
     # the oracle brackets' planning budget, not the world models'
     assert cfg.planner_config("oracle-vision") == cfg.planner_config("oracle")
-    # without occlusion the run config (and so the episode cache key) is as before
+    # the occlusion options apply to every suite of the run (the default: turn, turn-occluded)
+    assert cfg.env_kwargs("turn") == cfg.env_kwargs("turn-occluded") == cfg.env_kwargs()
+    # without them each suite keeps its own, and the run config (and so the episode cache key)
+    # is as before
     plain = ptg.parse_args(["--predictor", "oracle"])
-    assert plain.env_kwargs() == {} and "occlusion" not in plain.run_config()
+    assert plain.env_kwargs("turn") == {} and "occlusion" not in plain.run_config()
     for argv, message in [
         (["--occlusion", "after_contact", "--occlusion-p", "0.2"], "occlusion_p applies to"),
         (["--scenario", "household", "--predictor", "oracle-vision"], "information brackets"),
