@@ -76,11 +76,13 @@ DEFAULT_SUITE = {"visually_identical": ("turn", "turn-occluded"), "household": (
 # BenchConfig's occlusion options, in OcclusionConfig.from_args' order.
 OCCLUSION_FIELDS = ("occlusion", "occlusion_steps", "occlusion_p", "occlusion_burst")
 DEFAULT_PREDICTORS = ["oracle", "oracle-blind", "heuristic", "random", "idle", "svg", "spots"]
-# The full run adds the shipped RL baselines (issue 11) on the same paired episodes.
+# The full run adds every bracket (the vision-only one for turn-occluded), the ablations and the
+# shipped RL baselines (issue 11), each also with its taxels zeroed (does a policy use touch?).
 RL_BASELINES = ["rl:tqc", "rl:sac", "rl:ppo"]
 FULL_PREDICTORS = [
-    "oracle", "oracle-blind", "oracle-mirror", "heuristic", "random", "idle",
+    "oracle", "oracle-blind", "oracle-mirror", "oracle-vision", "heuristic", "random", "idle",
     "vision", "svg", "spots", "spots-anaesthetised", "svg-slip-guard", *RL_BASELINES,
+    *(f"{p}+anaesthetised" for p in RL_BASELINES),
 ]  # fmt: skip
 # Episodes per scenario and suite: the default run, the reporting run (--full) and the smoke
 # run (--quick, which also stops every episode after QUICK_MAX_STEPS control steps).
@@ -303,7 +305,7 @@ class BenchConfig:
         if self.predictor is None:  # resolved once; a rebuilt config keeps the same list
             hidden = self.scenario == ["visually_identical"]
             default = FULL_PREDICTORS if self.full else DEFAULT_PREDICTORS
-            brackets = ("oracle-blind", "oracle-mirror")
+            brackets = ("oracle-blind", "oracle-mirror", "oracle-vision")
             self.predictor = default if hidden else [p for p in default if p not in brackets]
         self.predictor = [check_predictor(p) for p in self.predictor]
         if (self.prior == "policy") != (self.prior_policy is not None):

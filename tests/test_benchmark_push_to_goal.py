@@ -547,6 +547,11 @@ def test_default_run_is_the_turn_suites_with_their_brackets():
 def test_full_run_config():
     cfg = common.BenchConfig(full=True)
     assert cfg.episodes == 100 and "oracle-mirror" in cfg.predictor
+    # the vision-only bracket of turn-occluded, and every RL baseline with its taxels zeroed
+    assert "oracle-vision" in cfg.predictor
+    assert {"rl:sac", "rl:sac+anaesthetised", "rl:tqc+anaesthetised"} <= set(cfg.predictor)
+    household = common.BenchConfig(full=True, scenario=["household"]).predictor
+    assert not {"oracle-blind", "oracle-mirror", "oracle-vision"} & set(household)
     assert cfg.planner_config("oracle").population == 64
     assert common.BenchConfig().planner_config("oracle").population == 24
     with pytest.raises(ValueError, match="--quick and --full exclude each other"):
