@@ -280,6 +280,12 @@ class BenchConfig:
         "(MPCConfig.occluded_pose): the predictor's own estimate, or the last confident camera "
         "pose (the behaviour before 2026-12-24)",
     )
+    unseen_frames: Literal["hold", "filter", "predict"] = option(
+        "hold",
+        help="what the world models behind a dynamics head do with an occluded frame "
+        "(controller.dynamics.UNSEEN_FRAMES): hold the last seen belief, filter the occluder's "
+        "frame, or filter the model's own predicted frame with the live taxels",
+    )
     success_rule: Literal["reached", "final"] | None = option(
         None,
         help="episode success (envs.tasks.SUCCESS_RULES): reached = within the goal "
@@ -442,6 +448,8 @@ class BenchConfig:
             skip.add("pessimism")
         if self.occluded_pose == "predictor":  # the default (code changes key the cache anyway)
             skip.add("occluded_pose")
+        if self.unseen_frames == "hold":  # the default
+            skip.add("unseen_frames")
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 
@@ -556,7 +564,8 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         return ctrl
     if is_head(spec):
         head, anaesthetised, head_kw = head_arm(spec)
-        pred = DynamicsPredictor(head, head_world_models(head), anaesthetised, cfg.device)
+        pred = DynamicsPredictor(head, head_world_models(head), anaesthetised, cfg.device,
+                                 unseen=cfg.unseen_frames)  # fmt: skip
         pred.name = label(spec)
         mpc = MPCConfig(planner=cfg.planner_config(spec), **shared_kw, **head_kw)
         ctrl = MPCController(pred, mpc, seed=seed)

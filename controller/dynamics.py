@@ -58,6 +58,8 @@ RUNGS: dict[str, tuple[str, ...]] = {
     "svg": ("belief:svg", "rel_vision", "prev_action", "frame"),
 }
 RUNG_FRAME = {"spots-belief": "world", "svg-belief": "world"}  # no pose input: no frame
+# What the world models behind a head do with an occluded frame (StateTracker's ``unseen``).
+UNSEEN_FRAMES = ("filter", "hold", "predict")
 
 
 def belief_vector(state: dict) -> np.ndarray:
@@ -147,16 +149,20 @@ class StateTracker:
     ``ee_xy`` (2,), ``obj_true`` (3,) (from ``info``), ``obj_vision`` (3,) and
     ``vision_stale`` (frames since a confident marker estimate), ``taxels`` (4, 4, 3) minus the
     first reading, ``prev_action`` (2,) (from the change of ``info["ee_target"]``), ``patch``
-    (10,) one-hot (zeros without a hidden patch), ``belief_<arm>`` (D,). hold_beliefs: on a
-    frame without a confident marker estimate (occluded) the world models are not fed the
-    frame: their beliefs stay those of the last seen one (the occluder was never in their
-    training data); False: they filter every frame."""
+    (10,) one-hot (zeros without a hidden patch), ``belief_<arm>`` (D,). unseen: what the
+    world models do with a frame without a confident marker estimate (occluded), one of
+    ``UNSEEN_FRAMES``: "filter" it like any other; "hold" (not fed: their beliefs stay those
+    of the last seen frame; the occluder was never in their training data); "predict"
+    (filtered with their own predicted frame in place of the image and the live taxels:
+    ``BeliefAPI.observe(frame="predicted")``, so a tactile pipeline keeps reading touch)."""
 
     def __init__(self, world_models: dict[str, WorldModelPredictor] | None = None,
-                 min_confidence: float = 0.3, hold_beliefs: bool = False) -> None:  # fmt: skip
+                 min_confidence: float = 0.3, unseen: str = "filter") -> None:  # fmt: skip
+        if unseen not in UNSEEN_FRAMES:
+            raise ValueError(f"unseen={unseen!r}; allowed: {UNSEEN_FRAMES}")
         self.world_models = dict(world_models or {})
         self.min_confidence = min_confidence
-        self.hold_beliefs = bool(hold_beliefs)
+        self.unseen = unseen
         self._raw: dict[str, Any] = {}
 
     def reset(self, env, obs: dict, info: dict) -> None:
@@ -173,9 +179,10 @@ class StateTracker:
     def observe(self, obs: dict, info: dict) -> None:
         est = self.estimator(torch.from_numpy(np.ascontiguousarray(obs["image"])))
         seen = float(est["confidence"]) >= self.min_confidence
-        if seen or not self.hold_beliefs:
+        if seen or self.unseen != "hold":
+            frame = "observed" if seen or self.unseen == "filter" else "predicted"
             for wm in self.world_models.values():
-                wm.observe(obs, info)
+                wm.observe(obs, info, frame=frame)
         target = np.asarray(info["ee_target"], dtype=np.float64)[:2]
         step = float(self.limits.dt) * float(self.limits.max_speed)
         action = (target - self._target) / step
@@ -234,16 +241,21 @@ class DynamicsPredictor(BasePredictor):
     object, the vision pose the features read is the head's own one-step prediction from the
     previous state with the executed action (a learned analogue of the vision-only bracket's
     simulator carry), so the features stay those of a seen state, and the world models' beliefs
-    are held at the last seen frame (``StateTracker(hold_beliefs=True)``); False: the last
-    confident marker pose, as stale as the occlusion is long (the head's training targets
-    cover that too, for occlusions as long as its data's), and beliefs filtered on the
-    occluder's frames."""
+    are held at the last seen frame; False: the last confident marker pose, as stale as the
+    occlusion is long (the head's training targets cover that too, for occlusions as long as
+    its data's), and beliefs filtered on the occluder's frames. unseen: what the world models
+    do with an occluded frame (``UNSEEN_FRAMES``: "filter", "hold", "predict", see
+    :class:`StateTracker`); None: "hold" with ``carry``, else "filter"."""
 
     def __init__(self, head: str | Path, world_models: dict[str, str | Path] | None = None,
                  anaesthetised: bool = False, device: str = "cpu",
-                 carry: bool = True) -> None:  # fmt: skip
+                 carry: bool = True, unseen: str | None = None) -> None:  # fmt: skip
         super().__init__()
         self.carry = bool(carry)
+        if unseen is None:
+            unseen = "hold" if self.carry else "filter"
+        if unseen not in UNSEEN_FRAMES:
+            raise ValueError(f"unseen={unseen!r}; allowed: {UNSEEN_FRAMES}")
         self.head, meta = load_dynamics(head)
         cfg = self.head.config
         self.blocks, self.frame = tuple(cfg.blocks), cfg.frame
@@ -273,7 +285,7 @@ class DynamicsPredictor(BasePredictor):
                     )
                 wms[arm] = wm
         self.anaesthetised = bool(anaesthetised)
-        self.tracker = StateTracker(wms, hold_beliefs=self.carry)
+        self.tracker = StateTracker(wms, unseen=unseen)
         self.name = f"head:{Path(head).name}" + ("-anaesthetised" if anaesthetised else "")
 
     def reset(self, env, obs: dict, info: dict) -> None:

@@ -368,12 +368,15 @@ class WorldModelPredictor(BasePredictor):
         if float(est["confidence"]) >= 0.3 or self.anchor is None:
             self.anchor = est["pose"].double().numpy()
 
-    def observe(self, obs: dict, info: dict) -> None:
+    def observe(self, obs: dict, info: dict, frame: str = "observed") -> None:
+        """One step of the belief. frame "predicted": the camera did not see the scene
+        (occluded), so the image is not read and the model's own predicted frame stands in
+        (``BeliefAPI.observe``); the anchor stays the last confident marker pose."""
         super().observe(obs, info)
         fed = self._fed(obs, info)
         self.context.append(fed)
         if self.memory == "episode":
-            self.model.observe(fed, generator=self._belief_gen)
+            self.model.observe(fed, generator=self._belief_gen, frame=frame)
         if self.use_pose_change:
             self._update_anchor(obs)
 

@@ -349,3 +349,36 @@ def test_delta_reads_step_feeds_the_fingertip_step_to_the_pose_change_head():
     with pytest.raises(ValueError, match=r"delta_reads_step=True needs delta_readout=True and "
                        r"step_input > 0; got delta_readout=True, step_input=0.0"):  # fmt: skip
         ModelConfig(delta_readout=True, delta_reads_step=True)
+
+
+@pytest.mark.parametrize("name", ["svg", "svtg", "spots", "actp"])
+def test_a_predicted_frame_step_continues_the_models_own_rollout(name):
+    """observe(frame="predicted") takes the model's prediction of the frame as its encoding:
+    fed the taxels it predicted, the belief then imagines exactly the rest of imagine's
+    rollout from the belief before (the same prior draws), and no image is read."""
+    m = tiny(name, step_input=50.0)
+    ep = episode(m.context + 1)
+    st = observe_all(m, ep, range(m.context))
+    fut = torch.rand(1, 2, 7, generator=torch.Generator().manual_seed(5))
+    whole = m.imagine(st, fut, generator=torch.Generator().manual_seed(7))
+    gen = torch.Generator().manual_seed(7)
+    obs = {
+        "image": None,
+        "pose": fut[0, 0],
+        "tactile": whole["tactile"][0, 0] if whole["tactile"] is not None else ep["tactile"][0],
+    }
+    unseen = m.observe(st, obs, generator=gen, frame="predicted")
+    assert unseen["t"] == st["t"] + 1 and torch.equal(unseen["pose"], fut[:, 0])
+    rest = m.imagine(unseen, fut[:, 1:], generator=gen)
+    for k in ("g", "tactile"):
+        if whole[k] is None:
+            assert rest[k] is None
+            continue
+        torch.testing.assert_close(rest[k][:, 0], whole[k][:, 1], rtol=1e-5, atol=1e-6)
+    if m.config.scene:
+        torch.testing.assert_close(unseen["h"], whole["g"][:, 0], rtol=1e-5, atol=1e-6)
+        assert unseen["skips"] is st["skips"]  # the decoder's skips: the last seen frame's
+    with pytest.raises(ValueError, match="frame='seen'; allowed: 'observed', 'predicted'"):
+        m.observe(st, obs, frame="seen")
+    with pytest.raises(ValueError, match="no observation yet"):
+        m.observe(m.initial_state(1), obs, frame="predicted")

@@ -789,3 +789,13 @@ def test_the_default_suites_are_two_groups_in_tables_json_plots_gifs_and_pairing
 
     with Image.open(tmp_path / "p" / "push_to_goal.png") as png:  # one row of panels per group
         assert png.size[1] == round(3.6 * len(groups) * 110)
+
+
+def test_unseen_frames_reach_the_heads_and_key_the_cache_only_when_set():
+    cfg = common.BenchConfig(predictor=["svg"], unseen_frames="predict")
+    ctrl = common.make_controller("svg", cfg, seed=0)
+    assert ctrl.predictor.tracker.unseen == "predict"
+    assert cfg.run_config()["unseen_frames"] == "predict"
+    default = common.BenchConfig(predictor=["svg"])
+    assert "unseen_frames" not in default.run_config()  # cache keys as before the option
+    assert common.make_controller("svg", default, seed=0).predictor.tracker.unseen == "hold"

@@ -276,13 +276,15 @@ class _CountingWorldModel:
 
     def __init__(self):
         self.fed = 0
+        self.frames: list[str] = []
         self.model = type("M", (), {"state": {"h": torch.zeros(1, 4)}})()
 
     def reset(self, env, obs, info):
         self.fed = 1
 
-    def observe(self, obs, info):
+    def observe(self, obs, info, frame="observed"):
         self.fed += 1
+        self.frames.append(frame)
 
 
 def test_carry_moves_the_vision_pose_by_the_heads_own_step_under_occlusion(tmp_path):
@@ -298,7 +300,7 @@ def test_carry_moves_the_vision_pose_by_the_heads_own_step_under_occlusion(tmp_p
         pred.reset(env, obs, info)
         wm = _CountingWorldModel()
         pred.tracker.world_models = {"fake": wm}  # counts what a belief would be fed
-        pred.tracker.hold_beliefs = carry
+        pred.tracker.unseen = "hold" if carry else "filter"
         seen, hidden, row = None, 0, []
         for _ in range(14):
             obs, _, _, _, info = env.step(push)
@@ -323,3 +325,31 @@ def test_carry_moves_the_vision_pose_by_the_heads_own_step_under_occlusion(tmp_p
     assert [s for _, s in row[-hidden:]] == list(range(1, hidden + 1))
     assert fed == 14
     env.close()
+
+
+@pytest.mark.parametrize("unseen", ["filter", "hold", "predict"])
+def test_unseen_frames_reach_the_world_models_as_configured(tmp_path, unseen):
+    """filter: every frame observed; hold: occluded frames not fed; predict: fed as
+    'predicted' (the model's own frame in place of the occluder's)."""
+    env = TactilePushEnv("visually_identical", occlusion="after_contact")
+    head = zero_head(tmp_path, blocks=("rel_vision", "prev_action", "frame"))
+    opts = {"object_pose": (0.0, 0.0, 0.0), "ee_start": (-0.075, 0.02), "friction_patch": "none"}
+    pred = DynamicsPredictor(head, unseen=unseen)
+    obs, info = env.reset(seed=0, options=opts)
+    pred.reset(env, obs, info)
+    wm = _CountingWorldModel()
+    pred.tracker.world_models = {"fake": wm}
+    hidden = []
+    for _ in range(14):
+        obs, _, _, _, info = env.step(np.array([0.8, 0.0], np.float32))
+        pred.observe(obs, info)
+        hidden.append(bool(info["occluded"]))
+    assert sum(hidden) >= 4
+    expected = {
+        "filter": ["observed"] * 14,
+        "hold": ["observed"] * (14 - sum(hidden)),
+        "predict": ["predicted" if h else "observed" for h in hidden],
+    }[unseen]
+    assert wm.frames == expected
+    with pytest.raises(ValueError, match="unseen='x'; allowed: \\('filter', 'hold', 'predict'\\)"):
+        DynamicsPredictor(head, unseen="x")

@@ -75,13 +75,24 @@ class Predictor:
         self.set_baseline(first_obs["tactile"])
         self.state = self.model.initial_state(1)
 
-    def observe(self, obs: Mapping[str, Any], generator: torch.Generator | None = None) -> None:
-        """One filtering step of the belief on a raw observation (image, tactile, ee_pose)."""
+    def observe(
+        self,
+        obs: Mapping[str, Any],
+        generator: torch.Generator | None = None,
+        frame: str = "observed",
+    ) -> None:
+        """One filtering step of the belief on a raw observation (image, tactile, ee_pose).
+        frame: "observed", or "predicted" when the camera did not see the scene (its image is
+        not read: the model's own prediction of the frame stands in, ``WorldModel.observe``)."""
         if self.state is None:
             raise ValueError("no belief: call reset(first_obs) at the start of the trial")
+        if frame == "predicted" and "image" not in obs:
+            obs = {**obs, "image": np.zeros((64, 64, 3), np.uint8)}  # never read
         ctx = self.normalise_context([obs], length=1)
         one = {k: (v[0].to(self.device) if v is not None else None) for k, v in ctx.items()}
-        self.state = self.model.observe(self.state, one, generator=generator)
+        if frame == "predicted":
+            one["image"] = None
+        self.state = self.model.observe(self.state, one, generator=generator, frame=frame)
 
     def imagine(
         self,

@@ -106,7 +106,7 @@ class BeliefAPI(StepCore):
         if c.patch_weight > 0:  # filter steps only: imagine (the planner's hot path) skips it
             o["patch"] = self.patch_head(self._belief_features(rec))
         new = {**state, **rec, "t": state["t"] + 1, "pose": pose}
-        if c.scene:
+        if c.scene and enc is not None:  # None: an unseen frame (observe's caller sets h)
             new["h"], new["skips"] = enc
         if self.needs_tactile:
             new["tactile"], new["tac_hist"] = tactile, tac_hist
@@ -148,6 +148,7 @@ class BeliefAPI(StepCore):
         obs: dict[str, Tensor | None],
         latent: str = "posterior",
         generator: torch.Generator | None = None,
+        frame: str = "observed",
     ) -> dict[str, Any]:
         """One filtering step per real control step; returns the new belief.
 
@@ -155,13 +156,20 @@ class BeliefAPI(StepCore):
         normalised (models that read taxels), ``pose (B, 7)`` normalised; the batch dim may
         be left out for B = 1. ``latent``: "posterior" (z inferred from the observed frame,
         the teacher-forced filter of training) or "prior" (z sampled from the prior; with
-        the same ``generator`` this reproduces :meth:`predict`'s context steps). Runs in
-        eval mode without gradients (the mode is restored).
+        the same ``generator`` this reproduces :meth:`predict`'s context steps). ``frame``:
+        "observed" (the image is the camera's) or "predicted" (the camera did not see the
+        scene, e.g. occluded: no image is read, the scene input is the model's own prediction
+        of this frame, its latent ``g`` with the prior's z, as :meth:`imagine`'s step 1 from
+        this belief with this pose; the decoder skips stay the last observed frame's; the taxels
+        and pose are the observed ones, so a tactile pipeline keeps filtering live touch).
+        Runs in eval mode without gradients (the mode is restored).
         """
         c = self.config
-        self._check_state(state, need_obs=False)
+        self._check_state(state, need_obs=frame == "predicted")
         if latent not in ("posterior", "prior"):
             raise ValueError(f"latent={latent!r}; allowed: 'posterior', 'prior'")
+        if frame not in ("observed", "predicted"):
+            raise ValueError(f"frame={frame!r}; allowed: 'observed', 'predicted'")
         dev = next(self.parameters()).device
         B = state["batch"]
 
@@ -179,13 +187,23 @@ class BeliefAPI(StepCore):
             return v
 
         pose = get("pose", (c.pose_dim,), True)
-        image = get("image", (3, 64, 64), c.scene)
         tactile = get("tactile", (c.tactile_dim,), self.needs_tactile)
+        tac = tactile if self.needs_tactile else None
+        if frame == "predicted":
+            with eval_mode(self), torch.no_grad():
+                # the frame the model predicts from the last belief is taken as this one's
+                # encoding (the latent fast path's feedback, as in imagine); z from the prior
+                new, o = self._observe_step(
+                    state, None, tac, pose, "prior", generator, decode=False
+                )  # fmt: skip
+            if c.scene:
+                new["h"], new["skips"] = o["g"], state["skips"]
+            return new
+        image = get("image", (3, 64, 64), c.scene)
         with eval_mode(self), torch.no_grad():
             enc = self._encode(image, tactile) if c.scene else None
             new, _ = self._observe_step(
-                state, enc, tactile if self.needs_tactile else None, pose, latent,
-                generator, decode=False,
+                state, enc, tac, pose, latent, generator, decode=False
             )  # fmt: skip
         return new
 
