@@ -290,6 +290,10 @@ def sample_task(
 register_suite(
     SuiteConfig(
         name="reach",
+        # as many tries as the turn suites: with a sticky corner patch a start's short pushes
+        # may all stay under 3 cm (seed 86 with corner_bl failed 20 in a row); more tries only
+        # change the tasks that used to fail
+        max_tries=300,
         description="short pushes (3-7 cm, little rotation) within the env's 80-step limit",
     )
 )

@@ -171,3 +171,11 @@ def test_turn_occluded_is_turn_hidden_after_contact_and_judged_at_the_end(vi_env
             )  # fmt: skip
     finally:
         occluded.close()
+
+
+def test_reach_tries_past_twenty_starts():
+    """Seed 86 on corner_bl (episode 86 of a 100-episode reach run): the first 20 starts'
+    pushes all stay under 3 cm; the 21st is a task."""
+    env = TactilePushEnv("visually_identical")
+    task = sample_task(env, "reach", seed=86, friction_patch="corner_bl")
+    assert task.meta["attempt"] == 20 and task.distance >= 0.03
