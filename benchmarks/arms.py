@@ -44,6 +44,21 @@ MODEL_ARMS: dict[str, tuple[str, dict, dict]] = {
     # diagnostic: SPOTS' belief and pose readout with the taxel terms left out of the cost and
     # the filter (is touch helping through the dynamics, or through the slip costs?)
     "spots-no-touch-cost": ("spots", {}, {"taxel_terms": False}),
+    # the household world models' own latent rollouts (checkpoints/household/<name>/, `make
+    # household`): the model arms of a household-only run (no dynamics head is trained on
+    # household clusters; the box heads' arms `svg`, `spots` read box-trained beliefs)
+    "household-svg": ("household/svg", {}, {}),
+    "household-spots": ("household/spots", {}, {}),
+    "household-spots-anaesthetised": ("household/spots", {"anaesthetised": True}, {}),
+}
+# A household-only run's defaults: each box model arm -> its household one (None: dropped,
+# no household counterpart).
+HOUSEHOLD_ARMS: dict[str, str | None] = {
+    "svg": "household-svg",
+    "spots": "household-spots",
+    "spots-anaesthetised": "household-spots-anaesthetised",
+    "svg-slip-guard": None,
+    "vision": None,
 }
 BASELINES = ("heuristic", "random", "idle")
 BUILTIN = (*ORACLES, *BASELINES, *HEAD_ARMS, *MODEL_ARMS)

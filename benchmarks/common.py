@@ -24,6 +24,7 @@ import gymnasium as gym
 import envs  # registers TactilePush-v0 (and sets MUJOCO_GL before MuJoCo loads)
 from benchmarks.arms import (
     BUILTIN,
+    HOUSEHOLD_ARMS,
     MODEL_ARMS,
     ORACLES,
     VISION_ORACLES,
@@ -313,6 +314,9 @@ class BenchConfig:
             default = FULL_PREDICTORS if self.full else DEFAULT_PREDICTORS
             brackets = ("oracle-blind", "oracle-mirror", "oracle-vision")
             self.predictor = default if hidden else [p for p in default if p not in brackets]
+            if self.scenario == ["household"]:  # the model arms on the household checkpoints
+                swap = [HOUSEHOLD_ARMS.get(p, p) for p in self.predictor]
+                self.predictor = [p for p in swap if p is not None]
         self.predictor = [check_predictor(p) for p in self.predictor]
         if (self.prior == "policy") != (self.prior_policy is not None):
             raise ValueError(

@@ -799,3 +799,31 @@ def test_unseen_frames_reach_the_heads_and_key_the_cache_only_when_set():
     default = common.BenchConfig(predictor=["svg"])
     assert "unseen_frames" not in default.run_config()  # cache keys as before the option
     assert common.make_controller("svg", default, seed=0).predictor.tracker.unseen == "hold"
+
+
+def test_household_runs_put_the_household_checkpoints_in_the_model_arms(tmp_path, monkeypatch):
+    """A household-only run's model arms are MPC on checkpoints/household/<name> (latent
+    rollouts); the box heads' arms without a household twin are left out."""
+    from benchmarks import arms
+
+    shipped = tmp_path / "checkpoints"
+    for name in ("svg", "spots"):
+        (shipped / "household").mkdir(parents=True, exist_ok=True)
+        (shipped / "household" / name).symlink_to(arms.CHECKPOINTS / name)
+    (shipped / "heads").symlink_to(arms.CHECKPOINTS / "heads")  # the box arms' heads
+    monkeypatch.setattr(arms, "CHECKPOINTS", shipped)
+    cfg = common.BenchConfig(scenario=["household"])
+    assert cfg.predictor == ["oracle", "heuristic", "random", "idle", "household-svg",
+                             "household-spots"]  # fmt: skip
+    full = common.BenchConfig(scenario=["household"], full=True).predictor
+    assert "household-spots-anaesthetised" in full
+    assert not {"svg", "spots", "vision", "svg-slip-guard", "spots-anaesthetised"} & set(full)
+    ctrl = common.make_controller("household-spots-anaesthetised", cfg, seed=0)
+    assert ctrl.predictor.anaesthetised
+    assert arms.arm_checkpoint("household-spots") == shipped / "household" / "spots"
+    # a run with both scenarios keeps the box arms (one predictor list for every group)
+    both = common.BenchConfig(scenario=["visually_identical", "household"]).predictor
+    assert "svg" in both and "household-svg" not in both
+    monkeypatch.setattr(arms, "CHECKPOINTS", tmp_path / "none")
+    with pytest.raises(ValueError, match=r"household-svg: its shipped checkpoint .* is missing"):
+        common.BenchConfig(scenario=["household"])
