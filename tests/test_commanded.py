@@ -211,7 +211,9 @@ def test_the_predictor_feeds_a_commanded_checkpoint_the_commanded_path(tmp_path)
     fed = []
     p = WorldModelPredictor(ck["commanded"], mode="exact")
     assert p.pose_input == "commanded"
-    p.model.observe = lambda obs, generator=None: fed.append(obs["ee_pose"].copy())
+    p.model.observe = lambda obs, generator=None, frame="observed": fed.append(
+        obs["ee_pose"].copy()
+    )
     target0 = np.array([0.0995, 0.0100, 0.022])  # the IK start is 0.5 mm off the target
     p.reset(_Env(), _obs(0.1), {"ee_target": target0})
     # the arm lags its target by 0.4 mm and tilts; the model reads the target's path
