@@ -75,6 +75,12 @@ from worldmodel.models import MODEL_NAMES
 PROG = "household"
 SCENARIO = "household"
 TEST_SETS = ("test_seen", "test_unseen")
+# The household reproduce figures move more across CPU kernels than the box set's: the
+# clusters' contacts amplify the kernels' last digits. Measured 2026-12-25 on the AMD EPYC:
+# recorded natively, then under `make test`'s numerics settings the largest change was 4.6%
+# (ACTP's yaw error at step 5; SVG 2.4% at step 10), so the set allows 10%
+# (docs/experiments/2026-12-25-household-experiment.md).
+HOUSEHOLD_REL_TOLERANCE = 0.10
 HORIZON = 15  # the paper evaluates 15 predicted frames (trained on 5)
 STEPS = (1, 5, 15)
 CONFIDENCE = 0.95
@@ -789,6 +795,7 @@ def shipped_set(cfg: HouseholdConfig) -> ShippedSet:
         collect=(collect_command(cfg, "train"),),
         reproduce=REPRODUCE,
         trained=f"{cfg.parallel} household trainings side by side, one torch thread each",
+        rel_tolerance=HOUSEHOLD_REL_TOLERANCE,
     )
 
 

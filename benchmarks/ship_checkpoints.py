@@ -71,7 +71,8 @@ class ShippedSet:
     data's collection commands; reproduce: the ``python -m envs.collect`` arguments of the
     reproduce set (they must name ``--scenario`` and ``--split``); trained: how the runs
     shared the machine (appended to provenance ``machine``); budget_bytes: the set's size
-    budget.
+    budget; rel_tolerance: the relative part of the set's reproduce tolerance
+    (``tolerance``; the absolute part is ``TOLERANCE``'s), measured across CPU kernels.
     """
 
     command: str
@@ -79,6 +80,12 @@ class ShippedSet:
     reproduce: tuple[str, ...]
     trained: str
     budget_bytes: int = BUDGET_BYTES
+    rel_tolerance: float = TOLERANCE["rel"]
+
+    @property
+    def tolerance(self) -> dict[str, float]:
+        """Per figure: |got - recorded| <= abs + rel * |recorded| (provenance records it)."""
+        return {"rel": self.rel_tolerance, "abs": TOLERANCE["abs"]}
 
     def __post_init__(self) -> None:
         for flag in ("--scenario", "--split"):
@@ -161,8 +168,8 @@ def figures(checkpoint_dir: Path, data: Path, threads: int = 2) -> dict[str, flo
     return out
 
 
-def within_tolerance(got: float, recorded: float) -> bool:
-    return abs(got - recorded) <= TOLERANCE["abs"] + TOLERANCE["rel"] * abs(recorded)
+def within_tolerance(got: float, recorded: float, tolerance: dict = TOLERANCE) -> bool:
+    return abs(got - recorded) <= tolerance["abs"] + tolerance["rel"] * abs(recorded)
 
 
 def training_command(run: dict[str, Any]) -> str:
@@ -217,7 +224,7 @@ def provenance(
         "reproduce": {
             "collect": shipped.reproduce_command,
             "figures": repro,
-            "tolerance": TOLERANCE,
+            "tolerance": shipped.tolerance,
         },
         "files": {
             f: sha256_file(run_dir / "best" / f) for f in ("config.json", "model.safetensors")
@@ -308,8 +315,8 @@ def shipped_problems(
     problems += [f"provenance {k!r} is empty" for k in keys if not prov.get(k)]
     if prov["data"]["data_seed"] != 0 or not prov["training"]["seconds"] > 0:
         problems.append(f"data seed {prov['data']['data_seed']}, {prov['training']} trained")
-    if prov["reproduce"]["tolerance"] != TOLERANCE:
-        problems.append(f"tolerance {prov['reproduce']['tolerance']}, not {TOLERANCE}")
+    if prov["reproduce"]["tolerance"] != shipped.tolerance:
+        problems.append(f"tolerance {prov['reproduce']['tolerance']}, not {shipped.tolerance}")
     if prov["reproduce"]["collect"] != shipped.reproduce_command:
         problems.append(f"reproduce set {prov['reproduce']['collect']!r}, not this set's")
     if name != "actp" and not model.predicts_images:
@@ -320,7 +327,8 @@ def shipped_problems(
     want = prov["reproduce"]["figures"]
     if set(got) != set(want):
         problems.append(f"figures {sorted(got)}, recorded {sorted(want)}")
-    bad = {k: (got[k], v) for k, v in want.items() if k in got and not within_tolerance(got[k], v)}
+    bad = {k: (got[k], v) for k, v in want.items()
+           if k in got and not within_tolerance(got[k], v, shipped.tolerance)}  # fmt: skip
     if bad:
         problems.append(f"figures off their recorded values (got, recorded): {bad}")
     return problems

@@ -121,7 +121,7 @@ def test_shipped_household_checkpoints_reproduce_and_a_changed_figure_is_caught(
     assert prov["data"]["collect"] == [hh.collect_command(cfg, "train")]
     bad = tmp_path / "spots"
     shutil.copytree(cfg.checkpoints / "spots", bad)
-    prov["reproduce"]["figures"]["tactile_mae"] *= 1.05
+    prov["reproduce"]["figures"]["tactile_mae"] *= 1.15  # beyond the set's 10 %
     (bad / "provenance.json").write_text(json.dumps(prov))
     problems = shipped_problems(bad, "spots", data, shipped)
     assert len(problems) == 1 and "tactile_mae" in problems[0], problems
@@ -190,8 +190,8 @@ def test_household_checkpoints_are_small_and_complete():
     assert folder_problems(SHIPPED, NAMES, HOUSEHOLD) == []
 
 
-# TOLERANCE is the box set's (2 % + 1e-4 per figure); whether household clusters collect to the
-# same figures under other CPU kernels is what `make test`'s numerics run checks.
+# The set's tolerance is its own (HOUSEHOLD_REL_TOLERANCE: 10 % + 1e-4, measured across kernels);
+# `make test`'s numerics run checks the figures under other CPU kernels.
 @needs_shipped
 @pytest.mark.numerics
 @pytest.mark.parametrize("name", NAMES)
