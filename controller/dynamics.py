@@ -253,9 +253,7 @@ class DynamicsPredictor(BasePredictor):
         super().__init__()
         self.carry = bool(carry)
         if unseen is None:
-            unseen = "hold" if self.carry else "filter"
-        if unseen not in UNSEEN_FRAMES:
-            raise ValueError(f"unseen={unseen!r}; allowed: {UNSEEN_FRAMES}")
+            unseen = "hold" if self.carry else "filter"  # StateTracker validates it
         self.head, meta = load_dynamics(head)
         cfg = self.head.config
         self.blocks, self.frame = tuple(cfg.blocks), cfg.frame
