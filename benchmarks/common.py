@@ -287,6 +287,13 @@ class BenchConfig:
         "(controller.dynamics.UNSEEN_FRAMES): hold the last seen belief, filter the occluder's "
         "frame, or filter the model's own predicted frame with the live taxels",
     )
+    head_carry: bool = option(
+        True,
+        help="dynamics heads under occlusion (DynamicsPredictor(carry=)): carry the head's own "
+        "estimate of the object through the hidden frames as its vision pose; off: the last "
+        "confident marker pose and its age, as the branch data records them (for heads whose "
+        "world models were trained on occluded frames, with --unseen-frames filter)",
+    )
     success_rule: Literal["reached", "final"] | None = option(
         None,
         help="episode success (envs.tasks.SUCCESS_RULES): reached = within the goal "
@@ -454,6 +461,8 @@ class BenchConfig:
             skip.add("occluded_pose")
         if self.unseen_frames == "hold":  # the default
             skip.add("unseen_frames")
+        if self.head_carry:  # the default
+            skip.add("head_carry")
         return {k: v for k, v in asdict(self).items() if k not in skip}
 
 
@@ -520,9 +529,14 @@ def _occlusion_text(env_kwargs: dict) -> str:
 
 # ------------------------------------------------------------------------------ controllers
 def head_world_models(head: Path) -> dict[str, Path]:
-    """The checkpoints of the world models a head's belief blocks name (``world_model_dir``)."""
+    """The checkpoints of the world models a head's belief blocks name (``world_model_dir`` of
+    the recorded checkpoint: a shipped name such as "spots" or "occluded/spots", or a
+    directory; heads recorded before the checkpoint was: the block's name)."""
     recorded = read_dynamics_meta(head).get("extra", {}).get("world_models", {})
-    return {name: world_model_dir(name) for name in recorded}
+    return {
+        name: world_model_dir(rec["checkpoint"] if isinstance(rec, dict) else name)
+        for name, rec in recorded.items()
+    }
 
 
 def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
@@ -569,7 +583,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     if is_head(spec):
         head, anaesthetised, head_kw = head_arm(spec)
         pred = DynamicsPredictor(head, head_world_models(head), anaesthetised, cfg.device,
-                                 unseen=cfg.unseen_frames)  # fmt: skip
+                                 carry=cfg.head_carry, unseen=cfg.unseen_frames)  # fmt: skip
         pred.name = label(spec)
         mpc = MPCConfig(planner=cfg.planner_config(spec), **shared_kw, **head_kw)
         ctrl = MPCController(pred, mpc, seed=seed)

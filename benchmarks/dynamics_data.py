@@ -58,6 +58,7 @@ from core.cli import UsageError, cli_main, option
 from core.io import atomic_path, write_json
 from core.patches import SEEN_PATCHES
 from envs.tasks import sample_task
+from worldmodel.checkpoint import read_meta
 
 PROG = "dynamics_data"
 AIMED = 8  # branches aimed at the object
@@ -252,18 +253,39 @@ def run_job(job: dict) -> dict:
             "success": bool(log.summary["success"])}  # fmt: skip
 
 
+def belief_models(beliefs: list[str]) -> dict[str, dict[str, str]]:
+    """The world models whose beliefs the episodes record, by belief block name (the
+    directory's name): {name: {"checkpoint": as given, "checkpoint_id": its id}}, for the
+    manifest, so a head trained on the data names the checkpoints its beliefs came from."""
+    out = {}
+    for b in beliefs:
+        name = Path(b).name
+        if name in out:
+            raise UsageError(f"--beliefs {beliefs}: two world models named {name!r}")
+        ident = read_meta(world_model_dir(b))["checkpoint_id"]
+        out[name] = {"checkpoint": b, "checkpoint_id": ident}
+    return out
+
+
 def run(cfg: DynamicsDataConfig) -> dict:
     override = cfg.settings().override
     if override:
         print(override)
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    manifest = {"config": cfg.manifest(), "code_version": code_version()}
+    manifest = {"config": cfg.manifest(), "world_models": belief_models(cfg.beliefs),
+                "code_version": code_version()}  # fmt: skip
     mpath = out / "manifest.json"
     if mpath.exists():
         old = json.loads(mpath.read_text())
         if old["config"] != manifest["config"]:
             raise UsageError(f"{out}: collected with other settings ({mpath}); use another --out")
+        # folders collected before the record have none: their beliefs are the shipped models'
+        if old.get("world_models", manifest["world_models"]) != manifest["world_models"]:
+            raise UsageError(
+                f"{out}: its beliefs came from other world-model checkpoints ({mpath}: "
+                f"{old['world_models']}); use another --out"
+            )
     else:
         write_json(mpath, manifest)
     jobs = []

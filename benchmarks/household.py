@@ -17,7 +17,10 @@ Steps (each skips the work that is done and complete, so rerunning any of them r
   scene models with ``--set scene_output=masked``), ``--multi-seed`` models (SVG, SPOTS) over
   ``--seeds`` seeds and the others at seed 0, ``--parallel`` trainings at once with one torch
   thread each (``python -m worldmodel.train ... --resume`` into ``ROOT/s<seed>/<model>``, logs
-  in ``ROOT/logs/``); the longest trainings start first;
+  in ``ROOT/logs/``); the longest trainings start first; ``--paper-models`` (SVG, SPOTS, ACTP)
+  also with the paper's objective and architecture at seed 0 (``PAPER_RECIPE``: ``--objective
+  paper``, no pose readout, no copy mask) into ``ROOT/paper/s0/<model>``, labelled
+  "SVG (paper) s0", ...;
 - ``evaluate``: ``python -m worldmodel.evaluate`` on each test set (both at once): 2 context +
   15 predicted frames, every checkpoint and the persistence row, no ablation, anaesthetised
   and occluded, into ``RESULTS/<split>/``; then the household table: per model (the seeds'
@@ -101,6 +104,12 @@ RECIPE = (
     "--set", "delta_readout=true", "--batch-size", "16", "--patience", "1000",
 )  # fmt: skip
 SCENE = ("--set", "scene_output=masked")
+# The paper's training at the same size and budget: its objective (scene + tactile
+# reconstruction and the KL terms), its decoders (no copy mask), no pose readout.
+PAPER_RECIPE = (
+    "--preset", "small", "--objective", "paper", "--batch-size", "16", "--patience", "1000",
+)  # fmt: skip
+PAPER = "paper"  # the objective of --paper-models' runs; a model's variant key is "<model>@paper"
 # Single-thread time per epoch relative to SVG's (1 epoch on 40 household trials, each model
 # alone, 2026-12-24, 2-core AMD EPYC: docs/worldmodel.md#household): only the order the
 # trainings start in (longest first, so the two lanes end together).
@@ -108,10 +117,14 @@ COST = {"svtg": 1.57, "spots": 1.19, "spots_small": 1.10, "spots_sop": 1.09,
         "svg_te": 1.07, "svg": 1.0, "actp": 0.1}  # fmt: skip
 # Model pairs compared per trial, (model, reference): the paper's claims on tactile models
 # against the vision-only SVG, the SPOTS variants against SPOTS, and taxels against ACTP.
+# Each model of --paper-models is also paired against its control-recipe twin, and the paper
+# objective's SPOTS against its SVG and ACTP (the paper's own comparison).
 PAIRS = (
     ("spots", "svg"), ("spots_small", "svg"), ("spots_sop", "svg"), ("svg_te", "svg"),
     ("svtg", "svg"), ("spots_small", "spots"), ("spots_sop", "spots"), ("svtg", "spots"),
     ("spots", "actp"), ("spots_small", "actp"), ("spots_sop", "actp"), ("svtg", "actp"),
+    *((f"{m}@{PAPER}", m) for m in MODEL_NAMES),
+    (f"spots@{PAPER}", f"svg@{PAPER}"), (f"spots@{PAPER}", f"actp@{PAPER}"),
 )  # fmt: skip
 PAIR_METRICS = ("scene_mae", "scene_psnr", "scene_ssim", "tactile_mae")
 # The reproduce set of the shipped household checkpoints (python -m envs.collect arguments).
@@ -155,6 +168,13 @@ class HouseholdConfig:
         help="models trained over --seeds seeds",
         choices=MODEL_NAMES,
     )
+    paper_models: list[str] = option(
+        default_factory=lambda: ["svg", "spots", "actp"],
+        nargs="*",
+        help="models also trained with the paper's objective and decoders (seed 0); none: "
+        "give the flag alone",
+        choices=MODEL_NAMES,
+    )
     parallel: int = option(2, help="trainings and evaluations at once, one torch thread each")
     workers: int = option(2, help="collection processes")
     stride: int = option(8, help="evaluation: frames between window starts")
@@ -164,6 +184,7 @@ class HouseholdConfig:
         self.root, self.results = Path(self.root), Path(self.results)
         self.checkpoints = Path(self.checkpoints)
         self.models, self.multi_seed = list(self.models), list(self.multi_seed)
+        self.paper_models = list(self.paper_models)
         if self.step not in STEP_NAMES:
             raise ValueError(f"step {self.step!r}; allowed: {', '.join(STEP_NAMES)}")
         if self.protocol not in TRAIN_PROTOCOLS:
@@ -177,7 +198,12 @@ class HouseholdConfig:
                 f"--train-trials must be an integer >= {MIN_TRAIN_TRIALS} (a tenth validate, the "
                 f"rest must fill one batch of 16), got {self.train_trials!r}"
             )
-        for field, names in (("models", self.models), ("multi-seed", self.multi_seed)):
+        fields = (
+            ("models", self.models),
+            ("multi-seed", self.multi_seed),
+            ("paper-models", self.paper_models),
+        )
+        for field, names in fields:
             bad = [m for m in names if m not in MODEL_NAMES]
             if bad or len(set(names)) != len(names):
                 raise ValueError(
@@ -372,21 +398,47 @@ def run_jobs(jobs: Sequence[Job], parallel: int) -> tuple[dict[str, str], list[J
 # --- training -------------------------------------------------------------------------------
 
 
+def variant(model: str) -> tuple[str, str]:
+    """A run's model key -> (model, objective): "svg" -> ("svg", "control"), "svg@paper" ->
+    ("svg", "paper")."""
+    name, _, objective = model.partition("@")
+    return name, objective or "control"
+
+
+def display(model: str) -> str:
+    """A model key's table name: "SPOTS-small", "SVG (paper)", "persistence"."""
+    name, objective = variant(model)
+    return DISPLAY[name] + ("" if objective == "control" else f" ({objective})")
+
+
 def runs_of(cfg: HouseholdConfig) -> list[tuple[str, int]]:
-    """(model, seed) of every training, longest first (``COST``; seeds in order)."""
+    """(model key, seed) of every training, longest first (``COST``; seeds in order): the
+    control recipe's runs, then ``--paper-models``' as "<model>@paper" at seed 0."""
     runs = [(m, s) for m in cfg.models for s in range(cfg.seeds if m in cfg.multi_seed else 1)]
-    return sorted(runs, key=lambda r: (-COST[r[0]], r[1]))
+    runs += [(f"{m}@{PAPER}", 0) for m in cfg.paper_models]
+    return sorted(runs, key=lambda r: (-COST[variant(r[0])[0]], r[1], r[0]))
 
 
 def run_dir(cfg: HouseholdConfig, model: str, seed: int) -> Path:
-    return cfg.root / f"s{seed}" / model
+    name, objective = variant(model)
+    return (cfg.root if objective == "control" else cfg.root / objective) / f"s{seed}" / name
+
+
+def _run_name(model: str, seed: int) -> str:
+    """ "svg s0", "svg@paper s0": the job's name and (with "_") its log and record."""
+    return f"{model} s{seed}"
 
 
 def train_argv(cfg: HouseholdConfig, model: str, seed: int) -> list[str]:
     """The ``python -m worldmodel.train`` arguments of one training (without the interpreter)."""
-    argv = ["-m", "worldmodel.train", "--model", model, *RECIPE]
-    argv += [*(SCENE if model != "actp" else ()), "--epochs", str(cfg.epochs)]
-    argv += ["--seed", str(seed), "--data", str(data_dir(cfg, "train"))]
+    name, objective = variant(model)
+    argv = ["-m", "worldmodel.train", "--model", name]
+    if objective == "control":
+        argv += [*RECIPE, *(SCENE if name != "actp" else ())]
+    else:
+        argv += PAPER_RECIPE
+    argv += ["--epochs", str(cfg.epochs), "--seed", str(seed)]
+    argv += ["--data", str(data_dir(cfg, "train"))]
     return [*argv, "--out", str(run_dir(cfg, model, seed)), "--threads", "1", "--no-progress"]
 
 
@@ -395,13 +447,14 @@ def train_jobs(cfg: HouseholdConfig) -> list[Job]:
     jobs = []
     for model, seed in runs_of(cfg):
         argv = train_argv(cfg, model, seed)
+        item = _run_name(model, seed).replace(" ", "_")
         jobs.append(
             Job(
-                name=f"train {model} s{seed}",
+                name=f"train {_run_name(model, seed)}",
                 argv=(sys.executable, *argv, "--resume"),
-                log=cfg.root / "logs" / f"train_{model}_s{seed}.log",
+                log=cfg.root / "logs" / f"train_{item}.log",
                 output=run_dir(cfg, model, seed) / "best" / "config.json",
-                stamp=stamp_path(cfg, f"train_{model}_s{seed}"),
+                stamp=stamp_path(cfg, f"train_{item}"),
                 key={"argv": argv, "data": data},
             )
         )
@@ -420,14 +473,17 @@ def training_summary(cfg: HouseholdConfig) -> list[dict[str, Any]]:
         rows.append(
             {
                 "model": model,
+                "objective": variant(model)[1],
                 "seed": seed,
                 "run": str(d),
                 "epochs": len(epochs),
                 "best_epoch": extra["epoch"],
                 "val": extra["val"],
                 "seconds": float(epochs[-1]["time_s"]) if epochs else None,
-                "train_trials": extra["n_train_windows"],
-                "val_trials": extra["n_val_windows"],
+                # the control objective trains on one window per trial (its whole start),
+                # the paper's on every window of its length
+                "train_windows": extra["n_train_windows"],
+                "val_windows": extra["n_val_windows"],
             }
         )
     return rows
@@ -463,9 +519,14 @@ def require_runs(cfg: HouseholdConfig, runs: Sequence[tuple[str, int]]) -> None:
 
 
 def labels_of(cfg: HouseholdConfig) -> list[tuple[str, Path]]:
-    """(label, checkpoint) of every training, in ``MODEL_NAMES`` order: "SVG s0", ..."""
-    order = sorted(runs_of(cfg), key=lambda r: (MODEL_NAMES.index(r[0]), r[1]))
-    return [(f"{DISPLAY[m]} s{s}", run_dir(cfg, m, s) / "best") for m, s in order]
+    """(label, checkpoint) of every training, in ``MODEL_NAMES`` order, the control recipe's
+    first: "SVG s0", ..., "SVG (paper) s0", ... (the evaluation's result cache is by position,
+    so the paper runs come last and adding them keeps the others' passes)."""
+    order = sorted(
+        runs_of(cfg),
+        key=lambda r: (variant(r[0])[1] != "control", MODEL_NAMES.index(variant(r[0])[0]), r[1]),
+    )
+    return [(f"{display(m)} s{s}", run_dir(cfg, m, s) / "best") for m, s in order]
 
 
 def eval_argv(cfg: HouseholdConfig, split: str) -> list[str]:
@@ -545,8 +606,13 @@ def seed_mean(passes: Sequence[PassResult], label: str) -> PassResult:
 
 
 def model_of(label: str) -> str:
-    """ "SPOTS-small s0" -> "spots_small"; "persistence" -> "persistence"."""
-    return {v: k for k, v in DISPLAY.items()}[label.rsplit(" s", 1)[0]]
+    """ "SPOTS-small s0" -> "spots_small"; "SVG (paper) s0" -> "svg@paper"; "persistence" ->
+    "persistence"."""
+    name = label.rsplit(" s", 1)[0]
+    objective = ""
+    if name.endswith(f" ({PAPER})"):
+        name, objective = name[: -len(f" ({PAPER})")], f"@{PAPER}"
+    return {v: k for k, v in DISPLAY.items()}[name] + objective
 
 
 def compare(split: str, passes: Sequence[PassResult]) -> dict[str, Any]:
@@ -554,7 +620,7 @@ def compare(split: str, passes: Sequence[PassResult]) -> dict[str, Any]:
     by: dict[tuple[str, str], list[PassResult]] = {}
     for p in passes:
         by.setdefault((model_of(p.label), p.ablation), []).append(p)
-    merged = {k: seed_mean(v, DISPLAY[k[0]]) for k, v in by.items()}
+    merged = {k: seed_mean(v, display(k[0])) for k, v in by.items()}
     rows = []
     for (model, ablation), res in merged.items():
         rows.append(
@@ -576,8 +642,8 @@ def compare(split: str, passes: Sequence[PassResult]) -> dict[str, Any]:
         if any(m == a for m, _ in merged) and any(m == b for m, _ in merged):
             between += [
                 e
-                for e in paired_against(got, DISPLAY[b], STEPS, CONFIDENCE, PAIR_METRICS)
-                if e["label"] == DISPLAY[a] and len(e) > 3
+                for e in paired_against(got, display(b), STEPS, CONFIDENCE, PAIR_METRICS)
+                if e["label"] == display(a) and len(e) > 3
             ]
     ablations = []
     for (model, ablation), res in merged.items():
@@ -637,7 +703,7 @@ def _vs(e: dict[str, Any] | None, key: str) -> str:
 def markdown(sets: dict[str, dict[str, Any]], seeds: dict[str, int]) -> str:
     """The household tables: scene and tactile per set, model and ablation, then the pairs."""
     span = f"i+1..{HORIZON}"
-    seed_text = ", ".join(f"{DISPLAY[m]} {n}" for m, n in seeds.items() if n > 1) or "none"
+    seed_text = ", ".join(f"{display(m)} {n}" for m, n in seeds.items() if n > 1) or "none"
     lines = [
         f"**Household, scene** (2 + {HORIZON} frames; mean ± 95% CI half-width over trials; "
         f"models over several seeds ({seed_text}): their per-window scores averaged; "
@@ -658,7 +724,7 @@ def markdown(sets: dict[str, dict[str, Any]], seeds: dict[str, int]) -> str:
     for split, t in sets.items():
         vs = {(e["label"], e["ablation"]): e for e in t["against_persistence"]}
         for r in t["rows"]:
-            s, name = r["summary"], DISPLAY[r["model"]]
+            s, name = r["summary"], display(r["model"])
             head = f"| {split} | {name} | {r['ablation']} | {r['seeds']} | "
             e = vs.get((name, r["ablation"]))
             if "scene_mae" in s:
@@ -735,7 +801,8 @@ def evaluate(cfg: HouseholdConfig) -> dict[str, str]:
         "protocol": {
             "collect": {s: collect_command(cfg, s) for s in collect_args(cfg)},
             "train": {
-                f"{m} s{s}": shlex.join(["python", *train_argv(cfg, m, s)]) for m, s in runs_of(cfg)
+                _run_name(m, s): shlex.join(["python", *train_argv(cfg, m, s)])
+                for m, s in runs_of(cfg)
             },
             "evaluate": {s: shlex.join(["python", *eval_argv(cfg, s)]) for s in TEST_SETS},
             "seeds": seeds,

@@ -118,6 +118,34 @@ def load_branch_data(folders: list[Path]) -> tuple[dict[str, np.ndarray], list[d
     return {k: np.concatenate(v) for k, v in parts.items()}, files
 
 
+def belief_checkpoints(folders: list[Path], names: list[str]) -> dict[str, dict[str, str]]:
+    """The world model behind each belief block ``names`` of the data: {name: {"checkpoint",
+    "checkpoint_id"}} from the folders' manifests (dynamics_data.py records them); a folder
+    collected before the record took the shipped ``checkpoints/<name>``. Folders whose beliefs
+    of one name came from different checkpoints are refused: a head would learn from two
+    models' features as if they were one."""
+    out: dict[str, dict[str, str]] = {}
+    for folder in folders:
+        mpath = Path(folder) / "manifest.json"
+        recorded = json.loads(mpath.read_text()).get("world_models") if mpath.is_file() else None
+        for name in names:
+            if recorded is None:
+                ident = read_meta(world_model_dir(name))["checkpoint_id"]
+                got = {"checkpoint": name, "checkpoint_id": ident}
+            elif name in recorded:
+                got = recorded[name]
+            else:
+                raise UsageError(f"{folder}: its data records no belief of {name!r} ({mpath})")
+            if name in out and out[name]["checkpoint_id"] != got["checkpoint_id"]:
+                raise UsageError(
+                    f"{folder}: its {name!r} beliefs came from {got['checkpoint']} (id "
+                    f"{got['checkpoint_id']}), another folder's from {out[name]['checkpoint']} "
+                    f"(id {out[name]['checkpoint_id']}); train on data of one world model"
+                )
+            out.setdefault(name, got)
+    return out
+
+
 def rung_arrays(data: dict, rung: str, horizon: int) -> dict[str, np.ndarray]:
     """Features (S, F), actions (S, K, T, 2) and targets (S, K, T, 3) in the rung's frame:
     the branches' poses after each step minus the rung's anchor (``anchor_key``)."""
@@ -226,6 +254,9 @@ def run(cfg: TrainDynamicsConfig) -> dict:
     val = torch.randperm(s, generator=torch.Generator().manual_seed(cfg.seed))
     val = val[: round(cfg.val_fraction * s)].numpy()  # the same split fit_dynamics holds out
     print(f"{s} states x {data['actions'].shape[1]} branches from {len(files)} episodes")
+    blocks = {b for r in cfg.rungs for b in RUNGS[r]}
+    beliefs = sorted(b[len(BELIEF) :] for b in blocks if b.startswith(BELIEF))
+    belief_sources = belief_checkpoints(cfg.data, beliefs)
     rows = []
     for rung in cfg.rungs:
         arr = rung_arrays(data, rung, cfg.horizon)
@@ -248,12 +279,11 @@ def run(cfg: TrainDynamicsConfig) -> dict:
         stale = val[data["vision_stale"][val] > 0]  # held-out states the camera did not see
         if len(stale):
             scores["occluded"] = offline_scores(model, arr, data, stale)
-        wms = {}
-        for b in arr["blocks"]:
-            if b.startswith(BELIEF):
-                name = b[len(BELIEF) :]
-                ident = read_meta(world_model_dir(name))["checkpoint_id"]
-                wms[name] = {"checkpoint": name, "checkpoint_id": ident}
+        wms = {
+            b[len(BELIEF) :]: belief_sources[b[len(BELIEF) :]]
+            for b in arr["blocks"]
+            if b.startswith(BELIEF)
+        }
         extra = {
             "rung": rung,
             "world_models": wms,

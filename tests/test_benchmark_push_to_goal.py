@@ -5,6 +5,7 @@ import csv
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -15,6 +16,7 @@ import pytest
 import torch
 
 pytest.importorskip("envs")
+import benchmarks.arms as arms
 import benchmarks.common as common
 import benchmarks.provenance as provenance
 import benchmarks.push_to_goal as ptg
@@ -799,6 +801,33 @@ def test_unseen_frames_reach_the_heads_and_key_the_cache_only_when_set():
     default = common.BenchConfig(predictor=["svg"])
     assert "unseen_frames" not in default.run_config()  # cache keys as before the option
     assert common.make_controller("svg", default, seed=0).predictor.tracker.unseen == "hold"
+    assert common.make_controller("svg", default, seed=0).predictor.carry
+    stale = common.BenchConfig(predictor=["svg"], head_carry=False, unseen_frames="filter")
+    pred = common.make_controller("svg", stale, seed=0).predictor
+    assert not pred.carry and pred.tracker.unseen == "filter"
+    assert stale.run_config()["head_carry"] is False and "head_carry" not in default.run_config()
+    assert ptg.parse_args(["--no-head-carry"]).head_carry is False
+
+
+def test_a_head_finds_the_world_models_its_record_names(tmp_path):
+    """head_world_models resolves the recorded checkpoint (a shipped name or a directory), and
+    the block's name for heads recorded before the checkpoint was."""
+    spots = arms.CHECKPOINTS / "spots"
+    ident = json.loads((spots / "config.json").read_text())["checkpoint_id"]
+    head = arms.CHECKPOINTS / "heads" / "spots"
+    meta = json.loads((head / "config.json").read_text())
+    for record, want in (
+        ({"checkpoint": "spots", "checkpoint_id": ident}, spots),
+        ({"checkpoint": str(tmp_path / "wm" / "spots"), "checkpoint_id": ident},
+         tmp_path / "wm" / "spots"),
+        ("checkpoints/spots", spots),  # an old record: the block's name
+    ):  # fmt: skip
+        d = tmp_path / "head"
+        shutil.rmtree(d, ignore_errors=True)
+        shutil.copytree(head, d)
+        meta["extra"]["world_models"] = {"spots": record}
+        (d / "config.json").write_text(json.dumps(meta))
+        assert common.head_world_models(d) == {"spots": want}
 
 
 def test_household_runs_put_the_household_checkpoints_in_the_model_arms(tmp_path, monkeypatch):

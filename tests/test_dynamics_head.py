@@ -5,6 +5,7 @@ script, and the head as a benchmark arm."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,8 +22,10 @@ from controller.dynamics import (
     build_features,
     rotate,
 )
+from core.cli import UsageError
 from envs.tactile_push import TactilePushEnv
 from envs.tasks import sample_task
+from worldmodel.checkpoint import read_meta
 from worldmodel.models.dynamics import (
     DynamicsConfig,
     FitConfig,
@@ -33,6 +36,7 @@ from worldmodel.models.dynamics import (
 )
 
 T = 4
+REPO = Path(__file__).resolve().parents[1]
 
 
 def cfg(**kw) -> DynamicsConfig:
@@ -353,3 +357,44 @@ def test_unseen_frames_reach_the_world_models_as_configured(tmp_path, unseen):
     assert wm.frames == expected
     with pytest.raises(ValueError, match="unseen='x'; allowed: \\('filter', 'hold', 'predict'\\)"):
         DynamicsPredictor(head, unseen="x")
+
+
+def test_branch_data_names_its_world_models_and_heads_refuse_mixed_ones(tmp_path, capsys):
+    """dynamics_data.py records the checkpoint behind each belief in its manifest (a resume
+    with another is refused); train_dynamics.py records those, falls back to the shipped
+    checkpoint for folders without the record, and refuses folders of two checkpoints."""
+    shipped = read_meta(REPO / "checkpoints" / "spots")["checkpoint_id"]
+    got = dynamics_data.belief_models([str(REPO / "checkpoints" / "spots")])
+    assert got == {"spots": {"checkpoint": str(REPO / "checkpoints" / "spots"),
+                             "checkpoint_id": shipped}}  # fmt: skip
+    with pytest.raises(UsageError, match="two world models named 'spots'"):
+        dynamics_data.belief_models(["spots", str(REPO / "checkpoints" / "spots")])
+    old, new, other = tmp_path / "old", tmp_path / "new", tmp_path / "other"
+    for folder, wms in (
+        (old, None),
+        (new, got),
+        (other, {"spots": {"checkpoint": "x/spots", "checkpoint_id": "abc"}}),
+    ):
+        folder.mkdir()
+        doc = {"config": {}} if wms is None else {"config": {}, "world_models": wms}
+        (folder / "manifest.json").write_text(json.dumps(doc))
+    assert train_dynamics.belief_checkpoints([old], ["spots"])["spots"]["checkpoint_id"] == shipped
+    assert train_dynamics.belief_checkpoints([old, new], ["spots"]) == {"spots": {
+        "checkpoint": "spots", "checkpoint_id": shipped}}  # fmt: skip
+    assert train_dynamics.belief_checkpoints([other], ["spots"])["spots"]["checkpoint"] == "x/spots"
+    with pytest.raises(UsageError, match=r"beliefs came from x/spots \(id abc\)"):
+        train_dynamics.belief_checkpoints([new, other], ["spots"])
+    with pytest.raises(UsageError, match="records no belief of 'svg'"):
+        train_dynamics.belief_checkpoints([new], ["svg"])
+    # a collection resumed with a retrained world model under the same name is refused
+    out = tmp_path / "d"
+    argv = ["--out", str(out), "--episodes", "1", "--max-steps", "2", "--branches", "32",
+            "--directions", "12", "--horizon", "2", "--beliefs", "--workers", "1"]  # fmt: skip
+    assert dynamics_data.main(argv) == 0
+    doc = json.loads((out / "manifest.json").read_text())
+    assert doc["world_models"] == {}
+    doc["world_models"] = {"spots": {"checkpoint": "spots", "checkpoint_id": "old"}}
+    (out / "manifest.json").write_text(json.dumps(doc))
+    capsys.readouterr()
+    assert dynamics_data.main(argv) == 2
+    assert "beliefs came from other world-model checkpoints" in capsys.readouterr().err

@@ -26,7 +26,8 @@ from worldmodel.evaluation.config import ABLATIONS
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = REPO / "checkpoints" / "household"
 TINY = ["--train-trials", "18", "--test-trials", "4", "--epochs", "1", "--seeds", "2"]
-TINY += ["--models", "svg", "spots", "actp", "--multi-seed", "svg", "--no-plots"]
+TINY += ["--models", "svg", "spots", "actp", "--multi-seed", "svg", "--paper-models", "spots"]
+TINY += ["--no-plots"]
 
 
 def tiny_config(tmp: Path, step: str = "all") -> hh.HouseholdConfig:
@@ -46,6 +47,7 @@ def test_every_step_runs_and_writes_its_outputs(pipeline):
     cfg, status = pipeline
     assert status["collect"] == {s: "ran" for s in ("train", "test_seen", "test_unseen")}
     trainings = {"train svg s0", "train svg s1", "train spots s0", "train actp s0"}
+    trainings.add("train spots@paper s0")
     assert status["train"] == {name: "ran" for name in trainings}
     assert status["evaluate"] == {
         "evaluate test_seen": "ran",
@@ -62,8 +64,18 @@ def test_every_step_runs_and_writes_its_outputs(pipeline):
         ("svg", 1),
         ("spots", 0),
         ("actp", 0),
+        ("spots@paper", 0),
     }
-    assert all(r["train_trials"] == 16 and r["val_trials"] == 2 for r in doc["training"])
+    paper = next(r for r in doc["training"] if r["model"] == "spots@paper")
+    assert paper["objective"] == "paper"
+    assert paper["run"] == str(cfg.root / "paper" / "s0" / "spots")
+    argv = doc["protocol"]["train"]["spots@paper s0"]
+    assert "--objective paper" in argv and "--pose-targets" not in argv
+    assert "scene_output" not in argv
+    assert "--objective control" in doc["protocol"]["train"]["spots s0"]
+    control = [r for r in doc["training"] if r["objective"] == "control"]
+    assert all(r["train_windows"] == 16 and r["val_windows"] == 2 for r in control)
+    assert paper["train_windows"] > 16 * 20  # every window of the paper's length
     assert folder_problems(cfg.checkpoints, NAMES, hh.shipped_set(cfg)) == []
 
 
@@ -77,7 +89,9 @@ def test_table_averages_the_seeds_and_pairs_per_trial(pipeline):
         mean = {(r["label"], r["ablation"]): r["summary"] for r in single}
         rows = {(r["model"], r["ablation"]): r for r in doc["rows"] if r["label"].startswith(split)}
         assert sorted(rows) == sorted(
-            (m, a) for m in ("svg", "spots", "actp", "persistence") for a in ABLATIONS
+            (m, a)
+            for m in ("svg", "spots", "actp", "spots@paper", "persistence")
+            for a in ABLATIONS
         )
         assert rows["svg", "none"]["seeds"] == 2 and rows["spots", "none"]["seeds"] == 1
         for key in ("scene_mae", "scene_ssim@5", "scene_mae@15"):
@@ -93,7 +107,9 @@ def test_table_averages_the_seeds_and_pairs_per_trial(pipeline):
             assert got["n_trials"] == cfg.test_trials and 0 <= got["p"] <= 1
         between = {(e["label"], e["against"], e["ablation"]): e for e in t["between_models"]}
         assert set(between) == {
-            (a, b, abl) for a, b in (("SPOTS", "SVG"), ("SPOTS", "ACTP")) for abl in ABLATIONS
+            (a, b, abl)
+            for a, b in (("SPOTS", "SVG"), ("SPOTS", "ACTP"), ("SPOTS (paper)", "SPOTS"))
+            for abl in ABLATIONS
         }
         assert "scene_mae" in between["SPOTS", "SVG", "none"]
         assert set(between["SPOTS", "ACTP", "none"]) - {"label", "against", "ablation"} == {
@@ -106,9 +122,12 @@ def test_table_averages_the_seeds_and_pairs_per_trial(pipeline):
             ("SPOTS", "anaesthetised"),
             ("SPOTS", "occluded"),
             ("ACTP", "anaesthetised"),
+            ("SPOTS (paper)", "anaesthetised"),
+            ("SPOTS (paper)", "occluded"),
         }
     md = (cfg.results / "results.md").read_text()
     assert "| test_unseen | SVG | none | 2 |" in md and "against intact inputs" in md
+    assert "| test_unseen | SPOTS (paper) | none | 1 |" in md
 
 
 def test_shipped_household_checkpoints_reproduce_and_a_changed_figure_is_caught(pipeline, tmp_path):
@@ -149,6 +168,8 @@ def test_a_rerun_skips_every_step_and_a_lost_record_reruns_only_its_training(pip
         (["all", "--train-trials", "17"], "17"),
         (["train", "--models", "svg", "--multi-seed", "spots"], "['spots']"),
         (["all", "--models", "svg", "svg"], "['svg', 'svg']"),
+        (["all", "--paper-models", "svg", "svg"], "['svg', 'svg']"),
+        (["all", "--paper-models", "vae"], "'vae'"),
         (["all", "--protocol", "mirrored"], "'mirrored'"),
         (["fly"], "'fly'"),
     ],
@@ -167,7 +188,7 @@ def test_steps_refuse_missing_inputs(tmp_path, capsys):
     assert "not collected" in capsys.readouterr().err
     with pytest.raises(
         hh.UsageError,
-        match=r"trainings \['spots s0', 'svg s0', 'svg s1', 'actp s0'\] are not finished",
+        match=r"trainings \['spots s0', 'spots@paper s0', 'svg s0', 'svg s1', 'actp s0'\] are not",
     ):
         hh.require_runs(cfg, hh.runs_of(cfg))
 
@@ -197,3 +218,24 @@ def test_household_checkpoints_are_small_and_complete():
 @pytest.mark.parametrize("name", NAMES)
 def test_household_checkpoint_reproduces_its_recorded_figures(name, household_reproduce_set):
     assert shipped_problems(SHIPPED / name, name, household_reproduce_set, HOUSEHOLD) == []
+
+
+def test_paper_variants_name_their_runs_labels_and_commands():
+    cfg = hh.HouseholdConfig(step="all")
+    assert ("svg@paper", 0) in hh.runs_of(cfg) and ("actp@paper", 0) in hh.runs_of(cfg)
+    for key in ("svg", "spots_small", "svg@paper", "actp@paper"):
+        assert hh.model_of(f"{hh.display(key)} s0") == key
+    assert hh.display("spots@paper") == "SPOTS (paper)"
+    assert hh.variant("actp") == ("actp", "control")
+    assert hh.run_dir(cfg, "spots@paper", 0) == Path("runs/household/paper/s0/spots")
+    # the control runs' commands (their done records' keys) are what `make household` ran
+    assert " ".join(hh.train_argv(cfg, "svg", 1)) == (
+        "-m worldmodel.train --model svg --preset small --objective control --pose-targets "
+        "ground-truth --set delta_readout=true --batch-size 16 --patience 1000 --set "
+        "scene_output=masked --epochs 5 --seed 1 --data runs/household/data/household/train "
+        "--out runs/household/s1/svg --threads 1 --no-progress"
+    )
+    # the paper runs come after the control ones: the evaluation's cache is by position
+    labels = [label for label, _ in hh.labels_of(cfg)]
+    assert labels[-3:] == ["SVG (paper) s0", "SPOTS (paper) s0", "ACTP (paper) s0"]
+    assert hh.labels_of(hh.parse_args(["all", "--paper-models"]))[-1][0] == "ACTP s0"
