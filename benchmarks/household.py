@@ -105,9 +105,12 @@ RECIPE = (
 )  # fmt: skip
 SCENE = ("--set", "scene_output=masked")
 # The paper's training at the same size and budget: its objective (scene + tactile
-# reconstruction and the KL terms), its decoders (no copy mask), no pose readout.
+# reconstruction and the KL terms) on windows of 2 + 5 frames, its decoders (no copy mask), no
+# pose readout. Windows start every 12 frames (3 per 40-frame trial): 1,800 x 3 x 7 = 37,800
+# frames an epoch, about the control recipe's 1,800 x 20 = 36,000 (at stride 1 it would be 12x).
 PAPER_RECIPE = (
     "--preset", "small", "--objective", "paper", "--batch-size", "16", "--patience", "1000",
+    "--stride", "12",
 )  # fmt: skip
 PAPER = "paper"  # the objective of --paper-models' runs; a model's variant key is "<model>@paper"
 # Single-thread time per epoch relative to SVG's (1 epoch on 40 household trials, each model

@@ -75,7 +75,7 @@ def test_every_step_runs_and_writes_its_outputs(pipeline):
     assert "--objective control" in doc["protocol"]["train"]["spots s0"]
     control = [r for r in doc["training"] if r["objective"] == "control"]
     assert all(r["train_windows"] == 16 and r["val_windows"] == 2 for r in control)
-    assert paper["train_windows"] > 16 * 20  # every window of the paper's length
+    assert paper["train_windows"] == 16 * 3  # windows of 2 + 5 frames every 12 of 40
     assert folder_problems(cfg.checkpoints, NAMES, hh.shipped_set(cfg)) == []
 
 
