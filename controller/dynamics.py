@@ -46,7 +46,9 @@ BELIEF = "belief:"
 # The ladder (issue 24, item 2): rung -> feature blocks. "true-patch" and "true" are what a
 # learned model can reach with privileged state; "<model>-belief" reads only a world model's
 # belief (does the belief hold the relative pose?); "<model>" adds the marker pose estimate (the
-# deployable recipe); "vision" has no world model at all (the trivial baseline of the recipe).
+# deployable recipe); "vision" has no world model at all (the trivial baseline of the recipe);
+# "actp" reads the touch-only world model's belief (ACTP sees no image: the paper's tactile
+# reference, which an occluded camera cannot mislead).
 RUNGS: dict[str, tuple[str, ...]] = {
     "true-patch": ("rel_true", "taxels", "prev_action", "frame", "patch"),
     "true": ("rel_true", "taxels", "prev_action", "frame"),
@@ -56,6 +58,7 @@ RUNGS: dict[str, tuple[str, ...]] = {
     "svg-belief": ("belief:svg", "prev_action"),
     "spots": ("belief:spots", "rel_vision", "taxels", "prev_action", "frame"),
     "svg": ("belief:svg", "rel_vision", "prev_action", "frame"),
+    "actp": ("belief:actp", "rel_vision", "taxels", "prev_action", "frame"),
 }
 RUNG_FRAME = {"spots-belief": "world", "svg-belief": "world"}  # no pose input: no frame
 # What the world models behind a head do with an occluded frame (StateTracker's ``unseen``).

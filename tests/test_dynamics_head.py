@@ -131,6 +131,7 @@ def raw_state(rng) -> dict:
         "prev_action": rng.uniform(-1, 1, 2),
         "patch": np.eye(10)[3],
         "belief_spots": rng.normal(size=7),
+        "belief_actp": rng.normal(size=7),
     }
 
 
