@@ -11,7 +11,9 @@ predictor's episodes across the two: for every (scenario/suite, predictor) in bo
 the episodes are the same tasks (seed, patch, start and goal), then reports each run's success
 rate (Wilson 95% CI), the exact McNemar test on the discordant episodes, and the mean final
 position and yaw errors with a paired t-test. Episodes that are not the same task are refused
-with a message naming the first difference.
+with a message naming the first difference. ``--pairs A_PRED=B_PRED`` pairs two different
+predictors instead (run a's A_PRED against run b's B_PRED on the same tasks: an arm of a new run
+against an arm of an older one, e.g. the shipped heads against heads trained since).
 """
 
 from __future__ import annotations
@@ -44,6 +46,25 @@ class CompareConfig:
     predictor: list[str] | None = option(
         None, help="predictors to compare (default: every one in both runs)", nargs="+"
     )
+    pairs: list[str] | None = option(
+        None,
+        nargs="+",
+        help="pair different predictors, A_PRED=B_PRED each (run a's A_PRED against run b's "
+        "B_PRED on the same tasks, e.g. svg=head:runs/x/svg); replaces --predictor",
+    )
+
+    def pairings(self) -> list[tuple[str, str]] | None:
+        """--pairs as (a's predictor, b's predictor); None: --predictor's or every one."""
+        if self.pairs is None:
+            return None if self.predictor is None else [(p, p) for p in self.predictor]
+        out = []
+        for item in self.pairs:
+            pa, eq, pb = item.partition("=")
+            if not eq or not pa or not pb:
+                raise UsageError(f"--pairs {item!r}: write A_PRED=B_PRED")
+            out.append((pa, pb))
+        return out
+
     json: Path | None = option(None, help="write the comparison here")
 
 
@@ -78,25 +99,38 @@ def _same_task(ra: dict, rb: dict) -> str | None:
     return None
 
 
-def compare(a: dict, b: dict, predictors: list[str] | None = None) -> list[dict]:
-    """One row per (group, predictor) in both runs; raises UsageError when the episodes of a
-    pair are not the same tasks."""
+def compare(
+    a: dict,
+    b: dict,
+    predictors: list[str] | None = None,
+    pairs: list[tuple[str, str]] | None = None,
+) -> list[dict]:
+    """One row per (group, predictor) in both runs, or per (group, pair) of ``pairs`` (run a's
+    predictor, run b's); raises UsageError when the episodes of a pair are not the same tasks."""
     ea, eb = _by_key(a), _by_key(b)
-    keys = [k for k in ea if k in eb and (predictors is None or k[1] in predictors)]
-    if predictors is not None:
-        found = {k[1] for k in keys}
-        missing = [p for p in predictors if p not in found]
+    if pairs is None and predictors is not None:
+        pairs = [(p, p) for p in predictors]
+    if pairs is None:
+        keys = [(g, p, p) for g, p in ea if (g, p) in eb]
+    else:
+        keys = [(g, pa, pb) for pa, pb in pairs for g, p in ea if p == pa and (g, pb) in eb]
+        found = {(pa, pb) for _, pa, pb in keys}
+        missing = [f"{pa}={pb}" if pa != pb else pa for pa, pb in pairs if (pa, pb) not in found]
         if missing:
             both = sorted({k[1] for k in ea if k in eb})
-            raise UsageError(
-                f"--predictor {' '.join(missing)}: not in both runs (in both: {', '.join(both)})"
-            )
+            flag = "--pairs" if any("=" in m for m in missing) else "--predictor"
+            where = f"in both: {', '.join(both)}"
+            if flag == "--pairs":
+                where += f"; in a: {', '.join(sorted({k[1] for k in ea}))}; in b: "
+                where += ", ".join(sorted({k[1] for k in eb}))
+            raise UsageError(f"{flag} {' '.join(missing)}: not in both runs ({where})")
     if not keys:
         raise UsageError("the two runs share no (scenario/suite, predictor)")
     rows = []
-    for group, pred in keys:
-        eps = sorted(set(ea[(group, pred)]) & set(eb[(group, pred)]))
-        ra, rb = [ea[(group, pred)][e] for e in eps], [eb[(group, pred)][e] for e in eps]
+    for group, pa, pb in keys:
+        eps = sorted(set(ea[(group, pa)]) & set(eb[(group, pb)]))
+        ra, rb = [ea[(group, pa)][e] for e in eps], [eb[(group, pb)][e] for e in eps]
+        pred = pa if pa == pb else f"{pa} | {pb}"
         for x, y in zip(ra, rb, strict=True):
             diff = _same_task(x, y)
             if diff is not None:
@@ -105,7 +139,7 @@ def compare(a: dict, b: dict, predictors: list[str] | None = None) -> list[dict]
                     f"({x.get(diff)!r} vs {y.get(diff)!r}); not the same task"
                 )
         sa, sb = [bool(x["success"]) for x in ra], [bool(y["success"]) for y in rb]
-        row = {"group": group, "predictor": pred, "n": len(eps)}
+        row = {"group": group, "predictor": pred, "a": pa, "b": pb, "n": len(eps)}
         for tag, s in (("a", sa), ("b", sb)):
             lo, hi = wilson_interval(sum(s), len(s))
             row[f"success_{tag}"], row[f"ci_{tag}"] = sum(s) / len(s), [lo, hi]
@@ -148,7 +182,7 @@ def run(cfg: CompareConfig) -> list[dict]:
         except ValueError as e:
             raise UsageError(str(e)) from None
     a, b = _load(cfg.a), _load(cfg.b)
-    rows = compare(a, b, cfg.predictor)
+    rows = compare(a, b, pairs=cfg.pairings())
     print_table(rows, cfg.names)
     if cfg.json is not None:
         out = {

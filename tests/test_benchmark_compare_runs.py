@@ -52,3 +52,26 @@ def test_refuses_runs_of_different_tasks_and_unknown_predictors(tmp_path, capsys
     (tmp_path / "bad.json").write_text("{")
     assert compare_runs.main([str(a), str(tmp_path / "bad.json")]) == 2
     assert "not valid JSON" in capsys.readouterr().err
+
+
+def test_pairs_different_predictors_of_the_two_runs(tmp_path, capsys):
+    sa = [True, True, False, True, False]
+    sb = [False, True, False, False, True]
+    a = _run(tmp_path / "a.json", sa, [0.01] * 5, predictor="svg")
+    b = _run(tmp_path / "b.json", sb, [0.02] * 5, predictor="head:runs/x/spots")
+    out = tmp_path / "cmp.json"
+    argv = [str(a), str(b), "--pairs", "svg=head:runs/x/spots", "--json", str(out)]
+    assert compare_runs.main(argv) == 0
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["predictor"] == "svg | head:runs/x/spots" and (row["a"], row["b"]) == (
+        "svg",
+        "head:runs/x/spots",
+    )
+    assert (row["mcnemar"]["a_only"], row["mcnemar"]["b_only"]) == (2, 1)
+    assert row["mcnemar"]["p_value"] == pytest.approx(binomtest(2, 3, 0.5).pvalue)
+    capsys.readouterr()
+    assert compare_runs.main([str(a), str(b), "--pairs", "svg=spots"]) == 2
+    err = capsys.readouterr().err
+    assert "--pairs svg=spots: not in both runs" in err and "in b: head:runs/x/spots" in err
+    assert compare_runs.main([str(a), str(b), "--pairs", "svg"]) == 2
+    assert "--pairs 'svg': write A_PRED=B_PRED" in capsys.readouterr().err
