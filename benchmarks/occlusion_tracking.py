@@ -248,6 +248,15 @@ class TrackingConfig:
         "budget (final), as push_to_goal.py's: replaces the suite's",
         unset="default: the suite's",
     )
+    head_carry: bool = option(
+        True,
+        help="the heads (and a head driver) carry their own estimate through hidden frames "
+        "(push_to_goal.py --head-carry); off: the recorded state, for heads over world models "
+        "trained with occluded frames",
+    )
+    unseen_frames: Literal["hold", "filter", "predict"] = option(
+        "hold", help="what the heads' world models do with an occluded frame (push_to_goal.py's)"
+    )
     horizon: int = option(10, help="steps ahead scored (every head's trained lookahead)")
     bootstrap: int = option(2000, help="bootstrap resamples of the episodes (>= 100)")
     workers: int = option(min(2, os.cpu_count() or 1), help="episode worker processes")
@@ -296,6 +305,8 @@ class TrackingConfig:
             occlusion=occlusion,
             occlusion_steps=self.occlusion_steps,
             success_rule=self.success_rule,
+            head_carry=self.head_carry,
+            unseen_frames=self.unseen_frames,
             workers=self.workers,
         )
 

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 import benchmarks.occlusion_tracking as ot
-from benchmarks.common import get_env, make_tasks
+from benchmarks.common import get_env, make_controller, make_tasks
 from controller import run_episode
 from controller.base import Controller
 from controller.baselines import HeuristicController
@@ -203,3 +203,14 @@ def test_bad_arguments_are_refused(argv, message, capsys):
 def test_an_unwritable_output_is_refused(tmp_path, capsys):
     assert ot.main(["--heads", "vision", "--json", str(tmp_path)]) == 2
     assert "is a directory" in capsys.readouterr().err
+
+
+def test_the_heads_state_options_reach_the_heads():
+    cfg = parse_config(ot.TrackingConfig, ["--heads", "spots", "--no-head-carry",
+                                           "--unseen-frames", "filter"])  # fmt: skip
+    bench = cfg.bench()
+    assert bench.head_carry is False and bench.unseen_frames == "filter"
+    pred = make_controller("spots", bench, seed=0).predictor
+    assert not pred.carry and pred.tracker.unseen == "filter"
+    default = parse_config(ot.TrackingConfig, []).bench()
+    assert default.head_carry is True and default.unseen_frames == "hold"
