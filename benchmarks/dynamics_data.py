@@ -103,6 +103,11 @@ class DynamicsDataConfig:
     driver_repeat: int = option(
         2, help="an MPC driver's planner: perturbations held this many steps (--action-repeat)"
     )
+    driver_unseen_frames: Literal["hold", "filter", "predict"] = option(
+        "hold",
+        help="a head driver's world models on occluded frames (push_to_goal.py --unseen-frames; "
+        "filter for heads over world models trained with occluded frames)",
+    )
     every: int = option(2, help="record and branch every N steps")
     branches: int = option(64, help="action sequences per recorded state")
     directions: int = option(12, help="straight-push directions (x 2 speeds)")
@@ -148,6 +153,8 @@ class DynamicsDataConfig:
             d.pop(k)
         if self.driver == "heuristic":
             d.pop("driver_repeat")  # no planner
+        if self.driver == "heuristic" or self.driver_unseen_frames == "hold":
+            d.pop("driver_unseen_frames")  # the default: folders collected before it resume
         run = self.settings()
         d["occlusion"] = run.env_kwargs.get("occlusion", "none")
         d["occlusion_steps"] = run.env_kwargs.get("occlusion_steps")
@@ -217,7 +224,8 @@ def _bench(cfg: DynamicsDataConfig) -> BenchConfig:
     return BenchConfig(predictor=[cfg.driver], object_set=cfg.object_set, workers=1,
                        suite=[cfg.suite], occlusion=cfg.occlusion,
                        occlusion_steps=cfg.occlusion_steps, success_rule=cfg.success_rule,
-                       planner=PlannerOptions(action_repeat=cfg.driver_repeat))  # fmt: skip
+                       planner=PlannerOptions(action_repeat=cfg.driver_repeat),
+                       unseen_frames=cfg.driver_unseen_frames)  # fmt: skip
 
 
 def run_job(job: dict) -> dict:

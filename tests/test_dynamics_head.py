@@ -399,3 +399,15 @@ def test_branch_data_names_its_world_models_and_heads_refuse_mixed_ones(tmp_path
     capsys.readouterr()
     assert dynamics_data.main(argv) == 2
     assert "beliefs came from other world-model checkpoints" in capsys.readouterr().err
+
+
+def test_a_head_driver_takes_its_unseen_frames_setting(tmp_path):
+    """--driver-unseen-frames reaches the driver's benchmark config and the manifest (left out
+    at the default and for the heuristic, so older folders still resume)."""
+    cfg = dynamics_data.DynamicsDataConfig(out=tmp_path, driver="spots",
+                                           driver_unseen_frames="filter")  # fmt: skip
+    assert dynamics_data._bench(cfg).unseen_frames == "filter"
+    assert cfg.manifest()["driver_unseen_frames"] == "filter"
+    assert "driver_unseen_frames" not in dynamics_data.DynamicsDataConfig(
+        out=tmp_path, driver="spots").manifest()  # fmt: skip
+    assert "driver_unseen_frames" not in dynamics_data.DynamicsDataConfig(out=tmp_path).manifest()
