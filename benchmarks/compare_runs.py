@@ -99,17 +99,11 @@ def _same_task(ra: dict, rb: dict) -> str | None:
     return None
 
 
-def compare(
-    a: dict,
-    b: dict,
-    predictors: list[str] | None = None,
-    pairs: list[tuple[str, str]] | None = None,
-) -> list[dict]:
+def compare(a: dict, b: dict, pairs: list[tuple[str, str]] | None = None) -> list[dict]:
     """One row per (group, predictor) in both runs, or per (group, pair) of ``pairs`` (run a's
-    predictor, run b's); raises UsageError when the episodes of a pair are not the same tasks."""
+    predictor, run b's: ``CompareConfig.pairings``); raises UsageError when the episodes of a
+    pair are not the same tasks."""
     ea, eb = _by_key(a), _by_key(b)
-    if pairs is None and predictors is not None:
-        pairs = [(p, p) for p in predictors]
     if pairs is None:
         keys = [(g, p, p) for g, p in ea if (g, p) in eb]
     else:
@@ -182,7 +176,7 @@ def run(cfg: CompareConfig) -> list[dict]:
         except ValueError as e:
             raise UsageError(str(e)) from None
     a, b = _load(cfg.a), _load(cfg.b)
-    rows = compare(a, b, pairs=cfg.pairings())
+    rows = compare(a, b, cfg.pairings())
     print_table(rows, cfg.names)
     if cfg.json is not None:
         out = {

@@ -610,12 +610,9 @@ def seed_mean(passes: Sequence[PassResult], label: str) -> PassResult:
 
 def model_of(label: str) -> str:
     """ "SPOTS-small s0" -> "spots_small"; "SVG (paper) s0" -> "svg@paper"; "persistence" ->
-    "persistence"."""
-    name = label.rsplit(" s", 1)[0]
-    objective = ""
-    if name.endswith(f" ({PAPER})"):
-        name, objective = name[: -len(f" ({PAPER})")], f"@{PAPER}"
-    return {v: k for k, v in DISPLAY.items()}[name] + objective
+    "persistence" (the inverse of ``display``)."""
+    keys = [m + suffix for m in DISPLAY for suffix in ("", f"@{PAPER}")]
+    return {display(k): k for k in keys}[label.rsplit(" s", 1)[0]]
 
 
 def compare(split: str, passes: Sequence[PassResult]) -> dict[str, Any]:
