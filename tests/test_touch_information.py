@@ -1,0 +1,89 @@
+"""touch_information.py: targets in the box's frame, the half-turn fold, held-out scoring
+against the prior on data whose answer is known, the CLI end to end and its refusals."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from benchmarks import touch_information as ti
+
+
+def test_contact_targets_are_the_fingertip_in_the_box_frame_folded_by_half_turns():
+    obj = np.array([[0.10, 0.20, math.pi / 2], [0.10, 0.20, -math.pi / 2]])
+    ee = np.array([[0.10, 0.26], [0.10, 0.26]])  # 6 cm along world +y
+    t = ti.contact_targets(ee, obj)
+    # Both fold to yaw -90 deg ([-90, 90)), whose box +x is world -y (half-turn symmetric).
+    np.testing.assert_allclose(t[0, :2], [-0.06, 0.0], atol=1e-12)
+    np.testing.assert_allclose(t[0], t[1], atol=1e-12)
+    np.testing.assert_allclose(t[0, 2:], [math.cos(math.pi), math.sin(math.pi)], atol=1e-12)
+
+
+def test_errors_in_cm_and_deg_with_the_yaw_wrapped_modulo_180():
+    def pose(x, y, yaw_deg):
+        a = math.radians(2 * yaw_deg)
+        return np.array([[x, y, math.cos(a), math.sin(a)]])
+
+    e = ti.errors(pose(0.01, -0.02, 10.0), pose(0.0, 0.0, 0.0))
+    np.testing.assert_allclose(e, [[1.0, 2.0, 10.0]], atol=1e-9)
+    np.testing.assert_allclose(ti.errors(pose(0, 0, 89.0), pose(0, 0, -89.0))[0, 2], 2.0, atol=1e-9)
+
+
+def synthetic(informative: bool, episodes: int = 20, per: int = 30, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(episodes * per, 48))
+    w = rng.normal(size=(48, 4)) * 0.01
+    y = x @ w if informative else rng.normal(size=(episodes * per, 4)) * 0.01
+    return x, y, np.repeat(np.arange(episodes), per)
+
+
+def test_ridge_recovers_an_informative_reading_and_matches_the_prior_on_noise():
+    cfg = ti.TouchInfoConfig(data=[], epochs=20)
+    good = ti.score(*synthetic(True), cfg)
+    assert good["ridge"]["contact_x_cm"]["vs_prior"] < 0.1
+    assert good["prior"]["contact_x_cm"]["vs_prior"] == 1.0
+    noise = ti.score(*synthetic(False), cfg)
+    for t in ("contact_x_cm", "contact_y_cm"):
+        assert 0.95 < noise["ridge"][t]["vs_prior"] < 1.2
+        lo, hi = noise["ridge"][t]["ci"]
+        assert lo <= noise["ridge"][t]["mae"] <= hi
+
+
+def write_episode(path, rng, n=12, contact=True):
+    obj = np.c_[rng.uniform(-0.05, 0.05, (n, 2)), rng.uniform(-1, 1, n)]
+    ee = obj[:, :2] + np.array([-0.062, 0.0])
+    tax = np.zeros((n, 4, 4, 3))
+    if contact:
+        tax[..., 0] = 0.1 + 0.05 * rng.random((n, 4, 4))
+    np.savez(path, ee_xy=ee, obj_true=obj, taxels=tax, goal=rng.normal(size=3),
+             success=np.array(False), seed=np.array(0))  # fmt: skip
+
+
+def test_cli_end_to_end_and_its_refusals(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    for i in range(6):
+        write_episode(tmp_path / f"episode-{i:05d}.npz", rng)
+    out = tmp_path / "touch.json"
+    assert ti.main([str(tmp_path), "--folds", "3", "--epochs", "5", "--json", str(out)]) == 0
+    r = json.loads(out.read_text())
+    assert (r["contact_states"], r["episodes"], r["states"]) == (72, 6, 72)
+    assert set(r["rows"]) == set(ti.REGRESSORS)
+    assert "| ridge |" in capsys.readouterr().out
+    assert ti.main([str(tmp_path), "--folds", "7"]) == 2
+    assert "6 episodes with contact states; --folds 7" in capsys.readouterr().err
+    assert ti.main([str(tmp_path), "--min-normal", "0"]) == 2
+    assert "--min-normal must be > 0 N, got 0.0" in capsys.readouterr().err
+    empty = tmp_path / "none"
+    empty.mkdir()
+    write_episode(empty / "episode-00000.npz", rng, contact=False)
+    assert ti.main([str(empty)]) == 2
+    assert "no state with a summed normal force >= 0.2 N" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flag", ["--folds", "--epochs"])
+def test_counts_below_their_minimum_are_refused(tmp_path, capsys, flag):
+    assert ti.main([str(tmp_path), flag, "0"]) == 2
+    assert f"{flag} must be >=" in capsys.readouterr().err
