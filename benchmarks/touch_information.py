@@ -17,9 +17,15 @@ episodes per fold) against the prior (the training folds' mean):
   it faces table +x), predicted as (cos 2 yaw, sin 2 yaw) and scored as the angle between.
 
 Regressors: ``prior`` (the mean; the circular mean for yaw), ``ridge`` on the taxels
-(standardised, ``--ridge``), ``mlp`` (48 -> 2 x 256 SiLU, Adam, ``--epochs``) on the same; and
-``ridge-normal`` on the 16 normal forces alone. Per target: mean absolute error with a 95%
-bootstrap interval over held-out states, and its ratio to the prior's (1 = no information).
+(standardised; the penalty picked from ``--ridge`` on the training folds' own held-out
+episodes), ``mlp`` (48 -> 2 x 256 SiLU, Adam, ``--epochs``) on the same; and
+``ridge-normal`` on the 16 normal forces alone; ``--beliefs NAME ...`` adds ``ridge:NAME``, the
+same ridge on a recorded world-model belief (``belief_NAME``, filtered over the whole episode:
+ACTP's reads touch and the fingertip only, so its row is what touch's history adds). Per
+target: mean absolute error with a 95% interval (bootstrap over whole held-out episodes), its
+ratio to the prior's (1 = no information), and paired differences (every row against the
+prior, each belief against the single reading and against the other beliefs) with their
+intervals and two-sided p from the same episode bootstrap.
 """
 
 from __future__ import annotations
@@ -49,8 +55,15 @@ class TouchInfoConfig:
     data: list[Path] = option(help="dynamics_data.py folders", positional=True)
     min_normal: float = option(0.2, help="in contact: summed normal force >= this (N)")
     folds: int = option(5, help="folds over episodes (held-out whole episodes)")
-    ridge: float = option(1.0, help="ridge penalty (standardised inputs)")
+    ridge: list[float] = option(
+        default_factory=lambda: [1.0, 10.0, 100.0, 1000.0],
+        help="ridge penalties to pick from (standardised inputs; by the training folds' "
+        "own held-out episodes)",
+    )
     epochs: int = option(300, help="MLP epochs")
+    beliefs: list[str] = option(
+        default_factory=list, help="also ridge on these recorded beliefs (belief_NAME), e.g. actp"
+    )
     seed: int = option(0, help="seed of the MLP and the bootstrap")
     json: Path | None = option(None, help="also write the table here (JSON)")
 
@@ -59,8 +72,8 @@ class TouchInfoConfig:
             raise ValueError(f"--min-normal must be > 0 N, got {self.min_normal}")
         if self.folds < 2:
             raise ValueError(f"--folds must be >= 2, got {self.folds}")
-        if self.ridge < 0:
-            raise ValueError(f"--ridge must be >= 0, got {self.ridge}")
+        if not self.ridge or min(self.ridge) < 0:
+            raise ValueError(f"--ridge: penalties >= 0, at least one; got {self.ridge}")
         if self.epochs < 1:
             raise ValueError(f"--epochs must be >= 1, got {self.epochs}")
 
@@ -82,6 +95,17 @@ def errors(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
     a = np.arctan2(pred[:, 3], pred[:, 2]) - np.arctan2(true[:, 3], true[:, 2])
     yaw = np.degrees(np.abs(np.remainder(a + math.pi, 2 * math.pi) - math.pi)) / 2
     return np.concatenate([pos, yaw[:, None]], axis=1)
+
+
+def ridge_cv_fit(x: np.ndarray, y: np.ndarray, groups: np.ndarray, lams: list[float]):
+    """Ridge with the penalty of ``lams`` that scores best (squared error) on a fifth of the
+    groups held out from the others, refitted on all; returns predict(x) -> y."""
+    g = np.unique(groups)
+    inner = np.isin(groups, g[:: max(2, min(5, len(g)))])
+    if len(lams) == 1 or inner.all() or not inner.any():
+        return ridge_fit(x, y, lams[0] if len(lams) == 1 else float(np.median(lams)))
+    sse = [((ridge_fit(x[~inner], y[~inner], lam)(x[inner]) - y[inner]) ** 2).sum() for lam in lams]
+    return ridge_fit(x, y, lams[int(np.argmin(sse))])
 
 
 def ridge_fit(x: np.ndarray, y: np.ndarray, lam: float):
@@ -130,38 +154,68 @@ def prior_fit(x: np.ndarray, y: np.ndarray):
     return lambda q: np.repeat(m[None], len(q), 0)
 
 
-def fit(name: str, x: np.ndarray, y: np.ndarray, cfg: TouchInfoConfig):
+def fit(name: str, x: np.ndarray, y: np.ndarray, groups: np.ndarray, cfg: TouchInfoConfig):
+    """A regressor by name, fitted on taxel inputs x (S, 48) (``ridge:NAME``: a belief's) of
+    the episodes ``groups`` (S,)."""
     if name == "prior":
         return prior_fit(x, y)
     if name == "ridge-normal":
-        f = ridge_fit(x[:, 0::3], y, cfg.ridge)  # channel 0 of each taxel: the normal force
+        # channel 0 of each taxel: the normal force
+        f = ridge_cv_fit(x[:, 0::3], y, groups, cfg.ridge)
         return lambda q: f(q[:, 0::3])
-    if name == "ridge":
-        return ridge_fit(x, y, cfg.ridge)
+    if name == "ridge" or name.startswith("ridge:"):
+        return ridge_cv_fit(x, y, groups, cfg.ridge)
     return mlp_fit(x, y, cfg.epochs, cfg.seed)
 
 
 def in_contact(
-    data: dict, episode: np.ndarray, min_normal: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(inputs (S', 48), targets (S', 4), episode ids (S',)) of the in-contact states of
-    branch data (``load_branch_data``'s arrays over S states; episode (S,): each state's
-    episode)."""
+    data: dict, episode: np.ndarray, min_normal: float, beliefs: tuple[str, ...] = ()
+) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
+    """({"taxels": (S', 48), belief name: (S', D)}, targets (S', 4), episode ids (S',)) of the
+    in-contact states of branch data (``load_branch_data``'s arrays over S states; episode
+    (S,): each state's episode)."""
     tax = np.asarray(data["taxels"], dtype=np.float64)
     keep = tax[..., 0].sum((1, 2)) >= min_normal
-    x = tax.reshape(len(tax), -1)[keep]
+    x = {"taxels": tax.reshape(len(tax), -1)[keep]}
+    for b in beliefs:
+        if f"belief_{b}" not in data:
+            have = sorted(k.removeprefix("belief_") for k in data if k.startswith("belief_"))
+            raise UsageError(f"--beliefs {b}: the data records no belief_{b} (it has {have})")
+        x[b] = np.asarray(data[f"belief_{b}"], dtype=np.float64)[keep]
     y = contact_targets(np.asarray(data["ee_xy"])[keep], np.asarray(data["obj_true"])[keep])
     return x, y, episode[keep]
 
 
-def bootstrap_ci(v: np.ndarray, rng: np.random.Generator, n: int = 2000) -> list[float]:
-    idx = rng.integers(0, len(v), (n, len(v)))
-    means = v[idx].mean(1)
+def episode_bootstrap(
+    v: np.ndarray, episode: np.ndarray, rng: np.random.Generator, n: int = 2000
+) -> np.ndarray:
+    """(n,) means of v (S,) over bootstrap resamples of whole episodes (states of one episode
+    are not independent)."""
+    eps, inv = np.unique(episode, return_inverse=True)
+    sums = np.bincount(inv, weights=v, minlength=len(eps))
+    counts = np.bincount(inv, minlength=len(eps)).astype(np.float64)
+    idx = rng.integers(0, len(eps), (n, len(eps)))
+    return sums[idx].sum(1) / counts[idx].sum(1)
+
+
+def interval(means: np.ndarray) -> list[float]:
     return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
 
 
-def score(x: np.ndarray, y: np.ndarray, episode: np.ndarray, cfg: TouchInfoConfig) -> dict:
-    """Held-out absolute errors of every regressor, fold by fold over episodes."""
+def paired(a: np.ndarray, b: np.ndarray, episode: np.ndarray, rng) -> dict:
+    """Mean of a - b (S,) with its episode-bootstrap 95% interval and two-sided p (the share
+    of the 2,000 resamples on the other side of 0, doubled; 0 means p < 1 / 2,000)."""
+    means = episode_bootstrap(a - b, episode, rng)
+    p = 2 * min(float((means <= 0).mean()), float((means >= 0).mean()))
+    return {"diff": float((a - b).mean()), "ci": interval(means), "p": min(1.0, p)}
+
+
+def score(
+    x: dict[str, np.ndarray], y: np.ndarray, episode: np.ndarray, cfg: TouchInfoConfig
+) -> dict:
+    """Held-out absolute errors of every regressor (``REGRESSORS`` on ``x["taxels"]``, then
+    ``ridge:NAME`` on ``x[NAME]`` for every other input), fold by fold over episodes."""
+    names = {r: "taxels" for r in REGRESSORS} | {f"ridge:{b}": b for b in x if b != "taxels"}
     eps = np.unique(episode)
     if len(eps) < cfg.folds:
         raise UsageError(
@@ -170,21 +224,30 @@ def score(x: np.ndarray, y: np.ndarray, episode: np.ndarray, cfg: TouchInfoConfi
     rng = np.random.default_rng(cfg.seed)
     fold_of = dict(zip(rng.permutation(eps).tolist(), np.arange(len(eps)) % cfg.folds, strict=True))
     fold = np.array([fold_of[e] for e in episode.tolist()])
-    err = {r: np.zeros((len(x), 3)) for r in REGRESSORS}
+    err = {r: np.zeros((len(y), 3)) for r in names}
     for k in tqdm(range(cfg.folds), desc="folds", unit="fold"):
         tr, te = fold != k, fold == k
-        for r in REGRESSORS:
-            err[r][te] = errors(fit(r, x[tr], y[tr], cfg)(x[te]), y[te])
-    out = {}
-    for r in REGRESSORS:
-        out[r] = {}
+        for r, inp in names.items():
+            f = fit(r, x[inp][tr], y[tr], episode[tr], cfg)
+            err[r][te] = errors(f(x[inp][te]), y[te])
+    out: dict = {"rows": {}, "paired": {}}
+    for r in names:
+        out["rows"][r] = {}
         for j, t in enumerate(TARGETS):
             mae = float(err[r][:, j].mean())
-            out[r][t] = {
+            out["rows"][r][t] = {
                 "mae": mae,
-                "ci": bootstrap_ci(err[r][:, j], rng),
+                "ci": interval(episode_bootstrap(err[r][:, j], episode, rng)),
                 "vs_prior": mae / float(err["prior"][:, j].mean()),
             }
+    # Each row against the prior; each belief against the single reading and the others.
+    beliefs = [r for r in names if r.startswith("ridge:")]
+    pairs = [(r, "prior") for r in names if r != "prior"] + [(b, "ridge") for b in beliefs]
+    pairs += [(a, b) for i, a in enumerate(beliefs) for b in beliefs[i + 1 :]]
+    for a, b in pairs:
+        out["paired"][f"{a} - {b}"] = {
+            t: paired(err[a][:, j], err[b][:, j], episode, rng) for j, t in enumerate(TARGETS)
+        }
     return out
 
 
@@ -198,33 +261,45 @@ def run(cfg: TouchInfoConfig) -> dict:
     data, files = load_branch_data(cfg.data)
     # load_branch_data repeats each episode's goal over its states, in file order.
     new = np.r_[True, np.any(data["goal"][1:] != data["goal"][:-1], axis=1)]
-    x, y, episode = in_contact(data, np.cumsum(new) - 1, cfg.min_normal)
-    if len(x) == 0:
+    x, y, episode = in_contact(data, np.cumsum(new) - 1, cfg.min_normal, tuple(cfg.beliefs))
+    if len(y) == 0:
         raise UsageError(f"no state with a summed normal force >= {cfg.min_normal} N")
-    rows = score(x, y, episode, cfg)
+    scored = score(x, y, episode, cfg)
+    rows = scored["rows"]
     n_eps = len(np.unique(episode))
     print(
-        f"{len(x)} in-contact states of {n_eps} episodes ({len(data['obj_true'])} states); "
+        f"{len(y)} in-contact states of {n_eps} episodes ({len(data['obj_true'])} states); "
         "held-out MAE [95% CI] (ratio to the prior)"
     )
     print("| regressor | " + " | ".join(TARGETS) + " |")
     print("|---" * (len(TARGETS) + 1) + "|")
-    for r in REGRESSORS:
+    for r in rows:
         cells = [
             f"{v['mae']:.2f} [{v['ci'][0]:.2f}, {v['ci'][1]:.2f}] ({v['vs_prior']:.2f})"
             for v in (rows[r][t] for t in TARGETS)
         ]
         print(f"| {r} | " + " | ".join(cells) + " |")
+    print("\npaired (episode bootstrap): mean difference of absolute errors [95% CI], p")
+    print("| pair | " + " | ".join(TARGETS) + " |")
+    print("|---" * (len(TARGETS) + 1) + "|")
+    for pair, v in scored["paired"].items():
+        cells = [
+            f"{d['diff']:+.2f} [{d['ci'][0]:+.2f}, {d['ci'][1]:+.2f}], "
+            + (f"p {d['p']:.3g}" if d["p"] > 0 else "p < 5e-4")
+            for d in (v[t] for t in TARGETS)
+        ]
+        print(f"| {pair} | " + " | ".join(cells) + " |")
     out = {
         "data": [str(p) for p in cfg.data],
         "files": len(files),
         "states": len(data["obj_true"]),
-        "contact_states": len(x),
+        "contact_states": len(y),
         "episodes": n_eps,
         "config": {
             k: (str(v) if isinstance(v, Path) else v) for k, v in vars(cfg).items() if k != "data"
         },
         "rows": rows,
+        "paired": scored["paired"],
     }
     if cfg.json:
         write_json(cfg.json, out)

@@ -37,19 +37,36 @@ def synthetic(informative: bool, episodes: int = 20, per: int = 30, seed: int = 
     x = rng.normal(size=(episodes * per, 48))
     w = rng.normal(size=(48, 4)) * 0.01
     y = x @ w if informative else rng.normal(size=(episodes * per, 4)) * 0.01
-    return x, y, np.repeat(np.arange(episodes), per)
+    return {"taxels": x}, y, np.repeat(np.arange(episodes), per)
 
 
 def test_ridge_recovers_an_informative_reading_and_matches_the_prior_on_noise():
     cfg = ti.TouchInfoConfig(data=[], epochs=20)
     good = ti.score(*synthetic(True), cfg)
-    assert good["ridge"]["contact_x_cm"]["vs_prior"] < 0.1
-    assert good["prior"]["contact_x_cm"]["vs_prior"] == 1.0
+    assert good["rows"]["ridge"]["contact_x_cm"]["vs_prior"] < 0.1
+    assert good["rows"]["prior"]["contact_x_cm"]["vs_prior"] == 1.0
+    d = good["paired"]["ridge - prior"]["contact_x_cm"]
+    assert d["ci"][1] < 0 and d["p"] < 0.01
     noise = ti.score(*synthetic(False), cfg)
     for t in ("contact_x_cm", "contact_y_cm"):
-        assert 0.95 < noise["ridge"][t]["vs_prior"] < 1.2
-        lo, hi = noise["ridge"][t]["ci"]
-        assert lo <= noise["ridge"][t]["mae"] <= hi
+        assert 0.95 < noise["rows"]["ridge"][t]["vs_prior"] < 1.2
+        lo, hi = noise["rows"]["ridge"][t]["ci"]
+        assert lo <= noise["rows"]["ridge"][t]["mae"] <= hi
+        assert noise["paired"]["ridge - prior"][t]["ci"][1] > 0  # never "better than the prior"
+
+
+def test_the_paired_episode_bootstrap_against_a_known_difference():
+    rng = np.random.default_rng(0)
+    episode = np.repeat(np.arange(40), 10)
+    a = rng.normal(size=400)
+    r = ti.paired(a + 1.0, a, episode, rng)
+    assert r["diff"] == pytest.approx(1.0) and r["ci"] == pytest.approx([1.0, 1.0])
+    assert r["p"] == 0.0
+    # Episode-level noise shared by the states of an episode widens the interval.
+    shift = np.repeat(rng.normal(size=40), 10)
+    wide = ti.interval(ti.episode_bootstrap(a + shift, episode, rng))
+    narrow = ti.interval(ti.episode_bootstrap(a, episode, rng))
+    assert wide[1] - wide[0] > narrow[1] - narrow[0]
 
 
 def write_episode(path, rng, n=12, contact=True):
@@ -59,6 +76,7 @@ def write_episode(path, rng, n=12, contact=True):
     if contact:
         tax[..., 0] = 0.1 + 0.05 * rng.random((n, 4, 4))
     np.savez(path, ee_xy=ee, obj_true=obj, taxels=tax, goal=rng.normal(size=3),
+             belief_actp=np.c_[obj, rng.normal(size=(n, 5))].astype(np.float32),
              success=np.array(False), seed=np.array(0))  # fmt: skip
 
 
@@ -67,11 +85,23 @@ def test_cli_end_to_end_and_its_refusals(tmp_path, capsys):
     for i in range(6):
         write_episode(tmp_path / f"episode-{i:05d}.npz", rng)
     out = tmp_path / "touch.json"
-    assert ti.main([str(tmp_path), "--folds", "3", "--epochs", "5", "--json", str(out)]) == 0
+    argv = [str(tmp_path), "--folds", "3", "--epochs", "5", "--beliefs", "actp"]
+    assert ti.main([*argv, "--json", str(out)]) == 0
     r = json.loads(out.read_text())
     assert (r["contact_states"], r["episodes"], r["states"]) == (72, 6, 72)
-    assert set(r["rows"]) == set(ti.REGRESSORS)
-    assert "| ridge |" in capsys.readouterr().out
+    assert set(r["rows"]) == {*ti.REGRESSORS, "ridge:actp"}
+    # This "belief" holds the box's pose, the taxels are noise: the belief's row must know it.
+    assert (
+        r["rows"]["ridge:actp"]["yaw_deg"]["vs_prior"]
+        < 0.5
+        < r["rows"]["ridge"]["yaw_deg"]["vs_prior"]
+    )
+    assert "| ridge:actp |" in capsys.readouterr().out
+    assert ti.main([str(tmp_path), "--beliefs", "spots"]) == 2
+    assert (
+        "--beliefs spots: the data records no belief_spots (it has ['actp'])"
+        in capsys.readouterr().err
+    )
     assert ti.main([str(tmp_path), "--folds", "7"]) == 2
     assert "6 episodes with contact states; --folds 7" in capsys.readouterr().err
     assert ti.main([str(tmp_path), "--min-normal", "0"]) == 2
