@@ -13,8 +13,11 @@ episodes per fold) against the prior (the training folds' mean):
 - ``contact_x_cm`` / ``contact_y_cm``: the fingertip in the box's frame (where on the box it
   touches; the box's yaw is taken modulo 180 deg, since its footprint, and so any touch, is
   symmetric under a half turn);
-- ``yaw_deg``: the box's yaw modulo 180 deg in the world (the pad's orientation is fixed:
-  it faces table +x), predicted as (cos 2 yaw, sin 2 yaw) and scored as the angle between.
+- ``yaw_deg``: the box's yaw modulo 180 deg in the world, predicted as (cos 2 yaw, sin 2 yaw)
+  and scored as the angle between;
+- ``face_deg``: the same modulo 90 deg (cos 4 yaw, sin 4 yaw): the angle between the pad,
+  whose orientation is fixed (it faces table +x), and whichever face of the box it meets. It
+  is what a flat pad can feel: the yaw less the 90 deg ambiguity of which face it touches.
 
 Regressors: ``prior`` (the mean; the circular mean for yaw), ``ridge`` on the taxels
 (standardised; the penalty picked from ``--ridge`` on the training folds' own held-out
@@ -44,7 +47,7 @@ from core.cli import UsageError, cli_main, option
 from core.io import check_writable, write_json
 
 PROG = "touch_information"
-TARGETS = ("contact_x_cm", "contact_y_cm", "yaw_deg")
+TARGETS = ("contact_x_cm", "contact_y_cm", "yaw_deg", "face_deg")
 REGRESSORS = ("prior", "ridge-normal", "ridge", "mlp")
 
 
@@ -79,22 +82,29 @@ class TouchInfoConfig:
 
 
 def contact_targets(ee_xy: np.ndarray, obj: np.ndarray) -> np.ndarray:
-    """(S, 4): the fingertip in the box's frame (x, y, m) and (cos 2 yaw, sin 2 yaw), with the
-    box's yaw taken modulo 180 deg (its half-turn symmetric footprint)."""
+    """(S, 6): the fingertip in the box's frame (x, y, m), (cos 2 yaw, sin 2 yaw) and
+    (cos 4 yaw, sin 4 yaw), with the box's yaw taken modulo 180 deg (its half-turn symmetric
+    footprint) for the frame."""
     yaw = np.remainder(obj[:, 2] + math.pi / 2, math.pi) - math.pi / 2
     d = ee_xy - obj[:, :2]
     c, s = np.cos(yaw), np.sin(yaw)
     x = c * d[:, 0] + s * d[:, 1]
     y = -s * d[:, 0] + c * d[:, 1]
-    return np.stack([x, y, np.cos(2 * yaw), np.sin(2 * yaw)], axis=1)
+    return np.stack(
+        [x, y, np.cos(2 * yaw), np.sin(2 * yaw), np.cos(4 * yaw), np.sin(4 * yaw)], axis=1
+    )
 
 
 def errors(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
-    """(S, 3) absolute errors: contact x, y (cm) and yaw (deg) from (S, 4) targets."""
+    """(S, 4) absolute errors from (S, 6) targets: contact x, y (cm), yaw modulo 180 deg and
+    the face angle modulo 90 deg (deg)."""
     pos = 100 * np.abs(pred[:, :2] - true[:, :2])
-    a = np.arctan2(pred[:, 3], pred[:, 2]) - np.arctan2(true[:, 3], true[:, 2])
-    yaw = np.degrees(np.abs(np.remainder(a + math.pi, 2 * math.pi) - math.pi)) / 2
-    return np.concatenate([pos, yaw[:, None]], axis=1)
+
+    def angle(k: int, period: float) -> np.ndarray:
+        a = np.arctan2(pred[:, k + 1], pred[:, k]) - np.arctan2(true[:, k + 1], true[:, k])
+        return np.degrees(np.abs(np.remainder(a + math.pi, 2 * math.pi) - math.pi)) / period
+
+    return np.concatenate([pos, angle(2, 2)[:, None], angle(4, 4)[:, None]], axis=1)
 
 
 def ridge_cv_fit(x: np.ndarray, y: np.ndarray, groups: np.ndarray, lams: list[float]):
@@ -224,7 +234,7 @@ def score(
     rng = np.random.default_rng(cfg.seed)
     fold_of = dict(zip(rng.permutation(eps).tolist(), np.arange(len(eps)) % cfg.folds, strict=True))
     fold = np.array([fold_of[e] for e in episode.tolist()])
-    err = {r: np.zeros((len(y), 3)) for r in names}
+    err = {r: np.zeros((len(y), len(TARGETS))) for r in names}
     for k in tqdm(range(cfg.folds), desc="folds", unit="fold"):
         tr, te = fold != k, fold == k
         for r, inp in names.items():

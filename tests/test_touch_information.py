@@ -19,24 +19,35 @@ def test_contact_targets_are_the_fingertip_in_the_box_frame_folded_by_half_turns
     # Both fold to yaw -90 deg ([-90, 90)), whose box +x is world -y (half-turn symmetric).
     np.testing.assert_allclose(t[0, :2], [-0.06, 0.0], atol=1e-12)
     np.testing.assert_allclose(t[0], t[1], atol=1e-12)
-    np.testing.assert_allclose(t[0, 2:], [math.cos(math.pi), math.sin(math.pi)], atol=1e-12)
+    np.testing.assert_allclose(t[0, 2:4], [math.cos(math.pi), math.sin(math.pi)], atol=1e-12)
+    np.testing.assert_allclose(t[0, 4:], [1.0, 0.0], atol=1e-12)  # 4 x -90 deg: a face square on
 
 
-def test_errors_in_cm_and_deg_with_the_yaw_wrapped_modulo_180():
+def test_errors_in_cm_and_deg_with_the_yaw_modulo_180_and_the_face_modulo_90():
     def pose(x, y, yaw_deg):
-        a = math.radians(2 * yaw_deg)
-        return np.array([[x, y, math.cos(a), math.sin(a)]])
+        a, b = math.radians(2 * yaw_deg), math.radians(4 * yaw_deg)
+        return np.array([[x, y, math.cos(a), math.sin(a), math.cos(b), math.sin(b)]])
 
     e = ti.errors(pose(0.01, -0.02, 10.0), pose(0.0, 0.0, 0.0))
-    np.testing.assert_allclose(e, [[1.0, 2.0, 10.0]], atol=1e-9)
-    np.testing.assert_allclose(ti.errors(pose(0, 0, 89.0), pose(0, 0, -89.0))[0, 2], 2.0, atol=1e-9)
+    np.testing.assert_allclose(e, [[1.0, 2.0, 10.0, 10.0]], atol=1e-9)
+    np.testing.assert_allclose(
+        ti.errors(pose(0, 0, 89.0), pose(0, 0, -89.0))[0, 2:], [2.0, 2.0], atol=1e-9
+    )
+    # A quarter turn is a different yaw but the same face angle (another face, square on).
+    np.testing.assert_allclose(
+        ti.errors(pose(0, 0, 95.0), pose(0, 0, 0.0))[0, 2:], [85.0, 5.0], atol=1e-9
+    )
 
 
 def synthetic(informative: bool, episodes: int = 20, per: int = 30, seed: int = 0):
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(episodes * per, 48))
-    w = rng.normal(size=(48, 4)) * 0.01
-    y = x @ w if informative else rng.normal(size=(episodes * per, 4)) * 0.01
+    w = rng.normal(size=(48, 4)) * 0.01  # targets: 6 linear combinations of 4 directions
+    y = (
+        x @ (w @ rng.normal(size=(4, 6)))
+        if informative
+        else rng.normal(size=(episodes * per, 6)) * 0.01
+    )
     return {"taxels": x}, y, np.repeat(np.arange(episodes), per)
 
 
