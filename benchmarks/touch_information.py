@@ -17,7 +17,10 @@ episodes per fold) against the prior (the training folds' mean):
   and scored as the angle between;
 - ``face_deg``: the same modulo 90 deg (cos 4 yaw, sin 4 yaw): the angle between the pad,
   whose orientation is fixed (it faces table +x), and whichever face of the box it meets. It
-  is what a flat pad can feel: the yaw less the 90 deg ambiguity of which face it touches.
+  is what a flat pad can feel: the yaw less the 90 deg ambiguity of which face it touches;
+- ``patch_error``: the hidden friction patch misclassified (the share of states; regressed as
+  a one-hot, "no patch" a class of its own, the largest entry taken): what decides how the
+  box turns, which the camera would have watched.
 
 Regressors: ``prior`` (the mean; the circular mean for yaw), ``ridge`` on the taxels
 (standardised; the penalty picked from ``--ridge`` on the training folds' own held-out
@@ -47,7 +50,7 @@ from core.cli import UsageError, cli_main, option
 from core.io import check_writable, write_json
 
 PROG = "touch_information"
-TARGETS = ("contact_x_cm", "contact_y_cm", "yaw_deg", "face_deg")
+TARGETS = ("contact_x_cm", "contact_y_cm", "yaw_deg", "face_deg", "patch_error")
 REGRESSORS = ("prior", "ridge-normal", "ridge", "mlp")
 
 
@@ -81,30 +84,41 @@ class TouchInfoConfig:
             raise ValueError(f"--epochs must be >= 1, got {self.epochs}")
 
 
-def contact_targets(ee_xy: np.ndarray, obj: np.ndarray) -> np.ndarray:
-    """(S, 6): the fingertip in the box's frame (x, y, m), (cos 2 yaw, sin 2 yaw) and
+def contact_targets(
+    ee_xy: np.ndarray, obj: np.ndarray, patch: np.ndarray | None = None
+) -> np.ndarray:
+    """(S, 6 + P + 1): the fingertip in the box's frame (x, y, m), (cos 2 yaw, sin 2 yaw) and
     (cos 4 yaw, sin 4 yaw), with the box's yaw taken modulo 180 deg (its half-turn symmetric
-    footprint) for the frame."""
+    footprint) for the frame; then the hidden patch as a one-hot (S, P) (the branch data's
+    ``patch``; zeros for none) with a last column for "no patch". patch None: (S, 6)."""
     yaw = np.remainder(obj[:, 2] + math.pi / 2, math.pi) - math.pi / 2
     d = ee_xy - obj[:, :2]
     c, s = np.cos(yaw), np.sin(yaw)
     x = c * d[:, 0] + s * d[:, 1]
     y = -s * d[:, 0] + c * d[:, 1]
-    return np.stack(
+    pose = np.stack(
         [x, y, np.cos(2 * yaw), np.sin(2 * yaw), np.cos(4 * yaw), np.sin(4 * yaw)], axis=1
     )
+    if patch is None:
+        return pose
+    patch = np.asarray(patch, dtype=np.float64)
+    return np.concatenate([pose, patch, 1.0 - patch.sum(1, keepdims=True)], axis=1)
 
 
 def errors(pred: np.ndarray, true: np.ndarray) -> np.ndarray:
-    """(S, 4) absolute errors from (S, 6) targets: contact x, y (cm), yaw modulo 180 deg and
-    the face angle modulo 90 deg (deg)."""
+    """(S, 5) errors from (S, 6 + P + 1) targets: absolute contact x, y (cm), yaw modulo 180
+    deg and face angle modulo 90 deg (deg), and the patch misclassified (1) or not (0) (the
+    largest of the predicted one-hot's entries)."""
     pos = 100 * np.abs(pred[:, :2] - true[:, :2])
 
     def angle(k: int, period: float) -> np.ndarray:
         a = np.arctan2(pred[:, k + 1], pred[:, k]) - np.arctan2(true[:, k + 1], true[:, k])
         return np.degrees(np.abs(np.remainder(a + math.pi, 2 * math.pi) - math.pi)) / period
 
-    return np.concatenate([pos, angle(2, 2)[:, None], angle(4, 4)[:, None]], axis=1)
+    wrong = np.argmax(pred[:, 6:], 1) != np.argmax(true[:, 6:], 1)
+    return np.concatenate(
+        [pos, angle(2, 2)[:, None], angle(4, 4)[:, None], wrong[:, None].astype(np.float64)], 1
+    )
 
 
 def ridge_cv_fit(x: np.ndarray, y: np.ndarray, groups: np.ndarray, lams: list[float]):
@@ -114,7 +128,11 @@ def ridge_cv_fit(x: np.ndarray, y: np.ndarray, groups: np.ndarray, lams: list[fl
     inner = np.isin(groups, g[:: max(2, min(5, len(g)))])
     if len(lams) == 1 or inner.all() or not inner.any():
         return ridge_fit(x, y, lams[0] if len(lams) == 1 else float(np.median(lams)))
-    sse = [((ridge_fit(x[~inner], y[~inner], lam)(x[inner]) - y[inner]) ** 2).sum() for lam in lams]
+    scale = y[~inner].std(0) + 1e-9  # every target counts alike in the choice
+    sse = [
+        (((ridge_fit(x[~inner], y[~inner], lam)(x[inner]) - y[inner]) / scale) ** 2).sum()
+        for lam in lams
+    ]
     return ridge_fit(x, y, lams[int(np.argmin(sse))])
 
 
@@ -192,7 +210,8 @@ def in_contact(
             have = sorted(k.removeprefix("belief_") for k in data if k.startswith("belief_"))
             raise UsageError(f"--beliefs {b}: the data records no belief_{b} (it has {have})")
         x[b] = np.asarray(data[f"belief_{b}"], dtype=np.float64)[keep]
-    y = contact_targets(np.asarray(data["ee_xy"])[keep], np.asarray(data["obj_true"])[keep])
+    y = contact_targets(np.asarray(data["ee_xy"])[keep], np.asarray(data["obj_true"])[keep],
+                        np.asarray(data["patch"])[keep])  # fmt: skip
     return x, y, episode[keep]
 
 

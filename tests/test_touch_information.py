@@ -24,29 +24,35 @@ def test_contact_targets_are_the_fingertip_in_the_box_frame_folded_by_half_turns
 
 
 def test_errors_in_cm_and_deg_with_the_yaw_modulo_180_and_the_face_modulo_90():
-    def pose(x, y, yaw_deg):
+    def pose(x, y, yaw_deg, patch=(0.0, 1.0, 0.0)):
         a, b = math.radians(2 * yaw_deg), math.radians(4 * yaw_deg)
-        return np.array([[x, y, math.cos(a), math.sin(a), math.cos(b), math.sin(b)]])
+        return np.array([[x, y, math.cos(a), math.sin(a), math.cos(b), math.sin(b), *patch]])
 
-    e = ti.errors(pose(0.01, -0.02, 10.0), pose(0.0, 0.0, 0.0))
-    np.testing.assert_allclose(e, [[1.0, 2.0, 10.0, 10.0]], atol=1e-9)
-    np.testing.assert_allclose(
-        ti.errors(pose(0, 0, 89.0), pose(0, 0, -89.0))[0, 2:], [2.0, 2.0], atol=1e-9
-    )
+    e = ti.errors(pose(0.01, -0.02, 10.0, (0.2, 0.5, 0.3)), pose(0.0, 0.0, 0.0))
+    np.testing.assert_allclose(e, [[1.0, 2.0, 10.0, 10.0, 0.0]], atol=1e-9)
+    e = ti.errors(pose(0, 0, 89.0), pose(0, 0, -89.0))
+    np.testing.assert_allclose(e[0, 2:4], [2.0, 2.0], atol=1e-9)
     # A quarter turn is a different yaw but the same face angle (another face, square on).
-    np.testing.assert_allclose(
-        ti.errors(pose(0, 0, 95.0), pose(0, 0, 0.0))[0, 2:], [85.0, 5.0], atol=1e-9
-    )
+    e = ti.errors(pose(0, 0, 95.0), pose(0, 0, 0.0))
+    np.testing.assert_allclose(e[0, 2:4], [85.0, 5.0], atol=1e-9)
+    assert ti.errors(pose(0, 0, 0, (0.6, 0.3, 0.1)), pose(0, 0, 0))[0, 4] == 1.0
+
+
+def test_the_patch_target_is_a_one_hot_with_a_column_for_none():
+    obj, ee = np.zeros((2, 3)), np.array([[-0.062, 0.0], [-0.062, 0.0]])
+    patch = np.array([[0.0, 1.0], [0.0, 0.0]])  # the second state: no patch
+    t = ti.contact_targets(ee, obj, patch)
+    np.testing.assert_array_equal(t[:, 6:], [[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
 
 
 def synthetic(informative: bool, episodes: int = 20, per: int = 30, seed: int = 0):
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(episodes * per, 48))
-    w = rng.normal(size=(48, 4)) * 0.01  # targets: 6 linear combinations of 4 directions
+    w = rng.normal(size=(48, 4)) * 0.01  # targets (pose 6, patch 3): 9 combinations of 4 directions
     y = (
-        x @ (w @ rng.normal(size=(4, 6)))
+        x @ (w @ rng.normal(size=(4, 9)))
         if informative
-        else rng.normal(size=(episodes * per, 6)) * 0.01
+        else rng.normal(size=(episodes * per, 9)) * 0.01
     )
     return {"taxels": x}, y, np.repeat(np.arange(episodes), per)
 
@@ -88,6 +94,7 @@ def write_episode(path, rng, n=12, contact=True):
         tax[..., 0] = 0.1 + 0.05 * rng.random((n, 4, 4))
     np.savez(path, ee_xy=ee, obj_true=obj, taxels=tax, goal=rng.normal(size=3),
              belief_actp=np.c_[obj, rng.normal(size=(n, 5))].astype(np.float32),
+             patch=np.repeat(np.eye(3)[[rng.integers(3)]], n, 0),
              success=np.array(False), seed=np.array(0))  # fmt: skip
 
 
