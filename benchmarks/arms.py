@@ -20,6 +20,14 @@ from pathlib import Path
 # ("oracle-vision": the best a controller without touch could do) or the true patch
 # ("oracle-vision-patch"); without occlusion they plan like oracle-blind / oracle.
 VISION_ORACLES = {"oracle-vision": "blind", "oracle-vision-patch": "true"}
+# The same simulator planning over push primitives that let go and re-approach
+# (controller.primitives; true or uniform friction, and the vision-only bracket's carried
+# state with uniform friction): no per-step MPC, no QP filter. arm -> (belief, vision_only).
+PRIMITIVE_ORACLES = {
+    "oracle-primitive": ("true", False),
+    "oracle-primitive-blind": ("blind", False),
+    "oracle-primitive-vision": ("blind", True),
+}
 ORACLES = ("oracle", "oracle-blind", "oracle-mirror", "oracle-rs", *VISION_ORACLES)
 # MPC arms on the shipped world models (issue 24): each world model's belief read by a
 # pose-space dynamics head (checkpoints/heads/<name>/, benchmarks/train_dynamics.py), the
@@ -61,7 +69,7 @@ HOUSEHOLD_ARMS: dict[str, str | None] = {
     "vision": None,
 }
 BASELINES = ("heuristic", "random", "idle")
-BUILTIN = (*ORACLES, *BASELINES, *HEAD_ARMS, *MODEL_ARMS)
+BUILTIN = (*ORACLES, *PRIMITIVE_ORACLES, *BASELINES, *HEAD_ARMS, *MODEL_ARMS)
 # The one arm suffix, "taxels zeroed": a checkpoint directory or head with it is that model
 # anaesthetised (fed the episode's first, no-contact reading: the control arm of any
 # checkpoint, e.g. a tuning run's runs/x/best+anaesthetised), a policy with it is the policy
@@ -126,8 +134,9 @@ def head_arm(spec: str) -> tuple[Path, bool, dict]:
 
 
 def plans(spec: str) -> bool:
-    """Whether the arm is an MPC controller (an oracle or a world model), i.e. has a planner."""
-    return spec not in BASELINES and not is_policy(spec)
+    """Whether the arm is an MPC controller (an oracle or a world model), i.e. has a sampling
+    planner (the primitive oracles plan over their own candidates)."""
+    return spec not in BASELINES and spec not in PRIMITIVE_ORACLES and not is_policy(spec)
 
 
 def policy_arm(spec: str) -> tuple[Path, bool]:

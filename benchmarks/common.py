@@ -27,6 +27,7 @@ from benchmarks.arms import (
     HOUSEHOLD_ARMS,
     MODEL_ARMS,
     ORACLES,
+    PRIMITIVE_ORACLES,
     VISION_ORACLES,
     check_predictor,
     head_arm,
@@ -57,6 +58,7 @@ from controller.planner_configs import (
     RandomShootingConfig,
 )
 from controller.predictors import OraclePredictor, WorldModelPredictor
+from controller.primitives import PrimitiveController
 from controller.rl import PolicyController
 from controller.safety import SafetyConfig
 from core.cli import option
@@ -366,8 +368,10 @@ class BenchConfig:
                     )
                 self.suite_settings(name)  # a bad occlusion setting: refused before any episode
         brackets = [
-            p for p in self.predictor if p in ("oracle-blind", "oracle-mirror", "oracle-vision")
-        ]
+            p for p in self.predictor
+            if p in ("oracle-blind", "oracle-mirror", "oracle-vision", "oracle-primitive-blind",
+                     "oracle-primitive-vision")
+        ]  # fmt: skip
         if brackets and self.scenario != ["visually_identical"]:
             raise ValueError(
                 f"--predictor {' '.join(brackets)}: information brackets plan on a copy with "
@@ -561,6 +565,10 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         return RandomController(seed=seed)
     if spec == "idle":
         return IdleController()
+    if spec in PRIMITIVE_ORACLES:
+        belief, vision_only = PRIMITIVE_ORACLES[spec]
+        pred = OraclePredictor(belief=belief, vision_only=vision_only)
+        return PrimitiveController(pred, name=spec)
     if spec in ORACLES:
         mpc = MPCConfig(
             planner=cfg.planner_config(spec),
