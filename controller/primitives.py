@@ -18,7 +18,8 @@ whole primitives, each an open-loop action sequence of ``lookahead`` steps:
 Every candidate is rolled out by ``dynamics`` and scored by its best step:
 ``min_t max(pos_err_t / pos_tol, yaw_err_t / yaw_tol) + time_weight * t`` (below 1: the goal
 is reached within the tolerances at step t; earlier is better). The best candidate's actions
-are executed, and the planner plans again every ``replan`` steps.
+are executed, and the planner plans again every ``replan`` steps. A plan predicted to reach
+the goal stays still from that step on.
 
     dynamics(candidates (K, L, 2) float64 in [-1, 1]) -> object_pose (K, L, 3)  (x, y, yaw)
 
@@ -191,16 +192,16 @@ def push_primitives(box: np.ndarray, ee_target: np.ndarray, step: float,
 
 
 def score(pose: np.ndarray, goal: np.ndarray, pos_tol: float, yaw_tol: float,
-          time_weight: float) -> np.ndarray:  # fmt: skip
-    """(K,) cost of rollouts pose (K, L, 3) against goal (3,): the best step's
-    max(pos_err / pos_tol, yaw_err / yaw_tol) plus time_weight x its index (yaw_tol in rad);
-    a rollout with a non-finite pose costs inf."""
+          time_weight: float) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(cost (K,), step (K,)) of rollouts pose (K, L, 3) against goal (3,): the best step's
+    max(pos_err / pos_tol, yaw_err / yaw_tol) plus time_weight x its index, and that index
+    (yaw_tol in rad); a rollout with no finite pose costs inf."""
     pos = np.linalg.norm(pose[..., :2] - goal[:2], axis=-1) / pos_tol
     yaw = np.abs(np.remainder(pose[..., 2] - goal[2] + math.pi, 2 * math.pi) - math.pi) / yaw_tol
     g = np.maximum(pos, yaw)
     g = np.where(np.isfinite(g), g, np.inf)
     t = np.argmin(g, axis=1)
-    return g[np.arange(len(g)), t] + time_weight * t
+    return g[np.arange(len(g)), t] + time_weight * t, t
 
 
 class PrimitiveController(Controller):
@@ -254,9 +255,13 @@ class PrimitiveController(Controller):
                 cand = np.concatenate([cand, rest[None]])
             pose = np.asarray(self.dynamics(cand), dtype=np.float64)
             goal = np.asarray(obs["desired_goal"], dtype=np.float64)
-            cost = score(pose, goal, self.pos_tol, self.yaw_tol, cfg.time_weight)
+            cost, at = score(pose, goal, self.pos_tol, self.yaw_tol, cfg.time_weight)
             best = int(np.argmin(cost))
-            self.plan, self.cost, planned = cand[best], float(cost[best]), True
+            self.plan, self.cost, planned = cand[best].copy(), float(cost[best]), True
+            if self.cost - cfg.time_weight * at[best] < 1.0:
+                # It reaches the goal at that step: stay there from then on (what the last
+                # step is judged by under the "final" success rule).
+                self.plan[at[best] + 1 :] = 0.0
         u, self.plan = self.plan[0].copy(), self.plan[1:]
         self.t += 1
         log = {

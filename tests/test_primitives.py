@@ -82,12 +82,12 @@ def test_score_is_the_best_steps_max_norm_error_plus_time():
     pose[0, :, 0] = [0.04, 0.03, 0.01, 0.02]  # reaches 0.5 (in tolerance units) at step 2
     pose[1, :, 2] = math.radians(20)  # 2.0 every step
     pose[2, 1, 0] = np.nan
-    c = score(pose, goal, 0.02, math.radians(10), 0.01)
-    assert c[0] == pytest.approx(0.5 + 0.02)
-    assert c[1] == pytest.approx(2.0)
+    c, t = score(pose, goal, 0.02, math.radians(10), 0.01)
+    assert c[0] == pytest.approx(0.5 + 0.02) and t[0] == 2
+    assert c[1] == pytest.approx(2.0) and t[1] == 0
     assert c[2] == pytest.approx(0.0)  # step 0 at the goal; the unstable step costs inf only
     pose[2] = np.nan
-    assert score(pose, goal, 0.02, math.radians(10), 0.01)[2] == math.inf
+    assert score(pose, goal, 0.02, math.radians(10), 0.01)[0][2] == math.inf
 
 
 class ToyEnv:
@@ -116,13 +116,17 @@ def test_the_controller_executes_the_best_candidate_and_replans_on_schedule(monk
     info = {"object_pose": np.zeros(3), "ee_target": np.array([-0.07, 0.0, 0.02])}
     ctrl.reset(ToyEnv, obs, info)
     u0, log = ctrl.act(obs, info)
-    expected = score(dynamics(calls[0]), obs["desired_goal"], 0.02, math.radians(10), 0.003)
+    expected, at = score(dynamics(calls[0]), obs["desired_goal"], 0.02, math.radians(10), 0.003)
     del calls[1:]
-    chosen = calls[0][int(np.argmin(expected))]
+    best = int(np.argmin(expected))
+    chosen = calls[0][best].copy()
+    chosen[at[best] + 1 :] = 0.0  # it reaches the goal: it stays from then on
     assert log["planned"] and np.allclose(u0, chosen[0])
     assert log["plan_cost"] == pytest.approx(expected.min())
     # The straight push along +x reaches the goal: it (or one as good) is chosen.
     assert expected.min() < 1.0 and u0[0] > 0
+    # The push brings the box onto the goal (3 cm at 4 mm a step) well inside the lookahead.
+    assert 3 <= at[best] < cfg.lookahead - 1 and np.any(calls[0][best][at[best] + 1 :] != 0)
     for t in range(1, 6):
         u, log = ctrl.act(obs, info)
         assert log["planned"] == (t % 3 == 0)
