@@ -79,12 +79,14 @@ DEFAULT_SUITE = {"visually_identical": ("turn", "turn-occluded"), "household": (
 # BenchConfig's occlusion options, in OcclusionConfig.from_args' order.
 OCCLUSION_FIELDS = ("occlusion", "occlusion_steps", "occlusion_p", "occlusion_burst")
 DEFAULT_PREDICTORS = ["oracle", "oracle-blind", "heuristic", "random", "idle", "svg", "spots"]
-# The full run adds every bracket (the vision-only one for turn-occluded), the ablations and the
-# shipped RL baselines (issue 11), each also with its taxels zeroed (does a policy use touch?).
+# The full run adds every bracket (the vision-only one for turn-occluded, and the brackets
+# planned over push primitives), the ablations and the shipped RL baselines (issue 11), each
+# also with its taxels zeroed (does a policy use touch?).
 RL_BASELINES = ["rl:tqc", "rl:sac", "rl:ppo"]
 FULL_PREDICTORS = [
-    "oracle", "oracle-blind", "oracle-mirror", "oracle-vision", "heuristic", "random", "idle",
-    "vision", "svg", "spots", "spots-anaesthetised", "svg-slip-guard", *RL_BASELINES,
+    "oracle", "oracle-blind", "oracle-mirror", "oracle-vision", "oracle-primitive",
+    "oracle-primitive-blind", "oracle-primitive-vision", "heuristic", "random", "idle", "vision",
+    "svg", "spots", "spots-anaesthetised", "svg-slip-guard", *RL_BASELINES,
     *(f"{p}+anaesthetised" for p in RL_BASELINES),
 ]  # fmt: skip
 # Episodes per scenario and suite: the default run, the reporting run (--full) and the smoke
@@ -321,7 +323,7 @@ class BenchConfig:
         if self.predictor is None:  # resolved once; a rebuilt config keeps the same list
             hidden = self.scenario == ["visually_identical"]
             default = FULL_PREDICTORS if self.full else DEFAULT_PREDICTORS
-            brackets = ("oracle-blind", "oracle-mirror", "oracle-vision")
+            brackets = ("oracle-blind", "oracle-mirror", "oracle-vision", *PRIMITIVE_ORACLES)
             self.predictor = default if hidden else [p for p in default if p not in brackets]
             if self.scenario == ["household"]:  # the model arms on the household checkpoints
                 swap = [HOUSEHOLD_ARMS.get(p, p) for p in self.predictor]
@@ -367,11 +369,15 @@ class BenchConfig:
                         f"--suite {name}: a {suite.scenario} suite; --scenario {sc} cannot run it"
                     )
                 self.suite_settings(name)  # a bad occlusion setting: refused before any episode
+        primitive = [p for p in self.predictor if p in PRIMITIVE_ORACLES]
+        if primitive and self.scenario != ["visually_identical"]:
+            raise ValueError(
+                f"--predictor {' '.join(primitive)}: push primitives are laid out on the "
+                f"visually identical box's faces; --scenario is {' '.join(self.scenario)}"
+            )
         brackets = [
-            p for p in self.predictor
-            if p in ("oracle-blind", "oracle-mirror", "oracle-vision", "oracle-primitive-blind",
-                     "oracle-primitive-vision")
-        ]  # fmt: skip
+            p for p in self.predictor if p in ("oracle-blind", "oracle-mirror", "oracle-vision")
+        ]
         if brackets and self.scenario != ["visually_identical"]:
             raise ValueError(
                 f"--predictor {' '.join(brackets)}: information brackets plan on a copy with "

@@ -552,8 +552,12 @@ def test_full_run_config():
     # the vision-only bracket of turn-occluded, and every RL baseline with its taxels zeroed
     assert "oracle-vision" in cfg.predictor
     assert {"rl:sac", "rl:sac+anaesthetised", "rl:tqc+anaesthetised"} <= set(cfg.predictor)
+    primitive = {"oracle-primitive", "oracle-primitive-blind", "oracle-primitive-vision"}
+    assert primitive <= set(cfg.predictor)  # the brackets planned over push primitives
     household = common.BenchConfig(full=True, scenario=["household"]).predictor
-    assert not {"oracle-blind", "oracle-mirror", "oracle-vision"} & set(household)
+    assert not {"oracle-blind", "oracle-mirror", "oracle-vision", *primitive} & set(household)
+    with pytest.raises(ValueError, match="oracle-primitive: push primitives are laid out on the"):
+        common.BenchConfig(predictor=["oracle-primitive"], scenario=["household"])
     assert cfg.planner_config("oracle").population == 64
     assert common.BenchConfig().planner_config("oracle").population == 24
     with pytest.raises(ValueError, match="--quick and --full exclude each other"):
