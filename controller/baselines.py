@@ -17,7 +17,19 @@ from controller.base import Controller, PoseTracker, estimator_for
 from controller.limits import env_limits
 from core.pose import PoseConfig
 
-__all__ = ["HeuristicConfig", "HeuristicController", "IdleController", "RandomController"]
+__all__ = [
+    "BOX_HALF_EXTENTS",
+    "FINGER_RADIUS",
+    "HeuristicConfig",
+    "HeuristicController",
+    "IdleController",
+    "RandomController",
+]
+
+# The visually identical box's half sizes (its x, y; m) and the fingertip's contact radius (m):
+# the geometry the scripted controllers lay their contact points out on.
+BOX_HALF_EXTENTS = (0.0505, 0.0805)
+FINGER_RADIUS = 0.012
 
 
 @dataclass
@@ -30,8 +42,8 @@ class HeuristicConfig:
     per metre of tracking error (1/m, in action units); reach_tol: position error at which it
     stops pushing (m)."""
 
-    half_extents: tuple[float, float] = (0.0505, 0.0805)
-    finger_radius: float = 0.012
+    half_extents: tuple[float, float] = BOX_HALF_EXTENTS
+    finger_radius: float = FINGER_RADIUS
     clearance: float = 0.03
     yaw_gain: float = 0.04
     max_offset: float = 0.035

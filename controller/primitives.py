@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.base import Controller
+from controller.baselines import BOX_HALF_EXTENTS, FINGER_RADIUS
 from controller.limits import env_limits
 
 __all__ = ["PrimitiveConfig", "PrimitiveController", "push_primitives", "route", "score"]
@@ -61,8 +62,8 @@ class PrimitiveConfig:
     lookahead: steps per candidate; replan: steps executed between plans; time_weight: cost
     per step of reaching the goal later."""
 
-    half_extents: tuple[float, float] = (0.0505, 0.0805)
-    finger_radius: float = 0.012
+    half_extents: tuple[float, float] = BOX_HALF_EXTENTS
+    finger_radius: float = FINGER_RADIUS
     standoff: float = 0.012
     clearance: float = 0.012
     offsets: tuple[float, ...] = (-0.7, -0.3, 0.3, 0.7)
