@@ -55,6 +55,7 @@ from tqdm import tqdm
 
 from benchmarks.arms import HEAD_ARMS, head_arm, is_head
 from benchmarks.common import BenchConfig, get_env, make_controller, make_tasks
+from benchmarks.stats import cluster_means
 from controller import run_episode
 from controller.base import Controller
 from controller.dynamics import DynamicsPredictor, StateTracker
@@ -86,12 +87,9 @@ def cluster_bootstrap(values, clusters, n_boot: int, level: float = 0.95):
     if v.size == 0:
         return (float("nan"),) * 3
     mean = float(v.mean())
-    ids, inv = np.unique(c, return_inverse=True)
-    if len(ids) < 2:
+    if len(np.unique(c)) < 2:
         return (mean, float("nan"), float("nan"))
-    sums, counts = np.bincount(inv, weights=v), np.bincount(inv)
-    draw = np.random.default_rng(BOOTSTRAP_SEED).integers(0, len(ids), (n_boot, len(ids)))
-    boot = sums[draw].sum(1) / counts[draw].sum(1)
+    boot = cluster_means(v, c, n_boot, np.random.default_rng(BOOTSTRAP_SEED))
     lo, hi = np.quantile(boot, [(1 - level) / 2, (1 + level) / 2])
     return (mean, float(lo), float(hi))
 

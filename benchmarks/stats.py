@@ -1,5 +1,6 @@
-"""The benchmarks' statistics: binomial and mean intervals, per-arm summaries and the exact
-McNemar test of paired episodes (scipy's quantiles and binomial test)."""
+"""The benchmarks' statistics: binomial and mean intervals, the bootstrap over whole episodes,
+per-arm summaries and the exact McNemar test of paired episodes (scipy's quantiles and
+binomial test)."""
 
 from __future__ import annotations
 
@@ -40,6 +41,17 @@ def mean_ci(values, level: float = 0.95) -> tuple[float, float, float]:
         float(stats.t.ppf(0.5 + level / 2, x.size - 1)) * float(x.std(ddof=1)) / math.sqrt(x.size)
     )
     return (m, m - half, m + half)
+
+
+def cluster_means(values, clusters, n_boot: int, rng: np.random.Generator) -> np.ndarray:
+    """(n_boot,) means of ``values`` (N,, finite) over bootstrap resamples that draw whole
+    clusters (``clusters`` (N,): the episode of each value) with replacement, so the correlated
+    values of one episode count as one draw; the draws come from ``rng``."""
+    v = np.asarray(values, dtype=np.float64)
+    ids, inv = np.unique(np.asarray(clusters), return_inverse=True)
+    sums, counts = np.bincount(inv, weights=v), np.bincount(inv)
+    draw = rng.integers(0, len(ids), (n_boot, len(ids)))
+    return sums[draw].sum(1) / counts[draw].sum(1)
 
 
 def summarise(episodes: list[dict]) -> dict:

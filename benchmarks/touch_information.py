@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from benchmarks.stats import cluster_means
 from benchmarks.train_dynamics import load_branch_data
 from core.cli import UsageError, cli_main, option
 from core.io import check_writable, write_json
@@ -52,6 +53,7 @@ from core.io import check_writable, write_json
 PROG = "touch_information"
 TARGETS = ("contact_x_cm", "contact_y_cm", "yaw_deg", "face_deg", "patch_error")
 REGRESSORS = ("prior", "ridge-normal", "ridge", "mlp")
+BOOTSTRAP = 2000  # resamples of the episodes
 
 
 @dataclass
@@ -197,11 +199,11 @@ def fit(name: str, x: np.ndarray, y: np.ndarray, groups: np.ndarray, cfg: TouchI
 
 
 def in_contact(
-    data: dict, episode: np.ndarray, min_normal: float, beliefs: tuple[str, ...] = ()
+    data: dict, min_normal: float, beliefs: tuple[str, ...] = ()
 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray]:
-    """({"taxels": (S', 48), belief name: (S', D)}, targets (S', 4), episode ids (S',)) of the
-    in-contact states of branch data (``load_branch_data``'s arrays over S states; episode
-    (S,): each state's episode)."""
+    """({"taxels": (S', 48), belief name: (S', D)}, targets (S', 6 + P + 1)
+    (``contact_targets``), episode ids (S',)) of the in-contact states of branch data
+    (``load_branch_data``'s arrays over S states)."""
     tax = np.asarray(data["taxels"], dtype=np.float64)
     keep = tax[..., 0].sum((1, 2)) >= min_normal
     x = {"taxels": tax.reshape(len(tax), -1)[keep]}
@@ -212,19 +214,7 @@ def in_contact(
         x[b] = np.asarray(data[f"belief_{b}"], dtype=np.float64)[keep]
     y = contact_targets(np.asarray(data["ee_xy"])[keep], np.asarray(data["obj_true"])[keep],
                         np.asarray(data["patch"])[keep])  # fmt: skip
-    return x, y, episode[keep]
-
-
-def episode_bootstrap(
-    v: np.ndarray, episode: np.ndarray, rng: np.random.Generator, n: int = 2000
-) -> np.ndarray:
-    """(n,) means of v (S,) over bootstrap resamples of whole episodes (states of one episode
-    are not independent)."""
-    eps, inv = np.unique(episode, return_inverse=True)
-    sums = np.bincount(inv, weights=v, minlength=len(eps))
-    counts = np.bincount(inv, minlength=len(eps)).astype(np.float64)
-    idx = rng.integers(0, len(eps), (n, len(eps)))
-    return sums[idx].sum(1) / counts[idx].sum(1)
+    return x, y, np.asarray(data["episode"])[keep]
 
 
 def interval(means: np.ndarray) -> list[float]:
@@ -234,7 +224,7 @@ def interval(means: np.ndarray) -> list[float]:
 def paired(a: np.ndarray, b: np.ndarray, episode: np.ndarray, rng) -> dict:
     """Mean of a - b (S,) with its episode-bootstrap 95% interval and two-sided p (the share
     of the 2,000 resamples on the other side of 0, doubled; 0 means p < 1 / 2,000)."""
-    means = episode_bootstrap(a - b, episode, rng)
+    means = cluster_means(a - b, episode, BOOTSTRAP, rng)
     p = 2 * min(float((means <= 0).mean()), float((means >= 0).mean()))
     return {"diff": float((a - b).mean()), "ci": interval(means), "p": min(1.0, p)}
 
@@ -266,7 +256,7 @@ def score(
             mae = float(err[r][:, j].mean())
             out["rows"][r][t] = {
                 "mae": mae,
-                "ci": interval(episode_bootstrap(err[r][:, j], episode, rng)),
+                "ci": interval(cluster_means(err[r][:, j], episode, BOOTSTRAP, rng)),
                 "vs_prior": mae / float(err["prior"][:, j].mean()),
             }
     # Each row against the prior; each belief against the single reading and the others.
@@ -288,9 +278,7 @@ def run(cfg: TouchInfoConfig) -> dict:
             raise UsageError(str(e)) from None
     torch.set_num_threads(1)
     data, files = load_branch_data(cfg.data)
-    # load_branch_data repeats each episode's goal over its states, in file order.
-    new = np.r_[True, np.any(data["goal"][1:] != data["goal"][:-1], axis=1)]
-    x, y, episode = in_contact(data, np.cumsum(new) - 1, cfg.min_normal, tuple(cfg.beliefs))
+    x, y, episode = in_contact(data, cfg.min_normal, tuple(cfg.beliefs))
     if len(y) == 0:
         raise UsageError(f"no state with a summed normal force >= {cfg.min_normal} N")
     scored = score(x, y, episode, cfg)

@@ -96,9 +96,10 @@ class TrainDynamicsConfig:
 
 def load_branch_data(folders: list[Path]) -> tuple[dict[str, np.ndarray], list[dict]]:
     """All episodes of the folders as arrays over states (S, ...), with each state's
-    episode goal under ``goal`` (S, 3); and the files read (name, sha256)."""
+    episode goal under ``goal`` (S, 3) and its episode's index (its file's, in the order
+    read) under ``episode`` (S,); and the files read (name, sha256)."""
     parts: dict[str, list[np.ndarray]] = {}
-    files = []
+    files, episode = [], []
     for folder in folders:
         paths = sorted(Path(folder).glob("episode-*.npz"))
         if not paths:
@@ -114,8 +115,10 @@ def load_branch_data(folders: list[Path]) -> tuple[dict[str, np.ndarray], list[d
                         continue
                     v = np.repeat(d[k][None], n, 0) if k == "goal" else d[k]
                     parts.setdefault(k, []).append(v)
+            episode.append(np.full(n, len(files)))
             files.append({"file": str(p), "sha256": sha256_file(p)})
-    return {k: np.concatenate(v) for k, v in parts.items()}, files
+    return {**{k: np.concatenate(v) for k, v in parts.items()},
+            "episode": np.concatenate(episode)}, files  # fmt: skip
 
 
 def belief_checkpoints(folders: list[Path], names: list[str]) -> dict[str, dict[str, str]]:

@@ -87,11 +87,10 @@ class PrimitiveConfig:
             raise ValueError(f"offsets must lie in (-1, 1), at least one; got {self.offsets}")
         if any(abs(a) >= math.pi / 2 for a in self.angles):
             raise ValueError(f"angles must lie in (-pi/2, pi/2) (into the face); got {self.angles}")
-        for k in ("directions", "replan"):
-            if getattr(self, k) < 0 or (k == "replan" and self.replan < 1):
-                raise ValueError(
-                    f"{k} must be >= {1 if k == 'replan' else 0}, got {getattr(self, k)}"
-                )
+        if self.directions < 0:
+            raise ValueError(f"directions must be >= 0, got {self.directions}")
+        if self.replan < 1:
+            raise ValueError(f"replan must be >= 1, got {self.replan}")
         if self.lookahead < 2 or self.replan > self.lookahead:
             raise ValueError(
                 f"lookahead must be >= 2 and >= replan; got lookahead {self.lookahead}, "

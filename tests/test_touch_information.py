@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from benchmarks import touch_information as ti
+from benchmarks.stats import cluster_means
 
 
 def test_contact_targets_are_the_fingertip_in_the_box_frame_folded_by_half_turns():
@@ -81,8 +82,8 @@ def test_the_paired_episode_bootstrap_against_a_known_difference():
     assert r["p"] == 0.0
     # Episode-level noise shared by the states of an episode widens the interval.
     shift = np.repeat(rng.normal(size=40), 10)
-    wide = ti.interval(ti.episode_bootstrap(a + shift, episode, rng))
-    narrow = ti.interval(ti.episode_bootstrap(a, episode, rng))
+    wide = ti.interval(cluster_means(a + shift, episode, 2000, rng))
+    narrow = ti.interval(cluster_means(a, episode, 2000, rng))
     assert wide[1] - wide[0] > narrow[1] - narrow[0]
 
 
