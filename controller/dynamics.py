@@ -35,10 +35,10 @@ import numpy as np
 import torch
 
 from controller.limits import env_limits
-from controller.predictors import BasePredictor, WorldModelPredictor
+from controller.predictors import BasePredictor, WorldModelPredictor, integrate_ee
 from core.patches import FRICTION_PATCHES
 from core.pose import MarkerPoseEstimator, PoseConfig
-from worldmodel.models.dynamics import load_dynamics
+from worldmodel.models.dynamics import PoseDynamics, load_dynamics
 
 BLOCK_DIMS = {"rel_true": 4, "rel_vision": 5, "taxels": 48, "prev_action": 2, "frame": 2,
               "patch": len(FRICTION_PATCHES)}  # fmt: skip
@@ -63,6 +63,11 @@ RUNGS: dict[str, tuple[str, ...]] = {
 RUNG_FRAME = {"spots-belief": "world", "svg-belief": "world"}  # no pose input: no frame
 # What the world models behind a head do with an occluded frame (StateTracker's ``unseen``).
 UNSEEN_FRAMES = ("filter", "hold", "predict")
+# What a chained rollout's later chunks read for the blocks no head predicts (taxels, world
+# models' beliefs; DynamicsPredictor.rollout_chained): the current state's, held, or the
+# head's training mean (the standardised input 0: no information).
+CHAIN_UNPREDICTED = ("hold", "mean")
+UNPREDICTED_BLOCKS = ("taxels", BELIEF)
 
 
 def belief_vector(state: dict) -> np.ndarray:
@@ -248,13 +253,28 @@ class DynamicsPredictor(BasePredictor):
     occlusion is long (the head's training targets cover that too, for occlusions as long as
     its data's), and beliefs filtered on the occluder's frames. unseen: what the world models
     do with an occluded frame (``UNSEEN_FRAMES``: "filter", "hold", "predict", see
-    :class:`StateTracker`); None: "hold" with ``carry``, else "filter"."""
+    :class:`StateTracker`); None: "hold" with ``carry``, else "filter". chain: candidates
+    longer than the head's horizon T are predicted chunk by chunk (``rollout_chained``), so a
+    planner over 40-step push primitives can run on a 10-step head; False: ``rollout`` refuses
+    any length but T. chain_unpredicted: what the later chunks read for the taxels and beliefs
+    (``CHAIN_UNPREDICTED``). continuation: a head directory without belief blocks (e.g.
+    ``checkpoints/heads/vision``) that predicts the chunks after the first: a belief describes
+    the state it was filtered in, and held over a rollout it contradicts the relative pose the
+    later chunks start from (issue 24's primitive probe: docs/heads.md)."""
 
     def __init__(self, head: str | Path, world_models: dict[str, str | Path] | None = None,
                  anaesthetised: bool = False, device: str = "cpu",
-                 carry: bool = True, unseen: str | None = None) -> None:  # fmt: skip
+                 carry: bool = True, unseen: str | None = None, chain: bool = False,
+                 chain_unpredicted: str = "hold",
+                 continuation: str | Path | None = None) -> None:  # fmt: skip
         super().__init__()
         self.carry = bool(carry)
+        self.chain = bool(chain)
+        if chain_unpredicted not in CHAIN_UNPREDICTED:
+            raise ValueError(f"chain_unpredicted={chain_unpredicted!r}; allowed: "
+                             f"{CHAIN_UNPREDICTED}")  # fmt: skip
+        self.chain_unpredicted = chain_unpredicted
+        self.continuation = None
         if unseen is None:
             unseen = "hold" if self.carry else "filter"  # StateTracker validates it
         self.head, meta = load_dynamics(head)
@@ -285,9 +305,27 @@ class DynamicsPredictor(BasePredictor):
                         f"checkpoint_id {recorded[arm]['checkpoint_id']}; {ckpt} is {ident}"
                     )
                 wms[arm] = wm
+        if continuation is not None:
+            self.continuation = self._load_continuation(continuation)
         self.anaesthetised = bool(anaesthetised)
         self.tracker = StateTracker(wms, unseen=unseen)
         self.name = f"head:{Path(head).name}" + ("-anaesthetised" if anaesthetised else "")
+
+    def _load_continuation(self, directory: str | Path) -> PoseDynamics:
+        """The head that predicts a chained rollout's later chunks: no belief blocks (a held
+        belief would describe the state of the rollout's start), the same horizon and members."""
+        head, _ = load_dynamics(directory)
+        c, own = head.config, self.head.config
+        beliefs = [b for b in c.blocks if b.startswith(BELIEF)]
+        if beliefs:
+            raise ValueError(f"continuation head {directory} reads {beliefs}; a continuation "
+                             "reads no world model's belief (e.g. the `vision` rung)")  # fmt: skip
+        if (c.horizon, c.members) != (own.horizon, own.members):
+            raise ValueError(
+                f"continuation head {directory}: horizon {c.horizon}, {c.members} members; "
+                f"it must match the head's ({own.horizon}, {own.members})"
+            )
+        return head
 
     def reset(self, env, obs: dict, info: dict) -> None:
         super().reset(env, obs, info)
@@ -306,15 +344,19 @@ class DynamicsPredictor(BasePredictor):
             step = self._predict(before, torch.as_tensor(np.array(held), dtype=torch.float32))
             self.tracker.set_vision(step[0][0, 0])
 
-    def features(self, raw: dict | None = None) -> tuple[np.ndarray, float, np.ndarray]:
+    def features(
+        self, raw: dict | None = None, head: PoseDynamics | None = None
+    ) -> tuple[np.ndarray, float, np.ndarray]:
         """(F,) features, frame angle and (3,) anchor pose of the current state (or of
-        ``raw``, a ``StateTracker.raw()``)."""
+        ``raw``, a ``StateTracker.raw()``) for ``head`` (default: the predictor's own)."""
         raw = self.tracker.raw() if raw is None else raw
-        f = build_features(raw, self.blocks, self.frame)
-        if f.shape[0] != self.head.config.feature_dim:
+        head = self.head if head is None else head
+        blocks, frame = tuple(head.config.blocks), head.config.frame
+        f = build_features(raw, blocks, frame)
+        if f.shape[0] != head.config.feature_dim:
             raise ValueError(f"features have {f.shape[0]} dims; the head reads "
-                             f"{self.head.config.feature_dim}")  # fmt: skip
-        return f, frame_angle(raw, self.blocks, self.frame), raw[anchor_key(self.blocks)]
+                             f"{head.config.feature_dim}")  # fmt: skip
+        return f, frame_angle(raw, blocks, frame), raw[anchor_key(blocks)]
 
     def _predict(self, raw: dict, candidates: torch.Tensor) -> tuple[np.ndarray, torch.Tensor]:
         """(K, H, 3) world-frame poses (members' mean) and (K, H, 3) member std of
@@ -341,8 +383,88 @@ class DynamicsPredictor(BasePredictor):
         still = torch.zeros(1, self.head.config.horizon, 2)
         return self.rollout(still)["object_pose"][0, 0].double().numpy()
 
+    def _unpredicted_mask(self, raw: dict) -> np.ndarray:
+        """(F,) bool: the features of the blocks no head predicts (taxels, beliefs)."""
+        names = feature_names(self.blocks, raw)
+        return np.array([n.startswith(UNPREDICTED_BLOCKS) for n in names])
+
+    def _members_world(self, raws: list[dict], acts: np.ndarray,
+                       mean_mask: np.ndarray | None = None,
+                       head: PoseDynamics | None = None) -> np.ndarray:  # fmt: skip
+        """Each member's world-frame poses (M, S, K, T, 3) (yaw unwrapped: anchor yaw plus the
+        change) from S raw states and their candidates ``acts`` (S, K, T, 2) (world frame), by
+        ``head`` (default: the predictor's own); the features under ``mean_mask`` (F,) read
+        the head's training mean."""
+        head = self.head if head is None else head
+        feats, ths, anchors = zip(*(self.features(r, head) for r in raws), strict=True)
+        feats = np.stack(feats)
+        if mean_mask is not None:
+            feats[:, mean_mask] = head.feature_mean.numpy()[mean_mask]
+        th = np.asarray(ths, np.float64)[:, None, None]  # (S, 1, 1)
+        a = torch.as_tensor(rotate(np.clip(acts, -1.0, 1.0), -th), dtype=torch.float32)
+        with torch.no_grad():
+            d = head.eval()(torch.from_numpy(feats), a).double().numpy()
+        anchor = np.asarray(anchors, np.float64)[None, :, None, None]  # (1, S, 1, 1, 3)
+        xy = rotate(d[..., :2], th) + anchor[..., :2]
+        return np.concatenate([xy, (anchor[..., 2] + d[..., 2])[..., None]], -1)
+
+    def rollout_chained(self, candidates: torch.Tensor | np.ndarray,
+                        raw: dict | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """World-frame poses (K, H, 3) (members' mean) and their std (K, H, 3) for
+        candidates (K, H, 2) of any length H, predicted in chunks of the head's horizon T.
+
+        Chunk 0 is ``rollout``'s prediction from the current state (or ``raw``). Each later
+        chunk starts, per member and candidate, from a state whose object pose is that member's
+        prediction at the chunk's start (seen now: ``vision_stale`` 0; it is the anchor), whose
+        fingertip is the commanded one (``integrate_ee``) and whose last action is the
+        candidate's; what no head predicts (the taxels, the world models' beliefs) is held at
+        the current state's (``chain_unpredicted="hold"``) or set to the head's training mean
+        (``"mean"``). With a ``continuation`` head, the chunks after the first are that head's
+        (it reads no belief), from the same states. Each member chains its own predictions (an
+        ensemble of whole trajectories), so the std is the members' disagreement over the whole
+        rollout (in the current state's frame, as ``rollout``'s). A last
+        partial chunk is padded with still actions and cut off."""
+        raw = self.tracker.raw() if raw is None else raw
+        cand = np.clip(np.asarray(candidates, dtype=np.float64), -1.0, 1.0)
+        if cand.ndim != 3 or cand.shape[2] != 2:
+            raise ValueError(f"candidates must be (K, H, 2); got {cand.shape}")
+        k, length = cand.shape[:2]
+        t = self.head.config.horizon
+        n = -(-length // t)
+        acts = np.zeros((k, n * t, 2))
+        acts[:, :length] = cand
+        ee = integrate_ee(self.obs["ee_pose"], acts, self.limits).double().numpy()
+        chunks = [self._members_world([raw], acts[None, :, :t])[:, 0]]  # (M, K, T, 3)
+        m = chunks[0].shape[0]
+        mask = None
+        if self.chain_unpredicted == "mean" and self.continuation is None:
+            mask = self._unpredicted_mask(raw)
+        for c in range(1, n):
+            start, raws = chunks[-1][:, :, -1], []
+            for i in range(m):
+                for j in range(k):
+                    pose = start[i, j]
+                    r = {**raw, "obj_vision": pose, "obj_true": pose, "vision_stale": 0.0,
+                         "ee_xy": ee[j, c * t - 1], "prev_action": acts[j, c * t - 1]}  # fmt: skip
+                    raws.append(r)
+            a = np.tile(acts[:, c * t : (c + 1) * t], (m, 1, 1))[:, None]  # (M K, 1, T, 2)
+            out = self._members_world(raws, a, mask, self.continuation).reshape(m, m, k, t, 3)
+            chunks.append(out[np.arange(m), np.arange(m)])  # member i on its own states
+        traj = np.concatenate(chunks, 2)[:, :, :length]
+        mean = traj.mean(0)
+        mean[..., 2] = np.arctan2(np.sin(mean[..., 2]), np.cos(mean[..., 2]))
+        # The std in the current state's frame, as rollout's (position std is per axis).
+        _, th, _ = self.features(raw)
+        std = traj.copy()
+        std[..., :2] = rotate(traj[..., :2], -th)
+        return mean, std.std(0)
+
     def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
-        pose, std = self._predict(self.tracker.raw(), candidates)
+        if self.chain and candidates.shape[1] != self.head.config.horizon:
+            pose, std = self.rollout_chained(candidates)
+            std = torch.as_tensor(std, dtype=torch.float32)
+        else:
+            pose, std = self._predict(self.tracker.raw(), candidates)
         return {
             "object_pose": torch.as_tensor(pose, dtype=torch.float32),
             "pose_std": std,

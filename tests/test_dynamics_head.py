@@ -411,3 +411,135 @@ def test_a_head_driver_takes_its_unseen_frames_setting(tmp_path):
     assert "driver_unseen_frames" not in dynamics_data.DynamicsDataConfig(
         out=tmp_path, driver="spots").manifest()  # fmt: skip
     assert "driver_unseen_frames" not in dynamics_data.DynamicsDataConfig(out=tmp_path).manifest()
+
+
+def random_head(tmp_path, members: int, blocks=("rel_vision", "prev_action", "frame")) -> Path:
+    """An untrained head (seeded random weights, scaled up so its output depends visibly on
+    the state and the actions)."""
+    torch.manual_seed(3)
+    names = tuple(f"{b}[{i}]" for b in blocks for i in range(BLOCK_DIMS[b]))
+    model = PoseDynamics(cfg(feature_names=names, horizon=5, blocks=blocks, members=members))
+    model.target_scale.fill_(0.004)
+    model.feature_std.fill_(0.01)  # a cm of relative pose moves the output visibly
+    return save_dynamics(tmp_path / f"random{members}", model, {"rung": "test"})
+
+
+def test_chained_rollout_restarts_each_chunk_from_its_own_prediction(vi_env, tmp_path):
+    task = sample_task(vi_env, "turn", 3, friction_patch="center")
+    obs, info = vi_env.reset(seed=3, options=dict(task.options))
+    rng = np.random.default_rng(0)
+    cand = rng.uniform(-1, 1, (4, 12, 2))  # 2 chunks of 5 and a padded third
+    pred = DynamicsPredictor(random_head(tmp_path, members=1), chain=True)
+    pred.reset(vi_env, obs, info)
+    out = pred.rollout(torch.as_tensor(cand, dtype=torch.float32))
+    assert out["object_pose"].shape == (4, 12, 3) and out["pose_std"].shape == (4, 12, 3)
+    chained = out["object_pose"].double().numpy()
+    # An independent chain by hand: _predict from the current state, then from a state built
+    # on each candidate's predicted pose, commanded fingertip and last action.
+    raw = pred.tracker.raw()
+    first, _ = pred._predict(raw, torch.as_tensor(cand[:, :5]))
+    np.testing.assert_allclose(chained[:, :5], first, atol=1e-5)
+    ee = pred.ee_xy(torch.as_tensor(cand)).double().numpy()
+    for j in range(4):
+        state = {**raw, "obj_vision": first[j, -1], "vision_stale": 0.0, "ee_xy": ee[j, 4],
+                 "prev_action": cand[j, 4]}  # fmt: skip
+        second, _ = pred._predict(state, torch.as_tensor(cand[j : j + 1, 5:10]))
+        np.testing.assert_allclose(chained[j, 5:10], second[0], atol=1e-5)
+    # Chaining matters: the second chunk differs from predicting it from the current state.
+    from_now, _ = pred._predict(raw, torch.as_tensor(cand[:, 5:10]))
+    assert np.abs(chained[:, 5:10] - (from_now - raw["obj_vision"] + first[:, -1:])).max() > 1e-4
+    # A partial chunk is padded with still actions (the head reads its whole chunk at once):
+    # a 7-step rollout is the 12-step one of the same candidates held still after step 7.
+    short = pred.rollout(torch.as_tensor(cand[:, :7], dtype=torch.float32))["object_pose"]
+    still = cand.copy()
+    still[:, 7:] = 0.0
+    padded = pred.rollout(torch.as_tensor(still, dtype=torch.float32))["object_pose"]
+    np.testing.assert_allclose(short.numpy(), padded[:, :7].numpy(), atol=1e-6)
+    # Without chain=True another length is refused as before.
+    plain = DynamicsPredictor(random_head(tmp_path, members=1))
+    plain.reset(vi_env, obs, info)
+    with pytest.raises(ValueError, match="predicts exactly 5 steps"):
+        plain.rollout(torch.as_tensor(cand, dtype=torch.float32))
+
+
+def test_chained_ensemble_chains_each_member_and_matches_rollout_at_the_horizon(vi_env, tmp_path):
+    task = sample_task(vi_env, "turn", 4, friction_patch="center")
+    obs, info = vi_env.reset(seed=4, options=dict(task.options))
+    cand = np.random.default_rng(1).uniform(-1, 1, (3, 10, 2))
+    pred = DynamicsPredictor(random_head(tmp_path, members=3), chain=True)
+    pred.reset(vi_env, obs, info)
+    at_t = pred.rollout(torch.as_tensor(cand[:, :5], dtype=torch.float32))  # the plain path
+    mean, std = pred.rollout_chained(cand[:, :5])
+    np.testing.assert_allclose(mean, at_t["object_pose"].numpy(), atol=1e-5)
+    np.testing.assert_allclose(std, at_t["pose_std"].numpy(), atol=1e-6)
+    mean, std = pred.rollout_chained(cand)
+    # Member by member: the mean of three single-member chains with the same weights.
+    members = []
+    for i in range(3):
+        solo = DynamicsPredictor(random_head(tmp_path, members=3), chain=True)
+        solo.head.members = torch.nn.ModuleList([solo.head.members[i]])
+        solo.reset(vi_env, obs, info)
+        members.append(solo.rollout_chained(cand)[0])
+    stack = np.stack(members)
+    np.testing.assert_allclose(mean[..., :2], stack[..., :2].mean(0), atol=1e-5)
+    th = float(pred.tracker.raw()["obj_vision"][2])  # the std is in the box's frame
+    np.testing.assert_allclose(std[..., :2], rotate(stack[..., :2], -th).std(0), atol=1e-5)
+    assert float(std[:, 5:, :2].max()) > 1e-5  # the members disagree
+
+
+def test_a_continuation_head_predicts_the_later_chunks(vi_env, tmp_path):
+    task = sample_task(vi_env, "turn", 5, friction_patch="center")
+    obs, info = vi_env.reset(seed=5, options=dict(task.options))
+    cand = np.random.default_rng(2).uniform(-1, 1, (3, 10, 2))
+    own = random_head(tmp_path / "own", 1, blocks=("rel_vision", "taxels", "prev_action", "frame"))
+    cont = random_head(tmp_path / "cont", 1)  # another feature set: other weights
+    pred = DynamicsPredictor(own, chain=True, continuation=cont)
+    pred.reset(vi_env, obs, info)
+    out = pred.rollout_chained(cand)[0]
+    raw = pred.tracker.raw()
+    first, _ = pred._predict(raw, torch.as_tensor(cand[:, :5]))
+    np.testing.assert_allclose(out[:, :5], first, atol=1e-5)  # the head's own first chunk
+    ee = pred.ee_xy(torch.as_tensor(cand)).double().numpy()
+    by_cont = DynamicsPredictor(cont)
+    by_cont.reset(vi_env, obs, info)
+    for j in range(3):
+        state = {**raw, "obj_vision": first[j, -1], "vision_stale": 0.0, "ee_xy": ee[j, 4],
+                 "prev_action": cand[j, 4]}  # fmt: skip
+        second, _ = by_cont._predict(state, torch.as_tensor(cand[j : j + 1, 5:]))
+        np.testing.assert_allclose(out[j, 5:], second[0], atol=1e-5)
+    without = DynamicsPredictor(own, chain=True)
+    without.reset(vi_env, obs, info)
+    assert np.abs(without.rollout_chained(cand)[0][:, 5:] - out[:, 5:]).max() > 1e-4
+    # A continuation that reads a belief, or has another horizon or member count, is refused.
+    with pytest.raises(ValueError, match="it must match the head's"):
+        DynamicsPredictor(own, continuation=random_head(tmp_path / "three", 3))
+    names = tuple(f"belief:svg[{i}]" for i in range(4))
+    with_belief = PoseDynamics(cfg(feature_names=names, horizon=5, blocks=("belief:svg",),
+                                   members=1))  # fmt: skip
+    path = save_dynamics(tmp_path / "belief", with_belief, {"rung": "test"})
+    with pytest.raises(ValueError, match="a continuation reads no world model's belief"):
+        DynamicsPredictor(own, continuation=path)
+
+
+def test_chained_chunks_can_read_the_training_mean_for_what_no_head_predicts(vi_env, tmp_path):
+    task = sample_task(vi_env, "turn", 6, friction_patch="center")
+    obs, info = vi_env.reset(seed=6, options=dict(task.options))
+    cand = np.random.default_rng(3).uniform(-1, 1, (2, 10, 2))
+    blocks = ("rel_vision", "taxels", "prev_action", "frame")
+    head = random_head(tmp_path, 1, blocks=blocks)
+    pred = DynamicsPredictor(head, chain=True, chain_unpredicted="mean")
+    pred.reset(vi_env, obs, info)
+    with torch.no_grad():
+        pred.head.feature_mean[5:53] = torch.linspace(-0.5, 0.5, 48)  # taxels' mean, N
+    out = pred.rollout_chained(cand)[0]
+    raw = pred.tracker.raw()
+    first, _ = pred._predict(raw, torch.as_tensor(cand[:, :5]))
+    ee = pred.ee_xy(torch.as_tensor(cand)).double().numpy()
+    mean_taxels = np.linspace(-0.5, 0.5, 48).reshape(4, 4, 3)
+    for j in range(2):
+        state = {**raw, "obj_vision": first[j, -1], "vision_stale": 0.0, "ee_xy": ee[j, 4],
+                 "prev_action": cand[j, 4], "taxels": mean_taxels}  # fmt: skip
+        second, _ = pred._predict(state, torch.as_tensor(cand[j : j + 1, 5:]))
+        np.testing.assert_allclose(out[j, 5:], second[0], atol=1e-5)
+    with pytest.raises(ValueError, match="chain_unpredicted='zero'; allowed"):
+        DynamicsPredictor(head, chain_unpredicted="zero")
