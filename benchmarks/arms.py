@@ -42,6 +42,26 @@ HEAD_ARMS: dict[str, tuple[str, bool, dict]] = {
     "svg-slip-guard": ("svg", False, {"slip_guard": True}),
     "vision": ("vision", False, {}),
 }
+# The head arms planned over push primitives (controller.primitives) instead of per-step CEM:
+# each 40-step candidate predicted in chained 10-step chunks (DynamicsPredictor(chain=True)),
+# the first by the arm's head, the later ones by the belief-free `vision` head
+# (PRIMITIVE_CONTINUATION: a belief held over the rollout contradicts the pose the later chunks
+# start from; docs/heads.md); no QP filter, like the primitive oracles. arm -> HEAD_ARMS arm.
+PRIMITIVE_HEADS = {
+    "vision-primitive": "vision",
+    "svg-primitive": "svg",
+    "spots-primitive": "spots",
+    "spots-primitive-anaesthetised": "spots-anaesthetised",
+}
+PRIMITIVE_CONTINUATION = "vision"  # checkpoints/heads/<name>/
+# Each primitive arm's per-step CEM counterpart (what a default run outside the visually
+# identical scenario, whose faces the primitives are laid out on, runs in its place).
+CEM_COUNTERPART = {
+    "oracle-primitive": "oracle",
+    "oracle-primitive-blind": "oracle-blind",
+    "oracle-primitive-vision": "oracle-vision",
+    **PRIMITIVE_HEADS,
+}
 # The world models' own latent rollouts as predictors (checkpoints/<name>/, `make
 # checkpoints`; the MPC arms until issue 24, whose actions barely change the prediction):
 # arm -> (checkpoint, WorldModelPredictor options, MPCConfig options).
@@ -69,7 +89,7 @@ HOUSEHOLD_ARMS: dict[str, str | None] = {
     "vision": None,
 }
 BASELINES = ("heuristic", "random", "idle")
-BUILTIN = (*ORACLES, *PRIMITIVE_ORACLES, *BASELINES, *HEAD_ARMS, *MODEL_ARMS)
+BUILTIN = (*ORACLES, *PRIMITIVE_ORACLES, *BASELINES, *HEAD_ARMS, *PRIMITIVE_HEADS, *MODEL_ARMS)
 # The one arm suffix, "taxels zeroed": a checkpoint directory or head with it is that model
 # anaesthetised (fed the episode's first, no-contact reading: the control arm of any
 # checkpoint, e.g. a tuning run's runs/x/best+anaesthetised), a policy with it is the policy
@@ -120,12 +140,19 @@ def is_policy(spec: str) -> bool:
 
 
 def is_head(spec: str) -> bool:
-    """A dynamics-head spec (head:DIR[+anaesthetised] or a shipped head arm)."""
-    return spec.startswith(HEAD_PREFIX) or spec in HEAD_ARMS
+    """A dynamics-head spec (head:DIR[+anaesthetised], a shipped head arm or one planned over
+    push primitives)."""
+    return spec.startswith(HEAD_PREFIX) or spec in HEAD_ARMS or spec in PRIMITIVE_HEADS
+
+
+def is_primitive(spec: str) -> bool:
+    """An arm that plans over push primitives (an oracle or a head), not with a sampling MPC."""
+    return spec in PRIMITIVE_ORACLES or spec in PRIMITIVE_HEADS
 
 
 def head_arm(spec: str) -> tuple[Path, bool, dict]:
     """(head directory, anaesthetised, MPCConfig options) of a head spec."""
+    spec = PRIMITIVE_HEADS.get(spec, spec)
     if spec in HEAD_ARMS:
         name, anaesthetised, mpc_kw = HEAD_ARMS[spec]
         return CHECKPOINTS / "heads" / name, anaesthetised, dict(mpc_kw)
@@ -135,8 +162,8 @@ def head_arm(spec: str) -> tuple[Path, bool, dict]:
 
 def plans(spec: str) -> bool:
     """Whether the arm is an MPC controller (an oracle or a world model), i.e. has a sampling
-    planner (the primitive oracles plan over their own candidates)."""
-    return spec not in BASELINES and spec not in PRIMITIVE_ORACLES and not is_policy(spec)
+    planner (the primitive arms plan over their own candidates)."""
+    return spec not in BASELINES and not is_primitive(spec) and not is_policy(spec)
 
 
 def policy_arm(spec: str) -> tuple[Path, bool]:

@@ -24,15 +24,19 @@ import gymnasium as gym
 import envs  # registers TactilePush-v0 (and sets MUJOCO_GL before MuJoCo loads)
 from benchmarks.arms import (
     BUILTIN,
+    CEM_COUNTERPART,
     HOUSEHOLD_ARMS,
     MODEL_ARMS,
     ORACLES,
+    PRIMITIVE_CONTINUATION,
+    PRIMITIVE_HEADS,
     PRIMITIVE_ORACLES,
     VISION_ORACLES,
     check_predictor,
     head_arm,
     is_head,
     is_policy,
+    is_primitive,
     label,
     model_arm,
     plans,
@@ -78,15 +82,21 @@ HEAD_ACTION_REPEAT = 2
 DEFAULT_SUITE = {"visually_identical": ("turn", "turn-occluded"), "household": ("reach",)}
 # BenchConfig's occlusion options, in OcclusionConfig.from_args' order.
 OCCLUSION_FIELDS = ("occlusion", "occlusion_steps", "occlusion_p", "occlusion_burst")
-DEFAULT_PREDICTORS = ["oracle", "oracle-blind", "heuristic", "random", "idle", "svg", "spots"]
+# Since issue 24 the default run plans over push primitives (controller.primitives): the oracle
+# brackets on the simulator, SVG and SPOTS on their beliefs through the shipped dynamics heads
+# (docs/experiments/2026-12-25-primitive-heads.md); the per-step CEM arms stay in --full.
+DEFAULT_PREDICTORS = ["oracle-primitive", "oracle-primitive-blind", "heuristic", "random", "idle",
+                      "svg-primitive", "spots-primitive"]  # fmt: skip
 # The full run adds every bracket (the vision-only one for turn-occluded, and the brackets
-# planned over push primitives), the ablations and the shipped RL baselines (issue 11), each
-# also with its taxels zeroed (does a policy use touch?).
+# planned over push primitives), the ablations, the head arms planned over push primitives and
+# the shipped RL baselines (issue 11), each also with its taxels zeroed (does a policy use
+# touch?).
 RL_BASELINES = ["rl:tqc", "rl:sac", "rl:ppo"]
 FULL_PREDICTORS = [
     "oracle", "oracle-blind", "oracle-mirror", "oracle-vision", "oracle-primitive",
     "oracle-primitive-blind", "oracle-primitive-vision", "heuristic", "random", "idle", "vision",
-    "svg", "spots", "spots-anaesthetised", "svg-slip-guard", *RL_BASELINES,
+    "svg", "spots", "spots-anaesthetised", "svg-slip-guard", "vision-primitive",
+    "svg-primitive", "spots-primitive", "spots-primitive-anaesthetised", *RL_BASELINES,
     *(f"{p}+anaesthetised" for p in RL_BASELINES),
 ]  # fmt: skip
 # Episodes per scenario and suite: the default run, the reporting run (--full) and the smoke
@@ -323,8 +333,12 @@ class BenchConfig:
         if self.predictor is None:  # resolved once; a rebuilt config keeps the same list
             hidden = self.scenario == ["visually_identical"]
             default = FULL_PREDICTORS if self.full else DEFAULT_PREDICTORS
-            brackets = ("oracle-blind", "oracle-mirror", "oracle-vision", *PRIMITIVE_ORACLES)
-            self.predictor = default if hidden else [p for p in default if p not in brackets]
+            brackets = ("oracle-blind", "oracle-mirror", "oracle-vision")
+            if not hidden:  # per-step CEM in place of primitives, no patch brackets
+                swap = [CEM_COUNTERPART.get(p, p) for p in default]
+                default = [p for i, p in enumerate(swap) if p not in swap[:i]]
+                default = [p for p in default if p not in brackets]
+            self.predictor = default
             if self.scenario == ["household"]:  # the model arms on the household checkpoints
                 swap = [HOUSEHOLD_ARMS.get(p, p) for p in self.predictor]
                 self.predictor = [p for p in swap if p is not None]
@@ -369,7 +383,7 @@ class BenchConfig:
                         f"--suite {name}: a {suite.scenario} suite; --scenario {sc} cannot run it"
                     )
                 self.suite_settings(name)  # a bad occlusion setting: refused before any episode
-        primitive = [p for p in self.predictor if p in PRIMITIVE_ORACLES]
+        primitive = [p for p in self.predictor if is_primitive(p)]
         if primitive and self.scenario != ["visually_identical"]:
             raise ValueError(
                 f"--predictor {' '.join(primitive)}: push primitives are laid out on the "
@@ -549,6 +563,15 @@ def head_world_models(head: Path) -> dict[str, Path]:
     }
 
 
+def primitive_continuation(spec: str) -> Path | None:
+    """The head that continues a primitive head arm's chained rollouts after the first chunk
+    (``PRIMITIVE_CONTINUATION``), None for other arms and for the continuation's own arm."""
+    if spec not in PRIMITIVE_HEADS:
+        return None
+    cont = head_arm(PRIMITIVE_CONTINUATION)[0]
+    return None if head_arm(spec)[0] == cont else cont
+
+
 def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     """A controller for a --predictor value. The safety filter and the cost take the env's
     limits (speed, dt, workspace, calibrated taxel limits) when the controller is reset.
@@ -597,8 +620,12 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     if is_head(spec):
         head, anaesthetised, head_kw = head_arm(spec)
         pred = DynamicsPredictor(head, head_world_models(head), anaesthetised, cfg.device,
-                                 carry=cfg.head_carry, unseen=cfg.unseen_frames)  # fmt: skip
+                                 carry=cfg.head_carry, unseen=cfg.unseen_frames,
+                                 chain=spec in PRIMITIVE_HEADS,
+                                 continuation=primitive_continuation(spec))  # fmt: skip
         pred.name = label(spec)
+        if spec in PRIMITIVE_HEADS:
+            return PrimitiveController(pred, name=spec)
         mpc = MPCConfig(planner=cfg.planner_config(spec), **shared_kw, **head_kw)
         ctrl = MPCController(pred, mpc, seed=seed)
         ctrl.name = pred.name

@@ -56,6 +56,7 @@ from benchmarks.common import (
     head_world_models,
     make_controller,
     make_tasks,
+    primitive_continuation,
 )
 from benchmarks.provenance import code_key, code_version, machine_info
 from benchmarks.stats import paired_tests, summarise
@@ -118,6 +119,11 @@ def preflight(cfg: BenchConfig) -> dict:
             except (ValueError, RuntimeError) as e:
                 raise UsageError(f"head {spec}: {e}") from None
             idents[spec] = read_dynamics_meta(head_arm(spec)[0])["files"]
+            cont = primitive_continuation(spec)
+            if cont is not None:  # its later chunks' head decides the episodes too
+                idents[spec] = {**idents[spec], **{
+                    f"continuation/{k}": v for k, v in read_dynamics_meta(cont)["files"].items()
+                }}  # fmt: skip
             continue
         if spec in BUILTIN and spec not in MODEL_ARMS:
             continue

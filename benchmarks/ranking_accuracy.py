@@ -71,11 +71,13 @@ import torch
 from scipy.stats import spearmanr
 from tqdm import tqdm
 
-from benchmarks.arms import is_head
+from benchmarks.arms import is_head, is_primitive
 from benchmarks.common import BenchConfig, PlannerOptions, get_env, make_controller, make_tasks
 from benchmarks.stats import mean_ci
 from controller import run_episode
+from controller.limits import env_limits
 from controller.predictors import OraclePredictor
+from controller.primitives import PrimitiveController, score
 from core.cli import cli_main, option
 from core.io import check_writable, write_json
 from worldmodel.evaluation.belief import wrap
@@ -221,6 +223,50 @@ def decision_stats(
     }
 
 
+def primitive_stats(cand, truth: dict, pred: dict, start_pose, goal, tols: tuple[float, float],
+                    time_weight: float, min_yaw: float) -> dict:  # fmt: skip
+    """One decision point of a primitive driver: the metrics of ``decision_stats`` with the
+    primitive planner's score (``controller.primitives.score``: the best step's max-norm goal
+    error in tolerance units plus time) in place of the MPC cost's goal terms; the whole-cost
+    metrics (``rho_cost``, ``regret_cost``, ``goal_share``) are NaN (the score is all there is).
+    tols: the env's (position m, yaw rad) success tolerances."""
+    t_pose = np.asarray(truth["object_pose"], dtype=np.float64)
+    p_pose = np.asarray(pred["object_pose"], dtype=np.float64)
+    g = np.asarray(goal, dtype=np.float64)
+    t_goal = score(t_pose, g, *tols, time_weight)[0]
+    p_goal = score(p_pose, g, *tols, time_weight)[0]
+    tp, pp, s = t_pose[:, -1], p_pose[:, -1], np.asarray(start_pose, dtype=np.float64)
+    t_turn, p_turn = wrap(tp[:, 2] - s[2]), wrap(pp[:, 2] - s[2])
+    turned = np.abs(np.degrees(t_turn)) >= min_yaw
+    spread = {
+        "spread_true_cm": 100 * _spread(tp[:, :2]),
+        "spread_pred_cm": 100 * _spread(pp[:, :2]),
+        "spread_true_deg": float(np.degrees(np.std(t_turn))),
+        "spread_pred_deg": float(np.degrees(np.std(p_turn))),
+    }
+    goal_abs = regret_abs(p_goal, t_goal)
+    nan = float("nan")
+    return {
+        "goal_share": nan,
+        "rho_goal": spearman(p_goal, t_goal),
+        "regret_goal_abs": goal_abs,
+        "regret_goal_range": ratio(goal_abs, float(np.ptp(t_goal))),
+        "spread_ratio_cm": ratio(spread["spread_pred_cm"], spread["spread_true_cm"]),
+        "spread_ratio_deg": ratio(spread["spread_pred_deg"], spread["spread_true_deg"]),
+        "yaw_sign": float(np.mean(np.sign(p_turn[turned]) == np.sign(t_turn[turned])))
+        if turned.any()
+        else nan,
+        "rho_cost": nan,
+        "regret_goal": regret(p_goal, t_goal),
+        "regret_cost": nan,
+        "pos_err_cm": 100 * float(np.linalg.norm(pp[:, :2] - tp[:, :2], axis=1).mean()),
+        "yaw_err_deg": float(np.degrees(np.abs(wrap(pp[:, 2] - tp[:, 2]))).mean()),
+        "pos_still_cm": 100 * float(np.linalg.norm(tp[:, :2] - s[:2], axis=1).mean()),
+        "yaw_still_deg": float(np.degrees(np.abs(t_turn)).mean()),
+        **spread,
+    }
+
+
 def _spread(xy: np.ndarray) -> float:
     """RMS distance of the candidates' final positions (K, 2) from their mean (m)."""
     return float(np.sqrt(((xy - xy.mean(0)) ** 2).sum(1).mean()))
@@ -233,7 +279,11 @@ class RankingProbe:
     models: {name: predictor} (``controller.predictors`` objects; each observes every step).
     sets: the names of ``SETS`` to score; diverse: {"pushes": (P, H, 2) straight pushes,
     "angle", "speed": the ``macro_plan`` (M, H)}. The records of one episode are in
-    ``self.records`` ({set: {name: [decision stats]}})."""
+    ``self.records`` ({set: {name: [decision stats]}}).
+
+    A primitive driver (``controller.primitives.PrimitiveController``, e.g. ``oracle-primitive``)
+    has one set, ``planner``: its whole-primitive candidates at every step it plans (from step
+    ``start`` on; ``every`` is its replanning), scored by ``primitive_stats``."""
 
     def __init__(
         self,
@@ -251,6 +301,12 @@ class RankingProbe:
         if "diverse" in self.sets and diverse is None:
             raise ValueError("sets include 'diverse' but no diverse set was given")
         self.truth = OraclePredictor("true")
+        self.primitive = isinstance(driver, PrimitiveController)
+        if self.primitive and self.sets != ("planner",):
+            raise ValueError(
+                f"sets {list(self.sets)}: a primitive driver ({driver.name}) is probed on its "
+                "own candidates only (sets: planner)"
+            )
         self.name = f"probe({driver.name})"
         self._inner = driver.predictor.rollout
         self._cand = None
@@ -263,11 +319,14 @@ class RankingProbe:
 
     def _recording(self, cand):
         if self._cand is None and cand.shape[0] > 1:
-            self._cand = cand.clone()
+            self._cand = torch.as_tensor(cand).clone()  # a primitive driver's are numpy
         return self._inner(cand)
 
     def reset(self, env, obs: dict, info: dict) -> None:
         self.env = env
+        self.limits = env_limits(env)
+        base = env.unwrapped
+        self.tols = (float(base.success_pos_tol), float(np.radians(base.success_yaw_tol)))
         self.driver.reset(env, obs, info)
         self.truth.reset(env, obs, info)
         for m in self.models.values():
@@ -297,7 +356,10 @@ class RankingProbe:
     def act(self, obs: dict, info: dict):
         self._cand = None
         u, log = self.driver.act(obs, info)
-        if self.t >= self.start and (self.t - self.start) % self.every == 0:
+        if self.primitive:
+            if log["planned"] and self.t >= self.start and self._cand is not None:
+                self._score_primitives(obs, info)
+        elif self.t >= self.start and (self.t - self.start) % self.every == 0:
             now = np.asarray(info["object_pose"], dtype=np.float64)
             cost = self.driver.cost
             for set_name, cand in self.candidate_sets(obs, info).items():
@@ -310,6 +372,20 @@ class RankingProbe:
                     rec["step"] = self.t
                     self.records[set_name][name].append(rec)
         return u, log
+
+    def _score_primitives(self, obs: dict, info: dict) -> None:
+        cand = self._cand
+        now = np.asarray(info["object_pose"], dtype=np.float64)
+        truth = self.truth.rollout(cand)
+        contact = float(np.asarray(obs["tactile"])[..., 0].sum()) > self.limits.contact_threshold
+        tw = self.driver.config.time_weight
+        for name, m in self.models.items():
+            pred = m.rollout(cand)
+            rec = primitive_stats(cand, truth, pred, now, obs["desired_goal"], self.tols, tw,
+                                  self.min_yaw)  # fmt: skip
+            rec["contact"] = bool(contact)
+            rec["step"] = self.t
+            self.records["planner"][name].append(rec)
 
 
 SPREADS = ("spread_true_cm", "spread_pred_cm", "spread_true_deg", "spread_pred_deg")
@@ -462,7 +538,20 @@ class RankingConfig:
         if k is not None and k < 2:
             raise ValueError(f"--population must be >= 2 (a ranking needs two candidates), got {k}")
         bench = self.bench()  # the specs, the suite and the planner check themselves
+        if is_primitive(self.driver) and self.sets != ["planner"]:
+            raise ValueError(f"--driver {self.driver} plans over push primitives: it is probed "
+                             "on its own candidates, --sets planner")  # fmt: skip
+        if is_primitive(self.driver):  # 40-step candidates: models that predict any length
+            other = [m for m in self.models if not is_primitive(m)]
+            if other:
+                raise ValueError(
+                    f"--models {' '.join(other)}: a primitive driver's candidates are whole "
+                    "primitives; give arms that plan them (oracle-primitive, "
+                    "oracle-primitive-blind, vision-primitive, svg-primitive, spots-primitive, ...)"
+                )
         for m in self.models:  # a head scores candidates of exactly its trained lookahead
+            if is_primitive(m):
+                continue  # chained heads and the simulator take any length
             if is_head(m):
                 h = bench.planner_config(m).horizon
                 if h != self.planner.horizon:

@@ -540,7 +540,8 @@ def test_default_run_is_the_turn_suites_with_their_brackets():
     assert common.BenchConfig(full=True).suites() == ["turn", "turn-occluded"]
     assert ptg.parse_args(["--suite", "turn"]).suites() == ["turn"]
     assert cfg.predictor == [
-        "oracle", "oracle-blind", "heuristic", "random", "idle", "svg", "spots",
+        "oracle-primitive", "oracle-primitive-blind", "heuristic", "random", "idle",
+        "svg-primitive", "spots-primitive",
     ]  # fmt: skip
     assert cfg.mode == "fast"  # the shipped checkpoints plan in the real-time mode
     assert cfg.max_steps is None  # each task's budget
@@ -554,8 +555,12 @@ def test_full_run_config():
     assert {"rl:sac", "rl:sac+anaesthetised", "rl:tqc+anaesthetised"} <= set(cfg.predictor)
     primitive = {"oracle-primitive", "oracle-primitive-blind", "oracle-primitive-vision"}
     assert primitive <= set(cfg.predictor)  # the brackets planned over push primitives
+    heads = {"vision-primitive", "svg-primitive", "spots-primitive"}
+    assert heads <= set(cfg.predictor)  # and the head arms planned over them
     household = common.BenchConfig(full=True, scenario=["household"]).predictor
-    assert not {"oracle-blind", "oracle-mirror", "oracle-vision", *primitive} & set(household)
+    assert not {"oracle-blind", "oracle-mirror", "oracle-vision", *primitive, *heads} & set(
+        household
+    )
     with pytest.raises(ValueError, match="oracle-primitive: push primitives are laid out on the"):
         common.BenchConfig(predictor=["oracle-primitive"], scenario=["household"])
     assert cfg.planner_config("oracle").population == 64
@@ -857,6 +862,9 @@ def test_household_runs_put_the_household_checkpoints_in_the_model_arms(tmp_path
     # a run with both scenarios keeps the box arms (one predictor list for every group)
     both = common.BenchConfig(scenario=["visually_identical", "household"]).predictor
     assert "svg" in both and "household-svg" not in both
+    # push primitives are laid out on the box's faces: such runs plan per step (CEM) instead
+    assert both == ["oracle", "heuristic", "random", "idle", "svg", "spots"]
+    assert not any(arms.is_primitive(p) for p in full)
     monkeypatch.setattr(arms, "CHECKPOINTS", tmp_path / "none")
     with pytest.raises(ValueError, match=r"household-svg: its shipped checkpoint .* is missing"):
         common.BenchConfig(scenario=["household"])

@@ -198,6 +198,14 @@ def test_the_probe_scores_only_the_sets_asked_for():
         (["--sets", "bogus"], "bogus"),
         (["--models", "nonsense"], "nonsense"),
         (["--models", "spots", "--horizon", "5"], "--horizon 5: head arm spots predicts"),
+        (
+            ["--driver", "oracle-primitive", "--models", "oracle-primitive-blind"],
+            "it is probed on its own candidates, --sets planner",
+        ),
+        (
+            ["--driver", "oracle-primitive", "--models", "svg", "--sets", "planner"],
+            "--models svg: a primitive driver's candidates are whole primitives",
+        ),
     ],
 )
 def test_bad_arguments_are_refused(argv, message, capsys):
@@ -216,3 +224,43 @@ def test_the_driver_plans_with_the_shared_planner_options():
     assert (driver.planner.config.population, driver.planner.config.elites) == (12, 2)
     assert (driver.planner.config.horizon, driver.planner.config.action_repeat) == (10, 2)
     assert parse_config(ra.RankingConfig, ["--models", "oracle"]).planner.population == 64
+
+
+def test_primitive_stats_score_with_the_primitive_planners_score():
+    goal = np.array([0.1, 0.0, 0.0])
+    tols = (0.02, np.radians(10.0))
+    steps = np.linspace(0.0, 1.0, 8)[None, :, None]
+    # Four candidates moving the box along x by 0.02 / 0.05 / 0.10 / -0.05 m over 8 steps.
+    ends = np.array([0.02, 0.05, 0.10, -0.05])[:, None, None]
+    pose = np.concatenate([ends * steps, np.zeros((4, 8, 2))], -1)
+    truth = {"object_pose": pose}
+    start = np.zeros(3)
+    same = ra.primitive_stats(None, truth, truth, start, goal, tols, 0.003, 2.0)
+    assert same["rho_goal"] == pytest.approx(1.0) and same["regret_goal_abs"] == 0.0
+    assert same["spread_ratio_cm"] == pytest.approx(1.0) and same["pos_err_cm"] == 0.0
+    assert np.isnan(same["rho_cost"]) and np.isnan(same["goal_share"])
+    # A prediction that swaps the best candidate (the only one within the tolerances) and the
+    # worst (it pushes the box away): the pick is the worst candidate.
+    swapped = {"object_pose": pose[[0, 1, 3, 2]]}
+    out = ra.primitive_stats(None, truth, swapped, start, goal, tols, 0.003, 2.0)
+    true_score = ra.score(pose, goal, *tols, 0.003)[0]
+    assert true_score[2] < 1.0 < true_score[1] < true_score[0] < true_score[3]
+    assert out["regret_goal_abs"] == pytest.approx(true_score[3] - true_score[2])
+    assert out["regret_goal_range"] == pytest.approx(1.0)
+    # true ranks (3, 2, 1, 4), predicted (3, 2, 4, 1): 1 - 6 * 18 / (4 * 15)
+    assert out["rho_goal"] == pytest.approx(-0.8)
+
+
+def test_probe_of_a_primitive_driver_on_its_own_candidates():
+    argv = ["--driver", "oracle-primitive", "--models", "oracle-primitive",
+            "oracle-primitive-blind", "--sets", "planner", "--episodes", "1",
+            "--max-steps", "13", "--workers", "1"]  # fmt: skip
+    out = ra.run(parse_config(ra.RankingConfig, argv))
+    ep = out["episodes"][0]
+    # it plans at steps 0, 6 and 12 (replan 6): one decision point each
+    assert [r["step"] for r in ep["records"]["planner"]["oracle-primitive"]] == [0, 6, 12]
+    rows = out["summary"]["planner"]["all"]["rows"]
+    ora, blind = rows["oracle-primitive"], rows["oracle-primitive-blind"]
+    assert ora["rho_goal"]["mean"] == pytest.approx(1.0) and ora["regret_goal_abs"]["mean"] == 0
+    assert ora["spread_true_cm"]["mean"] > 1.0  # whole primitives move the box centimetres
+    assert blind["pos_err_cm"]["mean"] > 0

@@ -166,3 +166,27 @@ def test_the_simulator_arm_reaches_a_turn_task_and_names_itself():
     vision = make_controller("oracle-primitive-vision", cfg, seed=job["seed"])
     assert blind.predictor.belief == "blind" and not blind.predictor.vision_only
     assert vision.predictor.vision_only and vision.name == "oracle-primitive-vision"
+
+
+def test_head_arms_plan_primitives_on_chained_heads():
+    from benchmarks.arms import PRIMITIVE_HEADS, check_predictor, plans
+
+    cfg = BenchConfig(predictor=["vision-primitive"], suite=["turn"], seed=1, episodes=1)
+    for spec in PRIMITIVE_HEADS:
+        assert check_predictor(spec) == spec and not plans(spec)
+    ctrl = make_controller("spots-primitive-anaesthetised", cfg, seed=0)
+    assert isinstance(ctrl, PrimitiveController) and ctrl.predictor.chain
+    assert ctrl.predictor.anaesthetised and ctrl.name == "spots-primitive-anaesthetised"
+    with pytest.raises(ValueError, match="spots-primitive: push primitives are laid out on the"):
+        BenchConfig(predictor=["spots-primitive"], scenario=["household"])
+    job = make_tasks("visually_identical", "turn", cfg)[0]
+    env = get_env("visually_identical", cfg.object_set, job["env_kwargs"])
+    ctrl = make_controller("vision-primitive", cfg, seed=job["seed"])
+    seen = []
+    rollout = ctrl.predictor.rollout
+    ctrl.dynamics = lambda c: (seen.append(c.shape), rollout(c)["object_pose"].numpy())[1]
+    log = run_episode(env, ctrl, seed=job["seed"], options=job["task"], max_steps=12)
+    # Whole 40-step primitives, predicted by the 10-step head, every `replan` steps.
+    assert seen and all(s[1] == ctrl.config.lookahead == 40 for s in seen)
+    assert len(seen) == math.ceil(len(log.steps) / ctrl.config.replan)
+    assert ctrl.predictor.head.config.horizon == 10
