@@ -347,6 +347,23 @@ register_suite(
         description="longer pushes that turn the box >= 60 deg within 15 cm; budget 1.3x the push",
     )
 )
+# The occluded suite of issue 25 with longer unseen pushes: `turn-long`'s tasks hidden from the
+# first contact to the end and judged at the last step, with the env's 80-step episode limit as
+# the budget (turn-long's 1.3x budgets, 78-104 steps, are cut at 80 by the env's time limit in
+# any case). Planned over push primitives the oracle reaches 0.95 on 20 tuning episodes and
+# the vision-only bracket 0.25 (docs/experiments/2026-12-25-long-occluded-suite.md).
+register_suite(
+    replace(
+        SUITES["turn-long"],
+        name="turn-long-occluded",
+        budget=80,
+        occlusion="after_contact",
+        occlusion_steps=None,
+        success_rule="final",
+        description="turn-long, with the camera hidden from the first contact to the end; "
+        "success judged at the last of 80 steps",
+    )
+)
 # The occluded suite of issue 25: `turn`'s tasks (the same distribution, so the same tasks for
 # the same seeds and patches) with the camera hidden from the first contact to the end, judged
 # at the last step: a controller must carry the box's pose through the unseen push and stop it

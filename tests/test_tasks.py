@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -171,6 +172,22 @@ def test_turn_occluded_is_turn_hidden_after_contact_and_judged_at_the_end(vi_env
             )  # fmt: skip
     finally:
         occluded.close()
+
+
+def test_turn_long_occluded_is_turn_long_hidden_within_the_episode_limit(vi_env):
+    occ = get_suite("turn-long-occluded")
+    assert occ.env_kwargs() == {"occlusion": "after_contact", "occlusion_steps": None}
+    assert occ.success_rule == "final" and occ.budget == 80
+    same = ("scenario", "push_steps", "speed", "max_lateral", "min_travel", "max_distance",
+            "min_yaw_change", "max_tries")  # fmt: skip
+    long = SUITES["turn-long"]
+    assert {f: getattr(occ, f) for f in same} == {f: getattr(long, f) for f in same}
+    a = sample_task(vi_env, "turn-long", 100_000, friction_patch="corner_fl")
+    b = sample_task(vi_env, "turn-long-occluded", 100_000, friction_patch="corner_fl")
+    assert dict(a.options) == dict(b.options)  # the same tasks
+    assert a.budget == math.ceil(1.3 * a.push_steps) > 80 and b.budget == 80
+    # what cuts turn-long's longer budgets in the benchmark's registered env
+    assert gym.spec("TactilePush-v0").max_episode_steps == 80
 
 
 def test_reach_tries_past_twenty_starts():
