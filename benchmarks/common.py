@@ -76,10 +76,15 @@ SCENARIOS = ("visually_identical", "household")
 # macro actions measured 0.85 vs 0.80 at r = 2 on tuning seeds; the heads were tuned so).
 HEAD_ACTION_REPEAT = 2
 # The default suites of each scenario: for the box, `turn`, where the information brackets
-# leave room (docs/experiments/2026-12-15-bracket-study.md), and its occluded twin
-# `turn-occluded` (the same tasks, the camera hidden from the first contact, judged at the last
-# step: issue 25); short reachable pushes for household clusters.
-DEFAULT_SUITE = {"visually_identical": ("turn", "turn-occluded"), "household": ("reach",)}
+# leave room (docs/experiments/2026-12-15-bracket-study.md), and the occluded suite of issue 25,
+# `turn-long-occluded` (turn-long's longer pushes, the camera hidden from the first contact,
+# judged at the last step: the one whose primitive brackets leave touch >= 30 points,
+# docs/experiments/2026-12-25-long-occluded-suite.md); short reachable pushes for household
+# clusters. The reporting run (--full) also keeps `turn-occluded` (`turn`'s tasks hidden the
+# same way, the occluded suite until 2026-12-25).
+DEFAULT_SUITE = {"visually_identical": ("turn", "turn-long-occluded"), "household": ("reach",)}
+FULL_SUITE = {"visually_identical": ("turn", "turn-occluded", "turn-long-occluded"),
+              "household": ("reach",)}  # fmt: skip
 # BenchConfig's occlusion options, in OcclusionConfig.from_args' order.
 OCCLUSION_FIELDS = ("occlusion", "occlusion_steps", "occlusion_p", "occlusion_burst")
 # Since issue 24 the default run plans over push primitives (controller.primitives): the oracle
@@ -211,7 +216,8 @@ class BenchConfig:
     suite: list[str] | None = option(
         None,
         help="task suites (envs.tasks.SUITES; each gives goals, a step budget, and its "
-        "occlusion and success rule); default: turn and turn-occluded for visually_identical, "
+        "occlusion and success rule); default: turn and turn-long-occluded for "
+        "visually_identical (--full: turn, turn-occluded, turn-long-occluded), "
         "reach for household",
         nargs="+",
     )
@@ -406,8 +412,11 @@ class BenchConfig:
         resolve_device(self.device)  # one message for every CLI of the project
 
     def suites_for(self, scenario: str) -> list[str]:
-        """The suites run on ``scenario`` (``--suite``, or the scenario's default suites)."""
-        return list(self.suite) if self.suite is not None else list(DEFAULT_SUITE[scenario])
+        """The suites run on ``scenario`` (``--suite``, or the scenario's default suites:
+        ``FULL_SUITE``'s with ``--full``, else ``DEFAULT_SUITE``'s)."""
+        if self.suite is not None:
+            return list(self.suite)
+        return list((FULL_SUITE if self.full else DEFAULT_SUITE)[scenario])
 
     def suites(self) -> list[str]:
         """Every suite of the run, once each, in the order of the (scenario, suite) groups."""

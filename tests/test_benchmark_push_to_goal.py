@@ -531,13 +531,15 @@ def test_goal_ghost_outline_frames_the_object_and_is_drawn(vi_env, tmp_path):
 def test_default_run_is_the_turn_suites_with_their_brackets():
     cfg = common.BenchConfig()
     assert cfg.scenario == ["visually_identical"]
-    assert cfg.suites_for("visually_identical") == cfg.suites() == ["turn", "turn-occluded"]
+    assert cfg.suites_for("visually_identical") == cfg.suites() == ["turn", "turn-long-occluded"]
     assert cfg.suites_for("household") == ["reach"]
     # each suite with its own occlusion and rule; the reporting run has both suites too
     assert cfg.suite_settings("turn") == ({}, "reached", None)
     occluded = {"occlusion": "after_contact", "occlusion_steps": None}
     assert cfg.suite_settings("turn-occluded") == (occluded, "final", None)
-    assert common.BenchConfig(full=True).suites() == ["turn", "turn-occluded"]
+    assert common.BenchConfig(full=True).suites() == ["turn", "turn-occluded",
+                                                      "turn-long-occluded"]  # fmt: skip
+    assert cfg.suite_settings("turn-long-occluded") == (occluded, "final", None)
     assert ptg.parse_args(["--suite", "turn"]).suites() == ["turn"]
     assert cfg.predictor == [
         "oracle-primitive", "oracle-primitive-blind", "heuristic", "random", "idle",
@@ -776,7 +778,7 @@ def test_the_default_suites_are_two_groups_in_tables_json_plots_gifs_and_pairing
             "--gif", str(tmp_path / "g"), "--cache-dir", str(tmp_path / "cache")]  # fmt: skip
     res = ptg.run(ptg.parse_args(argv))
     out = capsys.readouterr().out
-    groups = ["visually_identical/turn", "visually_identical/turn-occluded"]
+    groups = ["visually_identical/turn", "visually_identical/turn-long-occluded"]
     assert [g for g in groups if f"## {g}" in out] == groups
     assert list(res["summary"]) == list(res["paired"]) == groups
     for g in groups:
@@ -785,16 +787,16 @@ def test_the_default_suites_are_two_groups_in_tables_json_plots_gifs_and_pairing
     eps = res["episodes"]
     assert [(e["suite"], e["predictor"]) for e in eps] == [
         ("turn", "heuristic"), ("turn", "random"),
-        ("turn-occluded", "heuristic"), ("turn-occluded", "random"),
+        ("turn-long-occluded", "heuristic"), ("turn-long-occluded", "random"),
     ]  # fmt: skip
-    # the same task in both groups, run with each suite's own settings
-    assert eps[0]["goal"] == eps[2]["goal"] and eps[0]["start"] == eps[2]["start"]
+    # each group's own tasks (turn-long's longer pushes), run with each suite's own settings
+    assert eps[0]["goal"] != eps[2]["goal"] and abs(eps[2]["task_yaw_change_deg"]) >= 60
     assert [(e["env_kwargs"].get("occlusion"), e["success_rule"]) for e in eps] == [
         (None, "reached"), (None, "reached"),
         ("after_contact", "final"), ("after_contact", "final"),
     ]  # fmt: skip
     gifs = {p.name for p in (tmp_path / "g").iterdir()}
-    assert gifs == {f"visually_identical__{su}__{p}.gif" for su in ("turn", "turn-occluded")
+    assert gifs == {f"visually_identical__{su}__{p}.gif" for su in ("turn", "turn-long-occluded")
                     for p in ("heuristic", "random")}  # fmt: skip
     from PIL import Image
 
