@@ -693,7 +693,7 @@ def test_suite_run_settings_take_the_suites_unless_the_command_line_sets_them():
     # a run's suites that disagree on the env options have no one env_kwargs()
     cfg = common.BenchConfig(predictor=["heuristic"])
     assert cfg.env_kwargs("turn") == {} and cfg.env_kwargs("turn-occluded") == hidden
-    with pytest.raises(ValueError, match="the suites turn, turn-occluded run with different env"):
+    with pytest.raises(ValueError, match="the suites turn, turn-long-occluded run with different"):
         cfg.env_kwargs()
 
 

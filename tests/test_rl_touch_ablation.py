@@ -115,9 +115,9 @@ def test_the_benchmark_builds_the_arm_and_pairs_it_with_the_others(tmp_path, cap
     assert isinstance(numb, PolicyController) and numb.anaesthetised
     assert numb.name == "rl:sac+anaesthetised" and not intact.anaesthetised
     out = tmp_path / "b.json"
-    argv = ["--predictor", "rl:sac", "rl:sac+anaesthetised", "heuristic", "--episodes", "1",
-            "--seed", "1", "--max-steps", "25", "--workers", "1", "--json", str(out),
-            "--cache-dir", str(tmp_path / "cache")]  # fmt: skip
+    argv = ["--predictor", "rl:sac", "rl:sac+anaesthetised", "heuristic", "--suite", "turn",
+            "--episodes", "1", "--seed", "1", "--max-steps", "25", "--workers", "1",
+            "--json", str(out), "--cache-dir", str(tmp_path / "cache")]  # fmt: skip
     assert ptg.main(argv) == 0
     table = capsys.readouterr().out
     assert "\nrl:sac+anaesthetised " in table and "rl:sac vs rl:sac+anaesthetised" in table
