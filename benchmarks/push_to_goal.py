@@ -115,7 +115,8 @@ def preflight(cfg: BenchConfig) -> dict:
         if is_head(spec):
             try:  # loads the head (sha256 checked) and the world models its blocks read
                 head = head_arm(spec)[0]
-                DynamicsPredictor(head, head_world_models(head), device=cfg.device)
+                DynamicsPredictor(head, head_world_models(head), device=cfg.device,
+                                  continuation=primitive_continuation(spec))  # fmt: skip
             except (ValueError, RuntimeError) as e:
                 raise UsageError(f"head {spec}: {e}") from None
             idents[spec] = read_dynamics_meta(head_arm(spec)[0])["files"]

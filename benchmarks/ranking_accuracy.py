@@ -185,6 +185,24 @@ def decision_stats(
     t_cost, p_cost = sum(t_terms.values()), sum(p_terms.values())
     t_goal = sum(t_terms[k] for k in GOAL_TERMS)
     p_goal = sum(p_terms[k] for k in GOAL_TERMS)
+    share = spearman(t_goal, t_cost)
+    return {
+        **ranking_stats(p_goal, t_goal, truth, pred, start_pose, min_yaw),
+        # the goal terms' share of the true cost's rank variance (rho^2 of goal vs whole cost
+        # on the truth, 0 when the whole cost orders against the goal): 1 = the shaping terms
+        # never reorder what the goal terms decide
+        "goal_share": max(share, 0.0) ** 2 if np.isfinite(share) else float("nan"),
+        "rho_cost": spearman(p_cost, t_cost),
+        "regret_cost": regret(p_cost, t_cost),
+    }
+
+
+def ranking_stats(p_goal: np.ndarray, t_goal: np.ndarray, truth: dict, pred: dict, start_pose,
+                  min_yaw: float) -> dict:  # fmt: skip
+    """The metrics of one decision point that need only the candidates' predicted and true
+    goal scores (K,) and rollouts (``object_pose (K, H, 3)``): rho and regrets of the goal
+    score, spreads and their ratios, turn sign, pose errors at the horizon next to
+    persistence's (start_pose (3,), the true pose now)."""
     tp = np.asarray(truth["object_pose"], dtype=np.float64)[:, -1]
     pp = np.asarray(pred["object_pose"], dtype=np.float64)[:, -1]
     s = np.asarray(start_pose, dtype=np.float64)
@@ -198,12 +216,7 @@ def decision_stats(
         "spread_pred_deg": float(np.degrees(np.std(p_turn))),
     }
     goal_abs = regret_abs(p_goal, t_goal)
-    share = spearman(t_goal, t_cost)
     return {
-        # the goal terms' share of the true cost's rank variance (rho^2 of goal vs whole cost
-        # on the truth, 0 when the whole cost orders against the goal): 1 = the shaping terms
-        # never reorder what the goal terms decide
-        "goal_share": max(share, 0.0) ** 2 if np.isfinite(share) else float("nan"),
         "rho_goal": spearman(p_goal, t_goal),
         "regret_goal_abs": goal_abs,
         "regret_goal_range": ratio(goal_abs, float(np.ptp(t_goal))),
@@ -212,9 +225,7 @@ def decision_stats(
         "yaw_sign": float(np.mean(np.sign(p_turn[turned]) == np.sign(t_turn[turned])))
         if turned.any()
         else float("nan"),
-        "rho_cost": spearman(p_cost, t_cost),
         "regret_goal": regret(p_goal, t_goal),
-        "regret_cost": regret(p_cost, t_cost),
         "pos_err_cm": 100 * float(np.linalg.norm(pp[:, :2] - tp[:, :2], axis=1).mean()),
         "yaw_err_deg": float(np.degrees(np.abs(wrap(pp[:, 2] - tp[:, 2]))).mean()),
         "pos_still_cm": 100 * float(np.linalg.norm(tp[:, :2] - s[:2], axis=1).mean()),
@@ -225,46 +236,17 @@ def decision_stats(
 
 def primitive_stats(cand, truth: dict, pred: dict, start_pose, goal, tols: tuple[float, float],
                     time_weight: float, min_yaw: float) -> dict:  # fmt: skip
-    """One decision point of a primitive driver: the metrics of ``decision_stats`` with the
-    primitive planner's score (``controller.primitives.score``: the best step's max-norm goal
-    error in tolerance units plus time) in place of the MPC cost's goal terms; the whole-cost
-    metrics (``rho_cost``, ``regret_cost``, ``goal_share``) are NaN (the score is all there is).
-    tols: the env's (position m, yaw rad) success tolerances."""
-    t_pose = np.asarray(truth["object_pose"], dtype=np.float64)
-    p_pose = np.asarray(pred["object_pose"], dtype=np.float64)
+    """One decision point of a primitive driver: ``ranking_stats`` with the primitive
+    planner's score (``controller.primitives.score``: the best step's max-norm goal error in
+    tolerance units plus time) as the goal score; the whole-cost metrics (``rho_cost``,
+    ``regret_cost``, ``goal_share``) are NaN (the score is all there is). tols: the env's
+    (position m, yaw rad) success tolerances."""
     g = np.asarray(goal, dtype=np.float64)
-    t_goal = score(t_pose, g, *tols, time_weight)[0]
-    p_goal = score(p_pose, g, *tols, time_weight)[0]
-    tp, pp, s = t_pose[:, -1], p_pose[:, -1], np.asarray(start_pose, dtype=np.float64)
-    t_turn, p_turn = wrap(tp[:, 2] - s[2]), wrap(pp[:, 2] - s[2])
-    turned = np.abs(np.degrees(t_turn)) >= min_yaw
-    spread = {
-        "spread_true_cm": 100 * _spread(tp[:, :2]),
-        "spread_pred_cm": 100 * _spread(pp[:, :2]),
-        "spread_true_deg": float(np.degrees(np.std(t_turn))),
-        "spread_pred_deg": float(np.degrees(np.std(p_turn))),
-    }
-    goal_abs = regret_abs(p_goal, t_goal)
+    t_goal = score(np.asarray(truth["object_pose"], dtype=np.float64), g, *tols, time_weight)[0]
+    p_goal = score(np.asarray(pred["object_pose"], dtype=np.float64), g, *tols, time_weight)[0]
     nan = float("nan")
-    return {
-        "goal_share": nan,
-        "rho_goal": spearman(p_goal, t_goal),
-        "regret_goal_abs": goal_abs,
-        "regret_goal_range": ratio(goal_abs, float(np.ptp(t_goal))),
-        "spread_ratio_cm": ratio(spread["spread_pred_cm"], spread["spread_true_cm"]),
-        "spread_ratio_deg": ratio(spread["spread_pred_deg"], spread["spread_true_deg"]),
-        "yaw_sign": float(np.mean(np.sign(p_turn[turned]) == np.sign(t_turn[turned])))
-        if turned.any()
-        else nan,
-        "rho_cost": nan,
-        "regret_goal": regret(p_goal, t_goal),
-        "regret_cost": nan,
-        "pos_err_cm": 100 * float(np.linalg.norm(pp[:, :2] - tp[:, :2], axis=1).mean()),
-        "yaw_err_deg": float(np.degrees(np.abs(wrap(pp[:, 2] - tp[:, 2]))).mean()),
-        "pos_still_cm": 100 * float(np.linalg.norm(tp[:, :2] - s[:2], axis=1).mean()),
-        "yaw_still_deg": float(np.degrees(np.abs(t_turn)).mean()),
-        **spread,
-    }
+    return {**ranking_stats(p_goal, t_goal, truth, pred, start_pose, min_yaw),
+            "goal_share": nan, "rho_cost": nan, "regret_cost": nan}  # fmt: skip
 
 
 def _spread(xy: np.ndarray) -> float:

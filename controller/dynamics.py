@@ -403,7 +403,7 @@ class DynamicsPredictor(BasePredictor):
         th = np.asarray(ths, np.float64)[:, None, None]  # (S, 1, 1)
         a = torch.as_tensor(rotate(np.clip(acts, -1.0, 1.0), -th), dtype=torch.float32)
         with torch.no_grad():
-            d = head.eval()(torch.from_numpy(feats), a).double().numpy()
+            d = head(torch.from_numpy(feats), a).double().numpy()  # loaded in eval mode
         anchor = np.asarray(anchors, np.float64)[None, :, None, None]  # (1, S, 1, 1, 3)
         xy = rotate(d[..., :2], th) + anchor[..., :2]
         return np.concatenate([xy, (anchor[..., 2] + d[..., 2])[..., None]], -1)
@@ -454,7 +454,7 @@ class DynamicsPredictor(BasePredictor):
         mean = traj.mean(0)
         mean[..., 2] = np.arctan2(np.sin(mean[..., 2]), np.cos(mean[..., 2]))
         # The std in the current state's frame, as rollout's (position std is per axis).
-        _, th, _ = self.features(raw)
+        th = frame_angle(raw, self.blocks, self.frame)
         std = traj.copy()
         std[..., :2] = rotate(traj[..., :2], -th)
         return mean, std.std(0)
