@@ -341,9 +341,8 @@ class BenchConfig:
             default = FULL_PREDICTORS if self.full else DEFAULT_PREDICTORS
             brackets = ("oracle-blind", "oracle-mirror", "oracle-vision")
             if not hidden:  # per-step CEM in place of primitives, no patch brackets
-                swap = [CEM_COUNTERPART.get(p, p) for p in default]
-                default = [p for i, p in enumerate(swap) if p not in swap[:i]]
-                default = [p for p in default if p not in brackets]
+                swap = dict.fromkeys(CEM_COUNTERPART.get(p, p) for p in default)  # ordered set
+                default = [p for p in swap if p not in brackets]
             self.predictor = default
             if self.scenario == ["household"]:  # the model arms on the household checkpoints
                 swap = [HOUSEHOLD_ARMS.get(p, p) for p in self.predictor]
