@@ -18,8 +18,12 @@ from pathlib import Path
 # Vision-only brackets (for --occlusion): the oracle that knows only what the camera saw, the
 # objects' state carried through occluded frames by the simulator with the blind belief
 # ("oracle-vision": the best a controller without touch could do) or the true patch
-# ("oracle-vision-patch"); without occlusion they plan like oracle-blind / oracle.
-VISION_ORACLES = {"oracle-vision": "blind", "oracle-vision-patch": "true"}
+# ("oracle-vision-patch"); without occlusion they plan like oracle-blind / oracle. The touch
+# bracket ("oracle-vision-touch") carries one state per patch hypothesis and weighs them by
+# how well each one's simulated taxels match the felt ones (OraclePredictor(belief="touch"),
+# --touch-noise): what touch can add to vision with the physics known but the patch not.
+VISION_ORACLES = {"oracle-vision": "blind", "oracle-vision-patch": "true",
+                  "oracle-vision-touch": "touch"}  # fmt: skip
 # The same simulator planning over push primitives that let go and re-approach
 # (controller.primitives; true or uniform friction, and the vision-only bracket's carried
 # state with uniform friction): no per-step MPC, no QP filter. arm -> (belief, vision_only).
@@ -27,6 +31,7 @@ PRIMITIVE_ORACLES = {
     "oracle-primitive": ("true", False),
     "oracle-primitive-blind": ("blind", False),
     "oracle-primitive-vision": ("blind", True),
+    "oracle-primitive-touch": ("touch", True),
 }
 ORACLES = ("oracle", "oracle-blind", "oracle-mirror", "oracle-rs", *VISION_ORACLES)
 # MPC arms on the shipped world models (issue 24): each world model's belief read by a
@@ -60,6 +65,7 @@ CEM_COUNTERPART = {
     "oracle-primitive": "oracle",
     "oracle-primitive-blind": "oracle-blind",
     "oracle-primitive-vision": "oracle-vision",
+    "oracle-primitive-touch": "oracle-vision-touch",
     **PRIMITIVE_HEADS,
 }
 # The world models' own latent rollouts as predictors (checkpoints/<name>/, `make

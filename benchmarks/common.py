@@ -61,7 +61,7 @@ from controller.planner_configs import (
     PlannerConfig,
     RandomShootingConfig,
 )
-from controller.predictors import OraclePredictor, WorldModelPredictor
+from controller.predictors import TOUCH_NOISE, OraclePredictor, WorldModelPredictor
 from controller.primitives import PrimitiveController
 from controller.rl import PolicyController
 from controller.safety import SafetyConfig
@@ -99,11 +99,14 @@ DEFAULT_PREDICTORS = ["oracle-primitive", "oracle-primitive-blind", "heuristic",
 RL_BASELINES = ["rl:tqc", "rl:sac", "rl:ppo"]
 FULL_PREDICTORS = [
     "oracle", "oracle-blind", "oracle-mirror", "oracle-vision", "oracle-primitive",
-    "oracle-primitive-blind", "oracle-primitive-vision", "heuristic", "random", "idle", "vision",
-    "svg", "spots", "spots-anaesthetised", "svg-slip-guard", "vision-primitive",
-    "svg-primitive", "spots-primitive", "spots-primitive-anaesthetised", *RL_BASELINES,
+    "oracle-primitive-blind", "oracle-primitive-vision", "oracle-primitive-touch", "heuristic",
+    "random", "idle", "vision", "svg", "spots", "spots-anaesthetised", "svg-slip-guard",
+    "vision-primitive", "svg-primitive", "spots-primitive", "spots-primitive-anaesthetised",
+    *RL_BASELINES,
     *(f"{p}+anaesthetised" for p in RL_BASELINES),
 ]  # fmt: skip
+# The brackets that plan on a copy with another hidden friction patch (visually_identical only).
+PATCH_BRACKETS = ("oracle-blind", "oracle-mirror", "oracle-vision", "oracle-vision-touch")
 # Episodes per scenario and suite: the default run, the reporting run (--full) and the smoke
 # run (--quick, which also stops every episode after QUICK_MAX_STEPS control steps).
 EPISODES = {"default": 10, "full": 100, "quick": 2}
@@ -287,6 +290,12 @@ class BenchConfig:
         help="weight of the cost's model-independent approach shaping (controller.costs; 0 = "
         "the goal and taxel terms alone decide)",
     )
+    touch_noise: float = option(
+        TOUCH_NOISE,
+        metavar="N",
+        help="the touch bracket's taxel noise (oracle-vision-touch, oracle-primitive-touch: "
+        "Gaussian, newtons per value, added to the felt taxels and assumed by its likelihood)",
+    )
     pessimism: float = option(
         0.0,
         metavar="KAPPA",
@@ -339,7 +348,7 @@ class BenchConfig:
         if self.predictor is None:  # resolved once; a rebuilt config keeps the same list
             hidden = self.scenario == ["visually_identical"]
             default = FULL_PREDICTORS if self.full else DEFAULT_PREDICTORS
-            brackets = ("oracle-blind", "oracle-mirror", "oracle-vision")
+            brackets = PATCH_BRACKETS
             if not hidden:  # per-step CEM in place of primitives, no patch brackets
                 swap = dict.fromkeys(CEM_COUNTERPART.get(p, p) for p in default)  # ordered set
                 default = [p for p in swap if p not in brackets]
@@ -361,6 +370,9 @@ class BenchConfig:
             self.max_steps = QUICK_MAX_STEPS
         if not self.approach_weight >= 0:
             raise ValueError(f"--approach-weight must be >= 0, got {self.approach_weight}")
+        if not (math.isfinite(self.touch_noise) and self.touch_noise > 0):
+            raise ValueError(f"--touch-noise must be a finite number > 0 (N), got "
+                             f"{self.touch_noise}")  # fmt: skip
         if not (math.isfinite(self.pessimism) and self.pessimism >= 0):
             raise ValueError(f"--pessimism must be a finite number >= 0, got {self.pessimism}")
         for name in ("episodes", "workers", "max_steps", "samples", "oracle_repeat"):
@@ -394,9 +406,7 @@ class BenchConfig:
                 f"--predictor {' '.join(primitive)}: push primitives are laid out on the "
                 f"visually identical box's faces; --scenario is {' '.join(self.scenario)}"
             )
-        brackets = [
-            p for p in self.predictor if p in ("oracle-blind", "oracle-mirror", "oracle-vision")
-        ]
+        brackets = [p for p in self.predictor if p in PATCH_BRACKETS]
         if brackets and self.scenario != ["visually_identical"]:
             raise ValueError(
                 f"--predictor {' '.join(brackets)}: information brackets plan on a copy with "
@@ -489,6 +499,8 @@ class BenchConfig:
             skip.add("approach_weight")
         if self.pessimism == 0.0:  # the default: cache keys as before the option
             skip.add("pessimism")
+        if self.touch_noise == TOUCH_NOISE:  # the default: cache keys as before the option
+            skip.add("touch_noise")
         if self.occluded_pose == "predictor":  # the default (code changes key the cache anyway)
             skip.add("occluded_pose")
         if self.unseen_frames == "hold":  # the default
@@ -604,7 +616,8 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         return IdleController()
     if spec in PRIMITIVE_ORACLES:
         belief, vision_only = PRIMITIVE_ORACLES[spec]
-        pred = OraclePredictor(belief=belief, vision_only=vision_only)
+        pred = OraclePredictor(belief=belief, vision_only=vision_only,
+                               touch_noise=cfg.touch_noise, seed=seed)  # fmt: skip
         return PrimitiveController(pred, name=spec)
     if spec in ORACLES:
         mpc = MPCConfig(
@@ -621,6 +634,8 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
             belief=beliefs.get(spec, "true"),
             repeat=cfg.oracle_repeat,
             vision_only=spec in VISION_ORACLES,
+            touch_noise=cfg.touch_noise,
+            seed=seed,
         )
         ctrl = MPCController(pred, mpc, seed=seed)
         ctrl.name = spec

@@ -187,6 +187,15 @@ def run_job(job: dict, cfg_dict: dict) -> dict:
     rec["start"] = job["task"]["object_pose"]
     rec["wall_s"] = time.perf_counter() - t0
     rec["plan_ms"] = [s["plan_ms"] for s in log.steps]
+    post = getattr(getattr(ctrl, "predictor", None), "posterior", lambda: None)()
+    if post is not None:  # the touch bracket: what touch told it about the patch
+        named = ctrl.predictor.confident
+        rec["touch_patch"] = max(post, key=post.get)
+        rec["touch_p_true"] = post.get(job["patch"])
+        rec["touch_confident_step"] = None if named is None else named[0]
+        rec["touch_confident_patch"] = None if named is None else named[1]
+        contact = [s["t"] + 1 for s in log.steps if s["contact"]]
+        rec["first_contact_step"] = contact[0] if contact else None
     rec["tactile_pred_mae"] = _mean([s.get("tactile_pred_mae") for s in log.steps])
     rec["pose_pred_err_m"] = _mean([s.get("pose_pred_err_m") for s in log.steps])
     if job["record"]:
@@ -425,7 +434,8 @@ def run(cfg: BenchConfig) -> dict:
         write_json(cfg.json, result)
         print(f"wrote {cfg.json}")
     if cfg.csv is not None:
-        cols = [c for c in episodes_out[0] if c not in ("goal", "start")] + ["goal", "start"]
+        keys = dict.fromkeys(c for r in episodes_out for c in r)  # the union, first seen first
+        cols = [c for c in keys if c not in ("goal", "start")] + ["goal", "start"]
         rows = [
             {c: json.dumps(r[c]) if isinstance(r.get(c), list | dict) else r.get(c) for c in cols}
             for r in episodes_out

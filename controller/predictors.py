@@ -37,9 +37,9 @@ import numpy as np
 import torch
 
 from controller.limits import env_limits
-from core.patches import mirror_patch
+from core.patches import FRICTION_PATCHES, mirror_patch
 from core.pose import MarkerPoseEstimator, PoseConfig
-from envs.oracle import carry_objects, with_objects
+from envs.oracle import carry_objects, carry_step, with_objects
 from envs.physics import pose_from_qpos
 from worldmodel.data.commanded import pose_input_of
 from worldmodel.inference import Predictor
@@ -101,7 +101,13 @@ class BasePredictor:
         return None
 
 
-ORACLE_BELIEFS = ("true", "blind", "mirror")
+ORACLE_BELIEFS = ("true", "blind", "mirror", "touch")
+# The touch bracket's hypotheses about the hidden patch: every patch the scenario knows, "none"
+# (uniform friction) first, so that while touch has told nothing (equal weights) it plans as
+# the blind bracket does.
+TOUCH_HYPOTHESES = ("none", *(p for p in FRICTION_PATCHES if p != "none"))
+TOUCH_NOISE = 0.1  # N, the touch bracket's default taxel noise (per value)
+TOUCH_CONFIDENT = 0.9  # the posterior at which the touch bracket counts a patch as named
 
 
 class OraclePredictor(BasePredictor):
@@ -128,19 +134,49 @@ class OraclePredictor(BasePredictor):
     (in float32, the precision the control loop sends), so it is exact off the workspace
     border. Rollouts start from the true state while the belief is the truth, so with no
     occlusion this plans bit-identically to the non-vision arm of the same belief.
+
+    belief ``"touch"`` (vision_only only; ``oracle-vision-touch``): the bracket that knows what
+    vision and touch gave, and the physics up to the hidden patch. It keeps one carried object
+    state per hypothesis (``TOUCH_HYPOTHESES``, a uniform prior) and, after every executed
+    action, compares the taxels each hypothesis' simulated step would have read with the
+    observed ones plus Gaussian sensor noise of ``touch_noise`` N per value (drawn from
+    ``seed`` and the episode's seed at each reset, so an episode is reproducible): log-weight
+    ``-|taxels_obs + noise - taxels_h|^2 / (2 touch_noise^2)``. It plans with the most
+    probable hypothesis' patch and carried state (ties go to "none": before touch has told
+    anything it is the blind bracket). On seen frames every hypothesis restarts from the true
+    state; the weights keep what touch told. The true patch reproduces the noise-free taxels
+    exactly, so this is the best a controller could do with a perfect model of the physics and
+    touch read to ``touch_noise``: what touch can add, as the vision-only bracket bounds what
+    vision alone can.
     """
 
     predicts_taxels = True
 
-    def __init__(self, belief: str = "true", repeat: int = 1, vision_only: bool = False) -> None:
+    def __init__(self, belief: str = "true", repeat: int = 1, vision_only: bool = False,
+                 touch_noise: float = TOUCH_NOISE, seed: int = 0) -> None:  # fmt: skip
         super().__init__()
         if belief not in ORACLE_BELIEFS:
             raise ValueError(f"belief={belief!r}; allowed: {ORACLE_BELIEFS}")
         if not (isinstance(repeat, int) and repeat >= 1):
             raise ValueError(f"repeat={repeat!r}; must be an integer >= 1")
+        if belief == "touch" and not vision_only:
+            raise ValueError(
+                "belief='touch' infers the patch while the camera is blind; it needs "
+                "vision_only=True (the oracle with the true state knows it)"
+            )
+        if not (isinstance(touch_noise, int | float) and np.isfinite(touch_noise)
+                and touch_noise > 0):  # fmt: skip
+            raise ValueError(f"touch_noise={touch_noise!r}; allowed: a finite number > 0 (N)")
         self.belief = belief
         self.repeat = repeat
         self.vision_only = bool(vision_only)
+        self.touch_noise = float(touch_noise)
+        self.seed = int(seed)
+        self.log_weights: np.ndarray | None = None  # (len(TOUCH_HYPOTHESES),) with "touch"
+        self._hyp_objects: list[np.ndarray | None] = []  # per hypothesis; None: the truth
+        # (observed steps, patch) when a hypothesis first reached TOUCH_CONFIDENT
+        self.confident: tuple[int, str] | None = None
+        self._steps = 0
         if self.vision_only:
             tail = {"true": "-patch", "blind": ""}.get(belief, f"-{belief}")
             self.name = f"oracle-vision{tail}"
@@ -170,8 +206,24 @@ class OraclePredictor(BasePredictor):
                 f"belief={self.belief!r} needs a scenario with a hidden friction patch "
                 f"(visually_identical); this env's info has none"
             )
+        if self.belief == "touch":
+            self.log_weights = np.zeros(len(TOUCH_HYPOTHESES))
+            self._hyp_objects = [None] * len(TOUCH_HYPOTHESES)
+            episode = env.unwrapped.np_random_seed
+            self._noise = np.random.default_rng([self.seed, max(int(episode), 0)])
+            self._belief = {"friction_patch": TOUCH_HYPOTHESES[0]}
+            self.confident, self._steps = None, 0
+            return
         patch = "none" if self.belief == "blind" else mirror_patch(info["friction_patch"])
         self._belief = {"friction_patch": patch}
+
+    def posterior(self) -> dict[str, float] | None:
+        """The touch bracket's probability of each patch hypothesis now (None: another
+        belief)."""
+        if self.log_weights is None:
+            return None
+        w = np.exp(self.log_weights - self.log_weights.max())
+        return dict(zip(TOUCH_HYPOTHESES, (w / w.sum()).tolist(), strict=True))
 
     def current_pose(self) -> np.ndarray | None:
         """The true pose (the oracle knows the state); ``vision_only``: the last seen one
@@ -191,18 +243,52 @@ class OraclePredictor(BasePredictor):
         self._true_pose = np.asarray(info["object_pose"], dtype=np.float64)
         if not self.vision_only:
             return
-        if not info["occluded"]:
+        if self.belief == "touch":
+            self._observe_touch(obs, info)
+        elif not info["occluded"]:
             self.objects = self._plan_state = None  # the camera sees the truth
         else:
-            state, target = self._last
-            env, lim = self.env.unwrapped, self.limits
-            step = float(lim.dt) * float(lim.max_speed)
-            delta = np.asarray(info["ee_target"], dtype=np.float64)[:2] - target[:2]
-            action = (delta / step).astype(np.float32).astype(np.float64)
+            state, action = self._last[0], self._executed(info)
+            env = self.env.unwrapped
             start = state if self.objects is None else with_objects(env, state, self.objects)
             self.objects = carry_objects(env, start, action, self._belief)
             self._plan_state = with_objects(env, env.get_sim_state(), self.objects)
         self._remember(info)
+
+    def _executed(self, info: dict) -> np.ndarray:
+        """(2,) the action just executed, from the change of the commanded fingertip."""
+        lim = self.limits
+        step = float(lim.dt) * float(lim.max_speed)
+        delta = np.asarray(info["ee_target"], dtype=np.float64)[:2] - self._last[1][:2]
+        return (delta / step).astype(np.float32).astype(np.float64)
+
+    def _observe_touch(self, obs: dict, info: dict) -> None:
+        """Every hypothesis carries its objects through the executed action; its weight takes
+        the likelihood of the (noisy) observed taxels under its simulated ones."""
+        state, action = self._last[0], self._executed(info)
+        env = self.env.unwrapped
+        felt = np.asarray(obs["tactile"], np.float64)
+        felt = felt + self._noise.normal(0.0, self.touch_noise, felt.shape)
+        carried = []
+        for i, patch in enumerate(TOUCH_HYPOTHESES):
+            objects = self._hyp_objects[i]
+            start = state if objects is None else with_objects(env, state, objects)
+            objects, taxels = carry_step(env, start, action, {"friction_patch": patch})
+            carried.append(objects)
+            err = float(np.sum((felt - taxels.astype(np.float64)) ** 2))
+            self.log_weights[i] -= err / (2.0 * self.touch_noise**2)
+        best = int(np.argmax(self.log_weights))  # the first of equals: "none"
+        self._belief = {"friction_patch": TOUCH_HYPOTHESES[best]}
+        self._steps += 1
+        if self.confident is None and self.posterior()[TOUCH_HYPOTHESES[best]] >= TOUCH_CONFIDENT:
+            self.confident = (self._steps, TOUCH_HYPOTHESES[best])
+        if not info["occluded"]:
+            self._hyp_objects = [None] * len(TOUCH_HYPOTHESES)  # the camera sees the truth
+            self.objects = self._plan_state = None
+        else:
+            self._hyp_objects = carried
+            self.objects = carried[best]
+            self._plan_state = with_objects(env, env.get_sim_state(), self.objects)
 
     def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
         cand = np.asarray(

@@ -555,14 +555,14 @@ def test_full_run_config():
     # the vision-only bracket of turn-occluded, and every RL baseline with its taxels zeroed
     assert "oracle-vision" in cfg.predictor
     assert {"rl:sac", "rl:sac+anaesthetised", "rl:tqc+anaesthetised"} <= set(cfg.predictor)
-    primitive = {"oracle-primitive", "oracle-primitive-blind", "oracle-primitive-vision"}
+    primitive = {"oracle-primitive", "oracle-primitive-blind", "oracle-primitive-vision",
+                 "oracle-primitive-touch"}  # fmt: skip
     assert primitive <= set(cfg.predictor)  # the brackets planned over push primitives
     heads = {"vision-primitive", "svg-primitive", "spots-primitive"}
     assert heads <= set(cfg.predictor)  # and the head arms planned over them
     household = common.BenchConfig(full=True, scenario=["household"]).predictor
-    assert not {"oracle-blind", "oracle-mirror", "oracle-vision", *primitive, *heads} & set(
-        household
-    )
+    patch = {"oracle-blind", "oracle-mirror", "oracle-vision", "oracle-vision-touch"}
+    assert not {*patch, *primitive, *heads} & set(household)
     with pytest.raises(ValueError, match="oracle-primitive: push primitives are laid out on the"):
         common.BenchConfig(predictor=["oracle-primitive"], scenario=["household"])
     assert cfg.planner_config("oracle").population == 64
