@@ -24,6 +24,9 @@ true pose there:
   executed actions t .. t + 9 with the same blind belief (the best estimate without touch);
 - ``oracle-vision-patch``: the same with the true patch: the simulator is deterministic and
   the robot state exact, so this row is 0 (the check of the bookkeeping);
+- ``oracle-vision-touch``: the touch bracket (``OraclePredictor(belief="touch")``, its
+  default noise): the most probable patch hypothesis' carried state at t, simulated with that
+  patch (the best estimate with vision, touch and the physics up to the patch);
 - one row per head: the head's prediction at step 10 of the executed sequence from its
   features at t (the anchor plus the predicted change, the members' mean).
 
@@ -68,8 +71,9 @@ from worldmodel.models.dynamics import read_dynamics_meta
 
 PROG = "occlusion_tracking"
 STILL, STILL_TRUE = "still", "still-true"
-VISION, VISION_PATCH = "oracle-vision", "oracle-vision-patch"
-BRACKETS = {VISION: "blind", VISION_PATCH: "true"}  # row -> OraclePredictor belief
+VISION, VISION_PATCH, VISION_TOUCH = "oracle-vision", "oracle-vision-patch", "oracle-vision-touch"
+# row -> OraclePredictor belief
+BRACKETS = {VISION: "blind", VISION_PATCH: "true", VISION_TOUCH: "touch"}
 BASELINES = (STILL, VISION)  # the paired differences are taken against these rows
 DEFAULT_HEADS = ("vision", "svg", "spots", "spots-anaesthetised")
 BOOTSTRAP_SEED = 0  # one fixed resampling: the same data give the same intervals
@@ -310,7 +314,7 @@ class TrackingConfig:
 
     def rows(self) -> list[str]:
         """The scored rows in table order."""
-        return [STILL, STILL_TRUE, VISION, VISION_PATCH, *self.heads]
+        return [STILL, STILL_TRUE, *BRACKETS, *self.heads]
 
 
 def run_job(job: dict) -> dict:

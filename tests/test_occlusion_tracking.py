@@ -103,6 +103,12 @@ def test_the_true_patch_carry_is_exact(tracked):
         assert p["errors"]["oracle-vision-patch"]["yaw_deg"] < 1e-4
     # the blind carry does not know the corner patch: it drifts (0.03-0.07 cm here)
     assert max(p["errors"]["oracle-vision"]["pos_cm"] for p in points) > 0.01
+    # the touch bracket: the heuristic's light push feels alike under several patches, so its
+    # most probable hypothesis is first a wrong one (measured 0.25 and 0.51 cm off at the
+    # first two points, the blind row 0.03 and 0.07), then the true one, whose carried state
+    # is exact (the last point: 0, as the true-patch row)
+    touch = [p["errors"]["oracle-vision-touch"] for p in points]
+    assert touch[0]["pos_cm"] > 0.1 and touch[-1]["pos_cm"] < 1e-4 and touch[-1]["yaw_deg"] < 1e-4
 
 
 def test_standing_still_is_the_displacement_since_the_camera_last_saw_it(tracked):
@@ -138,7 +144,8 @@ def test_standing_still_is_the_displacement_since_the_camera_last_saw_it(tracked
 
 def test_the_summary_json_and_csv(tracked):
     report, _, _, out = tracked
-    rows = ["still", "still-true", "oracle-vision", "oracle-vision-patch", "vision"]
+    rows = ["still", "still-true", "oracle-vision", "oracle-vision-patch", "oracle-vision-touch",
+            "vision"]  # fmt: skip
     assert report["rows"] == rows
     saved = json.loads((out / "t.json").read_text())
     assert {"config", "rows", "summary", "occluded_steps", "decision_points", "episodes",
