@@ -143,12 +143,11 @@ class OraclePredictor(BasePredictor):
     ``seed`` and the episode's seed at each reset, so an episode is reproducible): log-weight
     ``-|taxels_obs + noise - taxels_h|^2 / (2 touch_noise^2)``. It plans with the most
     probable hypothesis' patch and carried state (ties go to "none": before touch has told
-    anything it is the blind bracket); ``belief_changed`` says the most probable patch changed
-    since the last rollout (the primitive planner then plans again at once). On seen frames
-    every hypothesis restarts from the true state; the weights keep what touch told. The true
-    patch reproduces the noise-free taxels exactly, so this is the best a controller could do
-    with a perfect model of the physics and touch read to ``touch_noise``: what touch can add,
-    as the vision-only bracket bounds what vision alone can.
+    anything it is the blind bracket). On seen frames every hypothesis restarts from the true
+    state; the weights keep what touch told. The true patch reproduces the noise-free taxels
+    exactly, so this is the best a controller could do with a perfect model of the physics and
+    touch read to ``touch_noise``: what touch can add, as the vision-only bracket bounds what
+    vision alone can.
     """
 
     predicts_taxels = True
@@ -178,8 +177,6 @@ class OraclePredictor(BasePredictor):
         # (observed steps, patch) when a hypothesis first reached TOUCH_CONFIDENT
         self.confident: tuple[int, str] | None = None
         self._steps = 0
-        # the most probable patch changed since the last rollout (a planner may plan again)
-        self.belief_changed = False
         if self.vision_only:
             tail = {"true": "-patch", "blind": ""}.get(belief, f"-{belief}")
             self.name = f"oracle-vision{tail}"
@@ -215,7 +212,7 @@ class OraclePredictor(BasePredictor):
             episode = env.unwrapped.np_random_seed
             self._noise = np.random.default_rng([self.seed, max(int(episode), 0)])
             self._belief = {"friction_patch": TOUCH_HYPOTHESES[0]}
-            self.confident, self._steps, self.belief_changed = None, 0, False
+            self.confident, self._steps = None, 0
             return
         patch = "none" if self.belief == "blind" else mirror_patch(info["friction_patch"])
         self._belief = {"friction_patch": patch}
@@ -281,8 +278,6 @@ class OraclePredictor(BasePredictor):
             err = float(np.sum((felt - taxels.astype(np.float64)) ** 2))
             self.log_weights[i] -= err / (2.0 * self.touch_noise**2)
         best = int(np.argmax(self.log_weights))  # the first of equals: "none"
-        if TOUCH_HYPOTHESES[best] != self._belief["friction_patch"]:
-            self.belief_changed = True
         self._belief = {"friction_patch": TOUCH_HYPOTHESES[best]}
         self._steps += 1
         if self.confident is None and self.posterior()[TOUCH_HYPOTHESES[best]] >= TOUCH_CONFIDENT:
@@ -296,7 +291,6 @@ class OraclePredictor(BasePredictor):
             self._plan_state = with_objects(env, env.get_sim_state(), self.objects)
 
     def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
-        self.belief_changed = False  # this rollout plans with the belief as it is now
         cand = np.asarray(
             torch.as_tensor(candidates, dtype=torch.float32).numpy(), dtype=np.float64
         )

@@ -18,8 +18,7 @@ whole primitives, each an open-loop action sequence of ``lookahead`` steps:
 Every candidate is rolled out by ``dynamics`` and scored by its best step:
 ``min_t max(pos_err_t / pos_tol, yaw_err_t / yaw_tol) + time_weight * t`` (below 1: the goal
 is reached within the tolerances at step t; earlier is better). The best candidate's actions
-are executed, and the planner plans again every ``replan`` steps (and at once when the
-predictor's belief about the hidden state changed: ``belief_changed``). A plan predicted to reach
+are executed, and the planner plans again every ``replan`` steps. A plan predicted to reach
 the goal stays still from that step on.
 
     dynamics(candidates (K, L, 2) float64 in [-1, 1]) -> object_pose (K, L, 3)  (x, y, yaw)
@@ -61,10 +60,7 @@ class PrimitiveConfig:
     angles: push directions from the face's inward normal; push_speed / approach_speed:
     |action| while pushing / going round; directions: straight pushes from the fingertip;
     lookahead: steps per candidate; replan: steps executed between plans; time_weight: cost
-    per step of reaching the goal later; replan_on_belief_change: also plan at once when the
-    predictor says its belief about the hidden state changed since its last rollout
-    (``belief_changed``: the touch bracket when touch changes its most probable patch), so
-    no primitive chosen under the old belief runs on."""
+    per step of reaching the goal later."""
 
     half_extents: tuple[float, float] = BOX_HALF_EXTENTS
     finger_radius: float = FINGER_RADIUS
@@ -78,7 +74,6 @@ class PrimitiveConfig:
     lookahead: int = 40
     replan: int = 6
     time_weight: float = 0.003
-    replan_on_belief_change: bool = True
 
     def __post_init__(self) -> None:
         for k in ("finger_radius", "standoff", "clearance", "push_speed", "approach_speed"):
@@ -250,10 +245,7 @@ class PrimitiveController(Controller):
         cfg = self.config
         t0 = time.perf_counter()
         planned = False
-        changed = cfg.replan_on_belief_change and bool(
-            getattr(self.predictor, "belief_changed", False)
-        )
-        if self.t % cfg.replan == 0 or len(self.plan) == 0 or changed:
+        if self.t % cfg.replan == 0 or len(self.plan) == 0:
             believed = self.predictor.current_pose() if self.predictor is not None else None
             box = np.asarray(info["object_pose"] if believed is None else believed, np.float64)
             target = np.asarray(info["ee_target"], dtype=np.float64)[:2]

@@ -12,7 +12,6 @@ import torch
 import benchmarks.common as common
 import benchmarks.push_to_goal as ptg
 from controller.predictors import TOUCH_HYPOTHESES, TOUCH_NOISE, OraclePredictor
-from controller.primitives import PrimitiveConfig, PrimitiveController
 from core.patches import FRICTION_PATCHES
 from envs import physics
 from envs.oracle import carry_step, object_states
@@ -149,58 +148,3 @@ def test_an_episode_record_says_what_touch_told():
     assert touch["touch_confident_patch"] == touch["touch_patch"] == "corner_fl"
     assert touch["touch_p_true"] > 0.99
     assert "touch_patch" not in vision  # the other brackets have no posterior
-
-
-class _Flagging:
-    """A predictor whose belief changes at chosen observations (``belief_changed``, as the
-    touch bracket's), cleared by each rollout; the box stands still."""
-
-    def __init__(self, changes: set[int]) -> None:
-        self.changes, self.n, self.belief_changed = changes, 0, False
-
-    def reset(self, env, obs, info):
-        self.pose = np.asarray(info["object_pose"], np.float64)
-
-    def observe(self, obs, info):
-        self.n += 1
-        self.belief_changed = self.belief_changed or self.n in self.changes
-
-    def current_pose(self):
-        return None
-
-    def rollout(self, candidates):
-        self.belief_changed = False
-        return {"object_pose": np.broadcast_to(self.pose, (*np.shape(candidates)[:2], 3))}
-
-
-@pytest.mark.parametrize("on", [True, False])
-def test_the_primitive_planner_plans_again_when_the_belief_changes(vi_env, on):
-    ctrl = PrimitiveController(_Flagging({2, 9}), PrimitiveConfig(replan_on_belief_change=on))
-    obs, info = vi_env.reset(seed=0, options={**START, "goal": (0.06, 0.0, 0.3)})
-    ctrl.reset(vi_env, obs, info)
-    planned = []
-    for _ in range(13):
-        u, log = ctrl.act(obs, info)
-        planned.append(log["planned"])
-        obs, _, _, _, info = vi_env.step(np.asarray(u, np.float32))
-        ctrl.observe(obs, info)
-    cadence = [t for t in range(13) if t % 6 == 0]  # every replan = 6 steps
-    want = sorted({*cadence, 2, 9}) if on else cadence  # the step after each change
-    assert [t for t, p in enumerate(planned) if p] == want
-
-
-def test_the_touch_bracket_flags_a_change_of_its_most_probable_patch(occluded_env):
-    obs, info = occluded_env.reset(seed=0, options={**START, "friction_patch": "corner_fl"})
-    pred = OraclePredictor("touch", vision_only=True)
-    pred.reset(occluded_env, obs, info)
-    flags, beliefs = [], []
-    for _ in range(16):
-        obs, _, _, _, info = occluded_env.step(PUSH)
-        pred.observe(obs, info)
-        flags.append(pred.belief_changed)
-        beliefs.append(pred._belief["friction_patch"])
-        pred.rollout(torch.zeros(1, 2, 2))  # a plan: the flag is cleared
-        assert not pred.belief_changed
-    changes = [t for t in range(16) if beliefs[t] != (["none", *beliefs][t])]
-    assert changes and [t for t, f in enumerate(flags) if f] == changes
-    assert beliefs[-1] == "corner_fl"
