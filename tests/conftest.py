@@ -28,6 +28,16 @@ def vi_env():
 
 
 @pytest.fixture(scope="module")
+def occluded_env():
+    """The visually identical scenario with the camera hidden from the first contact on."""
+    from envs.tactile_push import TactilePushEnv
+
+    env = TactilePushEnv("visually_identical", occlusion="after_contact")
+    yield env
+    env.close()
+
+
+@pytest.fixture(scope="module")
 def hh_env():
     from envs.tactile_push import TactilePushEnv
 

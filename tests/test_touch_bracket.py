@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 import benchmarks.common as common
 import benchmarks.push_to_goal as ptg
@@ -15,18 +14,9 @@ from controller.predictors import TOUCH_HYPOTHESES, TOUCH_NOISE, OraclePredictor
 from core.patches import FRICTION_PATCHES
 from envs import physics
 from envs.oracle import carry_step, object_states
-from envs.tactile_push import TactilePushEnv
 
 START = dict(object_pose=(0.0, 0.0, 0.0), ee_start=(-0.075, 0.02))
 PUSH = np.array([0.8, 0.0], np.float32)
-
-
-@pytest.fixture(scope="module")
-def occluded_env():
-    torch.set_num_threads(1)
-    env = TactilePushEnv("visually_identical", occlusion="after_contact")
-    yield env
-    env.close()
 
 
 def test_carry_step_reads_what_the_real_step_reads(vi_env):

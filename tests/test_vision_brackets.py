@@ -12,7 +12,6 @@ import benchmarks.push_to_goal as ptg
 from controller import CEMConfig, MPCConfig, MPCController, run_episode
 from controller.predictors import OraclePredictor
 from envs import physics
-from envs.tactile_push import TactilePushEnv
 
 START = dict(object_pose=(0.0, 0.0, 0.0), ee_start=(-0.075, 0.02))
 PUSH = np.array([0.8, 0.0], np.float32)
@@ -33,14 +32,6 @@ def _actions(env, predictor: OraclePredictor, patch: str, steps: int = 10) -> np
         stop_on_success=False,
     )
     return np.array([s["u"] for s in log.steps])
-
-
-@pytest.fixture(scope="module")
-def occluded_env():
-    torch.set_num_threads(1)
-    env = TactilePushEnv("visually_identical", occlusion="after_contact")
-    yield env
-    env.close()
 
 
 def test_names_and_bad_input(vi_env):
