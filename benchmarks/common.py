@@ -89,13 +89,9 @@ FULL_SUITE = {"visually_identical": ("turn", "turn-occluded", "turn-long-occlude
 OCCLUSION_FIELDS = ("occlusion", "occlusion_steps", "occlusion_p", "occlusion_burst")
 # Since issue 24 the default run plans over push primitives (controller.primitives): the oracle
 # brackets on the simulator, SVG and SPOTS on their beliefs through the shipped dynamics heads
-# (docs/experiments/2026-12-25-primitive-heads.md); the per-step CEM arms stay in --full. The
-# touch bracket (the physics known, the patch read from the felt taxels) bounds what a touch
-# model could earn (docs/experiments/2026-12-25-touch-bracket.md).
-DEFAULT_PREDICTORS = [
-    "oracle-primitive", "oracle-primitive-blind", "oracle-primitive-touch", "heuristic", "random",
-    "idle", "svg-primitive", "spots-primitive",
-]  # fmt: skip
+# (docs/experiments/2026-12-25-primitive-heads.md); the per-step CEM arms stay in --full.
+DEFAULT_PREDICTORS = ["oracle-primitive", "oracle-primitive-blind", "heuristic", "random", "idle",
+                      "svg-primitive", "spots-primitive"]  # fmt: skip
 # The full run adds every bracket (the vision-only one for turn-occluded, and the brackets
 # planned over push primitives), the ablations, the head arms planned over push primitives and
 # the shipped RL baselines (issue 11), each also with its taxels zeroed (does a policy use

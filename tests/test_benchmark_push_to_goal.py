@@ -542,8 +542,8 @@ def test_default_run_is_the_turn_suites_with_their_brackets():
     assert cfg.suite_settings("turn-long-occluded") == (occluded, "final", None)
     assert ptg.parse_args(["--suite", "turn"]).suites() == ["turn"]
     assert cfg.predictor == [
-        "oracle-primitive", "oracle-primitive-blind", "oracle-primitive-touch", "heuristic",
-        "random", "idle", "svg-primitive", "spots-primitive",
+        "oracle-primitive", "oracle-primitive-blind", "heuristic", "random", "idle",
+        "svg-primitive", "spots-primitive",
     ]  # fmt: skip
     assert cfg.mode == "fast"  # the shipped checkpoints plan in the real-time mode
     assert cfg.max_steps is None  # each task's budget

@@ -160,8 +160,8 @@ def test_push_to_goal_default_runs_svg_and_spots_arms(tmp_path, monkeypatch, spo
         _head(tmp_path / "heads" / name, blocks, rec, {f"belief:{name}": dim})
     _head(tmp_path / "heads" / "vision", ("rel_vision", "prev_action", "frame"))
     assert bc.BenchConfig().predictor == [
-        "oracle-primitive", "oracle-primitive-blind", "oracle-primitive-touch", "heuristic",
-        "random", "idle", "svg-primitive", "spots-primitive",
+        "oracle-primitive", "oracle-primitive-blind", "heuristic", "random", "idle",
+        "svg-primitive", "spots-primitive",
     ]  # fmt: skip
     assert bc.BenchConfig().mode == "fast"
     full = bc.BenchConfig(full=True).predictor
