@@ -296,6 +296,11 @@ class BenchConfig:
         help="the touch bracket's taxel noise (oracle-vision-touch, oracle-primitive-touch: "
         "Gaussian, newtons per value, added to the felt taxels and assumed by its likelihood)",
     )
+    touch_channels: Literal["all", "normal", "shear"] = option(
+        "all",
+        help="the taxel values the touch bracket's likelihood reads: all three per taxel, the "
+        "normal force alone (a pressure-only pad) or the two shear forces",
+    )
     pessimism: float = option(
         0.0,
         metavar="KAPPA",
@@ -501,6 +506,8 @@ class BenchConfig:
             skip.add("pessimism")
         if self.touch_noise == TOUCH_NOISE:  # the default: cache keys as before the option
             skip.add("touch_noise")
+        if self.touch_channels == "all":  # the default
+            skip.add("touch_channels")
         if self.occluded_pose == "predictor":  # the default (code changes key the cache anyway)
             skip.add("occluded_pose")
         if self.unseen_frames == "hold":  # the default
@@ -617,7 +624,8 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     if spec in PRIMITIVE_ORACLES:
         belief, vision_only = PRIMITIVE_ORACLES[spec]
         pred = OraclePredictor(belief=belief, vision_only=vision_only,
-                               touch_noise=cfg.touch_noise, seed=seed)  # fmt: skip
+                               touch_noise=cfg.touch_noise, seed=seed,
+                               touch_channels=cfg.touch_channels)  # fmt: skip
         return PrimitiveController(pred, name=spec)
     if spec in ORACLES:
         mpc = MPCConfig(
@@ -636,6 +644,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
             vision_only=spec in VISION_ORACLES,
             touch_noise=cfg.touch_noise,
             seed=seed,
+            touch_channels=cfg.touch_channels,
         )
         ctrl = MPCController(pred, mpc, seed=seed)
         ctrl.name = spec

@@ -108,6 +108,9 @@ ORACLE_BELIEFS = ("true", "blind", "mirror", "touch")
 TOUCH_HYPOTHESES = ("none", *(p for p in FRICTION_PATCHES if p != "none"))
 TOUCH_NOISE = 0.1  # N, the touch bracket's default taxel noise (per value)
 TOUCH_CONFIDENT = 0.9  # the posterior at which the touch bracket counts a patch as named
+# Which of a taxel's three values the touch bracket's likelihood reads: all, the normal force
+# alone (a pressure-only pad) or the two shear forces alone.
+TOUCH_CHANNELS: dict[str, tuple[int, ...]] = {"all": (0, 1, 2), "normal": (0,), "shear": (1, 2)}
 
 
 class OraclePredictor(BasePredictor):
@@ -141,19 +144,21 @@ class OraclePredictor(BasePredictor):
     action, compares the taxels each hypothesis' simulated step would have read with the
     observed ones plus Gaussian sensor noise of ``touch_noise`` N per value (drawn from
     ``seed`` and the episode's seed at each reset, so an episode is reproducible): log-weight
-    ``-|taxels_obs + noise - taxels_h|^2 / (2 touch_noise^2)``. It plans with the most
-    probable hypothesis' patch and carried state (ties go to "none": before touch has told
-    anything it is the blind bracket). On seen frames every hypothesis restarts from the true
-    state; the weights keep what touch told. The true patch reproduces the noise-free taxels
-    exactly, so this is the best a controller could do with a perfect model of the physics and
-    touch read to ``touch_noise``: what touch can add, as the vision-only bracket bounds what
-    vision alone can.
+    ``-|taxels_obs + noise - taxels_h|^2 / (2 touch_noise^2)`` over the values
+    ``touch_channels`` names (``TOUCH_CHANNELS``: all, the normal forces, the shear). It plans
+    with the most probable hypothesis' patch and carried state (ties go to "none": before
+    touch has told anything it is the blind bracket). On seen frames every hypothesis restarts
+    from the true state; the weights keep what touch told. The true patch reproduces the
+    noise-free taxels exactly, so this is the best a controller could do with a perfect model
+    of the physics and touch read to ``touch_noise``: what touch can add, as the vision-only
+    bracket bounds what vision alone can.
     """
 
     predicts_taxels = True
 
     def __init__(self, belief: str = "true", repeat: int = 1, vision_only: bool = False,
-                 touch_noise: float = TOUCH_NOISE, seed: int = 0) -> None:  # fmt: skip
+                 touch_noise: float = TOUCH_NOISE, seed: int = 0,
+                 touch_channels: str = "all") -> None:  # fmt: skip
         super().__init__()
         if belief not in ORACLE_BELIEFS:
             raise ValueError(f"belief={belief!r}; allowed: {ORACLE_BELIEFS}")
@@ -167,10 +172,13 @@ class OraclePredictor(BasePredictor):
         if not (isinstance(touch_noise, int | float) and np.isfinite(touch_noise)
                 and touch_noise > 0):  # fmt: skip
             raise ValueError(f"touch_noise={touch_noise!r}; allowed: a finite number > 0 (N)")
+        if touch_channels not in TOUCH_CHANNELS:
+            raise ValueError(f"touch_channels={touch_channels!r}; allowed: {tuple(TOUCH_CHANNELS)}")
         self.belief = belief
         self.repeat = repeat
         self.vision_only = bool(vision_only)
         self.touch_noise = float(touch_noise)
+        self.touch_channels = touch_channels
         self.seed = int(seed)
         self.log_weights: np.ndarray | None = None  # (len(TOUCH_HYPOTHESES),) with "touch"
         self._hyp_objects: list[np.ndarray | None] = []  # per hypothesis; None: the truth
@@ -268,14 +276,16 @@ class OraclePredictor(BasePredictor):
         state, action = self._last[0], self._executed(info)
         env = self.env.unwrapped
         felt = np.asarray(obs["tactile"], np.float64)
-        felt = felt + self._noise.normal(0.0, self.touch_noise, felt.shape)
+        felt = felt + self._noise.normal(0.0, self.touch_noise, felt.shape)  # every value's
+        ch = list(TOUCH_CHANNELS[self.touch_channels])  # (so "all" draws as it always did)
+        felt = felt[..., ch]
         carried = []
         for i, patch in enumerate(TOUCH_HYPOTHESES):
             objects = self._hyp_objects[i]
             start = state if objects is None else with_objects(env, state, objects)
             objects, taxels = carry_step(env, start, action, {"friction_patch": patch})
             carried.append(objects)
-            err = float(np.sum((felt - taxels.astype(np.float64)) ** 2))
+            err = float(np.sum((felt - taxels[..., ch].astype(np.float64)) ** 2))
             self.log_weights[i] -= err / (2.0 * self.touch_noise**2)
         best = int(np.argmax(self.log_weights))  # the first of equals: "none"
         self._belief = {"friction_patch": TOUCH_HYPOTHESES[best]}

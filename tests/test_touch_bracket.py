@@ -36,11 +36,12 @@ def test_carry_step_reads_what_the_real_step_reads(vi_env):
     assert not np.array_equal(other, objects)
 
 
-def _track(env, patch: str, noise: float, seed: int = 0, steps: int = 16):
+def _track(env, patch: str, noise: float, seed: int = 0, steps: int = 16, channels: str = "all"):
     """A straight push under after_contact occlusion with the touch bracket observing:
     per step (occluded, in contact, log-weights, carried pose error (m, rad) or None)."""
     obs, info = env.reset(seed=0, options={**START, "friction_patch": patch})
-    pred = OraclePredictor("touch", vision_only=True, touch_noise=noise, seed=seed)
+    pred = OraclePredictor("touch", vision_only=True, touch_noise=noise, seed=seed,
+                           touch_channels=channels)  # fmt: skip
     pred.reset(env, obs, info)
     rows = []
     for _ in range(steps):
@@ -86,9 +87,25 @@ def test_the_noise_is_seeded(occluded_env):
     assert not np.array_equal(a[-1][2], c[-1][2])
 
 
+def test_the_likelihood_reads_the_channels_it_is_given(occluded_env):
+    every = _track(occluded_env, "corner_fl", 0.5, steps=14)[1]
+    normal = _track(occluded_env, "corner_fl", 0.5, steps=14, channels="normal")[1]
+    shear = _track(occluded_env, "corner_fl", 0.5, steps=14, channels="shear")[1]
+    # the same noise draws: before contact every variant's weights are equal
+    first = next(t for t, r in enumerate(every) if r[1])
+    for rows in (normal, shear):
+        assert all(np.all(r[2] == r[2][0]) for r in rows[:first])
+    # the log-weights add up over the channels: all = normal + shear, value by value
+    for a, n, s in zip(every, normal, shear, strict=True):
+        assert np.allclose(a[2], n[2] + s[2], rtol=1e-12, atol=1e-9)
+    assert not np.allclose(normal[-1][2], shear[-1][2])
+
+
 def test_bad_input_is_refused():
     with pytest.raises(ValueError, match="needs vision_only=True"):
         OraclePredictor("touch")
+    with pytest.raises(ValueError, match=r"touch_channels='pressure'; allowed: \('all', "):
+        OraclePredictor("touch", vision_only=True, touch_channels="pressure")
     for bad in (0.0, -1.0, float("nan"), float("inf"), "0.1"):
         with pytest.raises(ValueError, match=r"touch_noise=.*allowed: a finite number > 0"):
             OraclePredictor("touch", vision_only=True, touch_noise=bad)
@@ -106,6 +123,12 @@ def test_benchmark_arms_and_the_noise_option(capsys):
     ] * 2
     assert ctrls[0].name == "oracle-primitive-touch"
     assert cfg.run_config()["touch_noise"] == 0.5
+    normal = ptg.parse_args(["--predictor", "oracle-vision-touch", "--touch-channels", "normal"])
+    assert common.make_controller("oracle-vision-touch", normal, 0).predictor.touch_channels == (
+        "normal"
+    )
+    assert normal.run_config()["touch_channels"] == "normal"
+    assert "touch_channels" not in cfg.run_config()
     # the default leaves the episode cache keys as they were before the option
     assert "touch_noise" not in ptg.parse_args(["--predictor", "oracle"]).run_config()
     assert "oracle-primitive-touch" in common.FULL_PREDICTORS
