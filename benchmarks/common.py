@@ -353,10 +353,9 @@ class BenchConfig:
         if self.predictor is None:  # resolved once; a rebuilt config keeps the same list
             hidden = self.scenario == ["visually_identical"]
             default = FULL_PREDICTORS if self.full else DEFAULT_PREDICTORS
-            brackets = PATCH_BRACKETS
             if not hidden:  # per-step CEM in place of primitives, no patch brackets
                 swap = dict.fromkeys(CEM_COUNTERPART.get(p, p) for p in default)  # ordered set
-                default = [p for p in swap if p not in brackets]
+                default = [p for p in swap if p not in PATCH_BRACKETS]
             self.predictor = default
             if self.scenario == ["household"]:  # the model arms on the household checkpoints
                 swap = [HOUSEHOLD_ARMS.get(p, p) for p in self.predictor]

@@ -62,7 +62,7 @@ from benchmarks.provenance import code_key, code_version, machine_info
 from benchmarks.stats import paired_tests, summarise
 from controller import run_episode
 from controller.dynamics import DynamicsPredictor
-from controller.predictors import WorldModelPredictor
+from controller.predictors import OraclePredictor, WorldModelPredictor
 from controller.rl import PolicyError, load_policy, policy_files
 from core.cli import UsageError, cli_main, parse_config
 from core.io import (
@@ -113,14 +113,13 @@ def preflight(cfg: BenchConfig) -> dict:
             idents[spec] = policy_files(policy_dir(spec))
             continue
         if is_head(spec):
+            head, cont = head_arm(spec)[0], primitive_continuation(spec)
             try:  # loads the head (sha256 checked) and the world models its blocks read
-                head = head_arm(spec)[0]
                 DynamicsPredictor(head, head_world_models(head), device=cfg.device,
-                                  continuation=primitive_continuation(spec))  # fmt: skip
+                                  continuation=cont)  # fmt: skip
             except (ValueError, RuntimeError) as e:
                 raise UsageError(f"head {spec}: {e}") from None
-            idents[spec] = read_dynamics_meta(head_arm(spec)[0])["files"]
-            cont = primitive_continuation(spec)
+            idents[spec] = read_dynamics_meta(head)["files"]
             if cont is not None:  # its later chunks' head decides the episodes too
                 idents[spec] = {**idents[spec], **{
                     f"continuation/{k}": v for k, v in read_dynamics_meta(cont)["files"].items()
@@ -187,7 +186,8 @@ def run_job(job: dict, cfg_dict: dict) -> dict:
     rec["start"] = job["task"]["object_pose"]
     rec["wall_s"] = time.perf_counter() - t0
     rec["plan_ms"] = [s["plan_ms"] for s in log.steps]
-    post = getattr(getattr(ctrl, "predictor", None), "posterior", lambda: None)()
+    pred = getattr(ctrl, "predictor", None)
+    post = pred.posterior() if isinstance(pred, OraclePredictor) else None
     if post is not None:  # the touch bracket: what touch told it about the patch
         named = ctrl.predictor.confident
         rec["touch_patch"] = max(post, key=post.get)

@@ -39,7 +39,7 @@ import torch
 from controller.limits import env_limits
 from core.patches import FRICTION_PATCHES, mirror_patch
 from core.pose import MarkerPoseEstimator, PoseConfig
-from envs.oracle import carry_objects, carry_step, with_objects
+from envs.oracle import carry_step, with_objects
 from envs.physics import pose_from_qpos
 from worldmodel.data.commanded import pose_input_of
 from worldmodel.inference import Predictor
@@ -133,7 +133,7 @@ class OraclePredictor(BasePredictor):
     belief: on a frame the camera saw (``info["occluded"]`` False: perfect vision) the true
     one, and while occluded the last seen one carried forward by simulating each executed
     action under ``belief`` from (true robot, believed objects) (``envs.oracle.
-    carry_objects``). The executed action is read from the change of ``info["ee_target"]``
+    carry_step``). The executed action is read from the change of ``info["ee_target"]``
     (in float32, the precision the control loop sends), so it is exact off the workspace
     border. Rollouts start from the true state while the belief is the truth, so with no
     occlusion this plans bit-identically to the non-vision arm of the same belief.
@@ -254,14 +254,27 @@ class OraclePredictor(BasePredictor):
         if self.belief == "touch":
             self._observe_touch(obs, info)
         elif not info["occluded"]:
-            self.objects = self._plan_state = None  # the camera sees the truth
+            self._believe(None)  # the camera sees the truth
         else:
-            state, action = self._last[0], self._executed(info)
-            env = self.env.unwrapped
-            start = state if self.objects is None else with_objects(env, state, self.objects)
-            self.objects = carry_objects(env, start, action, self._belief)
-            self._plan_state = with_objects(env, env.get_sim_state(), self.objects)
+            self._believe(self._carry(self.objects, self._executed(info), self._belief)[0])
         self._remember(info)
+
+    def _carry(self, objects: np.ndarray | None, action: np.ndarray,
+               belief: dict | None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """(objects, taxels) after the executed ``action`` from the last remembered state with
+        the believed ``objects`` in it (None: its own, the truth), under ``belief``."""
+        env, state = self.env.unwrapped, self._last[0]
+        start = state if objects is None else with_objects(env, state, objects)
+        return carry_step(env, start, action, belief)
+
+    def _believe(self, objects: np.ndarray | None) -> None:
+        """Plan from the true robot with ``objects`` (None: the true state, which the camera
+        sees)."""
+        self.objects = objects
+        env = self.env.unwrapped
+        self._plan_state = (
+            None if objects is None else with_objects(env, env.get_sim_state(), objects)
+        )
 
     def _executed(self, info: dict) -> np.ndarray:
         """(2,) the action just executed, from the change of the commanded fingertip."""
@@ -273,17 +286,14 @@ class OraclePredictor(BasePredictor):
     def _observe_touch(self, obs: dict, info: dict) -> None:
         """Every hypothesis carries its objects through the executed action; its weight takes
         the likelihood of the (noisy) observed taxels under its simulated ones."""
-        state, action = self._last[0], self._executed(info)
-        env = self.env.unwrapped
+        action = self._executed(info)
         felt = np.asarray(obs["tactile"], np.float64)
         felt = felt + self._noise.normal(0.0, self.touch_noise, felt.shape)  # every value's
         ch = list(TOUCH_CHANNELS[self.touch_channels])  # (so "all" draws as it always did)
         felt = felt[..., ch]
         carried = []
         for i, patch in enumerate(TOUCH_HYPOTHESES):
-            objects = self._hyp_objects[i]
-            start = state if objects is None else with_objects(env, state, objects)
-            objects, taxels = carry_step(env, start, action, {"friction_patch": patch})
+            objects, taxels = self._carry(self._hyp_objects[i], action, {"friction_patch": patch})
             carried.append(objects)
             err = float(np.sum((felt - taxels[..., ch].astype(np.float64)) ** 2))
             self.log_weights[i] -= err / (2.0 * self.touch_noise**2)
@@ -294,11 +304,10 @@ class OraclePredictor(BasePredictor):
             self.confident = (self._steps, TOUCH_HYPOTHESES[best])
         if not info["occluded"]:
             self._hyp_objects = [None] * len(TOUCH_HYPOTHESES)  # the camera sees the truth
-            self.objects = self._plan_state = None
+            self._believe(None)
         else:
             self._hyp_objects = carried
-            self.objects = carried[best]
-            self._plan_state = with_objects(env, env.get_sim_state(), self.objects)
+            self._believe(carried[best])
 
     def rollout(self, candidates: torch.Tensor) -> dict[str, Any]:
         cand = np.asarray(

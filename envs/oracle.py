@@ -7,8 +7,8 @@ functions in ``envs.physics``), so the results are bit-identical to stepping the
 
 For planners that do not see the true state (the vision-only brackets): ``state=`` rolls out
 from another ``get_sim_state`` vector, ``object_states`` / ``with_objects`` read and replace
-the active objects' free-joint state in such a vector, and ``carry_objects`` / ``carry_step``
-simulate one executed action from it (the env is restored exactly after each).
+the active objects' free-joint state in such a vector, and ``carry_step`` simulates one
+executed action from it (the env is restored exactly after each).
 """
 
 from __future__ import annotations
@@ -93,20 +93,14 @@ def with_objects(env: TactilePushEnv, state, objects: np.ndarray) -> np.ndarray:
         return sim_state.get_state(env)
 
 
-def carry_objects(env: TactilePushEnv, state, action, belief: dict | None = None) -> np.ndarray:
-    """(n_objects, 13) the active objects' free-joint state after one control step of
-    ``action`` (2,) from ``state``, simulated like ``step`` with the hidden settings of
-    ``belief`` (after a simulator instability: their state in ``state``, the belief unchanged).
-    The env is unchanged."""
-    return carry_step(env, state, action, belief)[0]
-
-
 def carry_step(
     env: TactilePushEnv, state, action, belief: dict | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """``carry_objects``' object state and the (4, 4, 3) float32 taxels that step would have
-    read (``obs["tactile"]``: the mean over its physics steps; zeros after an instability, as
-    ``step`` reports them). The env is unchanged."""
+    """One control step of ``action`` (2,) from ``state``, simulated like ``step`` with the
+    hidden settings of ``belief``: the active objects' free-joint state after it (n_objects,
+    13) (after a simulator instability: their state in ``state``) and the (4, 4, 3) float32
+    taxels it read (``obs["tactile"]``: the mean over its physics steps; zeros after an
+    instability, as ``step`` reports them). The env is unchanged."""
     act = check_actions(np.asarray(action).reshape(1, 1, 2))[0, 0]
     with contextlib.ExitStack() as stack:
         stack.enter_context(in_state(env, state))
@@ -114,9 +108,8 @@ def carry_step(
             stack.enter_context(env.scene.planning_belief(env.model, belief))
         before = object_states(env)
         env._advance(act)  # in_state restores the taxels and the error flag on exit
-        if env._sim_error is not None:
-            return before, env._tactile.copy()
-        return object_states(env), env._tactile.copy()
+        objects = before if env._sim_error is not None else object_states(env)
+        return objects, env._tactile.copy()
 
 
 def _rollout(env: TactilePushEnv, arr: np.ndarray, nthread: int | None) -> dict:
