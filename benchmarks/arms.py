@@ -57,8 +57,14 @@ PRIMITIVE_HEADS = {
     "svg-primitive": "svg",
     "spots-primitive": "spots",
     "spots-primitive-anaesthetised": "spots-anaesthetised",
+    "vision-touch-primitive": "vision",  # + the learned touch filter (TOUCH_FILTER_ARMS)
 }
 PRIMITIVE_CONTINUATION = "vision"  # checkpoints/heads/<name>/
+# The learned counterpart of the touch bracket (controller.touch_filter): `vision-primitive`
+# with the head's own carry under occlusion replaced by a learned touch filter over the patch
+# hypotheses (the touch step model in checkpoints/<value>/, benchmarks/train_touch.py; the
+# benchmarks' --touch-model replaces it). arm -> touch model.
+TOUCH_FILTER_ARMS = {"vision-touch-primitive": "touch"}
 # Each primitive arm's per-step CEM counterpart (what a default run outside the visually
 # identical scenario, whose faces the primitives are laid out on, runs in its place).
 CEM_COUNTERPART = {

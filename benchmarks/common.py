@@ -25,12 +25,14 @@ import envs  # registers TactilePush-v0 (and sets MUJOCO_GL before MuJoCo loads)
 from benchmarks.arms import (
     BUILTIN,
     CEM_COUNTERPART,
+    CHECKPOINTS,
     HOUSEHOLD_ARMS,
     MODEL_ARMS,
     ORACLES,
     PRIMITIVE_CONTINUATION,
     PRIMITIVE_HEADS,
     PRIMITIVE_ORACLES,
+    TOUCH_FILTER_ARMS,
     VISION_ORACLES,
     check_predictor,
     head_arm,
@@ -65,6 +67,7 @@ from controller.predictors import TOUCH_NOISE, OraclePredictor, WorldModelPredic
 from controller.primitives import PrimitiveController
 from controller.rl import PolicyController
 from controller.safety import SafetyConfig
+from controller.touch_filter import TouchFilterPredictor
 from core.cli import option
 from core.devices import resolve_device
 from envs.occlusion import OcclusionConfig
@@ -298,8 +301,21 @@ class BenchConfig:
     )
     touch_channels: Literal["all", "normal", "shear"] = option(
         "all",
-        help="the taxel values the touch bracket's likelihood reads: all three per taxel, the "
-        "normal force alone (a pressure-only pad) or the two shear forces",
+        help="the taxel values the touch filters' likelihood reads (the touch bracket's and "
+        "vision-touch-primitive's): all three per taxel, the normal force alone (a "
+        "pressure-only pad) or the two shear forces",
+    )
+    touch_model: Path | None = option(
+        None,
+        help="the touch step model of the learned touch filter (vision-touch-primitive; "
+        "benchmarks/train_touch.py --out)",
+        unset="default: checkpoints/touch",
+    )
+    touch_sigma: float | None = option(
+        None,
+        metavar="N",
+        help="the learned touch filter's likelihood noise, newtons per taxel value",
+        unset="default: the touch model's held-out RMS taxel error in contact",
     )
     pessimism: float = option(
         0.0,
@@ -374,6 +390,10 @@ class BenchConfig:
             self.max_steps = QUICK_MAX_STEPS
         if not self.approach_weight >= 0:
             raise ValueError(f"--approach-weight must be >= 0, got {self.approach_weight}")
+        if self.touch_sigma is not None and not (math.isfinite(self.touch_sigma)
+                                                 and self.touch_sigma > 0):  # fmt: skip
+            raise ValueError(f"--touch-sigma must be a finite number > 0 (N), got "
+                             f"{self.touch_sigma}")  # fmt: skip
         if not (math.isfinite(self.touch_noise) and self.touch_noise > 0):
             raise ValueError(f"--touch-noise must be a finite number > 0 (N), got "
                              f"{self.touch_noise}")  # fmt: skip
@@ -507,6 +527,10 @@ class BenchConfig:
             skip.add("touch_noise")
         if self.touch_channels == "all":  # the default
             skip.add("touch_channels")
+        if self.touch_model is None:  # the default (the model's files key the arm's episodes)
+            skip.add("touch_model")
+        if self.touch_sigma is None:  # the default
+            skip.add("touch_sigma")
         if self.occluded_pose == "predictor":  # the default (code changes key the cache anyway)
             skip.add("occluded_pose")
         if self.unseen_frames == "hold":  # the default
@@ -598,6 +622,12 @@ def primitive_continuation(spec: str) -> Path | None:
     return None if head_arm(spec)[0] == cont else cont
 
 
+def touch_model_dir(spec: str, cfg: BenchConfig) -> Path:
+    """The touch step model of a learned touch filter arm (``TOUCH_FILTER_ARMS``):
+    ``--touch-model`` or the shipped one."""
+    return cfg.touch_model if cfg.touch_model is not None else CHECKPOINTS / TOUCH_FILTER_ARMS[spec]
+
+
 def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     """A controller for a --predictor value. The safety filter and the cost take the env's
     limits (speed, dt, workspace, calibrated taxel limits) when the controller is reset.
@@ -648,6 +678,13 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         ctrl = MPCController(pred, mpc, seed=seed)
         ctrl.name = spec
         return ctrl
+    if spec in TOUCH_FILTER_ARMS:
+        pred = TouchFilterPredictor(head_arm(spec)[0], touch_model_dir(spec, cfg),
+                                    sigma=cfg.touch_sigma, touch_channels=cfg.touch_channels,
+                                    device=cfg.device, chain=True,
+                                    continuation=primitive_continuation(spec))  # fmt: skip
+        pred.name = spec
+        return PrimitiveController(pred, name=spec)
     if is_head(spec):
         head, anaesthetised, head_kw = head_arm(spec)
         pred = DynamicsPredictor(head, head_world_models(head), anaesthetised, cfg.device,

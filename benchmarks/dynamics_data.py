@@ -14,6 +14,16 @@ the true state (the episode itself continues unchanged):
 - the rest: the driver's current action plus held Gaussian noise (std 0.1-0.8, held 1-3 steps,
   as ``envs.collection.branches``), the neighbourhood a sampling planner searches.
 
+One-step touch samples (``--touch-steps N``, for the learned touch filter, ``benchmarks/
+train_touch.py``): at every control step, the executed action and N - 1 others (half aimed at
+the object, half anywhere) are each simulated one step from the true state under every
+``--touch-patches`` hypothesis (``envs.oracle.carry_step``): the object's pose after it and the
+taxels it read. Rows ``touch_*`` (one per control step): ``touch_ee_xy``, ``touch_obj``,
+``touch_prev_action``, ``touch_actions`` (N, 2), ``touch_next`` (P, N, 3), ``touch_taxels``
+(P, N, 4, 4, 3); ``touch_patches`` names the P hypotheses. The default hypotheses are the seen
+patches; a folder recorded with the unseen corners among them is an evaluation set (the
+trainer never fits on them).
+
 Drivers (``--driver``): ``heuristic`` (the scripted pusher with exploration noise: per episode a
 std in [0, ``--noise``], each draw held 3 steps) or any MPC arm of ``push_to_goal.py`` (e.g. a
 head's ``head:DIR``: on-policy aggregation, the states the model's own MPC visits), also with
@@ -56,7 +66,9 @@ from controller.dynamics import StateTracker
 from controller.predictors import WorldModelPredictor
 from core.cli import UsageError, cli_main, option
 from core.io import atomic_path, write_json
-from core.patches import SEEN_PATCHES
+from core.patches import FRICTION_PATCHES, SEEN_PATCHES
+from envs.oracle import carry_step
+from envs.physics import pose_from_qpos
 from envs.tasks import sample_task
 from worldmodel.checkpoint import read_meta
 
@@ -118,6 +130,17 @@ class DynamicsDataConfig:
         help="world models whose belief is recorded: shipped names (checkpoints/<name>) or "
         "checkpoint directories",
     )
+    touch_steps: int = option(
+        0,
+        help="one-step touch samples per control step (the executed action + N-1 others) "
+        "under every --touch-patches hypothesis; 0: none",
+    )
+    touch_patches: list[str] = option(
+        default_factory=lambda: list(SEEN_PATCHES),
+        nargs="+",
+        help="the patch hypotheses of the touch samples (an evaluation set may name the unseen "
+        "corners: train_touch.py fits on the seen ones only)",
+    )
     workers: int = option(min(2, os.cpu_count() or 1), help="episode worker processes")
 
     def __post_init__(self) -> None:
@@ -132,6 +155,12 @@ class DynamicsDataConfig:
                 f"--branches {self.branches}: needs >= 2 x --directions + {AIMED} = "
                 f"{2 * self.directions + AIMED}"
             )
+        if self.touch_steps < 0:
+            raise ValueError(f"--touch-steps must be >= 0, got {self.touch_steps}")
+        bad = [p for p in self.touch_patches if p not in FRICTION_PATCHES]
+        if bad or len(set(self.touch_patches)) != len(self.touch_patches):
+            raise ValueError(f"--touch-patches {self.touch_patches}: distinct names of "
+                             f"{list(FRICTION_PATCHES)}")  # fmt: skip
         bad = [p for p in self.patches if p not in SEEN_PATCHES]
         if bad:
             raise ValueError(f"--patches {bad}: training data uses only {list(SEEN_PATCHES)}")
@@ -161,6 +190,9 @@ class DynamicsDataConfig:
         d["success_rule"] = run.success_rule
         if d["success_rule"] == "reached":
             d.pop("success_rule")  # the default: folders collected before the option resume
+        if not self.touch_steps:  # off: folders collected before the option resume
+            d.pop("touch_steps")
+            d.pop("touch_patches")
         return {k: v for k, v in d.items() if v is not None and v != "none"}
 
 
@@ -180,6 +212,34 @@ def branch_set(rng, cfg: DynamicsDataConfig, u: np.ndarray, aim: float) -> np.nd
     return np.clip(np.stack(seqs), -1, 1).astype(np.float32)
 
 
+def touch_actions(rng, n: int, u: np.ndarray, aim: float) -> np.ndarray:
+    """(n, 2) one-step actions: the executed ``u`` first, then (n - 1) // 2 aimed at the object
+    (within +-45 deg of ``aim``, speed 0.3-1) and the rest uniform over the unit disc."""
+    m = n - 1
+    aimed = m // 2
+    ang = np.concatenate([aim + rng.uniform(-np.pi / 4, np.pi / 4, aimed),
+                          rng.uniform(-np.pi, np.pi, m - aimed)])  # fmt: skip
+    speed = np.concatenate([rng.uniform(0.3, 1.0, aimed), np.sqrt(rng.uniform(0, 1, m - aimed))])
+    rest = speed[:, None] * np.stack([np.cos(ang), np.sin(ang)], -1)
+    return np.clip(np.concatenate([u[None], rest]), -1, 1).astype(np.float32)
+
+
+def touch_sample(env, actions: np.ndarray, patches: list[str]) -> dict[str, np.ndarray]:
+    """Each of ``actions`` (N, 2) simulated one step from the env's current state under each
+    patch hypothesis: ``touch_next`` (P, N, 3) target pose after, ``touch_taxels`` (P, N, 4, 4,
+    3) the taxels it read. The env is unchanged."""
+    u = env.unwrapped
+    state = u.get_sim_state()
+    nxt = np.zeros((len(patches), len(actions), 3), np.float64)
+    tax = np.zeros((len(patches), len(actions), 4, 4, 3), np.float32)
+    for i, patch in enumerate(patches):
+        for j, a in enumerate(actions):
+            objects, taxels = carry_step(u, state, a.astype(np.float64), {"friction_patch": patch})
+            nxt[i, j] = pose_from_qpos(np.asarray(objects[0][:7], np.float64))
+            tax[i, j] = taxels
+    return {"touch_next": nxt, "touch_taxels": tax}
+
+
 class BranchRecorder(Controller):
     """Drives with ``driver`` plus held exploration noise; records states and branches."""
 
@@ -195,6 +255,7 @@ class BranchRecorder(Controller):
         self.std = self.rng.uniform(0, self.cfg.noise)
         self.t, self.eps = 0, np.zeros(2)
         self.rows: list[dict] = []
+        self.touch_rows: list[dict] = []
 
     def observe(self, obs, info):
         self.driver.observe(obs, info)
@@ -206,8 +267,18 @@ class BranchRecorder(Controller):
         if self.t % 3 == 0:
             self.eps = self.rng.standard_normal(2) * self.std
         u = np.clip(np.asarray(u, np.float64) + self.eps, -1, 1)
+        to_box = np.asarray(info["object_pose"][:2]) - np.asarray(obs["ee_pose"][:2])
+        if self.cfg.touch_steps:
+            raw = self.tracker.raw()
+            acts = touch_actions(self.rng, self.cfg.touch_steps, u,
+                                 float(np.arctan2(to_box[1], to_box[0])))  # fmt: skip
+            self.touch_rows.append({
+                "touch_ee_xy": raw["ee_xy"], "touch_obj": raw["obj_true"],
+                "touch_prev_action": raw["prev_action"], "touch_step": self.t,
+                "touch_actions": acts, **touch_sample(self.env, acts, self.cfg.touch_patches),
+            })  # fmt: skip
+            u = acts[0].astype(np.float64)  # the float32 action the samples simulated
         if self.t % self.cfg.every == 0:
-            to_box = np.asarray(info["object_pose"][:2]) - np.asarray(obs["ee_pose"][:2])
             cand = branch_set(self.rng, self.cfg, u, float(np.arctan2(to_box[1], to_box[0])))
             out = self.env.unwrapped.oracle_rollout(cand.astype(np.float64))
             self.rows.append({
@@ -252,6 +323,9 @@ def run_job(job: dict) -> dict:
     )  # fmt: skip
     rows = rec.rows
     arrays = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
+    if rec.touch_rows:
+        arrays |= {k: np.stack([r[k] for r in rec.touch_rows]) for k in rec.touch_rows[0]}
+        arrays["touch_patches"] = np.asarray(cfg.touch_patches)
     arrays["goal"] = np.asarray(task.options["goal"], np.float64)
     arrays["success"] = np.array(bool(log.summary["success"]))
     arrays["seed"] = np.array(seed)

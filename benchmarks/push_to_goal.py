@@ -42,6 +42,7 @@ from tqdm import tqdm
 from benchmarks.arms import (
     BUILTIN,
     MODEL_ARMS,
+    TOUCH_FILTER_ARMS,
     arm_checkpoint,
     head_arm,
     is_head,
@@ -57,6 +58,7 @@ from benchmarks.common import (
     make_controller,
     make_tasks,
     primitive_continuation,
+    touch_model_dir,
 )
 from benchmarks.provenance import code_key, code_version, machine_info
 from benchmarks.stats import paired_tests, summarise
@@ -64,6 +66,7 @@ from controller import run_episode
 from controller.dynamics import DynamicsPredictor
 from controller.predictors import OraclePredictor, WorldModelPredictor
 from controller.rl import PolicyError, load_policy, policy_files
+from controller.touch_filter import TouchFilterPredictor
 from core.cli import UsageError, cli_main, parse_config
 from core.io import (
     atomic_path,
@@ -76,6 +79,7 @@ from core.io import (
 from envs.video import write_video  # writes to a temporary name, then moves it into place
 from worldmodel.checkpoint import CheckpointError, read_meta
 from worldmodel.models.dynamics import read_dynamics_meta
+from worldmodel.models.touch_step import load_touch_step
 
 PROG = "push_to_goal"
 __all__ = ["BenchConfig", "main", "parse_args", "run"]
@@ -120,6 +124,14 @@ def preflight(cfg: BenchConfig) -> dict:
             except (ValueError, RuntimeError) as e:
                 raise UsageError(f"head {spec}: {e}") from None
             idents[spec] = read_dynamics_meta(head)["files"]
+            if spec in TOUCH_FILTER_ARMS:  # its touch model decides the episodes too
+                touch = touch_model_dir(spec, cfg)
+                try:
+                    meta = load_touch_step(touch)[1]
+                except ValueError as e:
+                    raise UsageError(f"{spec}: touch model {touch}: {e}") from None
+                idents[spec] = {**idents[spec], **{
+                    f"touch/{k}": v for k, v in meta["files"].items()}}  # fmt: skip
             if cont is not None:  # its later chunks' head decides the episodes too
                 idents[spec] = {**idents[spec], **{
                     f"continuation/{k}": v for k, v in read_dynamics_meta(cont)["files"].items()
@@ -187,8 +199,9 @@ def run_job(job: dict, cfg_dict: dict) -> dict:
     rec["wall_s"] = time.perf_counter() - t0
     rec["plan_ms"] = [s["plan_ms"] for s in log.steps]
     pred = getattr(ctrl, "predictor", None)
-    post = pred.posterior() if isinstance(pred, OraclePredictor) else None
-    if post is not None:  # the touch bracket: what touch told it about the patch
+    touch = isinstance(pred, OraclePredictor | TouchFilterPredictor)
+    post = pred.posterior() if touch else None
+    if post is not None:  # a touch filter: what touch told it about the patch
         named = ctrl.predictor.confident
         rec["touch_patch"] = max(post, key=post.get)
         rec["touch_p_true"] = post.get(job["patch"])

@@ -113,6 +113,37 @@ TOUCH_CONFIDENT = 0.9  # the posterior at which the touch bracket counts a patch
 TOUCH_CHANNELS: dict[str, tuple[int, ...]] = {"all": (0, 1, 2), "normal": (0,), "shear": (1, 2)}
 
 
+class PatchPosterior:
+    """A posterior over the hidden patch's hypotheses, kept by the touch filters (the touch
+    bracket and ``controller.touch_filter``): log-weights from a uniform prior, the most probable
+    hypothesis (ties go to the first: "none" in ``TOUCH_HYPOTHESES``) and when one first
+    reached ``TOUCH_CONFIDENT``."""
+
+    def __init__(self, hypotheses: tuple[str, ...] = TOUCH_HYPOTHESES) -> None:
+        self.hypotheses = tuple(hypotheses)
+        self.log_weights = np.zeros(len(self.hypotheses))
+        self.steps = 0
+        # (observed steps, patch) when a hypothesis first reached TOUCH_CONFIDENT
+        self.confident: tuple[int, str] | None = None
+
+    def update(self, log_likelihood: np.ndarray) -> int:
+        """Add one step's log-likelihoods (H,); returns the index of the most probable."""
+        self.log_weights += np.asarray(log_likelihood, np.float64)
+        best = int(np.argmax(self.log_weights))  # the first of equals
+        self.steps += 1
+        if self.confident is None and self.probabilities()[best] >= TOUCH_CONFIDENT:
+            self.confident = (self.steps, self.hypotheses[best])
+        return best
+
+    def probabilities(self) -> np.ndarray:
+        """(H,) the normalised posterior."""
+        w = np.exp(self.log_weights - self.log_weights.max())
+        return w / w.sum()
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(zip(self.hypotheses, self.probabilities().tolist(), strict=True))
+
+
 class OraclePredictor(BasePredictor):
     """Batched simulator rollouts from the env's true current state (``vision_only``: from
     the state it believes after what the camera saw).
@@ -180,11 +211,8 @@ class OraclePredictor(BasePredictor):
         self.touch_noise = float(touch_noise)
         self.touch_channels = touch_channels
         self.seed = int(seed)
-        self.log_weights: np.ndarray | None = None  # (len(TOUCH_HYPOTHESES),) with "touch"
+        self._posterior: PatchPosterior | None = None  # with "touch"
         self._hyp_objects: list[np.ndarray | None] = []  # per hypothesis; None: the truth
-        # (observed steps, patch) when a hypothesis first reached TOUCH_CONFIDENT
-        self.confident: tuple[int, str] | None = None
-        self._steps = 0
         if self.vision_only:
             tail = {"true": "-patch", "blind": ""}.get(belief, f"-{belief}")
             self.name = f"oracle-vision{tail}"
@@ -215,12 +243,11 @@ class OraclePredictor(BasePredictor):
                 f"(visually_identical); this env's info has none"
             )
         if self.belief == "touch":
-            self.log_weights = np.zeros(len(TOUCH_HYPOTHESES))
+            self._posterior = PatchPosterior(TOUCH_HYPOTHESES)
             self._hyp_objects = [None] * len(TOUCH_HYPOTHESES)
             episode = env.unwrapped.np_random_seed
             self._noise = np.random.default_rng([self.seed, max(int(episode), 0)])
             self._belief = {"friction_patch": TOUCH_HYPOTHESES[0]}
-            self.confident, self._steps = None, 0
             return
         patch = "none" if self.belief == "blind" else mirror_patch(info["friction_patch"])
         self._belief = {"friction_patch": patch}
@@ -228,10 +255,17 @@ class OraclePredictor(BasePredictor):
     def posterior(self) -> dict[str, float] | None:
         """The touch bracket's probability of each patch hypothesis now (None: another
         belief)."""
-        if self.log_weights is None:
-            return None
-        w = np.exp(self.log_weights - self.log_weights.max())
-        return dict(zip(TOUCH_HYPOTHESES, (w / w.sum()).tolist(), strict=True))
+        return None if self._posterior is None else self._posterior.as_dict()
+
+    @property
+    def log_weights(self) -> np.ndarray | None:
+        """(len(TOUCH_HYPOTHESES),) the touch bracket's log-weights (None: another belief)."""
+        return None if self._posterior is None else self._posterior.log_weights
+
+    @property
+    def confident(self) -> tuple[int, str] | None:
+        """(observed steps, patch) when a hypothesis first reached ``TOUCH_CONFIDENT``."""
+        return None if self._posterior is None else self._posterior.confident
 
     def current_pose(self) -> np.ndarray | None:
         """The true pose (the oracle knows the state); ``vision_only``: the last seen one
@@ -291,17 +325,14 @@ class OraclePredictor(BasePredictor):
         felt = felt + self._noise.normal(0.0, self.touch_noise, felt.shape)  # every value's
         ch = list(TOUCH_CHANNELS[self.touch_channels])  # (so "all" draws as it always did)
         felt = felt[..., ch]
-        carried = []
+        carried, loglik = [], np.zeros(len(TOUCH_HYPOTHESES))
         for i, patch in enumerate(TOUCH_HYPOTHESES):
             objects, taxels = self._carry(self._hyp_objects[i], action, {"friction_patch": patch})
             carried.append(objects)
             err = float(np.sum((felt - taxels[..., ch].astype(np.float64)) ** 2))
-            self.log_weights[i] -= err / (2.0 * self.touch_noise**2)
-        best = int(np.argmax(self.log_weights))  # the first of equals: "none"
+            loglik[i] = -err / (2.0 * self.touch_noise**2)
+        best = self._posterior.update(loglik)  # the first of equals: "none"
         self._belief = {"friction_patch": TOUCH_HYPOTHESES[best]}
-        self._steps += 1
-        if self.confident is None and self.posterior()[TOUCH_HYPOTHESES[best]] >= TOUCH_CONFIDENT:
-            self.confident = (self._steps, TOUCH_HYPOTHESES[best])
         if not info["occluded"]:
             self._hyp_objects = [None] * len(TOUCH_HYPOTHESES)  # the camera sees the truth
             self._believe(None)

@@ -29,25 +29,22 @@ written atomically, checked on load.
 from __future__ import annotations
 
 import itertools
-import json
-import os
-import shutil
-import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
-from core.io import sha256_file, write_text
+from worldmodel.models.module_dir import (
+    load_module_weights,
+    read_module_meta,
+    save_module_dir,
+)
 
 FORMAT = "spots-mpc-dynamics-head"
 SCHEMA = 1
-CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
 
 
 @dataclass(frozen=True)
@@ -273,67 +270,18 @@ def fit_dynamics(
 
 def save_dynamics(directory: str | Path, model: PoseDynamics, extra: dict | None = None) -> Path:
     """Write the head to ``directory`` atomically (a temporary sibling swapped in)."""
-    directory = Path(directory)
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.tmp-", dir=directory.parent))
-    try:
-        tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-        save_file(tensors, str(tmp / WEIGHTS_FILE), metadata={"format": FORMAT})
-        meta = {
-            "format": FORMAT,
-            "schema": SCHEMA,
-            "config": model.config.to_dict(),
-            "extra": extra or {},
-            "files": {WEIGHTS_FILE: sha256_file(tmp / WEIGHTS_FILE)},
-        }
-        write_text(tmp / CONFIG_FILE, json.dumps(meta, indent=1, sort_keys=True) + "\n")
-        if directory.exists():
-            old = directory.with_name(f".{directory.name}.old-{os.getpid()}")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(directory, old)
-            os.replace(tmp, directory)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, directory)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    return directory
+    return save_module_dir(directory, model, FORMAT, SCHEMA, model.config.to_dict(), extra)
 
 
 def read_dynamics_meta(directory: str | Path) -> dict[str, Any]:
     """config.json of a head directory, checked for format and schema."""
-    p = Path(directory) / CONFIG_FILE
-    if not p.is_file():
-        raise ValueError(f"{directory}: no {CONFIG_FILE}; not a dynamics-head directory")
-    try:
-        meta = json.loads(p.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{p}: not valid JSON ({e})") from None
-    if meta.get("format") != FORMAT or meta.get("schema") != SCHEMA:
-        raise ValueError(
-            f"{p}: format {meta.get('format')!r} schema {meta.get('schema')!r}; expected "
-            f"{FORMAT!r} schema {SCHEMA}"
-        )
-    return meta
+    return read_module_meta(directory, FORMAT, SCHEMA, "dynamics-head")
 
 
 def load_dynamics(directory: str | Path) -> tuple[PoseDynamics, dict[str, Any]]:
     """(model in eval mode, config.json) of a head saved by :func:`save_dynamics`; a changed,
     truncated or mismatched weights file is refused with a ValueError naming it."""
-    directory = Path(directory)
     meta = read_dynamics_meta(directory)
-    w = directory / WEIGHTS_FILE
-    if not w.is_file():
-        raise ValueError(f"{directory}: {WEIGHTS_FILE} is missing")
-    if sha256_file(w) != meta["files"].get(WEIGHTS_FILE):
-        raise ValueError(f"{w}: sha256 differs from config.json's (corrupted or swapped)")
-    cfg = DynamicsConfig(**meta["config"])
-    model = PoseDynamics(cfg)
-    try:
-        state = load_file(str(w))
-        model.load_state_dict(state, strict=True)
-    except (SafetensorError, RuntimeError) as e:
-        raise ValueError(f"{w}: does not fit the head config.json describes ({e})") from None
-    model.eval()
+    model = PoseDynamics(DynamicsConfig(**meta["config"]))
+    load_module_weights(directory, meta, model, "head")
     return model, meta

@@ -1,0 +1,124 @@
+"""The learned touch filter: the touch bracket with the simulator replaced by a learned model.
+
+The touch bracket (``OraclePredictor(belief="touch")``) carries one box state per patch
+hypothesis through an occlusion and weighs the hypotheses by how well each one's simulated
+taxels match the felt ones; knowing the physics, it earns 32 of the 45 points that touch can
+add on ``turn-long-occluded``. :class:`TouchFilterPredictor` does the same with learned parts
+only:
+
+- the **touch step model** (``worldmodel.models.touch_step``, ``checkpoints/touch``): for a
+  state, an action and a patch hypothesis, the box's pose change over the step and the 48
+  taxel values it reads;
+- per hypothesis (``TOUCH_HYPOTHESES``, a uniform prior) a carried box pose: on a frame the
+  camera sees (a confident marker estimate) every hypothesis restarts from the marker pose;
+  while it is hidden each takes the model's pose change under its patch with the executed
+  action;
+- after every executed step each hypothesis' log-weight takes
+  ``-|felt - predicted|^2 / (2 sigma^2)`` over the ``touch_channels`` values, where
+  ``sigma`` is the model's held-out RMS taxel error in contact (``taxel_sigma``) unless given;
+- the planning predictions are a pose-space dynamics head's (``DynamicsPredictor``; the
+  benchmark's ``vision-touch-primitive`` uses the ``vision`` head, chained, the
+  ``vision-primitive`` arm's), started from the most probable hypothesis' pose: the filter
+  replaces the head's own carry under occlusion, nothing else.
+
+So ``vision-touch-primitive`` against ``vision-primitive`` is touch's worth with every part
+learned, as the touch bracket against the vision-only bracket is with the physics known. The
+model is fitted on the seen patches only; the benchmark's patches are the unseen corners, whose
+cells (ix, iy) = (+-1, +-1) the model has to generalise to.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from controller.dynamics import DynamicsPredictor
+from controller.predictors import (
+    TOUCH_CHANNELS,
+    TOUCH_HYPOTHESES,
+    BasePredictor,
+    PatchPosterior,
+)
+from worldmodel.models.touch_step import (
+    POSE_DIM,
+    apply_change,
+    load_touch_step,
+    patch_code,
+    touch_features,
+)
+
+
+class TouchFilterPredictor(DynamicsPredictor):
+    """A dynamics head whose box pose under occlusion comes from a learned touch filter.
+
+    head: the planning head's directory (see :class:`DynamicsPredictor`; ``**head_kw`` its
+    options, e.g. ``chain=True``, ``continuation``; its own carry is replaced). touch: a touch
+    step model directory (``benchmarks/train_touch.py``). sigma: the likelihood's taxel noise
+    (N per value; None: the model's held-out ``taxel_sigma``). touch_channels: which of a
+    taxel's values the likelihood reads (``TOUCH_CHANNELS``). hypotheses: the patch
+    hypotheses (default ``TOUCH_HYPOTHESES``: every patch, "none" first)."""
+
+    def __init__(self, head: str | Path, touch: str | Path, sigma: float | None = None,
+                 touch_channels: str = "all", hypotheses: tuple[str, ...] = TOUCH_HYPOTHESES,
+                 **head_kw) -> None:  # fmt: skip
+        if head_kw.get("anaesthetised"):
+            raise ValueError("a touch filter reads the taxels; anaesthetised=True is refused")
+        if touch_channels not in TOUCH_CHANNELS:
+            raise ValueError(f"touch_channels={touch_channels!r}; allowed: {tuple(TOUCH_CHANNELS)}")
+        super().__init__(head, **{**head_kw, "carry": False})
+        self.touch = load_touch_step(touch)[0]
+        self.touch_dir = Path(touch)
+        s = self.touch.config.taxel_sigma if sigma is None else sigma
+        if not (isinstance(s, int | float) and np.isfinite(s) and s > 0):
+            raise ValueError(f"sigma={s!r}; allowed: a finite number > 0 (N)"
+                             + (" (the model records none)" if sigma is None else ""))  # fmt: skip
+        self.sigma = float(s)
+        self.touch_channels = touch_channels
+        ch = TOUCH_CHANNELS[touch_channels]
+        self._values = np.array([i for i in range(48) if i % 3 in ch])  # (4, 4, 3) flattened
+        self.hypotheses = tuple(hypotheses)
+        self._codes = np.stack([patch_code(p) for p in self.hypotheses])  # (H, 3)
+        self._posterior: PatchPosterior | None = None
+        self._poses: np.ndarray | None = None  # (H, 3) carried box pose per hypothesis
+        self.name = f"{self.name}+touch:{self.touch_dir.name}"
+
+    def reset(self, env, obs: dict, info: dict) -> None:
+        super().reset(env, obs, info)
+        self._posterior = PatchPosterior(self.hypotheses)
+        self._poses = np.tile(self.tracker.raw()["obj_vision"], (len(self.hypotheses), 1))
+
+    def posterior(self) -> dict[str, float] | None:
+        """The probability of each patch hypothesis now (None before ``reset``)."""
+        return None if self._posterior is None else self._posterior.as_dict()
+
+    @property
+    def confident(self) -> tuple[int, str] | None:
+        """(observed steps, patch) when a hypothesis first reached ``TOUCH_CONFIDENT``."""
+        return None if self._posterior is None else self._posterior.confident
+
+    def carried_poses(self) -> np.ndarray:
+        """(H, 3) each hypothesis' box pose now (x, y, yaw)."""
+        return self._poses.copy()
+
+    def step_predictions(self, before: dict, action: np.ndarray) -> np.ndarray:
+        """(H, 51) the members' mean pose change (box frame) and taxels of ``action`` (2,)
+        from the raw state ``before`` with each hypothesis' carried pose and patch."""
+        f = touch_features(before["ee_xy"], self._poses, before["prev_action"], action,
+                           self._codes)  # fmt: skip
+        return self.touch.predict(f)[0]
+
+    def observe(self, obs: dict, info: dict) -> None:
+        BasePredictor.observe(self, obs, info)
+        before = self.tracker.raw()
+        self.tracker.observe(obs, info)
+        now = self.tracker.raw()
+        pred = self.step_predictions(before, now["prev_action"])
+        felt = np.asarray(obs["tactile"], np.float64).reshape(-1)[self._values]
+        err = np.sum((pred[:, POSE_DIM:][:, self._values] - felt) ** 2, -1)
+        best = self._posterior.update(-err / (2.0 * self.sigma**2))
+        if now["vision_stale"] == 0:  # the camera sees the box: every hypothesis restarts there
+            self._poses = np.tile(now["obj_vision"], (len(self.hypotheses), 1))
+        else:
+            self._poses = apply_change(self._poses, pred[:, :POSE_DIM])
+            self.tracker.set_vision(self._poses[best])
