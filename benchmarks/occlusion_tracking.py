@@ -28,7 +28,10 @@ true pose there:
   default noise): the most probable patch hypothesis' carried state at t, simulated with that
   patch (the best estimate with vision, touch and the physics up to the patch);
 - one row per head: the head's prediction at step 10 of the executed sequence from its
-  features at t (the anchor plus the predicted change, the members' mean).
+  features at t (the anchor plus the predicted change, the members' mean). The learned touch
+  filter (``vision-touch-primitive``, ``controller.touch_filter``) is such a head: the
+  ``vision`` head from the filter's most probable hypothesis' carried pose, the learned
+  counterpart of the ``oracle-vision-touch`` row.
 
 Per row: mean position error (cm) and yaw error (deg) at step 10, with 95% percentile
 bootstrap intervals over the decision points resampled by episode (``--bootstrap`` resamples;
@@ -228,7 +231,8 @@ class TrackingConfig:
     heads: list[str] = option(
         default_factory=lambda: list(DEFAULT_HEADS),
         nargs="*",
-        help=f"dynamics heads scored: {', '.join(HEAD_ARMS)} or head:DIR[+anaesthetised]",
+        help=f"dynamics heads scored: {', '.join(HEAD_ARMS)}, vision-touch-primitive (the learned "
+        "touch filter) or head:DIR[+anaesthetised]",
     )
     suite: str = option(
         "turn", help="task suite (envs.tasks.SUITES), run with its occlusion and success rule"
@@ -258,6 +262,12 @@ class TrackingConfig:
     )
     unseen_frames: Literal["hold", "filter", "predict"] = option(
         "hold", help="what the heads' world models do with an occluded frame (push_to_goal.py's)"
+    )
+    touch_model: Path | None = option(
+        None,
+        help="the touch step model of a learned touch filter head (vision-touch-primitive: the "
+        "vision head from the filter's most probable carried pose)",
+        unset="default: checkpoints/touch",
     )
     horizon: int = option(10, help="steps ahead scored (every head's trained lookahead)")
     bootstrap: int = option(2000, help="bootstrap resamples of the episodes (>= 100)")
@@ -309,6 +319,7 @@ class TrackingConfig:
             success_rule=self.success_rule,
             head_carry=self.head_carry,
             unseen_frames=self.unseen_frames,
+            touch_model=self.touch_model,
             workers=self.workers,
         )
 

@@ -47,12 +47,13 @@ from tqdm import tqdm
 from benchmarks.provenance import code_version, machine_info
 from core.cli import UsageError, cli_main, option
 from core.io import atomic_path, check_writable, sha256_file, write_csv, write_json
-from core.patches import SEEN_PATCHES
+from core.patches import FRICTION_PATCHES, SEEN_PATCHES
 from worldmodel.models.touch_step import (
     POSE_DIM,
     TouchFitConfig,
     TouchStepConfig,
     TouchStepModel,
+    apply_change,
     fit_touch_step,
     in_contact,
     patch_code,
@@ -65,8 +66,9 @@ from worldmodel.models.touch_step import (
 PROG = "train_touch"
 REPRODUCE_FILE = "reproduce.npz"
 REPRODUCE_SAMPLES = 256
+CARRY_STEPS = 10  # the dead-reckoning score's horizon (occlusion_tracking.py's)
 TOUCH_KEYS = ("touch_ee_xy", "touch_obj", "touch_prev_action", "touch_actions", "touch_next",
-              "touch_taxels", "touch_patches")  # fmt: skip
+              "touch_taxels", "touch_patches", "touch_step", "patch")  # fmt: skip
 
 
 @dataclass
@@ -125,17 +127,43 @@ def load_touch_data(folders: list[Path]) -> tuple[list[dict[str, np.ndarray]], l
     return episodes, files
 
 
+def history(ep: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """What the episode's steps had just felt and done, (S, 48) taxels and (S, 3) box pose
+    changes (its frame), from its consecutive touch rows: the taxels read at step t are those
+    of step t - 1's executed action (the first sample) under the episode's own patch (the same
+    simulation, bit for bit), the change is that of the recorded true poses; at the first step
+    the reset's (no contact: 0 N; no motion)."""
+    s = len(ep["touch_obj"])
+    if not np.array_equal(ep["touch_step"], np.arange(s)):
+        raise UsageError("touch rows are not every step of the episode (touch_step is not "
+                         "0, 1, 2, ...); collect with dynamics_data.py --touch-steps")  # fmt: skip
+    names = [str(x) for x in ep["touch_patches"]]
+    onehot = np.asarray(ep["patch"])[0]
+    own = FRICTION_PATCHES[int(np.argmax(onehot))] if onehot.any() else None
+    if own not in names:
+        raise UsageError(f"the episode's own patch {own!r} is not among its touch hypotheses "
+                         f"{names}: its felt taxels cannot be read back")  # fmt: skip
+    read = ep["touch_taxels"][:, names.index(own), 0].reshape(s, -1).astype(np.float64)
+    felt = np.concatenate([np.zeros((1, read.shape[1])), read[:-1]])
+    obj = np.asarray(ep["touch_obj"], np.float64)
+    change = np.concatenate([np.zeros((1, 3)), pose_targets(obj[:-1], obj[1:])])
+    return felt, change
+
+
 def samples(ep: dict[str, np.ndarray], patches: list[str] | None = None
             ) -> tuple[np.ndarray, np.ndarray, list[str]]:  # fmt: skip
-    """Inputs (S, P, N, 11) and targets (S, P, N, 51) of an episode's touch samples, for its
+    """Inputs (S, P, N, 62) and targets (S, P, N, 51) of an episode's touch samples, for its
     hypotheses among ``patches`` (None: all of them), and those hypotheses' names."""
     names = [str(x) for x in ep["touch_patches"]]
     keep = [i for i, n in enumerate(names) if patches is None or n in patches]
     codes = np.stack([patch_code(names[i]) for i in keep])  # (P, 3)
+    felt, change = history(ep)
     ee = ep["touch_ee_xy"][:, None, None]
     obj = ep["touch_obj"][:, None, None]
     acts = ep["touch_actions"][:, None].astype(np.float64)
-    x = touch_features(ee, obj, ep["touch_prev_action"][:, None, None], acts, codes[None, :, None])
+    prev = ep["touch_prev_action"][:, None, None]
+    x = touch_features(ee, obj, prev, acts, codes[None, :, None], change[:, None, None],
+                       felt[:, None, None])  # fmt: skip
     nxt = ep["touch_next"][:, keep]
     tax = ep["touch_taxels"][:, keep].reshape(*nxt.shape[:3], -1).astype(np.float64)
     y = np.concatenate([pose_targets(obj, nxt), tax], -1)
@@ -145,7 +173,7 @@ def samples(ep: dict[str, np.ndarray], patches: list[str] | None = None
 def patch_scores(model: TouchStepModel, x: np.ndarray, y: np.ndarray,
                  names: list[str]) -> dict[str, float]:  # fmt: skip
     """``patch_r2_taxels``, ``patch_r2_pose`` and ``patch_top1`` (module docstring) of samples
-    x (S, P, N, 11), y (S, P, N, 51) over their P hypotheses ``names``, in contact (any
+    x (S, P, N, 62), y (S, P, N, 51) over their P hypotheses ``names``, in contact (any
     hypothesis' taxels nonzero)."""
     s, p, n = y.shape[:3]
     pred = model.predict(x.reshape(-1, x.shape[-1]))[0].reshape(s, p, n, -1)
@@ -167,6 +195,42 @@ def patch_scores(model: TouchStepModel, x: np.ndarray, y: np.ndarray,
     top1 = float(np.mean(np.argmin(d, -1) == np.arange(p)[None]))
     return {"patch_r2_taxels": r2(slice(POSE_DIM, None)), "patch_r2_pose": r2(slice(0, POSE_DIM)),
             "patch_top1": top1, "contact_samples": len(yy), "hypotheses": names}  # fmt: skip
+
+
+def carry_scores(model: TouchStepModel, episodes: list[dict], horizon: int = CARRY_STEPS
+                 ) -> dict[str, float]:  # fmt: skip
+    """Dead reckoning as the filter does it: from every step t at which the fingertip feels
+    the box, the true pose carried through the executed actions t .. t + horizon - 1 by the
+    model's own predicted changes (fed the felt taxels and its own last change), under the
+    episode's own patch and under "none"; mean error at t + horizon (cm, deg), next to "the
+    box stands still" there."""
+    err: dict[str, list[np.ndarray]] = {"own": [], "none": [], "still": []}
+    for ep in episodes:
+        s = len(ep["touch_obj"])
+        felt, change = history(ep)
+        starts = np.flatnonzero(in_contact(felt[: max(s - horizon, 0)]))
+        if len(starts) == 0:
+            continue
+        own = FRICTION_PATCHES[int(np.argmax(np.asarray(ep["patch"])[0]))]
+        true = np.asarray(ep["touch_obj"], np.float64)
+        for key, patch in (("own", own), ("none", "none")):
+            pose, last = true[starts].copy(), change[starts].copy()
+            for k in range(horizon):
+                t = starts + k
+                f = touch_features(ep["touch_ee_xy"][t], pose, ep["touch_prev_action"][t],
+                                   ep["touch_actions"][t, 0].astype(np.float64),
+                                   patch_code(patch)[None], last, felt[t])  # fmt: skip
+                last = model.predict(f)[0][:, :POSE_DIM]
+                pose = apply_change(pose, last)
+            err[key].append(pose - true[starts + horizon])
+        err["still"].append(true[starts] - true[starts + horizon])
+    out: dict[str, float] = {"carry_starts": int(sum(len(e) for e in err["still"]))}
+    for key, parts in err.items():
+        e = np.concatenate(parts) if parts else np.full((1, 3), np.nan)
+        out[f"carry_{key}_cm"] = 100 * float(np.mean(np.linalg.norm(e[:, :2], axis=1)))
+        yaw = np.arctan2(np.sin(e[:, 2]), np.cos(e[:, 2]))
+        out[f"carry_{key}_deg"] = float(np.degrees(np.mean(np.abs(yaw))))
+    return out
 
 
 def flat(a: np.ndarray) -> np.ndarray:
@@ -211,7 +275,8 @@ def run(cfg: TrainTouchConfig) -> dict:
     wall = time.perf_counter() - t0
     scores = {"held_out": {**score(model, xv, yv), **patch_scores(
         model, np.concatenate([parts[i][0] for i in val_eps]),
-        np.concatenate([parts[i][1] for i in val_eps]), names)}}  # fmt: skip
+        np.concatenate([parts[i][1] for i in val_eps]), names),
+        **carry_scores(model, [episodes[i] for i in val_eps])}}  # fmt: skip
     eval_files = []
     for folder in cfg.eval:
         eps, fl = load_touch_data([folder])
@@ -223,6 +288,7 @@ def run(cfg: TrainTouchConfig) -> dict:
                 **score(model, flat(x), flat(y)),
                 **patch_scores(model, x, y, got[0][2]),
             }
+        scores[f"{Path(folder).name}:seen"].update(carry_scores(model, eps))
         unseen_only = [samples(ep, [n for n in map(str, ep["touch_patches"])
                                     if n not in SEEN_PATCHES]) for ep in eps]  # fmt: skip
         if unseen_only and unseen_only[0][2]:
@@ -251,13 +317,16 @@ def run(cfg: TrainTouchConfig) -> dict:
                             predicted=model.predict(xv[keep])[0])  # fmt: skip
     print(f"wrote {out} (taxel_sigma {model.config.taxel_sigma:.4f} N, {wall:.0f} s)")
     print(f"\n{'set':<22}{'pose mm':>8}{'still':>7}{'yaw deg':>8}{'still':>7}{'taxel N':>8}"
-          f"{'R2 tax':>8}{'R2 pose':>8}{'top1':>6}")  # fmt: skip
+          f"{'R2 tax':>8}{'R2 pose':>8}{'top1':>6}   "
+          "carry10 cm/deg: own / none / still")  # fmt: skip
+    nan = float("nan")
     for name, r in scores.items():
+        carry = " / ".join(f"{r.get(f'carry_{k}_cm', nan):.2f} {r.get(f'carry_{k}_deg', nan):.1f}"
+                           for k in ("own", "none", "still"))  # fmt: skip
         print(f"{name:<22}{r['pose_rmse_mm']:>8.3f}{r['still_mm']:>7.3f}{r['yaw_rmse_deg']:>8.3f}"
               f"{r['still_deg']:>7.3f}{r['taxel_rmse_contact']:>8.4f}"
-              f"{r.get('patch_r2_taxels', float('nan')):>8.2f}"
-              f"{r.get('patch_r2_pose', float('nan')):>8.2f}"
-              f"{r.get('patch_top1', float('nan')):>6.2f}")  # fmt: skip
+              f"{r.get('patch_r2_taxels', nan):>8.2f}{r.get('patch_r2_pose', nan):>8.2f}"
+              f"{r.get('patch_top1', nan):>6.2f}   {carry}")  # fmt: skip
     result = {"config": asdict(cfg), "samples": len(xt), "train_s": wall, "scores": scores,
               "taxel_sigma": model.config.taxel_sigma}  # fmt: skip
     if cfg.json is not None:

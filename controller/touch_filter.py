@@ -9,7 +9,8 @@ only:
 - the **touch step model** (``worldmodel.models.touch_step``, ``checkpoints/touch``): for a
   state, an action and a patch hypothesis, the box's pose change over the step and the 48
   taxel values it reads;
-- per hypothesis (``TOUCH_HYPOTHESES``, a uniform prior) a carried box pose: on a frame the
+- per hypothesis (``TOUCH_HYPOTHESES``, a uniform prior) a carried box pose (and its last
+  predicted change, the model's input of the box's motion): on a frame the
   camera sees (a confident marker estimate) every hypothesis restarts from the marker pose;
   while it is hidden each takes the model's pose change under its patch with the executed
   action;
@@ -87,6 +88,8 @@ class TouchFilterPredictor(DynamicsPredictor):
         super().reset(env, obs, info)
         self._posterior = PatchPosterior(self.hypotheses)
         self._poses = np.tile(self.tracker.raw()["obj_vision"], (len(self.hypotheses), 1))
+        self._changes = np.zeros_like(self._poses)  # each hypothesis' last predicted change
+        self._felt = np.asarray(obs["tactile"], np.float64).reshape(-1).copy()
 
     def posterior(self) -> dict[str, float] | None:
         """The probability of each patch hypothesis now (None before ``reset``)."""
@@ -103,9 +106,10 @@ class TouchFilterPredictor(DynamicsPredictor):
 
     def step_predictions(self, before: dict, action: np.ndarray) -> np.ndarray:
         """(H, 51) the members' mean pose change (box frame) and taxels of ``action`` (2,)
-        from the raw state ``before`` with each hypothesis' carried pose and patch."""
+        from the raw state ``before`` with each hypothesis' carried pose, patch and last
+        predicted change, and the taxels the last step read."""
         f = touch_features(before["ee_xy"], self._poses, before["prev_action"], action,
-                           self._codes)  # fmt: skip
+                           self._codes, self._changes, self._felt)  # fmt: skip
         return self.touch.predict(f)[0]
 
     def observe(self, obs: dict, info: dict) -> None:
@@ -117,6 +121,8 @@ class TouchFilterPredictor(DynamicsPredictor):
         felt = np.asarray(obs["tactile"], np.float64).reshape(-1)[self._values]
         err = np.sum((pred[:, POSE_DIM:][:, self._values] - felt) ** 2, -1)
         best = self._posterior.update(-err / (2.0 * self.sigma**2))
+        self._felt = np.asarray(obs["tactile"], np.float64).reshape(-1).copy()
+        self._changes = pred[:, :POSE_DIM]
         if now["vision_stale"] == 0:  # the camera sees the box: every hypothesis restarts there
             self._poses = np.tile(now["obj_vision"], (len(self.hypotheses), 1))
         else:

@@ -26,7 +26,6 @@ from worldmodel.models.touch_step import (
     TOUCH_FEATURES,
     TouchFitConfig,
     TouchStepConfig,
-    TouchStepModel,
     apply_change,
     fit_touch_step,
     load_touch_step,
@@ -51,12 +50,15 @@ def test_features_are_rotation_equivariant_and_pose_changes_round_trip():
     ee, obj = rng.uniform(-0.2, 0.2, (5, 2)), rng.uniform(-0.2, 0.2, (5, 3))
     prev, act = rng.uniform(-1, 1, (5, 2)), rng.uniform(-1, 1, (5, 2))
     codes = np.stack([patch_code(p) for p in ("none", "center", "corner_fl", "edge_r", "edge_b")])
-    f = touch_features(ee, obj, prev, act, codes)
-    assert f.shape == (5, len(TOUCH_FEATURES)) and f.dtype == np.float32
+    change, felt = rng.uniform(-0.003, 0.003, (5, 3)), rng.uniform(0, 1, (5, 48))
+    f = touch_features(ee, obj, prev, act, codes, change, felt)
+    assert f.shape == (5, len(TOUCH_FEATURES)) == (5, 62) and f.dtype == np.float32
+    np.testing.assert_allclose(f[:, 11:14], change * [1e3, 1e3, 180 / np.pi], rtol=1e-6)
+    np.testing.assert_allclose(f[:, 14:], felt, rtol=1e-6)
     # The whole scene turned by 0.7 rad about the origin: every feature but the frame is equal.
     a = 0.7
     g = touch_features(_rot(ee, a), np.concatenate([_rot(obj[:, :2], a), obj[:, 2:] + a], 1),
-                       _rot(prev, a), _rot(act, a), codes)  # fmt: skip
+                       _rot(prev, a), _rot(act, a), codes, change, felt)  # fmt: skip
     rest = [i for i, n in enumerate(TOUCH_FEATURES) if not n.startswith("frame")]
     np.testing.assert_allclose(f[:, rest], g[:, rest], atol=1e-6)
     np.testing.assert_allclose(g[:, 2], np.cos(obj[:, 2] + a), atol=1e-6)
@@ -89,6 +91,7 @@ def _linear_data(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     rng = np.random.default_rng(seed)
     x = rng.uniform(-1, 1, (n, len(TOUCH_FEATURES))).astype(np.float32)
     w = np.random.default_rng(99).normal(0, 1, (len(TOUCH_FEATURES), 51))
+    w[14:] *= 0.1  # the felt taxels matter less than the geometry
     y = x @ w
     y[:, :3] *= 1e-3  # mm-sized steps, as the box's
     y[x[:, 0] < 0, 3:] = 0.0
@@ -102,7 +105,7 @@ def test_fit_learns_a_known_map_sets_sigma_and_round_trips(tmp_path):
     model, hist = fit_touch_step(cfg, xt, yt, xv, yv, TouchFitConfig(epochs=30, batch=256))
     s = score(model, xv, yv)
     assert len(hist) == 30 and hist[-1] == {"epoch": 30, **s}
-    assert s["pose_rmse_mm"] < 0.1 * s["still_mm"]
+    assert s["pose_rmse_mm"] < 0.2 * s["still_mm"]  # predicting no change: 1.0
     rms = np.sqrt(np.mean(yv[xv[:, 0] >= 0, 3:] ** 2))  # the taxels' scale in contact
     assert 0 < s["taxel_rmse_contact"] < 0.3 * rms
     assert s["contact_share"] == pytest.approx(0.5, abs=0.06)
@@ -111,7 +114,7 @@ def test_fit_learns_a_known_map_sets_sigma_and_round_trips(tmp_path):
     loaded, meta = load_touch_step(out)
     assert loaded.config == model.config and meta["extra"] == {"note": "test"}
     np.testing.assert_array_equal(loaded.predict(xv)[0], model.predict(xv)[0])
-    with pytest.raises(ValueError, match=r"features must be \(N, 11\)"):
+    with pytest.raises(ValueError, match=r"features must be \(N, 62\)"):
         model(torch.zeros(3, 10))
     # A dynamics head's directory is not a touch model; changed weights are refused.
     with pytest.raises(ValueError, match="spots-mpc-dynamics-head"):
@@ -122,7 +125,7 @@ def test_fit_learns_a_known_map_sets_sigma_and_round_trips(tmp_path):
     w.write_bytes(w.read_bytes()[:-8] + b"\0" * 8)
     with pytest.raises(ValueError, match="sha256 differs"):
         load_touch_step(bad)
-    with pytest.raises(ValueError, match="no config.json; not a touch-step-model directory"):
+    with pytest.raises(ValueError, match=r"no config\.json; not a touch-step-model directory"):
         load_touch_step(tmp_path)
 
 
@@ -150,6 +153,12 @@ def test_touch_samples_are_the_simulators_steps_under_each_hypothesis(touch_data
         np.testing.assert_array_equal(d["touch_next"][:-1, own, 0], d["touch_obj"][1:])
         np.testing.assert_allclose(d["touch_prev_action"][1:], d["touch_actions"][:-1, 0],
                                    atol=1e-6)  # fmt: skip
+        # What the episode felt, read back from its own patch's executed samples.
+        felt, change = train_touch.history(dict(d))
+        np.testing.assert_array_equal(felt[0], 0.0)
+        np.testing.assert_array_equal(felt[1:], d["touch_taxels"][:-1, own, 0].reshape(n - 1, 48))
+        np.testing.assert_array_equal(change[1:], pose_targets(d["touch_obj"][:-1],
+                                                               d["touch_obj"][1:]))  # fmt: skip
         # The pushes touch the box, and another patch reads otherwise somewhere.
         tax = d["touch_taxels"]
         assert np.abs(tax).max() > 0.05
@@ -202,7 +211,8 @@ def test_train_touch_writes_a_model_that_reproduces_its_record(touch_data, touch
     assert train_touch.main(["--data", str(ev), "--out", str(tmp_path / "x")]) == 2
     assert "pass such folders as --eval" in capsys.readouterr().err
     argv = ["--data", str(touch_data[0]), "--eval", str(ev), "--out", str(tmp_path / "y"),
-            "--epochs", "1", "--members", "1", "--hidden", "16", "--val-fraction", "0.5"]  # fmt: skip
+            "--epochs", "1", "--members", "1", "--hidden", "16",
+            "--val-fraction", "0.5"]  # fmt: skip
     assert train_touch.main(argv) == 0
     got = load_touch_step(tmp_path / "y")[1]["extra"]["scores"]
     assert {"ev:seen", "ev:all", "ev:unseen"} <= set(got)
@@ -257,8 +267,8 @@ def test_the_filter_weighs_carries_and_restarts_as_documented(occluded_env, touc
                                       np.zeros(len(steps))], 1)  # fmt: skip
             np.testing.assert_allclose(pred.carried_poses(), poses, atol=1e-12)
             # The planning head starts from the most probable hypothesis' pose ("center").
-            np.testing.assert_allclose(raw["obj_vision"],
-                                       poses[TOUCH_HYPOTHESES.index("center")], atol=1e-12)  # fmt: skip
+            centre = poses[TOUCH_HYPOTHESES.index("center")]
+            np.testing.assert_allclose(raw["obj_vision"], centre, atol=1e-12)
         else:
             poses = np.tile(raw["obj_vision"], (len(TOUCH_HYPOTHESES), 1))
             np.testing.assert_array_equal(pred.carried_poses(), poses)

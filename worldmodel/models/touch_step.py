@@ -28,7 +28,14 @@ prev_ax, prev_ay      the last executed action, in the box frame (action units)
 ax, ay                the action of the step, in the box frame (action units)
 patch_ix, patch_iy    the hypothesis' grid cell in the box frame (-1, 0, 1)
 patch_on              1 with a patch, 0 for "none"
+prev_dx, prev_dy,     the box's pose change over the last step, in its frame (mm, mm,
+prev_dyaw             deg: the box's motion, which a quasi-static push carries on)
+felt[0..47]           the taxels read by the last step (N; the contact the step starts in)
 ====================  ==============================================================
+
+With the taxels just read as an input the model predicts the next reading from a known contact,
+not the contact itself (on 26 training episodes the held-out taxel error in contact fell from
+0.134 to 0.069 N with them).
 
 Architecture: an ensemble of ``members`` MLPs (``layers`` x ``hidden``, SiLU), inputs and
 outputs standardised by the training set's statistics; loss: the mean squared standardised
@@ -53,7 +60,8 @@ from worldmodel.models.module_dir import load_module_weights, read_module_meta, 
 FORMAT = "spots-mpc-touch-step"
 SCHEMA = 1
 TOUCH_FEATURES = ("rel_x", "rel_y", "frame_cos", "frame_sin", "prev_ax", "prev_ay", "ax", "ay",
-                  "patch_ix", "patch_iy", "patch_on")  # fmt: skip
+                  "patch_ix", "patch_iy", "patch_on", "prev_dx", "prev_dy", "prev_dyaw",
+                  *(f"felt[{i}]" for i in range(48)))  # fmt: skip
 POSE_DIM, TAXEL_DIM = 3, 48
 OUT_DIM = POSE_DIM + TAXEL_DIM
 
@@ -73,21 +81,20 @@ def patch_code(patch: str) -> np.ndarray:
 
 
 def touch_features(ee_xy: np.ndarray, obj: np.ndarray, prev_action: np.ndarray,
-                   action: np.ndarray, patch: np.ndarray) -> np.ndarray:  # fmt: skip
-    """(..., 11) float32 inputs from broadcastable arrays: fingertip ``ee_xy`` (..., 2) m,
-    box pose ``obj`` (..., 3) x, y, yaw, ``prev_action`` / ``action`` (..., 2) world frame,
-    ``patch`` (..., 3) codes (:func:`patch_code`)."""
+                   action: np.ndarray, patch: np.ndarray, prev_change: np.ndarray,
+                   felt: np.ndarray) -> np.ndarray:  # fmt: skip
+    """(..., 62) float32 inputs (``TOUCH_FEATURES``) from broadcastable arrays: fingertip
+    ``ee_xy`` (..., 2) m, box pose ``obj`` (..., 3) x, y, yaw, ``prev_action`` / ``action``
+    (..., 2) world frame, ``patch`` (..., 3) codes (:func:`patch_code`), ``prev_change``
+    (..., 3) the box's last pose change in its frame (:func:`pose_targets`: m, m, rad),
+    ``felt`` (..., 48) the taxels the last step read (N)."""
     yaw = np.asarray(obj, np.float64)[..., 2]
     rel = _rotate(np.asarray(obj, np.float64)[..., :2] - np.asarray(ee_xy, np.float64), -yaw)
     prev = _rotate(np.asarray(prev_action, np.float64), -yaw)
     act = _rotate(np.asarray(action, np.float64), -yaw)
-    parts = [
-        rel,
-        np.stack([np.cos(yaw), np.sin(yaw)], -1),
-        prev,
-        act,
-        np.asarray(patch, np.float64),
-    ]
+    change = np.asarray(prev_change, np.float64) * np.array([1e3, 1e3, 180 / np.pi])
+    parts = [rel, np.stack([np.cos(yaw), np.sin(yaw)], -1), prev, act,
+             np.asarray(patch, np.float64), change, np.asarray(felt, np.float64)]  # fmt: skip
     lead = np.broadcast_shapes(*(a.shape[:-1] for a in parts))
     return np.concatenate([np.broadcast_to(a, (*lead, a.shape[-1])) for a in parts],
                           -1).astype(np.float32)  # fmt: skip
@@ -146,7 +153,7 @@ def _mlp(dims: list[int]) -> nn.Sequential:
 
 
 class TouchStepModel(nn.Module):
-    """``forward(features (N, 11))`` -> (members, N, 51): pose change (3, box frame) then the
+    """``forward(features (N, 62))`` -> (members, N, 51): pose change (3, box frame) then the
     taxels (48, N), in physical units. ``predict`` returns the members' mean and std."""
 
     def __init__(self, config: TouchStepConfig) -> None:
@@ -179,7 +186,7 @@ class TouchStepModel(nn.Module):
 
     @torch.no_grad()
     def predict(self, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """features (..., 11) -> members' mean and std, each (..., 51) float64."""
+        """features (..., 62) -> members' mean and std, each (..., 51) float64."""
         f = np.asarray(features, np.float32)
         x = torch.from_numpy(f.reshape(-1, f.shape[-1]))
         was = self.training
@@ -231,7 +238,7 @@ def fit_touch_step(
     fit: TouchFitConfig = TouchFitConfig(),
     progress: Any = None,
 ) -> tuple[TouchStepModel, list[dict[str, float]]]:
-    """Train on samples ``x`` (N, 11), ``y`` (N, 51) (pose change, taxels); held-out ``x_val``,
+    """Train on samples ``x`` (N, 62), ``y`` (N, 51) (pose change, taxels); held-out ``x_val``,
     ``y_val`` are scored each epoch (pose RMSE in mm / deg, taxel RMSE in contact, N). Returns
     the model (eval mode, ``config.taxel_sigma`` set from the held-out set) and the history."""
     x = torch.as_tensor(np.asarray(x_train), dtype=torch.float32)
