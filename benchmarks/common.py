@@ -537,7 +537,9 @@ class BenchConfig:
             skip.add("unseen_frames")
         if self.head_carry:  # the default
             skip.add("head_carry")
-        return {k: v for k, v in asdict(self).items() if k not in skip}
+        # JSON-ready: a path as its string (the cache key read it so already)
+        return {k: str(v) if isinstance(v, Path) else v
+                for k, v in asdict(self).items() if k not in skip}  # fmt: skip
 
 
 class SuiteRunSettings(NamedTuple):

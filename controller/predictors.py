@@ -129,11 +129,21 @@ class PatchPosterior:
     def update(self, log_likelihood: np.ndarray) -> int:
         """Add one step's log-likelihoods (H,); returns the index of the most probable."""
         self.log_weights += np.asarray(log_likelihood, np.float64)
-        best = int(np.argmax(self.log_weights))  # the first of equals
+        best = self.best
         self.steps += 1
         if self.confident is None and self.probabilities()[best] >= TOUCH_CONFIDENT:
             self.confident = (self.steps, self.hypotheses[best])
         return best
+
+    def skip(self) -> int:
+        """A step that tells nothing (counted, the weights unchanged); returns the best."""
+        self.steps += 1
+        return self.best
+
+    @property
+    def best(self) -> int:
+        """The index of the most probable hypothesis (the first of equals)."""
+        return int(np.argmax(self.log_weights))
 
     def probabilities(self) -> np.ndarray:
         """(H,) the normalised posterior."""

@@ -14,9 +14,13 @@ only:
   camera sees (a confident marker estimate) every hypothesis restarts from the marker pose;
   while it is hidden each takes the model's pose change under its patch with the executed
   action;
-- after every executed step each hypothesis' log-weight takes
-  ``-|felt - predicted|^2 / (2 sigma^2)`` over the ``touch_channels`` values, where
-  ``sigma`` is the model's held-out RMS taxel error in contact (``taxel_sigma``) unless given;
+- after every executed step in which the pad touches something (before or after it) each
+  hypothesis' log-weight takes ``-|felt - predicted|^2 / (2 sigma^2)`` over the
+  ``touch_channels`` values, where ``sigma`` is the model's held-out RMS taxel error in
+  contact (``taxel_sigma``) unless given. Out of contact no patch acts: the bracket's weights
+  stay equal there, and the model's near-zero predictions would add only their noise (which,
+  summed over the 48 values and a dozen approach steps, named a patch before the first
+  touch in 3 of 6 tuning episodes);
 - the planning predictions are a pose-space dynamics head's (``DynamicsPredictor``; the
   benchmark's ``vision-touch-primitive`` uses the ``vision`` head, chained, the
   ``vision-primitive`` arm's), started from the most probable hypothesis' pose: the filter
@@ -44,6 +48,7 @@ from controller.predictors import (
 from worldmodel.models.touch_step import (
     POSE_DIM,
     apply_change,
+    in_contact,
     load_touch_step,
     patch_code,
     touch_features,
@@ -118,10 +123,14 @@ class TouchFilterPredictor(DynamicsPredictor):
         self.tracker.observe(obs, info)
         now = self.tracker.raw()
         pred = self.step_predictions(before, now["prev_action"])
-        felt = np.asarray(obs["tactile"], np.float64).reshape(-1)[self._values]
-        err = np.sum((pred[:, POSE_DIM:][:, self._values] - felt) ** 2, -1)
-        best = self._posterior.update(-err / (2.0 * self.sigma**2))
-        self._felt = np.asarray(obs["tactile"], np.float64).reshape(-1).copy()
+        now_felt = np.asarray(obs["tactile"], np.float64).reshape(-1)
+        if in_contact(now_felt) or in_contact(self._felt):
+            felt = now_felt[self._values]
+            err = np.sum((pred[:, POSE_DIM:][:, self._values] - felt) ** 2, -1)
+            best = self._posterior.update(-err / (2.0 * self.sigma**2))
+        else:  # no touch, before or after the step: no patch acts (the model's near-zero
+            best = self._posterior.skip()  # predictions would only add their noise)
+        self._felt = now_felt.copy()
         self._changes = pred[:, :POSE_DIM]
         if now["vision_stale"] == 0:  # the camera sees the box: every hypothesis restarts there
             self._poses = np.tile(now["obj_vision"], (len(self.hypotheses), 1))

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 import benchmarks.common as common
+import benchmarks.occlusion_tracking as ot
 import benchmarks.push_to_goal as ptg
 from benchmarks import dynamics_data, train_touch
 from benchmarks.arms import TOUCH_FILTER_ARMS, check_predictor, is_primitive
@@ -20,6 +21,7 @@ from controller import run_episode
 from controller.baselines import HeuristicController
 from controller.predictors import TOUCH_HYPOTHESES
 from controller.touch_filter import TouchFilterPredictor
+from core.cli import parse_config
 from core.patches import SEEN_PATCHES
 from envs.tasks import sample_task
 from worldmodel.models.touch_step import (
@@ -250,14 +252,18 @@ def test_the_filter_weighs_carries_and_restarts_as_documented(occluded_env, touc
     codes = np.stack([patch_code(p) for p in TOUCH_HYPOTHESES])
     expect_logw = np.zeros(len(TOUCH_HYPOTHESES))
     poses = pred.carried_poses()
-    occluded = 0
-    for _ in range(30):
+    occluded, touched = 0, 0
+    for step in range(30):
         u, _log = heur.act(obs, info)
         obs, _r, _te, _tr, info = env.step(u)
+        before = felt[0]
         felt[0] = np.asarray(obs["tactile"], np.float64).reshape(-1)
         pred.observe(obs, info)
         heur.observe(obs, info)
-        expect_logw += np.where(np.all(codes == [0, 0, 1], 1), 0.0, -48 * 0.2**2 / (2 * 0.05**2))
+        if np.abs(felt[0]).max() > 0 or np.abs(before).max() > 0:  # touch: the weights move
+            touched = touched or step + 1
+            wrong = -48 * 0.2**2 / (2 * 0.05**2)
+            expect_logw += np.where(np.all(codes == [0, 0, 1], 1), 0.0, wrong)
         np.testing.assert_allclose(pred._posterior.log_weights, expect_logw)
         raw = pred.tracker.raw()
         if info["occluded"]:
@@ -274,7 +280,9 @@ def test_the_filter_weighs_carries_and_restarts_as_documented(occluded_env, touc
             np.testing.assert_array_equal(pred.carried_poses(), poses)
     assert occluded >= 5  # the heuristic reaches the box within 30 steps
     post = pred.posterior()
-    assert max(post, key=post.get) == "center" and pred.confident == (1, "center")
+    # Named at the first step with touch (counted from reset), not before.
+    assert max(post, key=post.get) == "center" and pred.confident == (touched, "center")
+    assert touched > 5
 
 
 def test_bad_input_and_the_arm_is_wired(touch_model):
@@ -319,3 +327,18 @@ def test_run_episode_accepts_the_filter(occluded_env, touch_model):
     log = run_episode(occluded_env, ctrl, seed=100002, options=dict(task.options), max_steps=8)
     assert len(log.steps) == 8
     assert sum(ctrl.predictor.posterior().values()) == pytest.approx(1.0)
+
+
+def test_occlusion_tracking_scores_the_filter_beside_the_vision_head(touch_model):
+    # The heuristic's episode of the tracking tests (36 steps, 4 decision points): the filter's
+    # row is the vision head from the filter's carried pose, scored at every point.
+    argv = ["--driver", "heuristic", "--heads", "vision", "vision-touch-primitive",
+            "--touch-model", str(touch_model[0]), "--episodes", "1", "--max-steps", "36",
+            "--workers", "1", "--bootstrap", "200"]  # fmt: skip
+    report = ot.run(parse_config(ot.TrackingConfig, argv))
+    points = report["episodes"][0]["points"]
+    assert len(points) == 4
+    for p in points:
+        e = p["errors"]["vision-touch-primitive"]
+        assert np.isfinite(e["pos_cm"]) and np.isfinite(e["yaw_deg"])
+    assert "vision-touch-primitive" in report["rows"]
