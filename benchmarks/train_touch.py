@@ -39,6 +39,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -83,6 +84,11 @@ class TrainTouchConfig:
     )
     out: Path = option(Path("runs/touch"), help="the model's directory")
     members: int = option(3, help="ensemble members")
+    patch_form: Literal["linear", "input"] = option(
+        "linear",
+        help="how the patch hypothesis enters (TouchStepConfig.patch_form): linear in its cell "
+        "offset (four heads; a corner is the sum of its edges' effects) or as MLP inputs",
+    )
     hidden: int = option(256, help="hidden width")
     layers: int = option(2, help="hidden layers")
     epochs: int = option(20, help="epochs")
@@ -260,6 +266,7 @@ def run(cfg: TrainTouchConfig) -> dict:
     print(f"{len(xt)} training samples ({len(train_eps)} episodes), {len(xv)} held out "
           f"({len(val_eps)}); hypotheses {names}")  # fmt: skip
     mc = TouchStepConfig(hidden=cfg.hidden, layers=cfg.layers, members=cfg.members,
+                         patch_form=cfg.patch_form,
                          patches=tuple(names))  # fmt: skip
     fit = TouchFitConfig(epochs=cfg.epochs, batch=cfg.batch, lr=cfg.lr, seed=cfg.seed)
     bar = tqdm(total=cfg.epochs, desc=PROG)

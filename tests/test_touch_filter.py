@@ -28,6 +28,7 @@ from worldmodel.models.touch_step import (
     TOUCH_FEATURES,
     TouchFitConfig,
     TouchStepConfig,
+    TouchStepModel,
     apply_change,
     fit_touch_step,
     load_touch_step,
@@ -342,3 +343,28 @@ def test_occlusion_tracking_scores_the_filter_beside_the_vision_head(touch_model
         e = p["errors"]["vision-touch-primitive"]
         assert np.isfinite(e["pos_cm"]) and np.isfinite(e["yaw_deg"])
     assert "vision-touch-primitive" in report["rows"]
+
+
+def test_the_linear_patch_form_makes_a_corner_the_sum_of_its_edges():
+    rng = np.random.default_rng(3)
+    base = rng.uniform(-1, 1, (7, len(TOUCH_FEATURES))).astype(np.float32)
+
+    def at(model, patch):
+        x = base.copy()
+        x[:, 8:11] = patch_code(patch)
+        return model.predict(x)[0]
+
+    torch.manual_seed(0)
+    lin = TouchStepModel(TouchStepConfig(hidden=16, members=2))
+    for corner, (a, b) in {"corner_fl": ("edge_f", "edge_l"),
+                           "corner_br": ("edge_b", "edge_r")}.items():  # fmt: skip
+        np.testing.assert_allclose(at(lin, corner), at(lin, a) + at(lin, b) - at(lin, "center"),
+                                   atol=1e-5)  # fmt: skip
+    # The patch code is no MLP input of the linear form: none and centre differ by f_on only.
+    assert lin.members[0][0].in_features == len(TOUCH_FEATURES) - 3
+    free = TouchStepModel(TouchStepConfig(hidden=16, members=2, patch_form="input"))
+    gap = at(free, "corner_fl") - (at(free, "edge_f") + at(free, "edge_l") - at(free, "center"))
+    exact = at(lin, "corner_fl") - (at(lin, "edge_f") + at(lin, "edge_l") - at(lin, "center"))
+    assert np.abs(gap).max() > 100 * np.abs(exact).max()  # the input form is not additive
+    with pytest.raises(ValueError, match="patch_form='quadratic'"):
+        TouchStepConfig(patch_form="quadratic")

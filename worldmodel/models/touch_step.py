@@ -63,6 +63,8 @@ TOUCH_FEATURES = ("rel_x", "rel_y", "frame_cos", "frame_sin", "prev_ax", "prev_a
                   "patch_ix", "patch_iy", "patch_on", "prev_dx", "prev_dy", "prev_dyaw",
                   *(f"felt[{i}]" for i in range(48)))  # fmt: skip
 POSE_DIM, TAXEL_DIM = 3, 48
+PATCH_COLUMNS = slice(8, 11)  # patch_ix, patch_iy, patch_on in TOUCH_FEATURES
+PATCH_FORMS = ("linear", "input")
 OUT_DIM = POSE_DIM + TAXEL_DIM
 
 
@@ -120,13 +122,22 @@ def apply_change(obj: np.ndarray, change: np.ndarray) -> np.ndarray:
 class TouchStepConfig:
     """hidden / layers: each member's MLP; members: ensemble size; patches: the hypotheses
     it was fitted on (recorded: the unseen corners must not be among them); taxel_sigma: the
-    held-out RMS taxel error in contact (N; set by :func:`fit_touch_step`)."""
+    held-out RMS taxel error in contact (N; set by :func:`fit_touch_step`).
+
+    patch_form: how the hypothesis enters (``PATCH_FORMS``). ``"linear"``: the MLP reads
+    every feature but the patch code and outputs four heads, combined as ``base + on * f_on +
+    ix * f_x + iy * f_y``: the patch's effect is linear in its offset from the centre (to first
+    order a friction patch shifts the friction centre, and the torque it adds is linear in
+    that shift). The seen patches (none, centre, the four edges) identify all four heads, and a
+    corner's prediction is the sum of its two edges' effects. ``"input"``: the code is three
+    more MLP inputs, and a corner (1, 1) is an extrapolation the data do not constrain."""
 
     hidden: int = 256
     layers: int = 2
     members: int = 3
     patches: tuple[str, ...] = ()
     taxel_sigma: float = 0.0
+    patch_form: str = "linear"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "patches", tuple(self.patches))
@@ -136,6 +147,9 @@ class TouchStepConfig:
                 raise ValueError(f"TouchStepConfig.{name}={v!r}; must be an integer >= 1")
         for p in self.patches:
             patch_code(p)
+        if self.patch_form not in PATCH_FORMS:
+            raise ValueError(f"TouchStepConfig.patch_form={self.patch_form!r}; allowed: "
+                             f"{PATCH_FORMS}")  # fmt: skip
         if not (np.isfinite(self.taxel_sigma) and self.taxel_sigma >= 0):
             raise ValueError(f"TouchStepConfig.taxel_sigma={self.taxel_sigma!r}; must be >= 0")
 
@@ -159,8 +173,15 @@ class TouchStepModel(nn.Module):
     def __init__(self, config: TouchStepConfig) -> None:
         super().__init__()
         self.config = config
-        dims = [len(TOUCH_FEATURES)] + [config.hidden] * config.layers + [OUT_DIM]
+        self.linear = config.patch_form == "linear"
+        n_in = len(TOUCH_FEATURES) - (3 if self.linear else 0)
+        n_out = OUT_DIM * (4 if self.linear else 1)
+        dims = [n_in] + [config.hidden] * config.layers + [n_out]
         self.members = nn.ModuleList(_mlp(dims) for _ in range(config.members))
+        keep = torch.ones(len(TOUCH_FEATURES), dtype=torch.bool)
+        if self.linear:
+            keep[PATCH_COLUMNS] = False
+        self.register_buffer("inputs", keep, persistent=False)
         self.register_buffer("x_mean", torch.zeros(len(TOUCH_FEATURES)))
         self.register_buffer("x_std", torch.ones(len(TOUCH_FEATURES)))
         self.register_buffer("y_mean", torch.zeros(OUT_DIM))
@@ -174,10 +195,14 @@ class TouchStepModel(nn.Module):
 
     def standardised(self, x: Tensor, member: int | None = None) -> Tensor:
         """Standardised outputs of one member (N, 51) or of all (M, N, 51)."""
-        z = (x - self.x_mean) / self.x_std
-        if member is not None:
-            return self.members[member](z)
-        return torch.stack([m(z) for m in self.members])
+        z = ((x - self.x_mean) / self.x_std)[:, self.inputs]
+        members = self.members if member is None else [self.members[member]]
+        out = torch.stack([m(z) for m in members])  # (M, N, 51 or 4 x 51)
+        if self.linear:
+            ix, iy, on = x[:, PATCH_COLUMNS].unbind(-1)
+            c = torch.stack([torch.ones_like(on), on, ix, iy], -1)  # (N, 4)
+            out = torch.einsum("mnkd,nk->mnd", out.reshape(*out.shape[:2], 4, OUT_DIM), c)
+        return out if member is None else out[0]
 
     def forward(self, x: Tensor) -> Tensor:
         if x.ndim != 2 or x.shape[1] != len(TOUCH_FEATURES):
