@@ -96,16 +96,16 @@ OCCLUSION_FIELDS = ("occlusion", "occlusion_steps", "occlusion_p", "occlusion_bu
 DEFAULT_PREDICTORS = ["oracle-primitive", "oracle-primitive-blind", "heuristic", "random", "idle",
                       "svg-primitive", "spots-primitive"]  # fmt: skip
 # The full run adds every bracket (the vision-only one for turn-occluded, and the brackets
-# planned over push primitives), the ablations, the head arms planned over push primitives and
-# the shipped RL baselines (issue 11), each also with its taxels zeroed (does a policy use
-# touch?).
+# planned over push primitives), the ablations, the head arms planned over push primitives (and
+# the learned touch filter's, vision-touch-primitive) and the shipped RL baselines (issue 11),
+# each also with its taxels zeroed (does a policy use touch?).
 RL_BASELINES = ["rl:tqc", "rl:sac", "rl:ppo"]
 FULL_PREDICTORS = [
     "oracle", "oracle-blind", "oracle-mirror", "oracle-vision", "oracle-primitive",
     "oracle-primitive-blind", "oracle-primitive-vision", "oracle-primitive-touch", "heuristic",
     "random", "idle", "vision", "svg", "spots", "spots-anaesthetised", "svg-slip-guard",
     "vision-primitive", "svg-primitive", "spots-primitive", "spots-primitive-anaesthetised",
-    *RL_BASELINES,
+    "vision-touch-primitive", *RL_BASELINES,
     *(f"{p}+anaesthetised" for p in RL_BASELINES),
 ]  # fmt: skip
 # The brackets that plan on a copy with another hidden friction patch (visually_identical only).

@@ -84,10 +84,11 @@ class TrainTouchConfig:
     )
     out: Path = option(Path("runs/touch"), help="the model's directory")
     members: int = option(3, help="ensemble members")
-    patch_form: Literal["linear", "input"] = option(
-        "linear",
-        help="how the patch hypothesis enters (TouchStepConfig.patch_form): linear in its cell "
-        "offset (four heads; a corner is the sum of its edges' effects) or as MLP inputs",
+    patch_form: Literal["additive", "input"] = option(
+        "additive",
+        help="how the patch hypothesis enters (TouchStepConfig.patch_form): additive (a head per "
+        "seen patch; a corner is the sum of its two edges' effects on the centre's) or as MLP "
+        "inputs",
     )
     hidden: int = option(256, help="hidden width")
     layers: int = option(2, help="hidden layers")

@@ -558,7 +558,7 @@ def test_full_run_config():
     primitive = {"oracle-primitive", "oracle-primitive-blind", "oracle-primitive-vision",
                  "oracle-primitive-touch"}  # fmt: skip
     assert primitive <= set(cfg.predictor)  # the brackets planned over push primitives
-    heads = {"vision-primitive", "svg-primitive", "spots-primitive"}
+    heads = {"vision-primitive", "svg-primitive", "spots-primitive", "vision-touch-primitive"}
     assert heads <= set(cfg.predictor)  # and the head arms planned over them
     household = common.BenchConfig(full=True, scenario=["household"]).predictor
     patch = {"oracle-blind", "oracle-mirror", "oracle-vision", "oracle-vision-touch"}

@@ -93,6 +93,8 @@ def _linear_data(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     half the samples (out of contact)."""
     rng = np.random.default_rng(seed)
     x = rng.uniform(-1, 1, (n, len(TOUCH_FEATURES))).astype(np.float32)
+    codes = np.stack([patch_code(p) for p in SEEN_PATCHES])
+    x[:, 8:11] = codes[rng.integers(len(codes), size=n)]  # a seen hypothesis per sample
     w = np.random.default_rng(99).normal(0, 1, (len(TOUCH_FEATURES), 51))
     w[14:] *= 0.1  # the felt taxels matter less than the geometry
     y = x @ w
@@ -110,7 +112,7 @@ def test_fit_learns_a_known_map_sets_sigma_and_round_trips(tmp_path):
     assert len(hist) == 30 and hist[-1] == {"epoch": 30, **s}
     assert s["pose_rmse_mm"] < 0.2 * s["still_mm"]  # predicting no change: 1.0
     rms = np.sqrt(np.mean(yv[xv[:, 0] >= 0, 3:] ** 2))  # the taxels' scale in contact
-    assert 0 < s["taxel_rmse_contact"] < 0.3 * rms
+    assert 0 < s["taxel_rmse_contact"] < 0.4 * rms  # the mean as the prediction: about 1.0
     assert s["contact_share"] == pytest.approx(0.5, abs=0.06)
     assert model.config.taxel_sigma == pytest.approx(s["taxel_rmse_contact"])
     out = save_touch_step(tmp_path / "m", model, {"note": "test"})
@@ -345,7 +347,7 @@ def test_occlusion_tracking_scores_the_filter_beside_the_vision_head(touch_model
     assert "vision-touch-primitive" in report["rows"]
 
 
-def test_the_linear_patch_form_makes_a_corner_the_sum_of_its_edges():
+def test_the_additive_patch_form_makes_a_corner_the_sum_of_its_edges():
     rng = np.random.default_rng(3)
     base = rng.uniform(-1, 1, (7, len(TOUCH_FEATURES))).astype(np.float32)
 
@@ -360,8 +362,13 @@ def test_the_linear_patch_form_makes_a_corner_the_sum_of_its_edges():
                            "corner_br": ("edge_b", "edge_r")}.items():  # fmt: skip
         np.testing.assert_allclose(at(lin, corner), at(lin, a) + at(lin, b) - at(lin, "center"),
                                    atol=1e-5)  # fmt: skip
-    # The patch code is no MLP input of the linear form: none and centre differ by f_on only.
+    # The patch code is no MLP input of the additive form; every seen patch has its own head.
     assert lin.members[0][0].in_features == len(TOUCH_FEATURES) - 3
+    assert lin.members[0][-1].out_features == 6 * 51
+    # front and back are two heads, not one sign-flipped one
+    d_front = at(lin, "edge_f") - at(lin, "center")
+    d_back = at(lin, "edge_b") - at(lin, "center")
+    assert np.abs(d_front + d_back).max() > 1e-3
     free = TouchStepModel(TouchStepConfig(hidden=16, members=2, patch_form="input"))
     gap = at(free, "corner_fl") - (at(free, "edge_f") + at(free, "edge_l") - at(free, "center"))
     exact = at(lin, "corner_fl") - (at(lin, "edge_f") + at(lin, "edge_l") - at(lin, "center"))

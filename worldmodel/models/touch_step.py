@@ -64,7 +64,8 @@ TOUCH_FEATURES = ("rel_x", "rel_y", "frame_cos", "frame_sin", "prev_ax", "prev_a
                   *(f"felt[{i}]" for i in range(48)))  # fmt: skip
 POSE_DIM, TAXEL_DIM = 3, 48
 PATCH_COLUMNS = slice(8, 11)  # patch_ix, patch_iy, patch_on in TOUCH_FEATURES
-PATCH_FORMS = ("linear", "input")
+PATCH_FORMS = ("additive", "input")
+N_HEADS = 6  # the additive form's heads: base, on, front, back, left, right
 OUT_DIM = POSE_DIM + TAXEL_DIM
 
 
@@ -124,20 +125,22 @@ class TouchStepConfig:
     it was fitted on (recorded: the unseen corners must not be among them); taxel_sigma: the
     held-out RMS taxel error in contact (N; set by :func:`fit_touch_step`).
 
-    patch_form: how the hypothesis enters (``PATCH_FORMS``). ``"linear"``: the MLP reads
-    every feature but the patch code and outputs four heads, combined as ``base + on * f_on +
-    ix * f_x + iy * f_y``: the patch's effect is linear in its offset from the centre (to first
-    order a friction patch shifts the friction centre, and the torque it adds is linear in
-    that shift). The seen patches (none, centre, the four edges) identify all four heads, and a
-    corner's prediction is the sum of its two edges' effects. ``"input"``: the code is three
-    more MLP inputs, and a corner (1, 1) is an extrapolation the data do not constrain."""
+    patch_form: how the hypothesis enters (``PATCH_FORMS``). ``"additive"``: the MLP reads
+    every feature but the patch code and outputs six heads, combined as ``base + on * f_on +
+    ix+ * f_front + ix- * f_back + iy+ * f_left + iy- * f_right`` (ix+ = max(ix, 0), ...):
+    the six seen patches (none, the centre, the four edges) each have a free combination, so
+    they are fitted as freely as with the code as an input, and a corner is the sum of its two
+    edges' effects on the centre's (corner_fl = edge_f + edge_l - centre): to first order a
+    patch shifts the friction centre, and the torque the shift adds is a sum over its x and y
+    parts. ``"input"``: the code is three more MLP inputs, and a corner (1, 1) is an
+    extrapolation the data do not constrain."""
 
     hidden: int = 256
     layers: int = 2
     members: int = 3
     patches: tuple[str, ...] = ()
     taxel_sigma: float = 0.0
-    patch_form: str = "linear"
+    patch_form: str = "additive"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "patches", tuple(self.patches))
@@ -173,13 +176,13 @@ class TouchStepModel(nn.Module):
     def __init__(self, config: TouchStepConfig) -> None:
         super().__init__()
         self.config = config
-        self.linear = config.patch_form == "linear"
-        n_in = len(TOUCH_FEATURES) - (3 if self.linear else 0)
-        n_out = OUT_DIM * (4 if self.linear else 1)
+        self.additive = config.patch_form == "additive"
+        n_in = len(TOUCH_FEATURES) - (3 if self.additive else 0)
+        n_out = OUT_DIM * (N_HEADS if self.additive else 1)
         dims = [n_in] + [config.hidden] * config.layers + [n_out]
         self.members = nn.ModuleList(_mlp(dims) for _ in range(config.members))
         keep = torch.ones(len(TOUCH_FEATURES), dtype=torch.bool)
-        if self.linear:
+        if self.additive:
             keep[PATCH_COLUMNS] = False
         self.register_buffer("inputs", keep, persistent=False)
         self.register_buffer("x_mean", torch.zeros(len(TOUCH_FEATURES)))
@@ -197,11 +200,13 @@ class TouchStepModel(nn.Module):
         """Standardised outputs of one member (N, 51) or of all (M, N, 51)."""
         z = ((x - self.x_mean) / self.x_std)[:, self.inputs]
         members = self.members if member is None else [self.members[member]]
-        out = torch.stack([m(z) for m in members])  # (M, N, 51 or 4 x 51)
-        if self.linear:
+        out = torch.stack([m(z) for m in members])  # (M, N, 51 or 6 x 51)
+        if self.additive:
             ix, iy, on = x[:, PATCH_COLUMNS].unbind(-1)
-            c = torch.stack([torch.ones_like(on), on, ix, iy], -1)  # (N, 4)
-            out = torch.einsum("mnkd,nk->mnd", out.reshape(*out.shape[:2], 4, OUT_DIM), c)
+            c = torch.stack([torch.ones_like(on), on, ix.clamp_min(0), (-ix).clamp_min(0),
+                             iy.clamp_min(0), (-iy).clamp_min(0)], -1)  # (N, 6)  # fmt: skip
+            out = out.reshape(*out.shape[:2], N_HEADS, OUT_DIM)
+            out = torch.einsum("mnkd,nk->mnd", out, c)
         return out if member is None else out[0]
 
     def forward(self, x: Tensor) -> Tensor:
