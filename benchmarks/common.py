@@ -63,13 +63,19 @@ from controller.planner_configs import (
     PlannerConfig,
     RandomShootingConfig,
 )
-from controller.predictors import TOUCH_NOISE, OraclePredictor, WorldModelPredictor
+from controller.predictors import (
+    TOUCH_HYPOTHESES,
+    TOUCH_NOISE,
+    OraclePredictor,
+    WorldModelPredictor,
+)
 from controller.primitives import PrimitiveController
 from controller.rl import PolicyController
 from controller.safety import SafetyConfig
 from controller.touch_filter import TouchFilterPredictor
 from core.cli import option
 from core.devices import resolve_device
+from core.patches import SEEN_PATCHES
 from envs.occlusion import OcclusionConfig
 from envs.tasks import SUCCESS_RULES, SuiteConfig, get_suite, sample_task
 from worldmodel.models.dynamics import read_dynamics_meta
@@ -311,6 +317,11 @@ class BenchConfig:
         "benchmarks/train_touch.py --out)",
         unset="default: checkpoints/touch",
     )
+    touch_hypotheses: Literal["all", "seen"] = option(
+        "all",
+        help="the learned touch filter's patch hypotheses: all ten, or the six its model was "
+        "fitted on (the benchmark's corners are then read as their nearest seen patch)",
+    )
     touch_sigma: float | None = option(
         None,
         metavar="N",
@@ -531,6 +542,8 @@ class BenchConfig:
             skip.add("touch_model")
         if self.touch_sigma is None:  # the default
             skip.add("touch_sigma")
+        if self.touch_hypotheses == "all":  # the default
+            skip.add("touch_hypotheses")
         if self.occluded_pose == "predictor":  # the default (code changes key the cache anyway)
             skip.add("occluded_pose")
         if self.unseen_frames == "hold":  # the default
@@ -624,6 +637,13 @@ def primitive_continuation(spec: str) -> Path | None:
     return None if head_arm(spec)[0] == cont else cont
 
 
+# --touch-hypotheses: the learned touch filter's patch hypotheses ("none" first either way).
+TOUCH_FILTER_HYPOTHESES = {
+    "all": TOUCH_HYPOTHESES,
+    "seen": tuple(p for p in TOUCH_HYPOTHESES if p in SEEN_PATCHES),
+}
+
+
 def touch_model_dir(spec: str, cfg: BenchConfig) -> Path:
     """The touch step model of a learned touch filter arm (``TOUCH_FILTER_ARMS``):
     ``--touch-model`` or the shipped one."""
@@ -683,6 +703,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     if spec in TOUCH_FILTER_ARMS:
         pred = TouchFilterPredictor(head_arm(spec)[0], touch_model_dir(spec, cfg),
                                     sigma=cfg.touch_sigma, touch_channels=cfg.touch_channels,
+                                    hypotheses=TOUCH_FILTER_HYPOTHESES[cfg.touch_hypotheses],
                                     device=cfg.device, chain=True,
                                     continuation=primitive_continuation(spec))  # fmt: skip
         pred.name = spec
