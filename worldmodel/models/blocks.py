@@ -9,11 +9,21 @@ forward call, and the opposite one of state leaking from one sequence into the n
 
 from __future__ import annotations
 
+import itertools
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 LSTMState = list[tuple[Tensor, Tensor]]
+
+
+def mlp(dims: list[int]) -> nn.Sequential:
+    """Linear layers of widths ``dims`` with SiLU between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for a, b in itertools.pairwise(dims):
+        layers += [nn.Linear(a, b), nn.SiLU()]
+    return nn.Sequential(*layers[:-1])
 
 
 def norm2d(kind: str, ch: int) -> nn.Module:

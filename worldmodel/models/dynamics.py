@@ -28,7 +28,6 @@ written atomically, checked on load.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from worldmodel.models.blocks import mlp
 from worldmodel.models.module_dir import (
     load_module_weights,
     read_module_meta,
@@ -85,19 +85,12 @@ class DynamicsConfig:
         return d
 
 
-def _mlp(dims: list[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for a, b in itertools.pairwise(dims):
-        layers += [nn.Linear(a, b), nn.SiLU()]
-    return nn.Sequential(*layers[:-1])  # no activation after the last layer
-
-
 class _Member(nn.Module):
     def __init__(self, c: DynamicsConfig) -> None:
         super().__init__()
         self.horizon = c.horizon
-        self.encoder = _mlp([c.feature_dim] + [c.hidden] * c.layers)
-        self.decoder = _mlp([c.hidden + c.horizon * c.action_dim] + [c.hidden] * c.layers
+        self.encoder = mlp([c.feature_dim] + [c.hidden] * c.layers)
+        self.decoder = mlp([c.hidden + c.horizon * c.action_dim] + [c.hidden] * c.layers
                             + [c.horizon * 3])  # fmt: skip
 
     def forward(self, f: Tensor, a: Tensor) -> Tensor:

@@ -46,7 +46,6 @@ the predicted taxels over in-contact samples: the noise a filter's likelihood sh
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -55,6 +54,7 @@ import torch
 from torch import Tensor, nn
 
 from core.patches import PATCH_CELLS
+from worldmodel.models.blocks import mlp
 from worldmodel.models.module_dir import load_module_weights, read_module_meta, save_module_dir
 
 FORMAT = "spots-mpc-touch-step"
@@ -162,13 +162,6 @@ class TouchStepConfig:
         return d
 
 
-def _mlp(dims: list[int]) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for a, b in itertools.pairwise(dims):
-        layers += [nn.Linear(a, b), nn.SiLU()]
-    return nn.Sequential(*layers[:-1])
-
-
 class TouchStepModel(nn.Module):
     """``forward(features (N, 62))`` -> (members, N, 51): pose change (3, box frame) then the
     taxels (48, N), in physical units. ``predict`` returns the members' mean and std."""
@@ -180,7 +173,7 @@ class TouchStepModel(nn.Module):
         n_in = len(TOUCH_FEATURES) - (3 if self.additive else 0)
         n_out = OUT_DIM * (N_HEADS if self.additive else 1)
         dims = [n_in] + [config.hidden] * config.layers + [n_out]
-        self.members = nn.ModuleList(_mlp(dims) for _ in range(config.members))
+        self.members = nn.ModuleList(mlp(dims) for _ in range(config.members))
         keep = torch.ones(len(TOUCH_FEATURES), dtype=torch.bool)
         if self.additive:
             keep[PATCH_COLUMNS] = False
