@@ -137,7 +137,7 @@ def test_fit_learns_a_known_map_sets_sigma_and_round_trips(tmp_path):
 @pytest.fixture(scope="module")
 def touch_data(tmp_path_factory):
     out = tmp_path_factory.mktemp("touch") / "d"
-    argv = ["--out", str(out), "--episodes", "2", "--max-steps", "30", "--every", "30",
+    argv = ["--out", str(out), "--episodes", "2", "--max-steps", "40", "--every", "40",
             "--branches", "32", "--touch-steps", "4", "--beliefs", "--workers", "1",
             "--suite", "turn-long-occluded"]  # fmt: skip
     assert dynamics_data.main(argv) == 0
@@ -147,7 +147,7 @@ def touch_data(tmp_path_factory):
 def test_touch_samples_are_the_simulators_steps_under_each_hypothesis(touch_data, capsys):
     out, argv = touch_data
     with np.load(out / "episode-00000.npz") as d:
-        n = 30
+        n = 40
         assert d["touch_actions"].shape == (n, 4, 2) and d["touch_next"].shape == (n, 6, 4, 3)
         assert d["touch_taxels"].shape == (n, 6, 4, 4, 4, 3)
         assert list(d["touch_patches"]) == list(SEEN_PATCHES)
@@ -205,6 +205,17 @@ def test_train_touch_writes_a_model_that_reproduces_its_record(touch_data, touch
     assert 0 <= held["patch_top1"] <= 1 and held["taxel_rmse_contact"] == pytest.approx(
         model.config.taxel_sigma
     )
+    # The dead-reckoning score's "stands still" row, recomputed from the held-out episode.
+    (val,) = ex["val_episodes"]
+    with np.load(touch_data[0] / f"episode-{val:05d}.npz") as d:
+        ep = dict(d)
+    felt, _ = train_touch.history(ep)
+    starts = [t for t in range(len(felt) - 10) if np.abs(felt[t]).max() > 0]
+    obj = ep["touch_obj"]
+    still = np.mean([np.linalg.norm(obj[t, :2] - obj[t + 10, :2]) for t in starts]) * 100
+    assert held["carry_starts"] == len(starts) > 0
+    assert held["carry_still_cm"] == pytest.approx(still)
+    assert np.isfinite(held["carry_own_cm"]) and np.isfinite(held["carry_none_deg"])
     # A folder with an unseen hypothesis is refused as training data, and scored as --eval.
     ev = tmp_path / "ev"
     ev.mkdir()
