@@ -29,7 +29,11 @@ only:
 So ``vision-touch-primitive`` against ``vision-primitive`` is touch's worth with every part
 learned, as the touch bracket against the vision-only bracket is with the physics known. The
 model is fitted on the seen patches only; the benchmark's patches are the unseen corners, whose
-cells (ix, iy) = (+-1, +-1) the model has to generalise to.
+cells (ix, iy) = (+-1, +-1) the model has to generalise to. It plans with the most probable
+hypothesis, which ``sigma`` does not change (it scales every log-likelihood alike): sigma sets
+only the reported posterior. On 100 reporting ``turn-long-occluded`` tasks it ties
+``vision-primitive`` on the corners (0.34 / 0.33; the corner named in 12) and beats it with seen
+patches (0.50 / 0.35, 18 / 3, p = 0.0015; named in 82): docs/heads.md.
 """
 
 from __future__ import annotations
