@@ -37,6 +37,7 @@ BAD = {
     "benchmarks.readout_accuracy": (["ck", "d.h5", "--stride", "-7"], "-7"),
     "benchmarks.ship_checkpoints": (["--threads", "-7"], "-7"),
     "benchmarks.train_dynamics": (["--data", "d", "--epochs", "-7"], "-7"),
+    "benchmarks.train_touch": (["--data", "d", "--members", "-7"], "-7"),
     "benchmarks.touch_information": (["d", "--folds", "-7"], "-7"),
     "benchmarks.train_rl": (["--out", "x", "--steps", "-7"], "-7"),
     "benchmarks.yield_channel": (["d.h5", "--checkpoint", "ck", "--after", "-7"], "-7"),
