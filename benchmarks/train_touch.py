@@ -4,7 +4,7 @@
         --suite turn-long-occluded --driver oracle-primitive --noise 0.2 --touch-steps 8 \\
         --every 40 --branches 32 --beliefs
     python benchmarks/train_touch.py --data data/touch/train --eval data/touch/eval \\
-        --out checkpoints/touch --json results/touch_model.json
+        --out runs/touch/additive --json results/touch/model_additive.json
 
 Every sample is (state, action, patch hypothesis) -> (the box's pose change over the step, the
 48 taxels it read), all hypotheses simulated from the same state (``dynamics_data.py
@@ -24,7 +24,14 @@ Scores (held-out episodes, and each ``--eval`` folder per patch group, seen / un
   This is what a filter needs to tell the patches apart;
 - ``patch_top1``: per (state, action) in contact, how often the hypothesis whose predicted
   taxels are nearest the true patch's simulated ones is the true patch (one step, noise-free;
-  chance 1 / hypotheses).
+  chance 1 / hypotheses);
+- ``carry_*``: the filter's dead reckoning (held out, and the ``--eval`` folders' seen group):
+  from every step in contact the true pose carried 10 steps through the executed actions by
+  the model's own changes under the episode's patch (``own``) and under "none", cm / deg at
+  step 10, next to "the box stands still" (``still``).
+
+The shipped model (``checkpoints/touch``): ``--out runs/touch/additive`` of the commands above
+(the additive patch form, 20 epochs, 268 s on a 2-core AMD EPYC), copied.
 
 The model is written to ``--out`` (config.json with provenance: the data files and their
 sha256, the fit settings, history, scores, command, commit, machine, time; ``history.csv``;
