@@ -24,9 +24,7 @@ def test_shipped_touch_model_records_its_provenance_and_never_saw_a_corner():
     assert len(ex["data"]) >= 50 and all(len(f["sha256"]) == 64 for f in ex["data"])
     for key in ("command", "code_version", "time", "machine", "fit", "history"):
         assert ex[key], key
-    assert ex["scores"]["held_out"]["taxel_rmse_contact"] == pytest.approx(
-        model.config.taxel_sigma
-    )
+    assert ex["scores"]["held_out"]["taxel_rmse_contact"] == pytest.approx(model.config.taxel_sigma)
 
 
 # A few float32 MLP layers: its outputs on the stored inputs differ across CPU kernels only in
