@@ -317,10 +317,11 @@ class BenchConfig:
         "benchmarks/train_touch.py --out)",
         unset="default: checkpoints/touch",
     )
-    touch_hypotheses: Literal["all", "seen"] = option(
+    touch_hypotheses: Literal["all", "seen", "none"] = option(
         "all",
-        help="the learned touch filter's patch hypotheses: all ten, or the six its model was "
-        "fitted on (the benchmark's corners are then read as their nearest seen patch)",
+        help="the learned touch filter's patch hypotheses: all ten, the six its model was "
+        "fitted on (the benchmark's corners are then read as their nearest seen patch), or "
+        "none alone (the model's carry without patch inference: the control of the inference)",
     )
     touch_sigma: float | None = option(
         None,
@@ -641,6 +642,7 @@ def primitive_continuation(spec: str) -> Path | None:
 TOUCH_FILTER_HYPOTHESES = {
     "all": TOUCH_HYPOTHESES,
     "seen": tuple(p for p in TOUCH_HYPOTHESES if p in SEEN_PATCHES),
+    "none": ("none",),
 }
 
 

@@ -315,6 +315,15 @@ def test_bad_input_and_the_arm_is_wired(touch_model):
     ctrl = common.make_controller("vision-touch-primitive", cfg, seed=0)
     assert isinstance(ctrl.predictor, TouchFilterPredictor)
     assert ctrl.predictor.sigma == 0.3 and len(ctrl.predictor._values) == 16
+    seen = common.BenchConfig(predictor=["vision-touch-primitive"], touch_model=touch_model[0],
+                              touch_hypotheses="seen")  # fmt: skip
+    pred = common.make_controller("vision-touch-primitive", seen, seed=0).predictor
+    assert pred.hypotheses == ("none", "center", "edge_f", "edge_b", "edge_l", "edge_r")
+    alone = common.BenchConfig(predictor=["vision-touch-primitive"], touch_model=touch_model[0],
+                               touch_hypotheses="none")  # fmt: skip
+    assert common.make_controller("vision-touch-primitive", alone, seed=0).predictor.hypotheses == (
+        "none",
+    )  # the carry without inference
     keys = cfg.run_config()
     assert keys["touch_sigma"] == 0.3 and "touch_model" in keys
     plain = common.BenchConfig(predictor=["vision-touch-primitive"]).run_config()
