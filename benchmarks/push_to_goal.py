@@ -64,9 +64,8 @@ from benchmarks.provenance import code_key, code_version, machine_info
 from benchmarks.stats import paired_tests, summarise
 from controller import run_episode
 from controller.dynamics import DynamicsPredictor
-from controller.predictors import OraclePredictor, WorldModelPredictor
+from controller.predictors import PatchBelief, WorldModelPredictor
 from controller.rl import PolicyError, load_policy, policy_files
-from controller.touch_filter import TouchFilterPredictor
 from core.cli import UsageError, cli_main, parse_config
 from core.io import (
     atomic_path,
@@ -199,10 +198,9 @@ def run_job(job: dict, cfg_dict: dict) -> dict:
     rec["wall_s"] = time.perf_counter() - t0
     rec["plan_ms"] = [s["plan_ms"] for s in log.steps]
     pred = getattr(ctrl, "predictor", None)
-    touch = isinstance(pred, OraclePredictor | TouchFilterPredictor)
-    post = pred.posterior() if touch else None
+    post = pred.posterior() if isinstance(pred, PatchBelief) else None
     if post is not None:  # a touch filter: what touch told it about the patch
-        named = ctrl.predictor.confident
+        named = pred.confident
         rec["touch_patch"] = max(post, key=post.get)
         rec["touch_p_true"] = post.get(job["patch"])
         rec["touch_confident_step"] = None if named is None else named[0]

@@ -154,7 +154,24 @@ class PatchPosterior:
         return dict(zip(self.hypotheses, self.probabilities().tolist(), strict=True))
 
 
-class OraclePredictor(BasePredictor):
+class PatchBelief:
+    """What a touch filter told about the hidden patch, for a predictor that keeps a
+    :class:`PatchPosterior` in ``_posterior`` (the touch bracket, ``controller.touch_filter``;
+    None: it infers no patch). The benchmark's episode records read it."""
+
+    _posterior: PatchPosterior | None = None
+
+    def posterior(self) -> dict[str, float] | None:
+        """The probability of each patch hypothesis now (None: no patch inferred)."""
+        return None if self._posterior is None else self._posterior.as_dict()
+
+    @property
+    def confident(self) -> tuple[int, str] | None:
+        """(observed steps, patch) when a hypothesis first reached ``TOUCH_CONFIDENT``."""
+        return None if self._posterior is None else self._posterior.confident
+
+
+class OraclePredictor(PatchBelief, BasePredictor):
     """Batched simulator rollouts from the env's true current state (``vision_only``: from
     the state it believes after what the camera saw).
 
@@ -262,20 +279,10 @@ class OraclePredictor(BasePredictor):
         patch = "none" if self.belief == "blind" else mirror_patch(info["friction_patch"])
         self._belief = {"friction_patch": patch}
 
-    def posterior(self) -> dict[str, float] | None:
-        """The touch bracket's probability of each patch hypothesis now (None: another
-        belief)."""
-        return None if self._posterior is None else self._posterior.as_dict()
-
     @property
     def log_weights(self) -> np.ndarray | None:
         """(len(TOUCH_HYPOTHESES),) the touch bracket's log-weights (None: another belief)."""
         return None if self._posterior is None else self._posterior.log_weights
-
-    @property
-    def confident(self) -> tuple[int, str] | None:
-        """(observed steps, patch) when a hypothesis first reached ``TOUCH_CONFIDENT``."""
-        return None if self._posterior is None else self._posterior.confident
 
     def current_pose(self) -> np.ndarray | None:
         """The true pose (the oracle knows the state); ``vision_only``: the last seen one

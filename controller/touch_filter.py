@@ -47,6 +47,7 @@ from controller.predictors import (
     TOUCH_CHANNELS,
     TOUCH_HYPOTHESES,
     BasePredictor,
+    PatchBelief,
     PatchPosterior,
 )
 from worldmodel.models.touch_step import (
@@ -59,7 +60,7 @@ from worldmodel.models.touch_step import (
 )
 
 
-class TouchFilterPredictor(DynamicsPredictor):
+class TouchFilterPredictor(PatchBelief, DynamicsPredictor):
     """A dynamics head whose box pose under occlusion comes from a learned touch filter.
 
     head: the planning head's directory (see :class:`DynamicsPredictor`; ``**head_kw`` its
@@ -99,15 +100,6 @@ class TouchFilterPredictor(DynamicsPredictor):
         self._poses = np.tile(self.tracker.raw()["obj_vision"], (len(self.hypotheses), 1))
         self._changes = np.zeros_like(self._poses)  # each hypothesis' last predicted change
         self._felt = np.asarray(obs["tactile"], np.float64).reshape(-1).copy()
-
-    def posterior(self) -> dict[str, float] | None:
-        """The probability of each patch hypothesis now (None before ``reset``)."""
-        return None if self._posterior is None else self._posterior.as_dict()
-
-    @property
-    def confident(self) -> tuple[int, str] | None:
-        """(observed steps, patch) when a hypothesis first reached ``TOUCH_CONFIDENT``."""
-        return None if self._posterior is None else self._posterior.confident
 
     def carried_poses(self) -> np.ndarray:
         """(H, 3) each hypothesis' box pose now (x, y, yaw)."""
