@@ -342,13 +342,21 @@ def test_an_episode_of_the_arm_records_what_touch_told(touch_model):
     assert 0 <= rec["touch_p_true"] <= 1 and rec["first_contact_step"] is not None
 
 
-def test_run_episode_accepts_the_filter(occluded_env, touch_model):
-    # The controller protocol end to end (reset, act, observe) with the trained tiny model.
+def test_without_occlusion_the_filter_plans_as_vision_primitive(vi_env, touch_model):
+    # The filter replaces the head's carry only while the camera is hidden: on a camera that
+    # sees every frame, the two arms drive the fingertip and the box alike, bit for bit.
     cfg = common.BenchConfig(predictor=["vision-touch-primitive"], touch_model=touch_model[0])
-    ctrl = common.make_controller("vision-touch-primitive", cfg, seed=0)
-    task = sample_task(occluded_env, "turn-long-occluded", 100002, friction_patch="corner_br")
-    log = run_episode(occluded_env, ctrl, seed=100002, options=dict(task.options), max_steps=8)
-    assert len(log.steps) == 8
+    task = sample_task(vi_env, "turn", 100002, friction_patch="corner_br")
+    logs = []
+    for arm in ("vision-primitive", "vision-touch-primitive"):
+        ctrl = common.make_controller(arm, cfg, seed=0)
+        logs.append(run_episode(vi_env, ctrl, seed=100002, options=dict(task.options),
+                                max_steps=20))  # fmt: skip
+    ee = [np.array([s["obs"]["ee_xy"] for s in log.steps]) for log in logs]
+    box = [np.array([s["object_pose"] for s in log.steps]) for log in logs]
+    assert len(ee[0]) == 20 and np.linalg.norm(ee[0][-1] - ee[0][0]) > 0.02  # it moved
+    np.testing.assert_array_equal(ee[0], ee[1])
+    np.testing.assert_array_equal(box[0], box[1])
     assert sum(ctrl.predictor.posterior().values()) == pytest.approx(1.0)
 
 
