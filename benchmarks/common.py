@@ -72,7 +72,7 @@ from controller.predictors import (
 from controller.primitives import PrimitiveController
 from controller.rl import PolicyController
 from controller.safety import SafetyConfig
-from controller.touch_filter import TouchFilterPredictor
+from controller.touch_filter import Hypotheses, TouchFilterPredictor, patch_grid
 from core.cli import option
 from core.devices import resolve_device
 from core.patches import SEEN_PATCHES
@@ -317,11 +317,20 @@ class BenchConfig:
         "benchmarks/train_touch.py --out)",
         unset="default: checkpoints/touch",
     )
-    touch_hypotheses: Literal["all", "seen", "none"] = option(
+    touch_hypotheses: Literal["all", "seen", "none", "grid"] = option(
         "all",
         help="the learned touch filter's patch hypotheses: all ten, the six its model was "
-        "fitted on (the benchmark's corners are then read as their nearest seen patch), or "
-        "none alone (the model's carry without patch inference: the control of the inference)",
+        "fitted on (the benchmark's corners are then read as their nearest seen patch), "
+        "none alone (the model's carry without patch inference: the control of the "
+        "inference), or a grid of patch cells and strengths over the footprint "
+        "(controller.touch_filter.patch_grid: 5 x 5 cells at strengths 0.5 and 1, and none)",
+    )
+    touch_strengths: list[float] | None = option(
+        None,
+        metavar="S",
+        help="with --touch-hypotheses grid: the patch strengths of the grid (each cell's "
+        "patch effect scaled by S)",
+        unset="default: 0.5 1",
     )
     touch_sigma: float | None = option(
         None,
@@ -406,6 +415,15 @@ class BenchConfig:
                                                  and self.touch_sigma > 0):  # fmt: skip
             raise ValueError(f"--touch-sigma must be a finite number > 0 (N), got "
                              f"{self.touch_sigma}")  # fmt: skip
+        if self.touch_strengths is not None:
+            if self.touch_hypotheses != "grid":
+                raise ValueError("--touch-strengths sets the grid's strengths; it needs --touch-"
+                                 f"hypotheses grid, not {self.touch_hypotheses!r}")  # fmt: skip
+            if not self.touch_strengths or not all(
+                math.isfinite(v) and v > 0 for v in self.touch_strengths
+            ):
+                raise ValueError(f"--touch-strengths must be finite numbers > 0, got "
+                                 f"{self.touch_strengths}")  # fmt: skip
         if not (math.isfinite(self.touch_noise) and self.touch_noise > 0):
             raise ValueError(f"--touch-noise must be a finite number > 0 (N), got "
                              f"{self.touch_noise}")  # fmt: skip
@@ -543,6 +561,8 @@ class BenchConfig:
             skip.add("touch_model")
         if self.touch_sigma is None:  # the default
             skip.add("touch_sigma")
+        if self.touch_strengths is None:  # the default
+            skip.add("touch_strengths")
         if self.touch_hypotheses == "all":  # the default
             skip.add("touch_hypotheses")
         if self.occluded_pose == "predictor":  # the default (code changes key the cache anyway)
@@ -643,7 +663,16 @@ TOUCH_FILTER_HYPOTHESES = {
     "all": TOUCH_HYPOTHESES,
     "seen": tuple(p for p in TOUCH_HYPOTHESES if p in SEEN_PATCHES),
     "none": ("none",),
+    "grid": patch_grid(),
 }
+
+
+def touch_filter_hypotheses(cfg: BenchConfig) -> tuple[str, ...] | Hypotheses:
+    """The learned touch filter's hypotheses for ``--touch-hypotheses`` (and the grid's
+    ``--touch-strengths``)."""
+    if cfg.touch_hypotheses == "grid" and cfg.touch_strengths is not None:
+        return patch_grid(strengths=tuple(cfg.touch_strengths))
+    return TOUCH_FILTER_HYPOTHESES[cfg.touch_hypotheses]
 
 
 def touch_model_dir(spec: str, cfg: BenchConfig) -> Path:
@@ -705,7 +734,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
     if spec in TOUCH_FILTER_ARMS:
         pred = TouchFilterPredictor(head_arm(spec)[0], touch_model_dir(spec, cfg),
                                     sigma=cfg.touch_sigma, touch_channels=cfg.touch_channels,
-                                    hypotheses=TOUCH_FILTER_HYPOTHESES[cfg.touch_hypotheses],
+                                    hypotheses=touch_filter_hypotheses(cfg),
                                     device=cfg.device, chain=True,
                                     continuation=primitive_continuation(spec))  # fmt: skip
         pred.name = spec

@@ -117,13 +117,23 @@ class PatchPosterior:
     """A posterior over the hidden patch's hypotheses, kept by the touch filters (the touch
     bracket and ``controller.touch_filter``): log-weights from a uniform prior, the most probable
     hypothesis (ties go to the first: "none" in ``TOUCH_HYPOTHESES``) and when one first
-    reached ``TOUCH_CONFIDENT``."""
+    reached ``TOUCH_CONFIDENT``.
 
-    def __init__(self, hypotheses: tuple[str, ...] = TOUCH_HYPOTHESES) -> None:
+    patches: the named patch each hypothesis stands for (default: the hypotheses are patch
+    names). Several hypotheses may stand for one patch (the learned filter's grid of cells and
+    strengths, ``controller.touch_filter.patch_grid``): what is reported (:meth:`as_dict`,
+    ``confident``) is then the patches' summed probability."""
+
+    def __init__(self, hypotheses: tuple[str, ...] = TOUCH_HYPOTHESES,
+                 patches: tuple[str, ...] | None = None) -> None:  # fmt: skip
         self.hypotheses = tuple(hypotheses)
+        self.patches = self.hypotheses if patches is None else tuple(patches)
+        if len(self.patches) != len(self.hypotheses):
+            raise ValueError(f"{len(self.patches)} patches for {len(self.hypotheses)} "
+                             "hypotheses; one per hypothesis expected")  # fmt: skip
         self.log_weights = np.zeros(len(self.hypotheses))
         self.steps = 0
-        # (observed steps, patch) when a hypothesis first reached TOUCH_CONFIDENT
+        # (observed steps, patch) when a patch first reached TOUCH_CONFIDENT
         self.confident: tuple[int, str] | None = None
 
     def update(self, log_likelihood: np.ndarray) -> int:
@@ -131,8 +141,9 @@ class PatchPosterior:
         self.log_weights += np.asarray(log_likelihood, np.float64)
         best = self.best
         self.steps += 1
-        if self.confident is None and self.probabilities()[best] >= TOUCH_CONFIDENT:
-            self.confident = (self.steps, self.hypotheses[best])
+        patch = self.patches[best]
+        if self.confident is None and self.as_dict()[patch] >= TOUCH_CONFIDENT:
+            self.confident = (self.steps, patch)
         return best
 
     def skip(self) -> int:
@@ -146,12 +157,16 @@ class PatchPosterior:
         return int(np.argmax(self.log_weights))
 
     def probabilities(self) -> np.ndarray:
-        """(H,) the normalised posterior."""
+        """(H,) the normalised posterior over the hypotheses."""
         w = np.exp(self.log_weights - self.log_weights.max())
         return w / w.sum()
 
     def as_dict(self) -> dict[str, float]:
-        return dict(zip(self.hypotheses, self.probabilities().tolist(), strict=True))
+        """Each patch's probability (summed over the hypotheses that stand for it)."""
+        out: dict[str, float] = {}
+        for patch, p in zip(self.patches, self.probabilities().tolist(), strict=True):
+            out[patch] = out.get(patch, 0.0) + p
+        return out
 
 
 class PatchBelief:

@@ -38,6 +38,7 @@ patches (0.50 / 0.35, 18 / 3, p = 0.0015; named in 82): docs/heads.md.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +51,7 @@ from controller.predictors import (
     PatchBelief,
     PatchPosterior,
 )
+from core.patches import PATCH_CELLS
 from worldmodel.models.touch_step import (
     POSE_DIM,
     apply_change,
@@ -60,6 +62,58 @@ from worldmodel.models.touch_step import (
 )
 
 
+@dataclass(frozen=True)
+class Hypotheses:
+    """A touch filter's hypotheses about the hidden friction: per hypothesis a label, the
+    patch code the touch step model reads (``patch_code``'s ix, iy, on; (H, 3)) and the named
+    patch it is reported as (``core.patches.PATCH_CELLS``)."""
+
+    labels: tuple[str, ...]
+    codes: np.ndarray
+    patches: tuple[str, ...]
+
+    def __post_init__(self) -> None:
+        codes = np.asarray(self.codes, np.float64)
+        n = len(self.labels)
+        if codes.shape != (n, 3) or len(self.patches) != n or n < 1:
+            raise ValueError(f"Hypotheses: {n} labels, codes {codes.shape}, {len(self.patches)} "
+                             "patches; one (3,) code and one patch per label expected")  # fmt: skip
+        for p in self.patches:
+            patch_code(p)  # refuses an unknown name
+        object.__setattr__(self, "codes", codes)
+
+    @classmethod
+    def named(cls, patches: tuple[str, ...]) -> Hypotheses:
+        """One hypothesis per named patch, at its cell."""
+        patches = tuple(patches)
+        return cls(patches, np.stack([patch_code(p) for p in patches]), patches)
+
+
+def patch_grid(levels: int = 5, strengths: tuple[float, ...] = (0.5, 1.0)) -> Hypotheses:
+    """The hypotheses "none" and a patch at every cell of a ``levels`` x ``levels`` grid over
+    the footprint (ix, iy in linspace(-1, 1)) with every strength s: code (s ix, s iy, s), so
+    that the additive touch model's patch effect is the cell's, scaled by s (for s = 1 on the
+    named cells, exactly the named patch's). A friction distribution the named patches do not
+    list (between two cells, weaker than the data's) then has a hypothesis near it. Each is
+    reported as the named patch of its nearest cell (a component of magnitude above 0.5 rounds
+    to +-1)."""
+    if not isinstance(levels, int) or levels < 2:
+        raise ValueError(f"patch_grid levels={levels!r}; must be an integer >= 2")
+    if not strengths or not all(np.isfinite(s) and s > 0 for s in strengths):
+        raise ValueError(f"patch_grid strengths={strengths!r}; must be finite numbers > 0")
+    cell_patch = {cell: name for name, cell in PATCH_CELLS.items() if cell is not None}
+    labels, codes, patches = ["none"], [np.zeros(3)], ["none"]
+    axis = np.linspace(-1.0, 1.0, levels)
+    for s in strengths:
+        for ix in axis:
+            for iy in axis:
+                labels.append(f"cell({ix:+.2f},{iy:+.2f})x{s:g}")
+                codes.append(np.array([s * ix, s * iy, s]))
+                near = tuple(int(np.sign(v)) if abs(v) > 0.5 else 0 for v in (ix, iy))
+                patches.append(cell_patch[near])
+    return Hypotheses(tuple(labels), np.stack(codes), tuple(patches))
+
+
 class TouchFilterPredictor(PatchBelief, DynamicsPredictor):
     """A dynamics head whose box pose under occlusion comes from a learned touch filter.
 
@@ -67,11 +121,14 @@ class TouchFilterPredictor(PatchBelief, DynamicsPredictor):
     options, e.g. ``chain=True``, ``continuation``; its own carry is replaced). touch: a touch
     step model directory (``benchmarks/train_touch.py``). sigma: the likelihood's taxel noise
     (N per value; None: the model's held-out ``taxel_sigma``). touch_channels: which of a
-    taxel's values the likelihood reads (``TOUCH_CHANNELS``). hypotheses: the patch
-    hypotheses (default ``TOUCH_HYPOTHESES``: every patch, "none" first)."""
+    taxel's values the likelihood reads (``TOUCH_CHANNELS``). hypotheses: patch names
+    (default ``TOUCH_HYPOTHESES``: every patch, "none" first) or a :class:`Hypotheses` set
+    (e.g. :func:`patch_grid`); the first is the one planned with while touch has told
+    nothing."""
 
     def __init__(self, head: str | Path, touch: str | Path, sigma: float | None = None,
-                 touch_channels: str = "all", hypotheses: tuple[str, ...] = TOUCH_HYPOTHESES,
+                 touch_channels: str = "all",
+                 hypotheses: tuple[str, ...] | Hypotheses = TOUCH_HYPOTHESES,
                  **head_kw) -> None:  # fmt: skip
         if head_kw.get("anaesthetised"):
             raise ValueError("a touch filter reads the taxels; anaesthetised=True is refused")
@@ -88,16 +145,18 @@ class TouchFilterPredictor(PatchBelief, DynamicsPredictor):
         self.touch_channels = touch_channels
         ch = TOUCH_CHANNELS[touch_channels]
         self._values = np.array([i for i in range(48) if i % 3 in ch])  # (4, 4, 3) flattened
-        self.hypotheses = tuple(hypotheses)
-        self._codes = np.stack([patch_code(p) for p in self.hypotheses])  # (H, 3)
+        if not isinstance(hypotheses, Hypotheses):
+            hypotheses = Hypotheses.named(tuple(hypotheses))
+        self.hypotheses = hypotheses
+        self._codes = hypotheses.codes  # (H, 3)
         self._posterior: PatchPosterior | None = None
         self._poses: np.ndarray | None = None  # (H, 3) carried box pose per hypothesis
         self.name = f"{self.name}+touch:{self.touch_dir.name}"
 
     def reset(self, env, obs: dict, info: dict) -> None:
         super().reset(env, obs, info)
-        self._posterior = PatchPosterior(self.hypotheses)
-        self._poses = np.tile(self.tracker.raw()["obj_vision"], (len(self.hypotheses), 1))
+        self._posterior = PatchPosterior(self.hypotheses.labels, self.hypotheses.patches)
+        self._poses = np.tile(self.tracker.raw()["obj_vision"], (len(self._codes), 1))
         self._changes = np.zeros_like(self._poses)  # each hypothesis' last predicted change
         self._felt = np.asarray(obs["tactile"], np.float64).reshape(-1).copy()
 
@@ -129,7 +188,7 @@ class TouchFilterPredictor(PatchBelief, DynamicsPredictor):
         self._felt = now_felt.copy()
         self._changes = pred[:, :POSE_DIM]
         if now["vision_stale"] == 0:  # the camera sees the box: every hypothesis restarts there
-            self._poses = np.tile(now["obj_vision"], (len(self.hypotheses), 1))
+            self._poses = np.tile(now["obj_vision"], (len(self._codes), 1))
         else:
             self._poses = apply_change(self._poses, pred[:, :POSE_DIM])
             self.tracker.set_vision(self._poses[best])

@@ -19,8 +19,8 @@ from benchmarks import dynamics_data, train_touch
 from benchmarks.arms import TOUCH_FILTER_ARMS, check_predictor, is_primitive
 from controller import run_episode
 from controller.baselines import HeuristicController
-from controller.predictors import TOUCH_HYPOTHESES
-from controller.touch_filter import TouchFilterPredictor
+from controller.predictors import TOUCH_HYPOTHESES, PatchPosterior
+from controller.touch_filter import Hypotheses, TouchFilterPredictor, patch_grid
 from core.cli import parse_config
 from core.patches import SEEN_PATCHES
 from envs.tasks import sample_task
@@ -318,12 +318,26 @@ def test_bad_input_and_the_arm_is_wired(touch_model):
     seen = common.BenchConfig(predictor=["vision-touch-primitive"], touch_model=touch_model[0],
                               touch_hypotheses="seen")  # fmt: skip
     pred = common.make_controller("vision-touch-primitive", seen, seed=0).predictor
-    assert pred.hypotheses == ("none", "center", "edge_f", "edge_b", "edge_l", "edge_r")
+    assert pred.hypotheses.labels == ("none", "center", "edge_f", "edge_b", "edge_l", "edge_r")
     alone = common.BenchConfig(predictor=["vision-touch-primitive"], touch_model=touch_model[0],
                                touch_hypotheses="none")  # fmt: skip
-    assert common.make_controller("vision-touch-primitive", alone, seed=0).predictor.hypotheses == (
-        "none",
-    )  # the carry without inference
+    alone_pred = common.make_controller("vision-touch-primitive", alone, seed=0).predictor
+    assert alone_pred.hypotheses.labels == ("none",)  # the carry without inference
+    grid = common.BenchConfig(predictor=["vision-touch-primitive"], touch_model=touch_model[0],
+                              touch_hypotheses="grid")  # fmt: skip
+    grid_pred = common.make_controller("vision-touch-primitive", grid, seed=0).predictor
+    assert len(grid_pred.hypotheses.labels) == 51
+    assert grid.run_config()["touch_hypotheses"] == "grid"
+    assert "touch_strengths" not in grid.run_config()
+    fine = common.BenchConfig(predictor=["vision-touch-primitive"], touch_model=touch_model[0],
+                              touch_hypotheses="grid", touch_strengths=[0.25, 1.0])  # fmt: skip
+    assert len(common.make_controller("vision-touch-primitive", fine, seed=0)
+               .predictor.hypotheses.labels) == 51  # fmt: skip
+    assert fine.run_config()["touch_strengths"] == [0.25, 1.0]
+    with pytest.raises(ValueError, match="needs --touch-hypotheses grid, not 'all'"):
+        common.BenchConfig(touch_strengths=[0.5])
+    with pytest.raises(ValueError, match=r"--touch-strengths must be .* got \[0.5, -1.0\]"):
+        common.BenchConfig(touch_hypotheses="grid", touch_strengths=[0.5, -1.0])
     keys = cfg.run_config()
     assert keys["touch_sigma"] == 0.3 and "touch_model" in keys
     plain = common.BenchConfig(predictor=["vision-touch-primitive"]).run_config()
@@ -403,3 +417,54 @@ def test_the_additive_patch_form_makes_a_corner_the_sum_of_its_edges():
     assert np.abs(gap).max() > 100 * np.abs(exact).max()  # the input form is not additive
     with pytest.raises(ValueError, match="patch_form='quadratic'"):
         TouchStepConfig(patch_form="quadratic")
+
+
+def test_the_patch_grid_scales_the_named_patches_and_reports_them_by_their_nearest_cell():
+    grid = patch_grid(levels=5, strengths=(0.5, 1.0))
+    assert len(grid.labels) == 1 + 2 * 25 and grid.labels[0] == grid.patches[0] == "none"
+    codes = dict(zip(grid.labels, grid.codes, strict=True))
+    full = {lab: code for lab, code in codes.items() if lab.endswith("x1")}
+    for name, label in {"corner_fl": "cell(+1.00,+1.00)x1", "edge_r": "cell(+0.00,-1.00)x1",
+                        "center": "cell(+0.00,+0.00)x1"}.items():  # fmt: skip
+        np.testing.assert_array_equal(full[label], patch_code(name))  # strength 1: the named code
+    by_label = dict(zip(grid.labels, grid.patches, strict=True))
+    assert by_label["cell(+0.50,+1.00)x0.5"] == "edge_l"  # |0.5| rounds to 0
+    assert by_label["cell(-1.00,+0.50)x1"] == "edge_b"
+    assert by_label["cell(-1.00,-1.00)x0.5"] == "corner_br"
+    # Under the additive model a patch at strength s is the named patch's effect scaled by s.
+    torch.manual_seed(0)
+    model = TouchStepModel(TouchStepConfig(hidden=16, members=2))
+    x = np.random.default_rng(5).uniform(-1, 1, (6, len(TOUCH_FEATURES))).astype(np.float32)
+
+    def at(code):
+        xx = x.copy()
+        xx[:, 8:11] = code
+        return model.predict(xx)[0]
+
+    half = codes["cell(+1.00,-1.00)x0.5"]
+    none, corner = at(patch_code("none")), at(patch_code("corner_fr"))
+    np.testing.assert_allclose(at(half), none + 0.5 * (corner - none), atol=1e-5)
+    with pytest.raises(ValueError, match="levels=1"):
+        patch_grid(levels=1)
+    with pytest.raises(ValueError, match=r"strengths=\(0\.0,\)"):
+        patch_grid(strengths=(0.0,))
+    with pytest.raises(ValueError, match=r"one \(3,\) code and one patch per label"):
+        Hypotheses(("a", "b"), np.zeros((2, 3)), ("none",))
+    with pytest.raises(ValueError, match="unknown friction patch 'edge_x'"):
+        Hypotheses(("a",), np.zeros((1, 3)), ("edge_x",))
+
+
+def test_a_posterior_over_many_hypotheses_reports_their_patches_summed():
+    post = PatchPosterior(("a", "b", "c"), ("none", "edge_l", "edge_l"))
+    best = post.update(np.log([0.2, 0.4, 0.4]))
+    assert best == 1 and post.confident is None  # the first of equals; edge_l 0.8 < 0.9
+    np.testing.assert_allclose(list(post.as_dict().values()), [0.2, 0.8])
+    assert list(post.as_dict()) == ["none", "edge_l"]
+    post.update(np.log([0.25, 0.5, 1.0]))  # each hypothesis' weight x its likelihood
+    p = np.array([0.05, 0.2, 0.4]) / 0.65
+    np.testing.assert_allclose(post.probabilities(), p)
+    # Neither edge_l hypothesis reaches 0.9 alone; their patch does (0.92), at step 2.
+    assert post.best == 2 and post.confident == (2, "edge_l")
+    np.testing.assert_allclose(post.as_dict()["edge_l"], p[1] + p[2])
+    with pytest.raises(ValueError, match="2 patches for 3 hypotheses"):
+        PatchPosterior(("a", "b", "c"), ("none", "edge_l"))
