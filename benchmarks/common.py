@@ -317,13 +317,18 @@ class BenchConfig:
         "benchmarks/train_touch.py --out)",
         unset="default: checkpoints/touch",
     )
-    touch_hypotheses: Literal["all", "seen", "none", "grid"] = option(
-        "all",
-        help="the learned touch filter's patch hypotheses: all ten, the six its model was "
-        "fitted on (the benchmark's corners are then read as their nearest seen patch), "
-        "none alone (the model's carry without patch inference: the control of the "
-        "inference), or a grid of patch cells and strengths over the footprint "
-        "(controller.touch_filter.patch_grid: 5 x 5 cells at strengths 0.5 and 1, and none)",
+    touch_hypotheses: Literal["grid", "all", "seen", "none"] = option(
+        "grid",
+        help="the learned touch filter's patch hypotheses: a grid of patch cells and "
+        "strengths over the footprint (controller.touch_filter.patch_grid: 5 x 5 cells at "
+        "strengths 0.5 and 1, and none), the ten named patches, the six its model was fitted "
+        "on (the benchmark's corners are then read as their nearest seen patch), or none "
+        "alone (the model's carry without patch inference: the control of the inference)",
+    )
+    touch_estimate: Literal["map", "mean"] = option(
+        "map",
+        help="the box pose the learned touch filter hands to the planner while the camera "
+        "cannot see it: the most probable hypothesis' or the posterior mean",
     )
     touch_strengths: list[float] | None = option(
         None,
@@ -563,7 +568,9 @@ class BenchConfig:
             skip.add("touch_sigma")
         if self.touch_strengths is None:  # the default
             skip.add("touch_strengths")
-        if self.touch_hypotheses == "all":  # the default
+        if self.touch_estimate == "map":  # the default
+            skip.add("touch_estimate")
+        if self.touch_hypotheses == "grid":  # the default (code changes key the cache anyway)
             skip.add("touch_hypotheses")
         if self.occluded_pose == "predictor":  # the default (code changes key the cache anyway)
             skip.add("occluded_pose")
@@ -735,6 +742,7 @@ def make_controller(spec: str, cfg: BenchConfig, seed: int, predictor=None):
         pred = TouchFilterPredictor(head_arm(spec)[0], touch_model_dir(spec, cfg),
                                     sigma=cfg.touch_sigma, touch_channels=cfg.touch_channels,
                                     hypotheses=touch_filter_hypotheses(cfg),
+                                    estimate=cfg.touch_estimate,
                                     device=cfg.device, chain=True,
                                     continuation=primitive_continuation(spec))  # fmt: skip
         pred.name = spec

@@ -46,7 +46,6 @@ import numpy as np
 from controller.dynamics import DynamicsPredictor
 from controller.predictors import (
     TOUCH_CHANNELS,
-    TOUCH_HYPOTHESES,
     BasePredictor,
     PatchBelief,
     PatchPosterior,
@@ -60,6 +59,8 @@ from worldmodel.models.touch_step import (
     patch_code,
     touch_features,
 )
+
+ESTIMATES = ("map", "mean")  # the box pose a touch filter hands to the planner while occluded
 
 
 @dataclass(frozen=True)
@@ -121,19 +122,26 @@ class TouchFilterPredictor(PatchBelief, DynamicsPredictor):
     options, e.g. ``chain=True``, ``continuation``; its own carry is replaced). touch: a touch
     step model directory (``benchmarks/train_touch.py``). sigma: the likelihood's taxel noise
     (N per value; None: the model's held-out ``taxel_sigma``). touch_channels: which of a
-    taxel's values the likelihood reads (``TOUCH_CHANNELS``). hypotheses: patch names
-    (default ``TOUCH_HYPOTHESES``: every patch, "none" first) or a :class:`Hypotheses` set
-    (e.g. :func:`patch_grid`); the first is the one planned with while touch has told
-    nothing."""
+    taxel's values the likelihood reads (``TOUCH_CHANNELS``). hypotheses: patch names (e.g.
+    ``TOUCH_HYPOTHESES``: every named patch, "none" first) or a :class:`Hypotheses` set
+    (default :func:`patch_grid`'s); the first is the one planned with while touch has told
+    nothing. estimate: the box pose handed to the planning head while the camera cannot see
+    it (``ESTIMATES``): ``"map"`` the most probable hypothesis' carried pose, ``"mean"`` the
+    posterior mean of the carried poses (yaw as the mean of its unit vectors), which hedges
+    between hypotheses that touch cannot tell apart (and, unlike the MAP, depends on
+    ``sigma``)."""
 
     def __init__(self, head: str | Path, touch: str | Path, sigma: float | None = None,
                  touch_channels: str = "all",
-                 hypotheses: tuple[str, ...] | Hypotheses = TOUCH_HYPOTHESES,
-                 **head_kw) -> None:  # fmt: skip
+                 hypotheses: tuple[str, ...] | Hypotheses | None = None,
+                 estimate: str = "map", **head_kw) -> None:  # fmt: skip
         if head_kw.get("anaesthetised"):
             raise ValueError("a touch filter reads the taxels; anaesthetised=True is refused")
         if touch_channels not in TOUCH_CHANNELS:
             raise ValueError(f"touch_channels={touch_channels!r}; allowed: {tuple(TOUCH_CHANNELS)}")
+        if estimate not in ESTIMATES:
+            raise ValueError(f"estimate={estimate!r}; allowed: {ESTIMATES}")
+        self.estimate = estimate
         super().__init__(head, **{**head_kw, "carry": False})
         self.touch = load_touch_step(touch)[0]
         self.touch_dir = Path(touch)
@@ -145,7 +153,9 @@ class TouchFilterPredictor(PatchBelief, DynamicsPredictor):
         self.touch_channels = touch_channels
         ch = TOUCH_CHANNELS[touch_channels]
         self._values = np.array([i for i in range(48) if i % 3 in ch])  # (4, 4, 3) flattened
-        if not isinstance(hypotheses, Hypotheses):
+        if hypotheses is None:
+            hypotheses = patch_grid()
+        elif not isinstance(hypotheses, Hypotheses):
             hypotheses = Hypotheses.named(tuple(hypotheses))
         self.hypotheses = hypotheses
         self._codes = hypotheses.codes  # (H, 3)
@@ -191,4 +201,11 @@ class TouchFilterPredictor(PatchBelief, DynamicsPredictor):
             self._poses = np.tile(now["obj_vision"], (len(self._codes), 1))
         else:
             self._poses = apply_change(self._poses, pred[:, :POSE_DIM])
-            self.tracker.set_vision(self._poses[best])
+            self.tracker.set_vision(self._poses[best] if self.estimate == "map"
+                                    else self.mean_pose())  # fmt: skip
+
+    def mean_pose(self) -> np.ndarray:
+        """(3,) the posterior mean of the carried poses (x, y; yaw through its unit vector)."""
+        w = self._posterior.probabilities()
+        yaw = self._poses[:, 2]
+        return np.array([*(w @ self._poses[:, :2]), np.arctan2(w @ np.sin(yaw), w @ np.cos(yaw))])

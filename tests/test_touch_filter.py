@@ -255,7 +255,8 @@ class _Stub:
 
 def test_the_filter_weighs_carries_and_restarts_as_documented(occluded_env, touch_model):
     env = occluded_env
-    pred = TouchFilterPredictor(VISION_HEAD, touch_model[0], sigma=0.05, chain=True)
+    pred = TouchFilterPredictor(VISION_HEAD, touch_model[0], sigma=0.05, chain=True,
+                                hypotheses=TOUCH_HYPOTHESES)  # fmt: skip
     felt = [np.zeros(48)]
     pred.touch = _Stub(felt)
     task = sample_task(env, "turn-long-occluded", 100001, friction_patch="corner_fl")
@@ -327,15 +328,34 @@ def test_bad_input_and_the_arm_is_wired(touch_model):
                               touch_hypotheses="grid")  # fmt: skip
     grid_pred = common.make_controller("vision-touch-primitive", grid, seed=0).predictor
     assert len(grid_pred.hypotheses.labels) == 51
-    assert grid.run_config()["touch_hypotheses"] == "grid"
+    assert "touch_hypotheses" not in grid.run_config()  # the default
     assert "touch_strengths" not in grid.run_config()
+    named = common.BenchConfig(predictor=["vision-touch-primitive"], touch_model=touch_model[0],
+                               touch_hypotheses="all")  # fmt: skip
+    assert (
+        common.make_controller("vision-touch-primitive", named, seed=0).predictor.hypotheses.labels
+        == TOUCH_HYPOTHESES
+    )
+    assert named.run_config()["touch_hypotheses"] == "all"
     fine = common.BenchConfig(predictor=["vision-touch-primitive"], touch_model=touch_model[0],
                               touch_hypotheses="grid", touch_strengths=[0.25, 1.0])  # fmt: skip
     assert len(common.make_controller("vision-touch-primitive", fine, seed=0)
                .predictor.hypotheses.labels) == 51  # fmt: skip
     assert fine.run_config()["touch_strengths"] == [0.25, 1.0]
+    mean = common.BenchConfig(predictor=["vision-touch-primitive"], touch_model=touch_model[0],
+                              touch_estimate="mean")  # fmt: skip
+    assert (
+        common.make_controller("vision-touch-primitive", mean, seed=0).predictor.estimate == "mean"
+    )
+    assert mean.run_config()["touch_estimate"] == "mean"
+    assert (
+        "touch_estimate"
+        not in common.BenchConfig(predictor=["vision-touch-primitive"]).run_config()
+    )
+    with pytest.raises(ValueError, match=r"estimate='median'; allowed: \('map', 'mean'\)"):
+        TouchFilterPredictor(VISION_HEAD, touch_model[0], estimate="median")
     with pytest.raises(ValueError, match="needs --touch-hypotheses grid, not 'all'"):
-        common.BenchConfig(touch_strengths=[0.5])
+        common.BenchConfig(touch_hypotheses="all", touch_strengths=[0.5])
     with pytest.raises(ValueError, match=r"--touch-strengths must be .* got \[0.5, -1.0\]"):
         common.BenchConfig(touch_hypotheses="grid", touch_strengths=[0.5, -1.0])
     keys = cfg.run_config()
@@ -468,3 +488,21 @@ def test_a_posterior_over_many_hypotheses_reports_their_patches_summed():
     np.testing.assert_allclose(post.as_dict()["edge_l"], p[1] + p[2])
     with pytest.raises(ValueError, match="2 patches for 3 hypotheses"):
         PatchPosterior(("a", "b", "c"), ("none", "edge_l"))
+
+
+def test_the_mean_estimate_is_the_posteriors_mean_pose(occluded_env, touch_model):
+    env = occluded_env
+    three = ("none", "edge_l", "edge_r")
+    pred = TouchFilterPredictor(VISION_HEAD, touch_model[0], hypotheses=three, estimate="mean",
+                                chain=True)  # fmt: skip
+    task = sample_task(env, "turn-long-occluded", 100001, friction_patch="corner_fl")
+    obs, info = env.reset(seed=100001, options=dict(task.options))
+    pred.reset(env, obs, info)
+    pred._poses = np.array([[0.1, 0.0, np.pi - 0.1], [0.2, 0.1, -np.pi + 0.1], [0.4, 0.3, 0.0]])
+    pred._posterior.log_weights = np.log([0.25, 0.25, 0.5])
+    # x, y weighted; the yaws +-(pi - 0.1) average to pi (not 0), then pull toward 0 by half
+    np.testing.assert_allclose(pred.mean_pose()[:2], [0.275, 0.175])
+    c = 0.5 * np.cos(np.pi - 0.1) + 0.5
+    np.testing.assert_allclose(pred.mean_pose()[2], np.arctan2(0.0, c), atol=1e-12)
+    pred._posterior.log_weights = np.log([0.5, 0.5, 1e-300])
+    np.testing.assert_allclose(abs(pred.mean_pose()[2]), np.pi, atol=1e-12)
