@@ -9,7 +9,10 @@ only:
 - the **touch step model** (``worldmodel.models.touch_step``, ``checkpoints/touch``): for a
   state, an action and a patch hypothesis, the box's pose change over the step and the 48
   taxel values it reads;
-- per hypothesis (``TOUCH_HYPOTHESES``, a uniform prior) a carried box pose (and its last
+- hypotheses about the hidden friction (:class:`Hypotheses`: patch codes the model reads; by
+  default :func:`patch_grid`'s 5 x 5 cells over the footprint at strengths 0.5 and 1, so a
+  corner the model was not fitted on can be explained by a cell between the named ones);
+- per hypothesis (a uniform prior) a carried box pose (and its last
   predicted change, the model's input of the box's motion): on a frame the
   camera sees (a confident marker estimate) every hypothesis restarts from the marker pose;
   while it is hidden each takes the model's pose change under its patch with the executed
@@ -31,9 +34,10 @@ learned, as the touch bracket against the vision-only bracket is with the physic
 model is fitted on the seen patches only; the benchmark's patches are the unseen corners, whose
 cells (ix, iy) = (+-1, +-1) the model has to generalise to. It plans with the most probable
 hypothesis, which ``sigma`` does not change (it scales every log-likelihood alike): sigma sets
-only the reported posterior. On 100 reporting ``turn-long-occluded`` tasks it ties
-``vision-primitive`` on the corners (0.34 / 0.33; the corner named in 12) and beats it with seen
-patches (0.50 / 0.35, 18 / 3, p = 0.0015; named in 82): docs/heads.md.
+only the reported posterior. On 100 reporting tasks with the corners, with the grid: 0.79
+against ``vision-primitive``'s 0.65 on ``turn-occluded`` (20 / 6, p = 0.009; the ten named
+patches as hypotheses 0.65), 0.36 against 0.33 on ``turn-long-occluded`` (18 / 15); with seen
+patches 0.47 against 0.35 (17 / 5, p = 0.017): docs/heads.md.
 """
 
 from __future__ import annotations
