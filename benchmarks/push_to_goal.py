@@ -202,6 +202,7 @@ def run_job(job: dict, cfg_dict: dict) -> dict:
     if post is not None:  # a touch filter: what touch told it about the patch
         named = pred.confident
         rec["touch_patch"] = max(post, key=post.get)
+        rec["touch_hypothesis"] = pred.best_hypothesis()
         rec["touch_p_true"] = post.get(job["patch"])
         rec["touch_confident_step"] = None if named is None else named[0]
         rec["touch_confident_patch"] = None if named is None else named[1]
@@ -363,7 +364,6 @@ def run(cfg: BenchConfig) -> dict:
                 jobs.append({**t, "scenario": sc, "predictor": p, "record": record})
     records = dict(done)
     cfg_dict = dict(cfg.__dict__)  # rebuilt (and re-validated) in each worker
-    bar = tqdm(total=len(jobs), desc="push_to_goal episodes", unit="ep")
 
     def finish(rec: dict) -> None:
         frames = rec.pop("frames", None)
@@ -395,6 +395,9 @@ def run(cfg: BenchConfig) -> dict:
 
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, on_sigint) if main_thread else None
+    # The bar only after the handler: once it shows, Ctrl-C is handled (a process started with
+    # SIGINT ignored, as a shell's background job is, would otherwise drop an early one).
+    bar = tqdm(total=len(jobs), desc="push_to_goal episodes", unit="ep")
     try:
         if cfg.workers == 1 or len(jobs) <= 1:
             for job in jobs:

@@ -427,7 +427,12 @@ def test_ctrl_c_ends_with_one_line_and_exit_130(tmp_path):
         "--episodes", "4", "--workers", "2", "--population", "8", "--cache-dir", str(tmp_path),
         "--suite", "reach",
     ]  # fmt: skip
-    p = subprocess.Popen(argv, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True)
+    # Started with SIGINT ignored, as a shell's background job (CI's, nohup's) is: Python then
+    # installs no handler of its own, so only the benchmark's handles the signal, and it must be
+    # in place once the progress bar shows (it was not, and an early Ctrl-C was dropped).
+    ignore = lambda: signal.signal(signal.SIGINT, signal.SIG_IGN)  # noqa: E731
+    p = subprocess.Popen(argv, cwd=tmp_path, env=env, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=ignore)  # fmt: skip
     seen = ""
     while "push_to_goal episodes" not in seen:  # the progress bar: episodes are running
         ch = p.stderr.read(1)
