@@ -185,6 +185,11 @@ class PatchBelief:
         """(observed steps, patch) when a hypothesis first reached ``TOUCH_CONFIDENT``."""
         return None if self._posterior is None else self._posterior.confident
 
+    def best_hypothesis(self) -> str | None:
+        """The most probable hypothesis' label now (the touch bracket's: a patch name; the
+        learned filter's grid: a cell and strength, e.g. ``cell(+0.50,+1.00)x0.5``)."""
+        return None if self._posterior is None else self._posterior.hypotheses[self._posterior.best]
+
 
 class OraclePredictor(PatchBelief, BasePredictor):
     """Batched simulator rollouts from the env's true current state (``vision_only``: from

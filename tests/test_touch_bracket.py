@@ -159,5 +159,6 @@ def test_an_episode_record_says_what_touch_told():
     assert 5 <= first <= 25
     assert touch["touch_confident_step"] - first in (0, 1, 2)
     assert touch["touch_confident_patch"] == touch["touch_patch"] == "corner_fl"
+    assert touch["touch_hypothesis"] == "corner_fl"  # one hypothesis per patch
     assert touch["touch_p_true"] > 0.99
     assert "touch_patch" not in vision  # the other brackets have no posterior

@@ -374,6 +374,8 @@ def test_an_episode_of_the_arm_records_what_touch_told(touch_model):
     rec = ptg.run_job(job, dict(cfg.__dict__))
     assert rec["steps"] == 25 and rec["touch_patch"] in TOUCH_HYPOTHESES
     assert 0 <= rec["touch_p_true"] <= 1 and rec["first_contact_step"] is not None
+    grid = patch_grid()  # the default hypotheses: the label of a cell and strength
+    assert rec["touch_hypothesis"] in grid.labels
 
 
 def test_without_occlusion_the_filter_plans_as_vision_primitive(vi_env, touch_model):
