@@ -72,7 +72,12 @@ from controller.predictors import (
 from controller.primitives import PrimitiveController
 from controller.rl import PolicyController
 from controller.safety import SafetyConfig
-from controller.touch_filter import Hypotheses, TouchFilterPredictor, patch_grid
+from controller.touch_filter import (
+    GRID_STRENGTHS,
+    Hypotheses,
+    TouchFilterPredictor,
+    patch_grid,
+)
 from core.cli import option
 from core.devices import resolve_device
 from core.patches import SEEN_PATCHES
@@ -665,20 +670,19 @@ def primitive_continuation(spec: str) -> Path | None:
     return None if head_arm(spec)[0] == cont else cont
 
 
-# --touch-hypotheses: the learned touch filter's patch hypotheses ("none" first either way).
+# --touch-hypotheses' named sets ("none" first either way; "grid" is touch_filter_hypotheses').
 TOUCH_FILTER_HYPOTHESES = {
     "all": TOUCH_HYPOTHESES,
     "seen": tuple(p for p in TOUCH_HYPOTHESES if p in SEEN_PATCHES),
     "none": ("none",),
-    "grid": patch_grid(),
 }
 
 
 def touch_filter_hypotheses(cfg: BenchConfig) -> tuple[str, ...] | Hypotheses:
-    """The learned touch filter's hypotheses for ``--touch-hypotheses`` (and the grid's
-    ``--touch-strengths``)."""
-    if cfg.touch_hypotheses == "grid" and cfg.touch_strengths is not None:
-        return patch_grid(strengths=tuple(cfg.touch_strengths))
+    """The learned touch filter's hypotheses for ``--touch-hypotheses``: the named sets, or the
+    grid at ``--touch-strengths`` (default ``GRID_STRENGTHS``)."""
+    if cfg.touch_hypotheses == "grid":
+        return patch_grid(strengths=tuple(cfg.touch_strengths or GRID_STRENGTHS))
     return TOUCH_FILTER_HYPOTHESES[cfg.touch_hypotheses]
 
 

@@ -182,7 +182,8 @@ class PatchBelief:
 
     @property
     def confident(self) -> tuple[int, str] | None:
-        """(observed steps, patch) when a hypothesis first reached ``TOUCH_CONFIDENT``."""
+        """(observed steps, patch) when a patch (its hypotheses summed) first reached
+        ``TOUCH_CONFIDENT``."""
         return None if self._posterior is None else self._posterior.confident
 
     def best_hypothesis(self) -> str | None:

@@ -65,6 +65,7 @@ from worldmodel.models.touch_step import (
 )
 
 ESTIMATES = ("map", "mean")  # the box pose a touch filter hands to the planner while occluded
+GRID_STRENGTHS = (0.5, 1.0)  # patch_grid's default strengths (chosen on tuning seed 1)
 
 
 @dataclass(frozen=True)
@@ -94,7 +95,7 @@ class Hypotheses:
         return cls(patches, np.stack([patch_code(p) for p in patches]), patches)
 
 
-def patch_grid(levels: int = 5, strengths: tuple[float, ...] = (0.5, 1.0)) -> Hypotheses:
+def patch_grid(levels: int = 5, strengths: tuple[float, ...] = GRID_STRENGTHS) -> Hypotheses:
     """The hypotheses "none" and a patch at every cell of a ``levels`` x ``levels`` grid over
     the footprint (ix, iy in linspace(-1, 1)) with every strength s: code (s ix, s iy, s), so
     that the additive touch model's patch effect is the cell's, scaled by s (for s = 1 on the
